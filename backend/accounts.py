@@ -1,0 +1,159 @@
+"""Users, passwords and API tokens (no web framework here: used by the API and the CLI)."""
+
+from __future__ import annotations
+
+import hashlib
+import re
+import secrets
+from datetime import UTC, datetime, timedelta
+
+from argon2 import PasswordHasher
+from argon2.exceptions import InvalidHashError, VerificationError
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from backend.tables import ApiToken, AuditEntry, Role, User
+
+USERNAME_PATTERN = re.compile(r"^[A-Za-z0-9._-]{1,64}$")
+MIN_PASSWORD_LENGTH = 10
+TOKEN_PREFIX = "r3d"
+DEFAULT_TOKEN_DAYS = 90
+
+# Scopes an API token can carry. A token never grants more than its owner's role allows.
+SCOPES: dict[str, str] = {
+    "read": "read everything the owner's role may read",
+    "write": "state-changing requests the owner's role may make (datasets, sketches, ...)",
+    "jobs": "launch, cancel and retry jobs",
+    "teleop:lockstep": "drive the arena in lockstep mode (service tokens for scripted clients)",
+}
+
+_hasher = PasswordHasher()
+
+
+class AccountError(ValueError):
+    """A request about accounts that cannot be done as asked; the message says why."""
+
+
+def generate_password() -> str:
+    """A random password good for a one-time print."""
+    return secrets.token_urlsafe(18)
+
+
+def hash_password(password: str) -> str:
+    """Argon2id hash of a password."""
+    return _hasher.hash(password)
+
+
+def verify_password(password_hash: str | None, password: str) -> bool:
+    """True if the password matches the stored hash (constant-time inside argon2)."""
+    if not password_hash:
+        return False
+    try:
+        return _hasher.verify(password_hash, password)
+    except (VerificationError, InvalidHashError):
+        return False
+
+
+def create_user(
+    session: Session, *, username: str, role: Role, password: str, actor_id: int | None = None
+) -> User:
+    """Create a user with a hashed password and write it to the audit log."""
+    if not USERNAME_PATTERN.match(username):
+        raise AccountError(
+            f"invalid username {username!r}: use 1-64 letters, digits, '.', '_' or '-'"
+        )
+    if len(password) < MIN_PASSWORD_LENGTH:
+        raise AccountError(f"password too short: at least {MIN_PASSWORD_LENGTH} characters")
+    if session.scalar(select(User.id).where(User.username == username)) is not None:
+        raise AccountError(f"user {username!r} already exists")
+    user = User(username=username, role=role, password_hash=hash_password(password))
+    session.add(user)
+    session.flush()
+    session.add(
+        AuditEntry(
+            user_id=actor_id,
+            action="user.create",
+            target=f"user:{user.id}",
+            details={"username": username, "role": role.value},
+        )
+    )
+    return user
+
+
+def _token_hash(token: str) -> str:
+    # Tokens carry 256 bits of randomness, so a fast hash is safe (no dictionary to attack).
+    return hashlib.sha256(token.encode()).hexdigest()
+
+
+def create_token(
+    session: Session,
+    *,
+    user: User,
+    scopes: list[str],
+    name: str = "",
+    days: int | None = DEFAULT_TOKEN_DAYS,
+    actor_id: int | None = None,
+) -> tuple[ApiToken, str]:
+    """Create an API token; returns the row and the plain token (shown once, never stored)."""
+    unknown = sorted(set(scopes) - set(SCOPES))
+    if unknown:
+        raise AccountError(f"unknown scope(s) {unknown}; valid scopes: {sorted(SCOPES)}")
+    prefix = secrets.token_hex(4)
+    plain = f"{TOKEN_PREFIX}_{prefix}_{secrets.token_urlsafe(32)}"
+    expires_at = datetime.now(UTC) + timedelta(days=days) if days else None
+    row = ApiToken(
+        user_id=user.id,
+        name=name,
+        prefix=prefix,
+        token_hash=_token_hash(plain),
+        scopes=sorted(set(scopes)),
+        expires_at=expires_at,
+    )
+    session.add(row)
+    session.flush()
+    session.add(
+        AuditEntry(
+            user_id=actor_id if actor_id is not None else user.id,
+            action="token.create",
+            target=f"token:{row.id}",
+            details={"owner": user.username, "scopes": row.scopes, "prefix": prefix},
+        )
+    )
+    return row, plain
+
+
+def find_token(session: Session, plain: str) -> ApiToken | None:
+    """The live (not revoked, not expired) token row for a plain token, or None."""
+    row = session.scalar(select(ApiToken).where(ApiToken.token_hash == _token_hash(plain)))
+    if row is None or row.revoked_at is not None:
+        return None
+    if row.expires_at is not None:
+        expires = row.expires_at
+        if expires.tzinfo is None:  # SQLite returns naive datetimes; they are stored as UTC
+            expires = expires.replace(tzinfo=UTC)
+        if expires <= datetime.now(UTC):
+            return None
+    return row
+
+
+def tokens_cli_create(settings, *, username: str, scopes: list[str]) -> None:  # noqa: ANN001
+    """`request3d tokens create`: print a new token for a user once."""
+    import typer
+
+    from backend.core.db import make_engine, make_sessionmaker, transaction
+
+    engine = make_engine(settings.resolved_database_url)
+    try:
+        with transaction(make_sessionmaker(engine)) as session:
+            user = session.scalar(select(User).where(User.username == username))
+            if user is None:
+                typer.secho(f"error: no user {username!r}", fg=typer.colors.RED, err=True)
+                raise typer.Exit(code=1)
+            try:
+                _, plain = create_token(session, user=user, scopes=scopes or ["read"])
+            except AccountError as exc:
+                typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
+                raise typer.Exit(code=1) from exc
+    finally:
+        engine.dispose()
+    typer.echo(f"token for {username!r} (shown once): {plain}")

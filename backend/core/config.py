@@ -1,0 +1,136 @@
+"""The one settings object of the service.
+
+Every field is read from an environment variable named ``REQUEST3D_<FIELD>`` (for
+example ``REQUEST3D_DATA_DIR``) or from a ``.env`` file in the working directory.
+The defaults are the *embedded* mode: SQLite and artifacts in a local data folder,
+one worker started beside the server. Setting ``REQUEST3D_DATABASE_URL`` to a
+``postgresql+psycopg://`` URL switches to the *scaled* mode with no other change.
+"""
+
+from __future__ import annotations
+
+import secrets
+from functools import cached_property
+from pathlib import Path
+
+from pydantic import Field, SecretStr, field_validator, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+PLACEHOLDER_SECRETS = frozenset({"changethis", "changeme", "secret", "password", ""})
+
+
+class Settings(BaseSettings):
+    """Service configuration (environment prefix ``REQUEST3D_``)."""
+
+    model_config = SettingsConfigDict(
+        env_prefix="REQUEST3D_", env_file=".env", extra="ignore", frozen=True
+    )
+
+    data_dir: Path = Field(
+        Path("./var"),
+        description="Folder for everything the embedded mode stores: the SQLite database, "
+        "the artifact store, the generated secret key and job working folders.",
+    )
+    database_url: str | None = Field(
+        None,
+        description="SQLAlchemy database URL. Default: sqlite:///<data_dir>/request3d.db. "
+        "A postgresql+psycopg:// URL switches to the scaled mode.",
+    )
+    artifacts_dir: Path | None = Field(
+        None,
+        description="Root of the content-addressed artifact store (frames, checkpoints, clip "
+        "media). Default: <data_dir>/artifacts. Share it between machines in the scaled mode.",
+    )
+    host: str = Field("127.0.0.1", description="Interface `request3d serve` listens on.")
+    port: int = Field(8000, ge=1, le=65535, description="TCP port `request3d serve` listens on.")
+    public_url: str | None = Field(
+        None,
+        description="The URL people open in their browser (used in printed links and as the "
+        "allowed WebSocket Origin). Default: http://<host>:<port>.",
+    )
+    allowed_origins: list[str] = Field(
+        default_factory=list,
+        description="Extra browser origins allowed to open the teleop WebSocket, besides "
+        'public_url (JSON list, e.g. ["https://request3d.example.org"]).',
+    )
+    secret_key: SecretStr | None = Field(
+        None,
+        description="Key that signs session cookies and CSRF tokens (at least 32 characters). "
+        "Embedded mode generates one into <data_dir>/secret_key when unset; the scaled mode "
+        "requires it.",
+    )
+    embedded_worker: bool | None = Field(
+        None,
+        description="Start one job worker beside `request3d serve`. Default: true with SQLite, "
+        "false with PostgreSQL (run `request3d worker` on the GPU machines instead).",
+    )
+    log_level: str = Field("info", description="Log level of the server and workers.")
+
+    @field_validator("secret_key")
+    @classmethod
+    def _refuse_placeholder_secret(cls, value: SecretStr | None) -> SecretStr | None:
+        if value is None:
+            return None
+        raw = value.get_secret_value()
+        if raw.lower() in PLACEHOLDER_SECRETS or len(raw) < 32:
+            raise ValueError(
+                "REQUEST3D_SECRET_KEY must be a random string of at least 32 characters, "
+                "not a placeholder; generate one with: python -c 'import secrets; "
+                "print(secrets.token_urlsafe(48))'"
+            )
+        return value
+
+    @model_validator(mode="after")
+    def _scaled_mode_needs_secret(self) -> Settings:
+        if not self.is_embedded and self.secret_key is None:
+            raise ValueError(
+                "REQUEST3D_SECRET_KEY is required with a PostgreSQL database (scaled mode): "
+                "every server must sign cookies with the same key."
+            )
+        return self
+
+    @cached_property
+    def resolved_database_url(self) -> str:
+        """The database URL with the embedded default filled in."""
+        if self.database_url:
+            return self.database_url
+        return f"sqlite:///{(self.data_dir / 'request3d.db').resolve()}"
+
+    @property
+    def is_embedded(self) -> bool:
+        """True when the database is SQLite (the embedded mode)."""
+        url = self.database_url or "sqlite://"
+        return url.startswith("sqlite")
+
+    @property
+    def resolved_artifacts_dir(self) -> Path:
+        """The artifact store root with the default filled in."""
+        return (self.artifacts_dir or self.data_dir / "artifacts").resolve()
+
+    @property
+    def resolved_public_url(self) -> str:
+        """The URL printed for people to open."""
+        return self.public_url or f"http://{self.host}:{self.port}"
+
+    @property
+    def run_embedded_worker(self) -> bool:
+        """Whether `request3d serve` starts a worker beside itself."""
+        return self.is_embedded if self.embedded_worker is None else self.embedded_worker
+
+    def signing_key(self) -> str:
+        """The secret signing key; in embedded mode generated once into the data folder."""
+        if self.secret_key is not None:
+            return self.secret_key.get_secret_value()
+        path = self.data_dir / "secret_key"
+        if not path.exists():
+            self.data_dir.mkdir(parents=True, exist_ok=True)
+            tmp = path.with_suffix(".tmp")
+            tmp.write_text(secrets.token_urlsafe(48))
+            tmp.chmod(0o600)
+            tmp.replace(path)
+        return path.read_text().strip()
+
+
+def get_settings() -> Settings:
+    """Read the settings from the environment (a fresh object every call)."""
+    return Settings()

@@ -1,0 +1,145 @@
+"""The one JSON error shape of the API.
+
+Every error the API returns has this body, whatever raised it::
+
+    {"error": {"status": 404, "code": "not_found", "message": "No clip 7.", "details": null},
+     "request_id": "..."}
+
+Browser pages render the same error as HTML (see ``backend.pages``).
+"""
+
+from __future__ import annotations
+
+from http import HTTPStatus
+from typing import Any
+
+from fastapi import FastAPI, Request
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
+from pydantic import BaseModel
+from starlette.exceptions import HTTPException as StarletteHTTPException
+
+
+class ErrorBody(BaseModel):
+    """What went wrong."""
+
+    status: int
+    code: str
+    message: str
+    details: Any = None
+
+
+class ErrorResponse(BaseModel):
+    """The JSON body of every API error."""
+
+    error: ErrorBody
+    request_id: str | None = None
+
+
+class ApiError(Exception):
+    """An error with a status, a machine-readable code and a message for people."""
+
+    status: int = 400
+    code: str = "bad_request"
+
+    def __init__(
+        self,
+        message: str,
+        *,
+        status: int | None = None,
+        code: str | None = None,
+        details: Any = None,
+        headers: dict[str, str] | None = None,
+    ) -> None:
+        super().__init__(message)
+        self.message = message
+        if status is not None:
+            self.status = status
+        if code is not None:
+            self.code = code
+        self.details = details
+        self.headers = headers
+
+
+class NotFound(ApiError):
+    """The resource does not exist (or is not visible to you)."""
+
+    status = 404
+    code = "not_found"
+
+
+class Conflict(ApiError):
+    """The request conflicts with the current state."""
+
+    status = 409
+    code = "conflict"
+
+
+class Forbidden(ApiError):
+    """You are signed in but your role may not do this."""
+
+    status = 403
+    code = "forbidden"
+
+
+class Unauthorized(ApiError):
+    """You are not signed in (or your token is invalid or expired)."""
+
+    status = 401
+    code = "unauthorized"
+
+
+def _code_for(status: int) -> str:
+    try:
+        return HTTPStatus(status).phrase.lower().replace(" ", "_").replace("-", "_")
+    except ValueError:
+        return "error"
+
+
+def error_response(
+    request: Request,
+    status: int,
+    code: str,
+    message: str,
+    details: Any = None,
+    headers: dict[str, str] | None = None,
+) -> JSONResponse:
+    """Build the error shape as a response."""
+    body = ErrorResponse(
+        error=ErrorBody(status=status, code=code, message=message, details=details),
+        request_id=getattr(request.state, "request_id", None),
+    )
+    return JSONResponse(body.model_dump(mode="json"), status_code=status, headers=headers)
+
+
+def install_error_handlers(app: FastAPI) -> None:
+    """Route every exception the app raises through the one error shape."""
+
+    @app.exception_handler(ApiError)
+    async def _api_error(request: Request, exc: ApiError) -> JSONResponse:
+        return error_response(request, exc.status, exc.code, exc.message, exc.details, exc.headers)
+
+    @app.exception_handler(StarletteHTTPException)
+    async def _http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+        message = exc.detail if isinstance(exc.detail, str) else HTTPStatus(exc.status_code).phrase
+        return error_response(
+            request, exc.status_code, _code_for(exc.status_code), message, None, exc.headers
+        )
+
+    @app.exception_handler(RequestValidationError)
+    async def _validation_error(request: Request, exc: RequestValidationError) -> JSONResponse:
+        details = [
+            {"loc": list(e.get("loc", ())), "msg": e.get("msg", ""), "type": e.get("type", "")}
+            for e in exc.errors()
+        ]
+        first = details[0] if details else {"loc": [], "msg": "invalid request"}
+        where = ".".join(str(p) for p in first["loc"])
+        return error_response(
+            request, 422, "validation_error", f"Invalid request: {where}: {first['msg']}", details
+        )
+
+    @app.exception_handler(Exception)
+    async def _internal_error(request: Request, exc: Exception) -> JSONResponse:
+        return error_response(
+            request, 500, "internal_error", "Internal server error; the request id is in the log."
+        )
