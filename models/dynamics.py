@@ -1,0 +1,395 @@
+"""The learned simulator: encoder, next-state model and FiLM decoder of the paper's appendix
+"Dynamics model", and its training loss (latent overshooting with subsampling).
+
+Conventions (whole project): a trajectory of T steps has T+1 frames and T actions;
+``actions[t]`` takes ``frames[t]`` to ``frames[t+1]``. Actions are float ``(..., 2)`` in [-1, 1].
+Frames inside the model are float ``(..., 3, 72, 96)`` in [0, 1] (see :mod:`models.frames`).
+
+Architecture (sizes from :class:`DynamicsConfig`; paper values in brackets):
+
+- encoder residual network (channels [16, 32, 32], two residual blocks per stage) applied to
+  every frame, flattened (32 x 9 x 12 = 3456 features);
+- encoder LSTM (1024 units) over the sequence of frame features. **Design choice:** the input at
+  step t is ``[features(o_t), a_{t-1}]`` with ``a_{-1} = 0``; the paper's encoder sees only
+  observations, but appending the previous action costs 8k of 18M parameters and tells the
+  latent how the agent was moving (momentum), which frames alone show only indirectly;
+- the encoder LSTM's final state ``(h, c)`` is the latent; the next-state LSTM (1024 units,
+  input: the action) starts from it and advances it one action at a time;
+- the decoder maps ``h`` to a frame: linear to 3x4x1024, then five FiLM-conditioned
+  (scale = 1 + linear(h), offset = linear(h)) leaky-ReLU + transposed-conv layers to
+  9x12, 18x24, 36x48, 72x96, 72x96 (strides 3, 2, 2, 2, 1), sigmoid.
+
+The latent after :meth:`DynamicsModel.encode` summarises the observed frames; decoding is only
+trained on latents produced by :meth:`DynamicsModel.next` / :meth:`DynamicsModel.rollout`
+(predicted frames), exactly as in the paper's loss.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from models.frames import CHANNELS, HEIGHT, WIDTH
+from models.layers import ResNetTrunk
+
+ACTION_SIZE = 2
+"""Actions are (forward, turn) in [-1, 1]."""
+
+
+@dataclass(frozen=True)
+class DynamicsConfig:
+    """Sizes of the dynamics model. Presets change these numbers, never the structure."""
+
+    encoder_channels: tuple[int, ...] = (16, 32, 32)
+    """Channels of the three stages of the encoder residual network."""
+    encoder_blocks: int = 2
+    """Residual blocks per encoder stage."""
+    latent_size: int = 1024
+    """Units of the encoder LSTM and of the next-state LSTM (the latent state size)."""
+    decoder_first_channels: int = 1024
+    """Channels of the decoder's first 3x4 feature map (the reshaped linear output)."""
+    decoder_channels: tuple[int, ...] = (512, 256, 128, 64)
+    """Output channels of the first four transposed convolutions (the fifth outputs RGB)."""
+    action_size: int = ACTION_SIZE
+    """Size of one action vector."""
+    leaky_relu_slope: float = 0.01
+    """Negative slope of the decoder's leaky ReLUs (JAX/Haiku and PyTorch default)."""
+
+
+@dataclass(frozen=True)
+class Latent:
+    """The dynamics model's latent state: the LSTM state ``(h, c)``, each ``(B, latent_size)``.
+
+    Planners treat it as opaque: fan one start state out with :meth:`repeat`, pick rows with
+    ``latent[idx]``, cut the graph with :meth:`detach`.
+    """
+
+    h: torch.Tensor
+    """LSTM hidden state (B, latent_size); the decoder's input."""
+    c: torch.Tensor
+    """LSTM cell state (B, latent_size)."""
+
+    @property
+    def batch_size(self) -> int:
+        """Number of states B."""
+        return self.h.shape[0]
+
+    def repeat(self, n: int) -> Latent:
+        """Each state repeated ``n`` times consecutively: (B, D) -> (B * n, D)."""
+        return Latent(self.h.repeat_interleave(n, dim=0), self.c.repeat_interleave(n, dim=0))
+
+    def detach(self) -> Latent:
+        """The same state, cut from the autograd graph."""
+        return Latent(self.h.detach(), self.c.detach())
+
+    def to(self, *args, **kwargs) -> Latent:
+        """``Tensor.to`` on both parts."""
+        return Latent(self.h.to(*args, **kwargs), self.c.to(*args, **kwargs))
+
+    def __getitem__(self, index) -> Latent:
+        """Rows along the batch dimension; an integer index keeps the batch dimension."""
+        if isinstance(index, int):
+            index = slice(index, index + 1 if index != -1 else None)
+        return Latent(self.h[index], self.c[index])
+
+    @staticmethod
+    def cat(latents: list[Latent]) -> Latent:
+        """Concatenate along the batch dimension."""
+        return Latent(torch.cat([x.h for x in latents]), torch.cat([x.c for x in latents]))
+
+    def _lstm_state(self) -> tuple[torch.Tensor, torch.Tensor]:
+        return self.h.unsqueeze(0).contiguous(), self.c.unsqueeze(0).contiguous()
+
+
+class FiLMDecoder(nn.Module):
+    """Latent ``h`` -> frame, the appendix's FiLM-conditioned deconvolutional network."""
+
+    first_shape = (3, 4)
+    output_shapes = ((9, 12), (18, 24), (36, 48), (HEIGHT, WIDTH), (HEIGHT, WIDTH))
+    strides = (3, 2, 2, 2, 1)
+    kernels = (4, 4, 4, 4, 3)
+
+    def __init__(self, config: DynamicsConfig) -> None:
+        super().__init__()
+        if len(config.decoder_channels) != 4:
+            raise ValueError(
+                f"decoder_channels must have 4 entries (the fifth layer outputs RGB), got "
+                f"{config.decoder_channels}"
+            )
+        self.slope = config.leaky_relu_slope
+        self.first_channels = config.decoder_first_channels
+        h, w = self.first_shape
+        self.linear = nn.Linear(config.latent_size, config.decoder_first_channels * h * w)
+        in_channels = (config.decoder_first_channels, *config.decoder_channels)
+        out_channels = (*config.decoder_channels, CHANNELS)
+        self.in_channels = in_channels
+        # One linear for every layer's scale and offset: the same parameters as ten separate
+        # linears (the pseudocode's), in one matmul.
+        self.film = nn.Linear(config.latent_size, 2 * sum(in_channels))
+        self.deconvs = nn.ModuleList()
+        size = self.first_shape
+        for cin, cout, k, s, target in zip(
+            in_channels, out_channels, self.kernels, self.strides, self.output_shapes, strict=True
+        ):
+            # PyTorch's padding/output_padding chosen so that out = in * stride, like TF 'SAME'
+            # with an explicit output_shape.
+            pad = (k - s + 1) // 2 if s > 1 else (k - 1) // 2
+            out_pad = tuple(
+                t - ((i - 1) * s - 2 * pad + k) for i, t in zip(size, target, strict=True)
+            )
+            self.deconvs.append(
+                nn.ConvTranspose2d(cin, cout, k, stride=s, padding=pad, output_padding=out_pad)
+            )
+            size = target
+
+    def forward(self, h: torch.Tensor) -> torch.Tensor:
+        """(N, latent_size) -> (N, 3, 72, 96) in [0, 1]"""
+        fh, fw = self.first_shape
+        x = self.linear(h).view(-1, self.first_channels, fh, fw)
+        film = self.film(h)
+        offsets_scales = torch.split(film, [c for c in self.in_channels for _ in (0, 1)], dim=-1)
+        for i, deconv in enumerate(self.deconvs):
+            offset = offsets_scales[2 * i][:, :, None, None]
+            scale = 1.0 + offsets_scales[2 * i + 1][:, :, None, None]
+            x = F.leaky_relu(x * scale + offset, self.slope)
+            x = deconv(x)
+        return torch.sigmoid(x)
+
+
+class DynamicsModel(nn.Module):
+    """Pixel dynamics model: ``encode`` history -> ``next`` with actions -> ``decode`` frames."""
+
+    def __init__(self, config: DynamicsConfig | None = None) -> None:
+        super().__init__()
+        self.config = config = config or DynamicsConfig()
+        self.encoder_resnet = ResNetTrunk(CHANNELS, config.encoder_channels, config.encoder_blocks)
+        self.encoder_lstm = nn.LSTM(
+            self.encoder_resnet.out_features + config.action_size,
+            config.latent_size,
+            batch_first=True,
+        )
+        self.next_state_lstm = nn.LSTM(config.action_size, config.latent_size, batch_first=True)
+        self.decoder = FiLMDecoder(config)
+        self.channels_last = False
+
+    # -- helpers -----------------------------------------------------------------------------
+
+    def use_channels_last(self, enabled: bool = True) -> DynamicsModel:
+        """Store conv weights and feed conv inputs channels-last (faster with oneDNN/cuDNN)."""
+        fmt = torch.channels_last if enabled else torch.contiguous_format
+        for m in self.modules():
+            if isinstance(m, nn.Conv2d | nn.ConvTranspose2d):
+                m.to(memory_format=fmt)
+        self.channels_last = enabled
+        return self
+
+    def embed(self, observations: torch.Tensor) -> torch.Tensor:
+        """Per-frame features of the encoder residual network.
+
+        observations (..., 3, 72, 96) -> (..., F) with F = C * 9 * 12.
+        """
+        lead = observations.shape[:-3]
+        x = observations.reshape(-1, *observations.shape[-3:])
+        if self.channels_last:
+            x = x.contiguous(memory_format=torch.channels_last)
+        x = self.encoder_resnet(x)
+        return x.reshape(*lead, -1)
+
+    def _encoder_inputs(
+        self, observations: torch.Tensor, actions: torch.Tensor | None
+    ) -> torch.Tensor:
+        b, t = observations.shape[:2]
+        feats = self.embed(observations)
+        prev = feats.new_zeros(b, t, self.config.action_size)
+        if actions is not None and t > 1:
+            if actions.shape[:2] != (b, t - 1):
+                raise ValueError(
+                    f"encode needs actions (B, T-1, {self.config.action_size}) for observations "
+                    f"(B, T, ...); got observations {tuple(observations.shape)} and actions "
+                    f"{tuple(actions.shape)}"
+                )
+            prev = torch.cat([prev[:, :1], actions.to(prev.dtype)], dim=1)
+        return torch.cat([feats, prev], dim=-1)
+
+    # -- learned functions -------------------------------------------------------------------
+
+    def encode(self, observations: torch.Tensor, actions: torch.Tensor | None = None) -> Latent:
+        """Latent state after the last observation.
+
+        observations (B, T, 3, 72, 96), actions (B, T-1, 2) (``actions[:, t]`` was taken
+        between observations t and t+1; None means unknown, fed as zeros) -> Latent (B, D).
+        """
+        x = self._encoder_inputs(observations, actions)
+        _, (h, c) = self.encoder_lstm(x)
+        return Latent(h[0], c[0])
+
+    def encode_at(
+        self, observations: torch.Tensor, actions: torch.Tensor | None, steps: torch.Tensor
+    ) -> Latent:
+        """Latent states after several prefixes of the same histories (one encoder pass).
+
+        observations (B, T, 3, 72, 96), actions (B, T-1, 2), steps (B, N) integers in
+        [1, T] = number of observed frames -> Latent with h, c of shape (B, N, D);
+        entry [b, n] equals ``encode(observations[b:b+1, :steps[b, n]], ...)``.
+        """
+        b, n = steps.shape
+        s_max = int(steps.max())
+        x = self._encoder_inputs(
+            observations[:, :s_max], None if actions is None else actions[:, : s_max - 1]
+        )
+        # nn.LSTM returns the cell state only at the end, so run it in segments between the
+        # distinct requested prefix lengths and keep the state at each boundary.
+        bounds = torch.unique(steps).tolist()
+        hs, cs, prev, state = [], [], 0, None
+        for s in bounds:
+            _, state = self.encoder_lstm(x[:, prev:s], state)
+            hs.append(state[0][0])
+            cs.append(state[1][0])
+            prev = s
+        h_all = torch.stack(hs)  # (U, B, D)
+        c_all = torch.stack(cs)
+        where = torch.searchsorted(torch.tensor(bounds, device=steps.device), steps)  # (B, N)
+        rows = torch.arange(b, device=steps.device)[:, None].expand(b, n)
+        return Latent(h_all[where, rows], c_all[where, rows])
+
+    def next(self, latent: Latent, action: torch.Tensor) -> Latent:
+        """One step of the next-state model: Latent (B, D), action (B, 2) -> Latent (B, D)."""
+        _, (h, c) = self.next_state_lstm(action[:, None].to(latent.h.dtype), latent._lstm_state())
+        return Latent(h[0], c[0])
+
+    def rollout(self, latent: Latent, actions: torch.Tensor) -> tuple[torch.Tensor, Latent]:
+        """Several steps of the next-state model at once.
+
+        latent (B, D), actions (B, K, 2) -> (features (B, K, D): ``h`` after each action, to
+        pass to :meth:`decode`; final Latent (B, D)).
+        """
+        out, (h, c) = self.next_state_lstm(actions.to(latent.h.dtype), latent._lstm_state())
+        return out, Latent(h[0], c[0])
+
+    def decode(self, latent: Latent | torch.Tensor) -> torch.Tensor:
+        """Predicted frame of a latent state.
+
+        Latent (B, D) -> (B, 3, 72, 96) in [0, 1]; a tensor of features ``h`` (..., D) (e.g.
+        from :meth:`rollout`) -> (..., 3, 72, 96).
+        """
+        h = latent.h if isinstance(latent, Latent) else latent
+        lead = h.shape[:-1]
+        out = self.decoder(h.reshape(-1, h.shape[-1]))
+        return out.reshape(*lead, *out.shape[1:])
+
+    def imagine(
+        self,
+        observations: torch.Tensor,
+        actions: torch.Tensor | None,
+        future_actions: torch.Tensor,
+    ) -> torch.Tensor:
+        """Frames predicted after each future action (differentiable w.r.t. the actions).
+
+        observations (B, T, 3, 72, 96), actions (B, T-1, 2), future_actions (B, K, 2) ->
+        (B, K, 3, 72, 96); entry k is the frame after ``future_actions[:, k]``.
+        """
+        latent = self.encode(observations, actions)
+        feats, _ = self.rollout(latent, future_actions)
+        return self.decode(feats)
+
+    # -- parameter bookkeeping -----------------------------------------------------------------
+
+    def parameter_counts(self) -> dict[str, int]:
+        """Parameters per component, with the names of ``request3d models params``."""
+
+        def count(m: nn.Module) -> int:
+            return sum(p.numel() for p in m.parameters())
+
+        return {
+            "encoder_resnet": count(self.encoder_resnet),
+            "encoder_lstm": count(self.encoder_lstm),
+            "next_state_lstm": count(self.next_state_lstm),
+            "decoder": count(self.decoder),
+        }
+
+
+@dataclass(frozen=True)
+class OvershootingConfig:
+    """Latent overshooting with subsampling (appendix "Loss"); paper values are the defaults."""
+
+    num_prediction_sequences: int = 6
+    """Start points per trajectory from which the next-state model rolls forward."""
+    predictions_length: int = 150
+    """Steps rolled forward from each start point."""
+    num_prediction_steps_sampled: int = 10
+    """Of those, how many predicted latents are decoded and compared with the real frame."""
+
+
+def sample_overshooting(
+    batch: int,
+    steps: int,
+    config: OvershootingConfig,
+    generator: torch.Generator,
+    device: torch.device | str = "cpu",
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Random start points and decoded offsets for a batch of ``steps``-step windows.
+
+    Returns ``starts`` (B, N) = number of observed frames before predicting (in
+    [1, steps - L + 1], so every decoded frame exists), distinct within a row, and ``offsets``
+    (B, N, S) distinct in [0, L): the decoded prediction ``k`` after start ``s`` is compared with
+    ``frames[s + k]``. Drawn without replacement (the pseudocode's ``random.choice`` draws
+    with replacement; without it no decode is wasted on a duplicate, same expectation).
+    """
+    n, length, s = (
+        config.num_prediction_sequences,
+        config.predictions_length,
+        config.num_prediction_steps_sampled,
+    )
+    num_starts = steps - length + 1
+    if num_starts < n:
+        raise ValueError(
+            f"a {steps}-step window leaves {max(num_starts, 0)} start points for "
+            f"predictions_length={length}, fewer than num_prediction_sequences={n}; use a "
+            f"sequence_length of at least {length + n - 1} or shorten predictions_length"
+        )
+    if s > length:
+        raise ValueError(
+            f"num_prediction_steps_sampled={s} > predictions_length={length}; decoded steps "
+            f"are a subset of the predicted ones"
+        )
+    starts = torch.rand(batch, num_starts, generator=generator).argsort(dim=1)[:, :n] + 1
+    offsets = torch.rand(batch, n, length, generator=generator).argsort(dim=2)[:, :, :s]
+    return starts.to(device), offsets.to(device)
+
+
+def overshooting_loss(
+    model: DynamicsModel,
+    frames: torch.Tensor,
+    actions: torch.Tensor,
+    starts: torch.Tensor,
+    offsets: torch.Tensor,
+    predictions_length: int,
+) -> torch.Tensor:
+    """The appendix's loss: squared error summed over pixels, averaged over decoded frames.
+
+    frames (B, T+1, 3, 72, 96), actions (B, T, 2), starts (B, N), offsets (B, N, S) from
+    :func:`sample_overshooting` -> scalar. For each start s the encoder reads ``frames[:s]``
+    (and ``actions[:s-1]``), the next-state model rolls ``predictions_length`` actions
+    ``actions[s-1 : s-1+L]`` forward, and the S sampled predictions are decoded against
+    ``frames[s + k]``. (The pseudocode sums; averaging over the B*N*S decoded frames keeps the
+    value comparable across batch sizes and gives the paper's scale: a loss of ~15 is
+    ~15 / 20736 per pixel.)
+    """
+    b, n = starts.shape
+    s = offsets.shape[-1]
+    length = predictions_length
+    dev = frames.device
+    latents = model.encode_at(frames[:, :-1], actions, starts)  # h, c: (B, N, D)
+    start_latent = Latent(latents.h.reshape(b * n, -1), latents.c.reshape(b * n, -1))
+    rows = torch.arange(b, device=dev)[:, None, None]
+    act_idx = (starts - 1)[:, :, None] + torch.arange(length, device=dev)  # (B, N, L)
+    future = actions[rows, act_idx].reshape(b * n, length, -1)
+    feats, _ = model.rollout(start_latent, future)  # (B*N, L, D)
+    picked = feats.gather(1, offsets.reshape(b * n, s, 1).expand(-1, -1, feats.shape[-1]))
+    predicted = model.decode(picked).float()  # (B*N, S, 3, H, W)
+    target_idx = (starts[:, :, None] + offsets).reshape(b, n * s)  # (B, N*S)
+    target = frames[torch.arange(b, device=dev)[:, None], target_idx].reshape(predicted.shape)
+    return (predicted - target.float()).pow(2).sum(dim=(-3, -2, -1)).mean()

@@ -1,0 +1,148 @@
+"""Named sizes and budgets: ``tiny`` (CI, about a minute on 2 CPU cores), ``small`` (trains
+meaningfully in a few CPU hours), ``paper`` (the appendix's sizes and budgets, for GPUs).
+
+Presets change sizes and budgets, never the structure: every preset builds the same networks
+and losses. Each is a :class:`Preset` of the training configs of the three jobs; the model
+configs are nested in them (``preset.dynamics_train.model``).
+
+Deviations from the paper's hyperparameters, all for CPU budgets: ``tiny`` and ``small`` use a
+larger dynamics learning rate (the paper's 2e-4 is tuned for 1M steps) and shorter windows and
+overshooting horizons.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from models.dynamics import DynamicsConfig, DynamicsModel, OvershootingConfig
+from models.reward import RewardConfig, RewardModel
+from models.sparse_reward import SparseRewardConfig
+from models.train_dynamics import DynamicsTrainConfig
+from models.train_reward import RewardTrainConfig
+from models.train_sparse_reward import SparseRewardTrainConfig
+
+
+@dataclass(frozen=True)
+class Preset:
+    """The three training configs of one scale."""
+
+    name: str
+    """Preset name."""
+    dynamics_train: DynamicsTrainConfig
+    """Dynamics model and its training run."""
+    reward_train: RewardTrainConfig
+    """Reward model ensemble and its training run."""
+    sparse_train: SparseRewardTrainConfig
+    """Sparse-feedback classifier and its training run."""
+
+    @property
+    def dynamics(self) -> DynamicsConfig:
+        """Dynamics model sizes."""
+        return self.dynamics_train.model
+
+    @property
+    def reward(self) -> RewardConfig:
+        """Reward model sizes."""
+        return self.reward_train.model
+
+
+def _tiny() -> Preset:
+    reward = RewardConfig(channels=(8, 16, 16), hidden=(32, 32))
+    return Preset(
+        name="tiny",
+        dynamics_train=DynamicsTrainConfig(
+            model=DynamicsConfig(
+                encoder_channels=(8, 16, 16),
+                latent_size=64,
+                decoder_first_channels=64,
+                decoder_channels=(32, 16, 16, 8),
+            ),
+            loss=OvershootingConfig(
+                num_prediction_sequences=2, predictions_length=6, num_prediction_steps_sampled=3
+            ),
+            preset="tiny",
+            total_steps=150,
+            batch_size=8,
+            sequence_length=12,
+            lr=2e-3,
+            eval_every=50,
+            eval_windows=8,
+            log_every=10,
+            checkpoint_every=50,
+        ),
+        reward_train=RewardTrainConfig(
+            model=reward,
+            preset="tiny",
+            num_seeds=2,
+            total_steps=150,
+            batch_size=32,
+            eval_every=50,
+            log_every=10,
+            checkpoint_every=50,
+        ),
+        sparse_train=SparseRewardTrainConfig(
+            model=SparseRewardConfig(trunk=reward),
+            preset="tiny",
+            total_steps=150,
+            batch_size=32,
+            eval_every=50,
+            log_every=10,
+            checkpoint_every=50,
+        ),
+    )
+
+
+def _small() -> Preset:
+    return Preset(
+        name="small",
+        dynamics_train=DynamicsTrainConfig(
+            model=DynamicsConfig(
+                latent_size=256, decoder_first_channels=256, decoder_channels=(128, 64, 32, 16)
+            ),
+            loss=OvershootingConfig(
+                num_prediction_sequences=4, predictions_length=30, num_prediction_steps_sampled=6
+            ),
+            preset="small",
+            total_steps=20_000,
+            batch_size=16,
+            sequence_length=64,
+            lr=5e-4,
+            eval_every=500,
+            eval_windows=32,
+            log_every=50,
+            checkpoint_every=1000,
+        ),
+        reward_train=RewardTrainConfig(preset="small", total_steps=5000, checkpoint_every=1000),
+        sparse_train=SparseRewardTrainConfig(
+            preset="small", total_steps=5000, checkpoint_every=1000
+        ),
+    )
+
+
+def _paper() -> Preset:
+    return Preset(
+        name="paper",
+        dynamics_train=DynamicsTrainConfig(preset="paper"),
+        reward_train=RewardTrainConfig(preset="paper"),
+        sparse_train=SparseRewardTrainConfig(preset="paper"),
+    )
+
+
+PRESETS = {"tiny": _tiny, "small": _small, "paper": _paper}
+"""Preset name -> factory."""
+
+
+def get(name: str) -> Preset:
+    """The preset called ``name``."""
+    try:
+        return PRESETS[name]()
+    except KeyError:
+        raise ValueError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)}") from None
+
+
+def parameter_counts(name: str) -> dict[str, int]:
+    """Parameters of each component at a preset (keys of ``request3d models params``)."""
+    preset = get(name)
+    counts = DynamicsModel(preset.dynamics).parameter_counts()
+    counts["reward_model"] = sum(p.numel() for p in RewardModel(preset.reward).parameters())
+    return counts

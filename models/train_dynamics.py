@@ -1,0 +1,274 @@
+"""Train the dynamics model (appendix "Dynamics model", "Loss", "Training").
+
+Adam, lr 2e-4, batches of trajectory windows, latent overshooting with subsampling; test loss
+on held-out trajectories (split by trajectory) reported next to the train loss. Callable in a
+subprocess by the backend's job runner::
+
+    from models import presets, train_dynamics
+    from models.data import TrajectorySource
+    train, test = TrajectorySource.from_dir("data/trajectories").split(0.1, seed=0)
+    metrics = train_dynamics.train(presets.get("tiny").dynamics_train, train=train, test=test,
+                                   out_dir=Path("runs/dyn"), callback=print)
+
+``out_dir`` afterwards (and after every checkpoint) holds ``model.pt`` + ``meta.json``
+(:func:`models.checkpoint.load_dynamics`), ``train_state*.pt`` (resume), ``metrics.jsonl``
+and TensorBoard events under ``tb/``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from models import checkpoint
+from models.data import TrajectorySource
+from models.dynamics import (
+    DynamicsConfig,
+    DynamicsModel,
+    OvershootingConfig,
+    overshooting_loss,
+    sample_overshooting,
+)
+from models.frames import to_tensor
+from models.training import (
+    Callback,
+    Reporter,
+    all_reduce_mean,
+    all_reduce_sum,
+    autocast,
+    eval_mode,
+    load_train_state,
+    rank_batch,
+    resolve_amp,
+    rng_state,
+    save_train_state,
+    seed_everything,
+    set_rng_state,
+    setup_runtime,
+    wrap_ddp,
+)
+
+
+@dataclass(frozen=True)
+class DynamicsTrainConfig:
+    """Everything a dynamics training run needs besides its data."""
+
+    model: DynamicsConfig = field(default_factory=DynamicsConfig)
+    """Model sizes."""
+    loss: OvershootingConfig = field(default_factory=OvershootingConfig)
+    """Overshooting numbers (paper: 6 start points, 150 steps, 10 decoded)."""
+    preset: str | None = None
+    """Name of the preset this came from (saved with checkpoints)."""
+    seed: int = 0
+    """Seeds model initialisation, batch sampling and overshooting draws."""
+    total_steps: int = 1_000_000
+    """Optimiser steps (paper: 1M on 8 GPUs, about 2 weeks)."""
+    batch_size: int = 48
+    """Trajectory windows per step, over all processes (paper: 48 trajectories)."""
+    sequence_length: int = 900
+    """Steps per training window (paper: whole trajectories, up to 900 steps); trajectories
+    shorter than this are not sampled."""
+    lr: float = 2e-4
+    """Adam learning rate (paper: 2e-4)."""
+    grad_clip: float = 0.0
+    """Clip the gradient norm to this value; 0 = off (the paper does not clip)."""
+    eval_every: int = 1000
+    """Compute the test loss every this many steps (and at the end)."""
+    eval_windows: int = 48
+    """Held-out windows in the test loss (fixed once per run, so test points are comparable)."""
+    log_every: int = 100
+    """Report the train loss every this many steps."""
+    checkpoint_every: int = 5000
+    """Write a resumable checkpoint every this many steps (and at the end)."""
+    amp: str = "auto"
+    """Mixed precision: "auto" (bf16 where the hardware has it), "bf16" or "none"."""
+    channels_last: bool = True
+    """Channels-last memory format for the convolutions."""
+    device: str = "auto"
+    """"auto", "cpu" or "cuda"; under torchrun each process takes its LOCAL_RANK GPU."""
+    num_threads: int = 0
+    """CPU intra-op threads; 0 = PyTorch's default."""
+    progress: bool = True
+    """Show a tqdm progress bar."""
+    tensorboard: bool = True
+    """Write TensorBoard event files under ``out_dir/tb``."""
+    data_version: str | None = None
+    """Data version saved with checkpoints; None = the training source's fingerprint."""
+
+
+class _LossModule(nn.Module):
+    """Wraps the model so DistributedDataParallel sees the whole loss as one forward."""
+
+    def __init__(self, model: DynamicsModel, predictions_length: int) -> None:
+        super().__init__()
+        self.model = model
+        self.length = predictions_length
+
+    def forward(self, frames, actions, starts, offsets) -> torch.Tensor:
+        return overshooting_loss(self.model, frames, actions, starts, offsets, self.length)
+
+
+def _test_set(
+    config: DynamicsTrainConfig, test: TrajectorySource, runtime
+) -> list[tuple[np.ndarray, np.ndarray, torch.Tensor, torch.Tensor]]:
+    """Fixed held-out windows and overshooting draws, split over ranks, in batches."""
+    rng = np.random.default_rng([config.seed, 7919])
+    gen = torch.Generator().manual_seed(config.seed + 7919)
+    frames, actions = test.sample_windows(config.eval_windows, config.sequence_length, rng)
+    starts, offsets = sample_overshooting(
+        config.eval_windows, config.sequence_length, config.loss, gen
+    )
+    mine = np.arange(runtime.rank, config.eval_windows, runtime.world_size)
+    step = max(1, config.batch_size // runtime.world_size)
+    return [
+        (frames[i], actions[i], starts[i], offsets[i])
+        for i in (mine[j : j + step] for j in range(0, len(mine), step))
+    ]
+
+
+def evaluate(
+    model: DynamicsModel,
+    batches: list,
+    config: DynamicsTrainConfig,
+    runtime,
+    amp_dtype,
+) -> float:
+    """Mean overshooting loss over the fixed test windows (all ranks together)."""
+    dev = runtime.device
+    total = torch.zeros(2, dtype=torch.float64, device=dev)
+    with eval_mode(model), autocast(dev, amp_dtype):
+        for frames, actions, starts, offsets in batches:
+            loss = overshooting_loss(
+                model,
+                to_tensor(frames, dev),
+                torch.as_tensor(actions, device=dev),
+                starts.to(dev),
+                offsets.to(dev),
+                config.loss.predictions_length,
+            )
+            total[0] += float(loss) * len(frames)
+            total[1] += len(frames)
+    total = all_reduce_sum(total, runtime)
+    return float(total[0] / total[1].clamp(min=1))
+
+
+def train(
+    config: DynamicsTrainConfig,
+    *,
+    train: TrajectorySource,
+    test: TrajectorySource | None = None,
+    out_dir: Path | str,
+    callback: Callback | None = None,
+    resume: bool = True,
+) -> dict[str, Any]:
+    """Train (or continue training) a dynamics model into ``out_dir``; returns final metrics
+    (``losses/train``, ``losses/test`` if a test source was given, ``step``)."""
+    out_dir = Path(out_dir)
+    runtime = setup_runtime(config.device, config.num_threads)
+    dev = runtime.device
+    seed_everything(config.seed)  # same initial weights on every rank
+    model = DynamicsModel(config.model).to(dev)
+    if config.channels_last:
+        model.use_channels_last()
+    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
+    np_rng = np.random.default_rng([config.seed, runtime.rank])
+    gen = torch.Generator().manual_seed(config.seed * 1000 + runtime.rank)
+    generators = {"overshooting": gen}
+    seed_everything(config.seed + 1_000_003 * runtime.rank)
+    amp_dtype = resolve_amp(config.amp, dev)
+    data_version = config.data_version or train.fingerprint()
+
+    step = 0
+    loaded = load_train_state(out_dir, runtime) if resume else None
+    if loaded is not None:
+        state, rng = loaded
+        model.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        step = state["step"]
+        if rng is not None:
+            set_rng_state(rng, np_rng, generators)
+        else:  # this rank's RNG file is from another step: reseed deterministically
+            np_rng = np.random.default_rng([config.seed, runtime.rank, step])
+            gen.manual_seed(config.seed * 1000 + runtime.rank + 7 * step)
+    loss_module = wrap_ddp(_LossModule(model, config.loss.predictions_length), runtime)
+    local_batch = rank_batch(config.batch_size, runtime)
+    test_batches = _test_set(config, test, runtime) if test is not None and len(test) else None
+
+    reporter = Reporter(
+        out_dir,
+        runtime,
+        config.total_steps,
+        start_step=step,
+        callback=callback,
+        progress=config.progress,
+        tensorboard=config.tensorboard,
+        description="dynamics",
+    )
+    metrics: dict[str, float] = {}
+    running, running_n = 0.0, 0
+    t_last = time.perf_counter()
+    frames_since = 0
+
+    def save(final: bool) -> None:
+        if runtime.is_main:
+            checkpoint.save(
+                out_dir,
+                model,
+                config.model,
+                {"step": step, "finished": final, "metrics": metrics},
+                preset=config.preset,
+                data_version=data_version,
+                train_config=config,
+            )
+        save_train_state(out_dir, runtime, step, model, optimizer, rng_state(np_rng, generators))
+
+    try:
+        while step < config.total_steps:
+            frames_np, actions_np = train.sample_windows(
+                local_batch, config.sequence_length, np_rng
+            )
+            starts, offsets = sample_overshooting(
+                local_batch, config.sequence_length, config.loss, gen, dev
+            )
+            frames = to_tensor(frames_np, dev)
+            actions = torch.as_tensor(actions_np, device=dev)
+            with autocast(dev, amp_dtype):
+                loss = loss_module(frames, actions, starts, offsets)
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            if config.grad_clip > 0:
+                nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
+            optimizer.step()
+            step += 1
+            running += float(loss.detach())
+            running_n += 1
+            frames_since += frames.shape[0] * frames.shape[1] * runtime.world_size
+
+            last = step == config.total_steps
+            log_now = step % config.log_every == 0 or last
+            eval_now = test_batches is not None and (step % config.eval_every == 0 or last)
+            if log_now or eval_now:
+                now = {"losses/train": running / max(running_n, 1)}
+                now = all_reduce_mean(now, runtime)
+                running, running_n = 0.0, 0
+                dt = time.perf_counter() - t_last
+                now["charts/frames_per_second"] = frames_since / dt if dt > 0 else 0.0
+                t_last, frames_since = time.perf_counter(), 0
+                if eval_now:
+                    now["losses/test"] = evaluate(model, test_batches, config, runtime, amp_dtype)
+                metrics.update(now)
+                reporter.report(step, now)
+            if step % config.checkpoint_every == 0 or last:
+                save(final=last)
+        if loaded is not None and step == loaded[0]["step"] and not metrics:
+            # Already finished: report the stored final metrics.
+            metrics = checkpoint.read_meta(out_dir)["extra"].get("metrics", {})
+    finally:
+        reporter.close()
+    return {"step": step, **metrics}
