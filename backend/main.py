@@ -11,17 +11,81 @@ from fastapi.staticfiles import StaticFiles
 from fastapi.templating import Jinja2Templates
 from starlette.middleware.base import BaseHTTPMiddleware, RequestResponseEndpoint
 from starlette.responses import Response
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 import frontend
 from backend import __version__
 from backend.api.main import api_router
+from backend.artifacts import ArtifactStore
 from backend.core.config import Settings, get_settings
 from backend.core.db import make_engine, make_sessionmaker
-from backend.core.errors import install_error_handlers
+from backend.core.errors import error_response, install_error_handlers
+from backend.core.security import LoginRateLimiter
 
 log = logging.getLogger("request3d")
 
 FRONTEND_DIR = Path(frontend.__file__).parent
+
+
+class BodySizeLimitMiddleware:
+    """Refuse request bodies over ``max_bytes`` with 413 in the error shape.
+
+    Checks ``Content-Length`` up front and counts the bytes of chunked bodies as they arrive,
+    so an oversized body is never read into memory whole.
+    """
+
+    def __init__(self, app: ASGIApp, max_bytes: int) -> None:
+        self.app = app
+        self.max_bytes = max_bytes
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        declared = dict(scope["headers"]).get(b"content-length")
+        if declared is not None and declared.isdigit() and int(declared) > self.max_bytes:
+            await self._reject(scope, receive, send)
+            return
+        seen = 0
+        started = False
+
+        async def counting_receive() -> Message:
+            nonlocal seen
+            message = await receive()
+            if message["type"] == "http.request":
+                seen += len(message.get("body", b""))
+                if seen > self.max_bytes:
+                    raise _BodyTooLarge
+            return message
+
+        async def tracking_send(message: Message) -> None:
+            nonlocal started
+            if message["type"] == "http.response.start":
+                started = True
+            await send(message)
+
+        try:
+            await self.app(scope, counting_receive, tracking_send)
+        except _BodyTooLarge:
+            if not started:
+                await self._reject(scope, receive, send)
+
+    async def _reject(self, scope: Scope, receive: Receive, send: Send) -> None:
+        request = Request(scope, receive)
+        response = error_response(
+            request,
+            413,
+            "payload_too_large",
+            f"Request body larger than {self.max_bytes} bytes "
+            "(REQUEST3D_MAX_BODY_BYTES); send less.",
+            {"max_bytes": self.max_bytes},
+            {"Connection": "close"},
+        )
+        await response(scope, receive, send)
+
+
+class _BodyTooLarge(Exception):
+    pass
 
 
 class RequestIdMiddleware(BaseHTTPMiddleware):
@@ -51,8 +115,17 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.engine = make_engine(settings.resolved_database_url)
     app.state.sessionmaker = make_sessionmaker(app.state.engine)
     app.state.templates = Jinja2Templates(directory=FRONTEND_DIR / "templates")
+    app.state.artifacts = ArtifactStore.from_settings(settings)
+    app.state.signing_key = settings.signing_key()
+    app.state.login_limiter = LoginRateLimiter(
+        per_user=settings.login_failures_per_user,
+        per_ip=settings.login_failures_per_ip,
+        window_s=settings.login_window_s,
+    )
 
     install_error_handlers(app)
+    # Inner to outer: the size limit runs inside the request id, so its 413 carries the id.
+    app.add_middleware(BodySizeLimitMiddleware, max_bytes=settings.max_body_bytes)
     app.add_middleware(RequestIdMiddleware)
     app.include_router(api_router)
     app.mount("/static", StaticFiles(directory=FRONTEND_DIR / "static"), name="static")

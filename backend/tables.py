@@ -10,8 +10,22 @@ from __future__ import annotations
 import enum
 from datetime import UTC, datetime
 
-from sqlalchemy import JSON, DateTime, Enum, ForeignKey, Integer, MetaData, String, Text
-from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
+from sqlalchemy import (
+    JSON,
+    BigInteger,
+    CheckConstraint,
+    DateTime,
+    Enum,
+    Float,
+    ForeignKey,
+    Integer,
+    MetaData,
+    String,
+    Text,
+    UniqueConstraint,
+    event,
+)
+from sqlalchemy.orm import DeclarativeBase, Mapped, ORMExecuteState, Session, mapped_column
 
 NAMING_CONVENTION = {
     "ix": "ix_%(column_0_label)s",
@@ -86,3 +100,320 @@ class ApiToken(Base):
     expires_at: Mapped[datetime | None] = mapped_column()
     revoked_at: Mapped[datetime | None] = mapped_column()
     last_used_at: Mapped[datetime | None] = mapped_column()
+
+
+class JobStatus(enum.StrEnum):
+    """Where a job is in its life; the worker moves it along, people only cancel or retry."""
+
+    queued = "queued"  # waiting for a worker (or for run_after, when an attempt failed)
+    running = "running"  # a worker holds the lease and runs the subprocess
+    cancelling = "cancelling"  # cancel asked while running; the lease holder stops it
+    succeeded = "succeeded"  # finished; its outputs were promoted in the same transaction
+    failed = "failed"  # gave up: an error (or a lost worker) on the last allowed attempt
+    cancelled = "cancelled"  # stopped on request; outputs, if any, were not promoted
+
+
+TERMINAL_JOB_STATUSES = frozenset({JobStatus.succeeded, JobStatus.failed, JobStatus.cancelled})
+
+
+class Job(Base):
+    """A training, synthesis or evaluation run, queued in SQL and leased by one worker.
+
+    ``lease_token`` fences the lease holder: it is new on every claim, and every write a
+    worker makes is conditional on it, so a worker whose lease expired and was taken by
+    another can no longer change the job.
+    """
+
+    __tablename__ = "jobs"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    kind: Mapped[str] = mapped_column(String(64), index=True)
+    config: Mapped[dict] = mapped_column(default=dict)
+    status: Mapped[JobStatus] = mapped_column(
+        Enum(JobStatus, name="job_status", native_enum=False, length=16),
+        default=JobStatus.queued,
+        index=True,
+    )
+    priority: Mapped[int] = mapped_column(Integer, default=0)
+    created_by: Mapped[int | None] = mapped_column(
+        ForeignKey("users.id", ondelete="SET NULL"), index=True
+    )
+    created_at: Mapped[datetime] = mapped_column(default=utcnow, index=True)
+    updated_at: Mapped[datetime] = mapped_column(default=utcnow)
+    run_after: Mapped[datetime] = mapped_column(default=utcnow)
+    started_at: Mapped[datetime | None] = mapped_column()
+    finished_at: Mapped[datetime | None] = mapped_column()
+    attempts: Mapped[int] = mapped_column(Integer, default=0)
+    max_attempts: Mapped[int] = mapped_column(Integer, default=3)
+    worker_id: Mapped[str | None] = mapped_column(String(128))
+    lease_token: Mapped[str | None] = mapped_column(String(64))
+    lease_expires_at: Mapped[datetime | None] = mapped_column()
+    heartbeat_at: Mapped[datetime | None] = mapped_column()
+    step: Mapped[int] = mapped_column(Integer, default=0)
+    total_steps: Mapped[int | None] = mapped_column(Integer)
+    metrics: Mapped[dict] = mapped_column(default=dict)
+    result: Mapped[dict] = mapped_column(default=dict)
+    error: Mapped[str | None] = mapped_column(Text)
+
+
+class JobMetric(Base):
+    """One progress report of a job: its step and the metrics at that step."""
+
+    __tablename__ = "job_metrics"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    job_id: Mapped[int] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"), index=True)
+    attempt: Mapped[int] = mapped_column(Integer)
+    at: Mapped[datetime] = mapped_column(default=utcnow)
+    step: Mapped[int] = mapped_column(Integer)
+    metrics: Mapped[dict] = mapped_column(default=dict)
+
+
+class JobLog(Base):
+    """A chunk of a job's output (stdout and stderr), as the worker flushed it."""
+
+    __tablename__ = "job_logs"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    job_id: Mapped[int] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"), index=True)
+    attempt: Mapped[int] = mapped_column(Integer)
+    at: Mapped[datetime] = mapped_column(default=utcnow)
+    text: Mapped[str] = mapped_column(Text)
+
+
+# -- accounts: browser sessions and one-time login links ----------------------------------------
+
+
+class BrowserSession(Base):
+    """A signed-in browser: the cookie holds a random token, this row its SHA-256 hash.
+
+    Server-side rows (not self-contained signed cookies) so that logout, deactivation and
+    expiry take effect at once on every server.
+    """
+
+    __tablename__ = "browser_sessions"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    user_id: Mapped[int] = mapped_column(ForeignKey("users.id", ondelete="CASCADE"), index=True)
+    token_hash: Mapped[str] = mapped_column(String(64), unique=True)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    expires_at: Mapped[datetime] = mapped_column()
+    revoked_at: Mapped[datetime | None] = mapped_column()
+    ip: Mapped[str | None] = mapped_column(String(64))
+
+
+class LoginLink(Base):
+    """A one-time sign-in link (``/login?once=...``), e.g. for the first admin."""
+
+    __tablename__ = "login_links"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    user_id: Mapped[int] = mapped_column(ForeignKey("users.id", ondelete="CASCADE"), index=True)
+    token_hash: Mapped[str] = mapped_column(String(64), unique=True)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+    expires_at: Mapped[datetime] = mapped_column()
+    used_at: Mapped[datetime | None] = mapped_column()
+
+
+# -- data: demonstrations, datasets, models, rounds, clips, sketches, evaluations ---------------
+
+
+class Demonstration(Base):
+    """One recorded episode: T actions, T+1 frames (in the artifact store), statistics.
+
+    Immutable once stored. ``length`` is T; the frames artifact holds T+1 frames.
+    """
+
+    __tablename__ = "demonstrations"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    contractor_id: Mapped[int] = mapped_column(ForeignKey("users.id"), index=True)
+    variant: Mapped[str] = mapped_column(String(64), index=True)
+    seed: Mapped[int] = mapped_column(BigInteger)
+    length: Mapped[int] = mapped_column(Integer)
+    actions: Mapped[list] = mapped_column(deferred=True)  # T x 2 floats in [-1, 1]
+    frames_artifact: Mapped[str] = mapped_column(String(64))  # npz, key "frames"
+    infos_artifact: Mapped[str | None] = mapped_column(String(64))  # JSON list of T dicts
+    apples: Mapped[int] = mapped_column(Integer, default=0)
+    violations: Mapped[int] = mapped_column(Integer, default=0, index=True)
+    noop_count: Mapped[int] = mapped_column(Integer, default=0)
+    action_changes: Mapped[int] = mapped_column(Integer, default=0)
+    distinct_actions: Mapped[int] = mapped_column(Integer, default=0)
+    incomplete: Mapped[bool] = mapped_column(default=False)
+    created_at: Mapped[datetime] = mapped_column(default=utcnow, index=True)
+
+
+class Dataset(Base):
+    """A named, immutable selection of demonstrations with its train/test split."""
+
+    __tablename__ = "datasets"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    name: Mapped[str] = mapped_column(String(128), unique=True)
+    description: Mapped[str] = mapped_column(Text, default="")
+    filters: Mapped[dict] = mapped_column(default=dict)
+    test_fraction: Mapped[float] = mapped_column(Float)
+    split_seed: Mapped[int] = mapped_column(Integer)
+    n_train: Mapped[int] = mapped_column(Integer)
+    n_test: Mapped[int] = mapped_column(Integer)
+    created_by: Mapped[int | None] = mapped_column(ForeignKey("users.id", ondelete="SET NULL"))
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class DatasetMember(Base):
+    """One demonstration in a dataset, on the train or the test side."""
+
+    __tablename__ = "dataset_members"
+
+    dataset_id: Mapped[int] = mapped_column(
+        ForeignKey("datasets.id", ondelete="CASCADE"), primary_key=True
+    )
+    demonstration_id: Mapped[int] = mapped_column(
+        ForeignKey("demonstrations.id"), primary_key=True, index=True
+    )
+    split: Mapped[str] = mapped_column(String(8))  # "train" or "test"
+
+
+class TrainedModel(Base):
+    """A model in the registry: a checkpoint folder in the artifact store and where it came from."""
+
+    __tablename__ = "models"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    name: Mapped[str] = mapped_column(String(128), default="")
+    kind: Mapped[str] = mapped_column(String(32), index=True)  # dynamics, reward, ...
+    preset: Mapped[str] = mapped_column(String(64), default="")
+    checkpoint_artifact: Mapped[str] = mapped_column(String(64))  # a put_dir manifest
+    config: Mapped[dict] = mapped_column(default=dict)
+    metrics: Mapped[dict] = mapped_column(default=dict)
+    source_dataset_id: Mapped[int | None] = mapped_column(ForeignKey("datasets.id"), index=True)
+    source_sketches: Mapped[dict | None] = mapped_column()  # e.g. {"round_ids": [1, 2]}
+    job_id: Mapped[int | None] = mapped_column(Integer, index=True)
+    created_by: Mapped[int | None] = mapped_column(ForeignKey("users.id", ondelete="SET NULL"))
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class QueryRound(Base):
+    """One round of reward queries: an objective, the models it used, the clips it asked for."""
+
+    __tablename__ = "query_rounds"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    objective: Mapped[str] = mapped_column(String(32))
+    model_ids: Mapped[list] = mapped_column(default=list)
+    n_clips: Mapped[int] = mapped_column(Integer)
+    notes: Mapped[str] = mapped_column(Text, default="")
+    job_id: Mapped[int | None] = mapped_column(Integer, index=True)
+    created_by: Mapped[int | None] = mapped_column(ForeignKey("users.id", ondelete="SET NULL"))
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+MAX_CLIP_FRAMES = 50
+
+
+class Clip(Base):
+    """A clip of up to 50 frames to sketch; frames in the artifact store. Immutable."""
+
+    __tablename__ = "clips"
+    __table_args__ = (CheckConstraint("length >= 1 AND length <= 50", name="length_range"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    round_id: Mapped[int | None] = mapped_column(ForeignKey("query_rounds.id"), index=True)
+    frames_artifact: Mapped[str] = mapped_column(String(64))  # npz, key "frames"
+    length: Mapped[int] = mapped_column(Integer)  # number of frames
+    provenance: Mapped[dict] = mapped_column(default=dict)
+    sketches_wanted: Mapped[int | None] = mapped_column(Integer)  # None: the setting
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class SketchAssignment(Base):
+    """A lease on a clip for one contractor; at most one per (clip, contractor), ever."""
+
+    __tablename__ = "sketch_assignments"
+    __table_args__ = (UniqueConstraint("clip_id", "contractor_id"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    clip_id: Mapped[int] = mapped_column(ForeignKey("clips.id"), index=True)
+    contractor_id: Mapped[int] = mapped_column(ForeignKey("users.id"), index=True)
+    leased_at: Mapped[datetime] = mapped_column(default=utcnow)
+    expires_at: Mapped[datetime] = mapped_column(index=True)
+    completed_at: Mapped[datetime | None] = mapped_column()
+
+
+class Sketch(Base):
+    """A reward sketch: one value in [-1, 1] per clip frame. Immutable."""
+
+    __tablename__ = "sketches"
+    __table_args__ = (
+        UniqueConstraint("contractor_id", "idempotency_key"),
+        UniqueConstraint("clip_id", "contractor_id"),
+    )
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    clip_id: Mapped[int] = mapped_column(ForeignKey("clips.id"), index=True)
+    contractor_id: Mapped[int] = mapped_column(ForeignKey("users.id"), index=True)
+    assignment_id: Mapped[int | None] = mapped_column(ForeignKey("sketch_assignments.id"))
+    values: Mapped[list] = mapped_column()
+    time_spent_s: Mapped[float | None] = mapped_column(Float)
+    idempotency_key: Mapped[str] = mapped_column(String(128))
+    created_at: Mapped[datetime] = mapped_column(default=utcnow, index=True)
+
+
+class Evaluation(Base):
+    """The result of an evaluation job (an agent in the real arena, a model on a test set)."""
+
+    __tablename__ = "evaluations"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    kind: Mapped[str] = mapped_column(String(32), index=True)  # agent, dynamics, reward, ...
+    model_id: Mapped[int | None] = mapped_column(ForeignKey("models.id"), index=True)
+    policy: Mapped[str] = mapped_column(String(64), default="")  # mpc, random, ...
+    variant: Mapped[str | None] = mapped_column(String(64))
+    metrics: Mapped[dict] = mapped_column(default=dict)
+    config: Mapped[dict] = mapped_column(default=dict)
+    job_id: Mapped[int | None] = mapped_column(Integer, index=True)
+    created_by: Mapped[int | None] = mapped_column(ForeignKey("users.id", ondelete="SET NULL"))
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+# -- guards: append-only and immutable rows -----------------------------------------------------
+
+IMMUTABLE_TABLES: tuple[type[Base], ...] = (
+    AuditEntry,
+    Demonstration,
+    Dataset,
+    DatasetMember,
+    Clip,
+    Sketch,
+)
+"""Rows that are written once and never changed or deleted through the ORM."""
+
+
+class ImmutableRowError(RuntimeError):
+    """This row is append-only: it may be inserted, never updated or deleted."""
+
+
+@event.listens_for(Session, "before_flush")
+def _guard_immutable_rows(session: Session, flush_context, instances) -> None:  # noqa: ANN001
+    for obj in session.dirty:
+        if isinstance(obj, IMMUTABLE_TABLES) and session.is_modified(obj):
+            raise ImmutableRowError(f"{type(obj).__name__} rows are append-only; not updated")
+    for obj in session.deleted:
+        if isinstance(obj, IMMUTABLE_TABLES):
+            raise ImmutableRowError(f"{type(obj).__name__} rows are append-only; not deleted")
+    # Audit entries written without a request id get the one of the request (set by the API
+    # on ``session.info``), so every change made during a request carries its id.
+    request_id = session.info.get("request_id")
+    if request_id:
+        for obj in session.new:
+            if isinstance(obj, AuditEntry) and obj.request_id is None:
+                obj.request_id = request_id
+
+
+@event.listens_for(Session, "do_orm_execute")
+def _guard_bulk_statements(state: ORMExecuteState) -> None:
+    if not (state.is_update or state.is_delete):
+        return
+    mapper = state.bind_mapper
+    if mapper is not None and mapper.class_ in IMMUTABLE_TABLES:
+        raise ImmutableRowError(f"{mapper.class_.__name__} rows are append-only")

@@ -65,6 +65,111 @@ class Settings(BaseSettings):
         "false with PostgreSQL (run `request3d worker` on the GPU machines instead).",
     )
     log_level: str = Field("info", description="Log level of the server and workers.")
+    session_hours: float = Field(
+        168.0, gt=0, description="How long a browser session cookie stays valid, in hours."
+    )
+    login_link_hours: float = Field(
+        72.0, gt=0, description="How long a one-time login link (/login?once=...) stays valid."
+    )
+    login_failures_per_user: int = Field(
+        5,
+        ge=1,
+        description="Failed logins allowed per username within login_window_s before 429.",
+    )
+    login_failures_per_ip: int = Field(
+        20,
+        ge=1,
+        description="Failed logins allowed per client address within login_window_s before 429.",
+    )
+    login_window_s: float = Field(
+        300.0, gt=0, description="Window in seconds over which failed logins are counted."
+    )
+    max_body_bytes: int = Field(
+        1024 * 1024,
+        ge=1024,
+        description="Largest accepted HTTP request body in bytes; larger ones get 413.",
+    )
+    sketch_lease_minutes: float = Field(
+        10.0, gt=0, description="How long a clip from the sketch queue stays leased (renewable)."
+    )
+    sketches_per_clip: int = Field(
+        1, ge=1, description="How many contractors sketch each clip (clips may override it)."
+    )
+
+    # Jobs and workers (backend/jobs, backend/worker.py).
+    jobs_dir: Path | None = Field(
+        None,
+        description="Working folders of jobs (inputs, checkpoints, logs), one per job id. "
+        "Default: <data_dir>/jobs in the embedded mode, <artifacts_dir>/jobs in the scaled "
+        "mode, so that a worker on another machine can resume a job from its checkpoint.",
+    )
+    job_lease_seconds: float = Field(
+        30.0,
+        gt=0,
+        description="How long a worker's claim on a job lasts without a heartbeat. A worker "
+        "that dies loses its jobs after this long; another worker then resumes them.",
+    )
+    job_heartbeat_seconds: float = Field(
+        2.0,
+        gt=0,
+        description="How often a worker renews its lease and writes a job's progress, "
+        "metrics and logs to the database (also how quickly it notices a cancel).",
+    )
+    job_poll_seconds: float = Field(
+        1.0, gt=0, description="How often an idle worker looks for a queued job."
+    )
+    job_max_attempts: int = Field(
+        3,
+        ge=1,
+        description="Attempts a job gets (a failed run or a lost worker uses one) before it "
+        "is marked failed; a retry grants this many more.",
+    )
+    job_retry_delay_seconds: float = Field(
+        10.0,
+        ge=0,
+        description="Wait before a failed attempt runs again; doubles with every attempt.",
+    )
+    job_cancel_grace_seconds: float = Field(
+        10.0,
+        ge=0,
+        description="After SIGTERM, how long a cancelled job's subprocess may take to exit "
+        "before it gets SIGKILL.",
+    )
+    worker_gpus: int | None = Field(
+        None,
+        ge=0,
+        description="GPUs a worker may use; with 2 or more it launches training jobs under "
+        "torchrun, one process per GPU. Default: torch.cuda.device_count().",
+    )
+    extra_job_kinds: list[str] = Field(
+        default_factory=list,
+        description="Python modules to import for additional job kinds (plugins, the "
+        'test suite\'s kinds), as a JSON list, e.g. ["mylab.jobs"].',
+    )
+
+    # Teleop (backend/teleop).
+    teleop_tick_hz: float = Field(
+        60.0,
+        gt=0,
+        le=240,
+        description="Steps per second of the server-side arena in the real-time teleop "
+        "stream (the paper's interface ran at 60 Hz).",
+    )
+    teleop_jpeg_quality: int = Field(
+        80, ge=10, le=100, description="JPEG quality of the frames sent to teleop clients."
+    )
+    teleop_max_sessions: int = Field(
+        200,
+        ge=1,
+        description="Teleop connections one server process accepts at once; more are "
+        "refused with close code 1013 (try again later).",
+    )
+    teleop_idle_timeout_seconds: float = Field(
+        300.0,
+        gt=0,
+        description="A teleop connection that sends no input for this long is closed (the "
+        "episode so far is stored, flagged incomplete).",
+    )
 
     @field_validator("secret_key")
     @classmethod
@@ -106,6 +211,15 @@ class Settings(BaseSettings):
     def resolved_artifacts_dir(self) -> Path:
         """The artifact store root with the default filled in."""
         return (self.artifacts_dir or self.data_dir / "artifacts").resolve()
+
+    @property
+    def resolved_jobs_dir(self) -> Path:
+        """Job working folders with the default filled in (shared in the scaled mode)."""
+        if self.jobs_dir is not None:
+            return self.jobs_dir.resolve()
+        if self.is_embedded:
+            return (self.data_dir / "jobs").resolve()
+        return self.resolved_artifacts_dir / "jobs"
 
     @property
     def resolved_public_url(self) -> str:

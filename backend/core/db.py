@@ -29,9 +29,18 @@ def _configure_sqlite(dbapi_connection, connection_record) -> None:  # noqa: ANN
     cursor.close()
 
 
+READ_ONLY = {"request3d_read_only": True}
+"""Execution options for a transaction that only reads (``session.connection(
+execution_options=READ_ONLY)`` before the first query): on SQLite it begins DEFERRED and so
+never waits for, or blocks, the one writer."""
+
+
 def _sqlite_begin_immediate(conn) -> None:  # noqa: ANN001
     # Take the write lock at BEGIN so read-then-write transactions never fail halfway
     # with "database is locked" when another writer got there first.
+    if conn.get_execution_options().get("request3d_read_only"):
+        conn.exec_driver_sql("BEGIN")
+        return
     conn.exec_driver_sql("BEGIN IMMEDIATE")
 
 

@@ -2,7 +2,7 @@
 
 Revision ID: 0001
 Revises:
-Create Date: 2026-12-12 12:38:06.758105
+Create Date: 2026-12-12 12:46:53.762857
 """
 
 from collections.abc import Sequence
@@ -81,11 +81,435 @@ def upgrade() -> None:
     with op.batch_alter_table("audit_log", schema=None) as batch_op:
         batch_op.create_index(batch_op.f("ix_audit_log_at"), ["at"], unique=False)
 
+    op.create_table(
+        "browser_sessions",
+        sa.Column("id", sa.Integer(), nullable=False),
+        sa.Column("user_id", sa.Integer(), nullable=False),
+        sa.Column("token_hash", sa.String(length=64), nullable=False),
+        sa.Column("created_at", sa.DateTime(timezone=True), nullable=False),
+        sa.Column("expires_at", sa.DateTime(timezone=True), nullable=False),
+        sa.Column("revoked_at", sa.DateTime(timezone=True), nullable=True),
+        sa.Column("ip", sa.String(length=64), nullable=True),
+        sa.ForeignKeyConstraint(
+            ["user_id"],
+            ["users.id"],
+            name=op.f("fk_browser_sessions_user_id_users"),
+            ondelete="CASCADE",
+        ),
+        sa.PrimaryKeyConstraint("id", name=op.f("pk_browser_sessions")),
+        sa.UniqueConstraint("token_hash", name=op.f("uq_browser_sessions_token_hash")),
+    )
+    with op.batch_alter_table("browser_sessions", schema=None) as batch_op:
+        batch_op.create_index(batch_op.f("ix_browser_sessions_user_id"), ["user_id"], unique=False)
+
+    op.create_table(
+        "datasets",
+        sa.Column("id", sa.Integer(), nullable=False),
+        sa.Column("name", sa.String(length=128), nullable=False),
+        sa.Column("description", sa.Text(), nullable=False),
+        sa.Column("filters", sa.JSON(), nullable=False),
+        sa.Column("test_fraction", sa.Float(), nullable=False),
+        sa.Column("split_seed", sa.Integer(), nullable=False),
+        sa.Column("n_train", sa.Integer(), nullable=False),
+        sa.Column("n_test", sa.Integer(), nullable=False),
+        sa.Column("created_by", sa.Integer(), nullable=True),
+        sa.Column("created_at", sa.DateTime(timezone=True), nullable=False),
+        sa.ForeignKeyConstraint(
+            ["created_by"],
+            ["users.id"],
+            name=op.f("fk_datasets_created_by_users"),
+            ondelete="SET NULL",
+        ),
+        sa.PrimaryKeyConstraint("id", name=op.f("pk_datasets")),
+        sa.UniqueConstraint("name", name=op.f("uq_datasets_name")),
+    )
+    op.create_table(
+        "demonstrations",
+        sa.Column("id", sa.Integer(), nullable=False),
+        sa.Column("contractor_id", sa.Integer(), nullable=False),
+        sa.Column("variant", sa.String(length=64), nullable=False),
+        sa.Column("seed", sa.BigInteger(), nullable=False),
+        sa.Column("length", sa.Integer(), nullable=False),
+        sa.Column("actions", sa.JSON(), nullable=False),
+        sa.Column("frames_artifact", sa.String(length=64), nullable=False),
+        sa.Column("infos_artifact", sa.String(length=64), nullable=True),
+        sa.Column("apples", sa.Integer(), nullable=False),
+        sa.Column("violations", sa.Integer(), nullable=False),
+        sa.Column("noop_count", sa.Integer(), nullable=False),
+        sa.Column("action_changes", sa.Integer(), nullable=False),
+        sa.Column("distinct_actions", sa.Integer(), nullable=False),
+        sa.Column("incomplete", sa.Boolean(), nullable=False),
+        sa.Column("created_at", sa.DateTime(timezone=True), nullable=False),
+        sa.ForeignKeyConstraint(
+            ["contractor_id"], ["users.id"], name=op.f("fk_demonstrations_contractor_id_users")
+        ),
+        sa.PrimaryKeyConstraint("id", name=op.f("pk_demonstrations")),
+    )
+    with op.batch_alter_table("demonstrations", schema=None) as batch_op:
+        batch_op.create_index(
+            batch_op.f("ix_demonstrations_contractor_id"), ["contractor_id"], unique=False
+        )
+        batch_op.create_index(
+            batch_op.f("ix_demonstrations_created_at"), ["created_at"], unique=False
+        )
+        batch_op.create_index(batch_op.f("ix_demonstrations_variant"), ["variant"], unique=False)
+        batch_op.create_index(
+            batch_op.f("ix_demonstrations_violations"), ["violations"], unique=False
+        )
+
+    op.create_table(
+        "jobs",
+        sa.Column("id", sa.Integer(), nullable=False),
+        sa.Column("kind", sa.String(length=64), nullable=False),
+        sa.Column("config", sa.JSON(), nullable=False),
+        sa.Column(
+            "status",
+            sa.Enum(
+                "queued",
+                "running",
+                "cancelling",
+                "succeeded",
+                "failed",
+                "cancelled",
+                name="job_status",
+                native_enum=False,
+                length=16,
+            ),
+            nullable=False,
+        ),
+        sa.Column("priority", sa.Integer(), nullable=False),
+        sa.Column("created_by", sa.Integer(), nullable=True),
+        sa.Column("created_at", sa.DateTime(timezone=True), nullable=False),
+        sa.Column("updated_at", sa.DateTime(timezone=True), nullable=False),
+        sa.Column("run_after", sa.DateTime(timezone=True), nullable=False),
+        sa.Column("started_at", sa.DateTime(timezone=True), nullable=True),
+        sa.Column("finished_at", sa.DateTime(timezone=True), nullable=True),
+        sa.Column("attempts", sa.Integer(), nullable=False),
+        sa.Column("max_attempts", sa.Integer(), nullable=False),
+        sa.Column("worker_id", sa.String(length=128), nullable=True),
+        sa.Column("lease_token", sa.String(length=64), nullable=True),
+        sa.Column("lease_expires_at", sa.DateTime(timezone=True), nullable=True),
+        sa.Column("heartbeat_at", sa.DateTime(timezone=True), nullable=True),
+        sa.Column("step", sa.Integer(), nullable=False),
+        sa.Column("total_steps", sa.Integer(), nullable=True),
+        sa.Column("metrics", sa.JSON(), nullable=False),
+        sa.Column("result", sa.JSON(), nullable=False),
+        sa.Column("error", sa.Text(), nullable=True),
+        sa.ForeignKeyConstraint(
+            ["created_by"], ["users.id"], name=op.f("fk_jobs_created_by_users"), ondelete="SET NULL"
+        ),
+        sa.PrimaryKeyConstraint("id", name=op.f("pk_jobs")),
+    )
+    with op.batch_alter_table("jobs", schema=None) as batch_op:
+        batch_op.create_index(batch_op.f("ix_jobs_created_at"), ["created_at"], unique=False)
+        batch_op.create_index(batch_op.f("ix_jobs_created_by"), ["created_by"], unique=False)
+        batch_op.create_index(batch_op.f("ix_jobs_kind"), ["kind"], unique=False)
+        batch_op.create_index(batch_op.f("ix_jobs_status"), ["status"], unique=False)
+
+    op.create_table(
+        "login_links",
+        sa.Column("id", sa.Integer(), nullable=False),
+        sa.Column("user_id", sa.Integer(), nullable=False),
+        sa.Column("token_hash", sa.String(length=64), nullable=False),
+        sa.Column("created_at", sa.DateTime(timezone=True), nullable=False),
+        sa.Column("expires_at", sa.DateTime(timezone=True), nullable=False),
+        sa.Column("used_at", sa.DateTime(timezone=True), nullable=True),
+        sa.ForeignKeyConstraint(
+            ["user_id"], ["users.id"], name=op.f("fk_login_links_user_id_users"), ondelete="CASCADE"
+        ),
+        sa.PrimaryKeyConstraint("id", name=op.f("pk_login_links")),
+        sa.UniqueConstraint("token_hash", name=op.f("uq_login_links_token_hash")),
+    )
+    with op.batch_alter_table("login_links", schema=None) as batch_op:
+        batch_op.create_index(batch_op.f("ix_login_links_user_id"), ["user_id"], unique=False)
+
+    op.create_table(
+        "query_rounds",
+        sa.Column("id", sa.Integer(), nullable=False),
+        sa.Column("objective", sa.String(length=32), nullable=False),
+        sa.Column("model_ids", sa.JSON(), nullable=False),
+        sa.Column("n_clips", sa.Integer(), nullable=False),
+        sa.Column("notes", sa.Text(), nullable=False),
+        sa.Column("job_id", sa.Integer(), nullable=True),
+        sa.Column("created_by", sa.Integer(), nullable=True),
+        sa.Column("created_at", sa.DateTime(timezone=True), nullable=False),
+        sa.ForeignKeyConstraint(
+            ["created_by"],
+            ["users.id"],
+            name=op.f("fk_query_rounds_created_by_users"),
+            ondelete="SET NULL",
+        ),
+        sa.PrimaryKeyConstraint("id", name=op.f("pk_query_rounds")),
+    )
+    with op.batch_alter_table("query_rounds", schema=None) as batch_op:
+        batch_op.create_index(batch_op.f("ix_query_rounds_job_id"), ["job_id"], unique=False)
+
+    op.create_table(
+        "clips",
+        sa.Column("id", sa.Integer(), nullable=False),
+        sa.Column("round_id", sa.Integer(), nullable=True),
+        sa.Column("frames_artifact", sa.String(length=64), nullable=False),
+        sa.Column("length", sa.Integer(), nullable=False),
+        sa.Column("provenance", sa.JSON(), nullable=False),
+        sa.Column("sketches_wanted", sa.Integer(), nullable=True),
+        sa.Column("created_at", sa.DateTime(timezone=True), nullable=False),
+        sa.CheckConstraint("length >= 1 AND length <= 50", name=op.f("ck_clips_length_range")),
+        sa.ForeignKeyConstraint(
+            ["round_id"], ["query_rounds.id"], name=op.f("fk_clips_round_id_query_rounds")
+        ),
+        sa.PrimaryKeyConstraint("id", name=op.f("pk_clips")),
+    )
+    with op.batch_alter_table("clips", schema=None) as batch_op:
+        batch_op.create_index(batch_op.f("ix_clips_round_id"), ["round_id"], unique=False)
+
+    op.create_table(
+        "dataset_members",
+        sa.Column("dataset_id", sa.Integer(), nullable=False),
+        sa.Column("demonstration_id", sa.Integer(), nullable=False),
+        sa.Column("split", sa.String(length=8), nullable=False),
+        sa.ForeignKeyConstraint(
+            ["dataset_id"],
+            ["datasets.id"],
+            name=op.f("fk_dataset_members_dataset_id_datasets"),
+            ondelete="CASCADE",
+        ),
+        sa.ForeignKeyConstraint(
+            ["demonstration_id"],
+            ["demonstrations.id"],
+            name=op.f("fk_dataset_members_demonstration_id_demonstrations"),
+        ),
+        sa.PrimaryKeyConstraint("dataset_id", "demonstration_id", name=op.f("pk_dataset_members")),
+    )
+    with op.batch_alter_table("dataset_members", schema=None) as batch_op:
+        batch_op.create_index(
+            batch_op.f("ix_dataset_members_demonstration_id"), ["demonstration_id"], unique=False
+        )
+
+    op.create_table(
+        "job_logs",
+        sa.Column("id", sa.Integer(), nullable=False),
+        sa.Column("job_id", sa.Integer(), nullable=False),
+        sa.Column("attempt", sa.Integer(), nullable=False),
+        sa.Column("at", sa.DateTime(timezone=True), nullable=False),
+        sa.Column("text", sa.Text(), nullable=False),
+        sa.ForeignKeyConstraint(
+            ["job_id"], ["jobs.id"], name=op.f("fk_job_logs_job_id_jobs"), ondelete="CASCADE"
+        ),
+        sa.PrimaryKeyConstraint("id", name=op.f("pk_job_logs")),
+    )
+    with op.batch_alter_table("job_logs", schema=None) as batch_op:
+        batch_op.create_index(batch_op.f("ix_job_logs_job_id"), ["job_id"], unique=False)
+
+    op.create_table(
+        "job_metrics",
+        sa.Column("id", sa.Integer(), nullable=False),
+        sa.Column("job_id", sa.Integer(), nullable=False),
+        sa.Column("attempt", sa.Integer(), nullable=False),
+        sa.Column("at", sa.DateTime(timezone=True), nullable=False),
+        sa.Column("step", sa.Integer(), nullable=False),
+        sa.Column("metrics", sa.JSON(), nullable=False),
+        sa.ForeignKeyConstraint(
+            ["job_id"], ["jobs.id"], name=op.f("fk_job_metrics_job_id_jobs"), ondelete="CASCADE"
+        ),
+        sa.PrimaryKeyConstraint("id", name=op.f("pk_job_metrics")),
+    )
+    with op.batch_alter_table("job_metrics", schema=None) as batch_op:
+        batch_op.create_index(batch_op.f("ix_job_metrics_job_id"), ["job_id"], unique=False)
+
+    op.create_table(
+        "models",
+        sa.Column("id", sa.Integer(), nullable=False),
+        sa.Column("name", sa.String(length=128), nullable=False),
+        sa.Column("kind", sa.String(length=32), nullable=False),
+        sa.Column("preset", sa.String(length=64), nullable=False),
+        sa.Column("checkpoint_artifact", sa.String(length=64), nullable=False),
+        sa.Column("config", sa.JSON(), nullable=False),
+        sa.Column("metrics", sa.JSON(), nullable=False),
+        sa.Column("source_dataset_id", sa.Integer(), nullable=True),
+        sa.Column("source_sketches", sa.JSON(), nullable=True),
+        sa.Column("job_id", sa.Integer(), nullable=True),
+        sa.Column("created_by", sa.Integer(), nullable=True),
+        sa.Column("created_at", sa.DateTime(timezone=True), nullable=False),
+        sa.ForeignKeyConstraint(
+            ["created_by"],
+            ["users.id"],
+            name=op.f("fk_models_created_by_users"),
+            ondelete="SET NULL",
+        ),
+        sa.ForeignKeyConstraint(
+            ["source_dataset_id"],
+            ["datasets.id"],
+            name=op.f("fk_models_source_dataset_id_datasets"),
+        ),
+        sa.PrimaryKeyConstraint("id", name=op.f("pk_models")),
+    )
+    with op.batch_alter_table("models", schema=None) as batch_op:
+        batch_op.create_index(batch_op.f("ix_models_job_id"), ["job_id"], unique=False)
+        batch_op.create_index(batch_op.f("ix_models_kind"), ["kind"], unique=False)
+        batch_op.create_index(
+            batch_op.f("ix_models_source_dataset_id"), ["source_dataset_id"], unique=False
+        )
+
+    op.create_table(
+        "evaluations",
+        sa.Column("id", sa.Integer(), nullable=False),
+        sa.Column("kind", sa.String(length=32), nullable=False),
+        sa.Column("model_id", sa.Integer(), nullable=True),
+        sa.Column("policy", sa.String(length=64), nullable=False),
+        sa.Column("variant", sa.String(length=64), nullable=True),
+        sa.Column("metrics", sa.JSON(), nullable=False),
+        sa.Column("config", sa.JSON(), nullable=False),
+        sa.Column("job_id", sa.Integer(), nullable=True),
+        sa.Column("created_by", sa.Integer(), nullable=True),
+        sa.Column("created_at", sa.DateTime(timezone=True), nullable=False),
+        sa.ForeignKeyConstraint(
+            ["created_by"],
+            ["users.id"],
+            name=op.f("fk_evaluations_created_by_users"),
+            ondelete="SET NULL",
+        ),
+        sa.ForeignKeyConstraint(
+            ["model_id"], ["models.id"], name=op.f("fk_evaluations_model_id_models")
+        ),
+        sa.PrimaryKeyConstraint("id", name=op.f("pk_evaluations")),
+    )
+    with op.batch_alter_table("evaluations", schema=None) as batch_op:
+        batch_op.create_index(batch_op.f("ix_evaluations_job_id"), ["job_id"], unique=False)
+        batch_op.create_index(batch_op.f("ix_evaluations_kind"), ["kind"], unique=False)
+        batch_op.create_index(batch_op.f("ix_evaluations_model_id"), ["model_id"], unique=False)
+
+    op.create_table(
+        "sketch_assignments",
+        sa.Column("id", sa.Integer(), nullable=False),
+        sa.Column("clip_id", sa.Integer(), nullable=False),
+        sa.Column("contractor_id", sa.Integer(), nullable=False),
+        sa.Column("leased_at", sa.DateTime(timezone=True), nullable=False),
+        sa.Column("expires_at", sa.DateTime(timezone=True), nullable=False),
+        sa.Column("completed_at", sa.DateTime(timezone=True), nullable=True),
+        sa.ForeignKeyConstraint(
+            ["clip_id"], ["clips.id"], name=op.f("fk_sketch_assignments_clip_id_clips")
+        ),
+        sa.ForeignKeyConstraint(
+            ["contractor_id"], ["users.id"], name=op.f("fk_sketch_assignments_contractor_id_users")
+        ),
+        sa.PrimaryKeyConstraint("id", name=op.f("pk_sketch_assignments")),
+        sa.UniqueConstraint("clip_id", "contractor_id", name=op.f("uq_sketch_assignments_clip_id")),
+    )
+    with op.batch_alter_table("sketch_assignments", schema=None) as batch_op:
+        batch_op.create_index(
+            batch_op.f("ix_sketch_assignments_clip_id"), ["clip_id"], unique=False
+        )
+        batch_op.create_index(
+            batch_op.f("ix_sketch_assignments_contractor_id"), ["contractor_id"], unique=False
+        )
+        batch_op.create_index(
+            batch_op.f("ix_sketch_assignments_expires_at"), ["expires_at"], unique=False
+        )
+
+    op.create_table(
+        "sketches",
+        sa.Column("id", sa.Integer(), nullable=False),
+        sa.Column("clip_id", sa.Integer(), nullable=False),
+        sa.Column("contractor_id", sa.Integer(), nullable=False),
+        sa.Column("assignment_id", sa.Integer(), nullable=True),
+        sa.Column("values", sa.JSON(), nullable=False),
+        sa.Column("time_spent_s", sa.Float(), nullable=True),
+        sa.Column("idempotency_key", sa.String(length=128), nullable=False),
+        sa.Column("created_at", sa.DateTime(timezone=True), nullable=False),
+        sa.ForeignKeyConstraint(
+            ["assignment_id"],
+            ["sketch_assignments.id"],
+            name=op.f("fk_sketches_assignment_id_sketch_assignments"),
+        ),
+        sa.ForeignKeyConstraint(["clip_id"], ["clips.id"], name=op.f("fk_sketches_clip_id_clips")),
+        sa.ForeignKeyConstraint(
+            ["contractor_id"], ["users.id"], name=op.f("fk_sketches_contractor_id_users")
+        ),
+        sa.PrimaryKeyConstraint("id", name=op.f("pk_sketches")),
+        sa.UniqueConstraint("clip_id", "contractor_id", name=op.f("uq_sketches_clip_id")),
+        sa.UniqueConstraint(
+            "contractor_id", "idempotency_key", name=op.f("uq_sketches_contractor_id")
+        ),
+    )
+    with op.batch_alter_table("sketches", schema=None) as batch_op:
+        batch_op.create_index(batch_op.f("ix_sketches_clip_id"), ["clip_id"], unique=False)
+        batch_op.create_index(
+            batch_op.f("ix_sketches_contractor_id"), ["contractor_id"], unique=False
+        )
+        batch_op.create_index(batch_op.f("ix_sketches_created_at"), ["created_at"], unique=False)
+
     # ### end Alembic commands ###
 
 
 def downgrade() -> None:
     # ### commands auto generated by Alembic - please adjust! ###
+    with op.batch_alter_table("sketches", schema=None) as batch_op:
+        batch_op.drop_index(batch_op.f("ix_sketches_created_at"))
+        batch_op.drop_index(batch_op.f("ix_sketches_contractor_id"))
+        batch_op.drop_index(batch_op.f("ix_sketches_clip_id"))
+
+    op.drop_table("sketches")
+    with op.batch_alter_table("sketch_assignments", schema=None) as batch_op:
+        batch_op.drop_index(batch_op.f("ix_sketch_assignments_expires_at"))
+        batch_op.drop_index(batch_op.f("ix_sketch_assignments_contractor_id"))
+        batch_op.drop_index(batch_op.f("ix_sketch_assignments_clip_id"))
+
+    op.drop_table("sketch_assignments")
+    with op.batch_alter_table("evaluations", schema=None) as batch_op:
+        batch_op.drop_index(batch_op.f("ix_evaluations_model_id"))
+        batch_op.drop_index(batch_op.f("ix_evaluations_kind"))
+        batch_op.drop_index(batch_op.f("ix_evaluations_job_id"))
+
+    op.drop_table("evaluations")
+    with op.batch_alter_table("models", schema=None) as batch_op:
+        batch_op.drop_index(batch_op.f("ix_models_source_dataset_id"))
+        batch_op.drop_index(batch_op.f("ix_models_kind"))
+        batch_op.drop_index(batch_op.f("ix_models_job_id"))
+
+    op.drop_table("models")
+    with op.batch_alter_table("job_metrics", schema=None) as batch_op:
+        batch_op.drop_index(batch_op.f("ix_job_metrics_job_id"))
+
+    op.drop_table("job_metrics")
+    with op.batch_alter_table("job_logs", schema=None) as batch_op:
+        batch_op.drop_index(batch_op.f("ix_job_logs_job_id"))
+
+    op.drop_table("job_logs")
+    with op.batch_alter_table("dataset_members", schema=None) as batch_op:
+        batch_op.drop_index(batch_op.f("ix_dataset_members_demonstration_id"))
+
+    op.drop_table("dataset_members")
+    with op.batch_alter_table("clips", schema=None) as batch_op:
+        batch_op.drop_index(batch_op.f("ix_clips_round_id"))
+
+    op.drop_table("clips")
+    with op.batch_alter_table("query_rounds", schema=None) as batch_op:
+        batch_op.drop_index(batch_op.f("ix_query_rounds_job_id"))
+
+    op.drop_table("query_rounds")
+    with op.batch_alter_table("login_links", schema=None) as batch_op:
+        batch_op.drop_index(batch_op.f("ix_login_links_user_id"))
+
+    op.drop_table("login_links")
+    with op.batch_alter_table("jobs", schema=None) as batch_op:
+        batch_op.drop_index(batch_op.f("ix_jobs_status"))
+        batch_op.drop_index(batch_op.f("ix_jobs_kind"))
+        batch_op.drop_index(batch_op.f("ix_jobs_created_by"))
+        batch_op.drop_index(batch_op.f("ix_jobs_created_at"))
+
+    op.drop_table("jobs")
+    with op.batch_alter_table("demonstrations", schema=None) as batch_op:
+        batch_op.drop_index(batch_op.f("ix_demonstrations_violations"))
+        batch_op.drop_index(batch_op.f("ix_demonstrations_variant"))
+        batch_op.drop_index(batch_op.f("ix_demonstrations_created_at"))
+        batch_op.drop_index(batch_op.f("ix_demonstrations_contractor_id"))
+
+    op.drop_table("demonstrations")
+    op.drop_table("datasets")
+    with op.batch_alter_table("browser_sessions", schema=None) as batch_op:
+        batch_op.drop_index(batch_op.f("ix_browser_sessions_user_id"))
+
+    op.drop_table("browser_sessions")
     with op.batch_alter_table("audit_log", schema=None) as batch_op:
         batch_op.drop_index(batch_op.f("ix_audit_log_at"))
 

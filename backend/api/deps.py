@@ -1,0 +1,246 @@
+"""Dependencies shared by the routes: the database session, settings, the caller.
+
+Every route declares the permission it needs::
+
+    @router.get("/things")
+    def list_things(session: SessionDep, who: Annotated[Principal, Depends(require(P.x))]):
+        ...
+
+or, when the handler does not need the caller, ``dependencies=[Depends(require(P.x))]``.
+``require`` authenticates (bearer token first, then the session cookie), checks the CSRF
+token on state-changing cookie requests, and checks the permission table
+(``backend.core.permissions``). It works for WebSocket routes too (no CSRF there: check
+``Origin`` instead, see :func:`origin_allowed`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from datetime import UTC, datetime, timedelta
+from typing import Annotated, Literal
+
+from fastapi import Depends, Request
+from sqlalchemy import select, update
+from sqlalchemy.orm import Session
+from starlette.requests import HTTPConnection
+
+from backend.accounts import find_token
+from backend.artifacts import ArtifactStore
+from backend.core.config import Settings
+from backend.core.db import READ_ONLY
+from backend.core.errors import Forbidden, Unauthorized
+from backend.core.permissions import Permission, role_allows, token_allows
+from backend.core.security import (
+    CSRF_HEADER,
+    SAFE_METHODS,
+    SESSION_COOKIE,
+    csrf_valid,
+    find_session,
+)
+from backend.tables import ApiToken, Role, User
+
+TOKEN_TOUCH_INTERVAL = timedelta(minutes=5)
+
+
+def get_settings_dep(conn: HTTPConnection) -> Settings:
+    """The app's settings."""
+    return conn.app.state.settings
+
+
+def get_store(conn: HTTPConnection) -> ArtifactStore:
+    """The app's artifact store."""
+    return conn.app.state.artifacts
+
+
+def get_db(request: Request) -> Iterator[Session]:
+    """A database session for one request; commit explicitly before answering.
+
+    The request id rides along in ``session.info`` so audit entries get it.
+    """
+    with request.app.state.sessionmaker() as session:
+        session.info["request_id"] = getattr(request.state, "request_id", None)
+        yield session
+
+
+SessionDep = Annotated[Session, Depends(get_db)]
+SettingsDep = Annotated[Settings, Depends(get_settings_dep)]
+StoreDep = Annotated[ArtifactStore, Depends(get_store)]
+
+
+@dataclass
+class Principal:
+    """Who is calling, and how they proved it."""
+
+    user: User | None
+    via: Literal["anonymous", "session", "token"] = "anonymous"
+    scopes: tuple[str, ...] = ()
+    token_id: int | None = None
+    session_id: int | None = None
+    session_token: str | None = field(default=None, repr=False)
+
+    @property
+    def user_id(self) -> int | None:
+        """The caller's user id (None when anonymous)."""
+        return self.user.id if self.user else None
+
+    @property
+    def role(self) -> Role | None:
+        """The caller's role (None when anonymous)."""
+        return self.user.role if self.user else None
+
+    def can(self, permission: Permission) -> bool:
+        """True if the caller has the permission (role, and token scopes for tokens)."""
+        if permission == Permission.public:
+            return True
+        if self.user is None:
+            return False
+        if self.via == "token":
+            return token_allows(self.user.role, self.scopes, permission)
+        return role_allows(self.user.role, permission)
+
+
+class _AuthFailure(Exception):
+    pass
+
+
+def _bearer(conn: HTTPConnection) -> str | None:
+    header = conn.headers.get("authorization", "")
+    scheme, _, value = header.partition(" ")
+    if scheme.lower() == "bearer" and value.strip():
+        return value.strip()
+    return None
+
+
+def _authenticate(conn: HTTPConnection) -> Principal:
+    bearer = _bearer(conn)
+    cookie = conn.cookies.get(SESSION_COOKIE)
+    if bearer is None and not cookie:
+        return Principal(user=None)
+    factory = conn.app.state.sessionmaker
+    with factory() as db:
+        db.connection(execution_options=READ_ONLY)
+        if bearer is not None:
+            token = find_token(db, bearer)
+            user = db.get(User, token.user_id) if token is not None else None
+            if token is None or user is None or not user.is_active:
+                raise _AuthFailure("The bearer token is invalid, expired or revoked.")
+            principal = Principal(
+                user=user, via="token", scopes=tuple(token.scopes), token_id=token.id
+            )
+            touch = _needs_touch(token.last_used_at)
+        else:
+            found = find_session(db, cookie)
+            if found is None:
+                raise _AuthFailure("Your session has ended; sign in again.")
+            row, user = found
+            principal = Principal(user=user, via="session", session_id=row.id, session_token=cookie)
+            touch = False
+        db.expunge_all()
+    if touch:
+        # Throttled so a busy token costs one write per interval, not one per request.
+        with factory() as db, db.begin():
+            db.execute(
+                update(ApiToken)
+                .where(ApiToken.id == principal.token_id)
+                .values(last_used_at=datetime.now(UTC))
+            )
+    return principal
+
+
+def _needs_touch(last_used_at: datetime | None) -> bool:
+    if last_used_at is None:
+        return True
+    if last_used_at.tzinfo is None:
+        last_used_at = last_used_at.replace(tzinfo=UTC)
+    return datetime.now(UTC) - last_used_at > TOKEN_TOUCH_INTERVAL
+
+
+def authenticate(conn: HTTPConnection, *, strict: bool = True) -> Principal:
+    """The caller of this request (cached per request).
+
+    With ``strict``, a presented but invalid credential is a 401 and a cookie-authenticated
+    state-changing HTTP request without the right ``X-CSRF-Token`` is a 403; without it,
+    both make the caller anonymous (used by public routes such as login).
+    """
+    cached = getattr(conn.state, "principal", None)
+    if cached is None:
+        try:
+            cached = _authenticate(conn)
+        except _AuthFailure as exc:
+            if strict:
+                raise Unauthorized(str(exc), headers={"WWW-Authenticate": "Bearer"}) from exc
+            return Principal(user=None)
+        conn.state.principal = cached
+    principal = cached
+    method = conn.scope.get("method")
+    if principal.via == "session" and method is not None and method not in SAFE_METHODS:
+        key = conn.app.state.signing_key
+        if not csrf_valid(key, principal.session_token or "", conn.headers.get(CSRF_HEADER)):
+            if strict:
+                raise Forbidden(
+                    f"Missing or wrong {CSRF_HEADER} header: send the csrf_token from login "
+                    "(or GET /api/v1/me) with every state-changing request.",
+                    code="csrf_failed",
+                )
+            return Principal(user=None)
+    return principal
+
+
+def require(permission: Permission) -> Callable[[HTTPConnection], Principal]:
+    """A dependency that lets the request through only with ``permission``.
+
+    Returns the :class:`Principal`. ``Permission.public`` admits everyone (anonymous
+    included) and never fails on a bad credential.
+    """
+
+    def dependency(conn: HTTPConnection) -> Principal:
+        if permission == Permission.public:
+            return authenticate(conn, strict=False)
+        principal = authenticate(conn)
+        if principal.user is None:
+            raise Unauthorized(
+                "Sign in (POST /api/v1/auth/login) or send Authorization: Bearer <token>.",
+                headers={"WWW-Authenticate": "Bearer"},
+            )
+        if not principal.can(permission):
+            how = "token's scopes" if principal.via == "token" else "role"
+            raise Forbidden(
+                f"Your {how} ({', '.join(principal.scopes) or principal.user.role.value}) "
+                f"does not allow {permission.value!r}.",
+                details={"needs": permission.value},
+            )
+        return principal
+
+    dependency.permission = permission  # type: ignore[attr-defined]  # read by the matrix test
+    dependency.__name__ = f"require_{permission.name}"
+    return dependency
+
+
+def origin_allowed(conn: HTTPConnection) -> bool:
+    """True if the request's ``Origin`` (if any) is public_url or in allowed_origins.
+
+    Browsers send cookies on WebSocket handshakes from any site, so cookie-authenticated
+    WebSockets must check this (cross-site WebSocket hijacking).
+    """
+    origin = conn.headers.get("origin")
+    if origin is None:
+        return True  # not a browser
+    settings: Settings = conn.app.state.settings
+    allowed = {settings.resolved_public_url.rstrip("/"), *settings.allowed_origins}
+    return origin.rstrip("/") in {a.rstrip("/") for a in allowed}
+
+
+def current_user(principal: Annotated[Principal, Depends(require(Permission.me))]) -> User:
+    """The signed-in user (any role)."""
+    assert principal.user is not None
+    return principal.user
+
+
+CurrentUser = Annotated[User, Depends(current_user)]
+"""The signed-in user, any role (declares ``Permission.me``)."""
+
+
+def active_user_by_username(session: Session, username: str) -> User | None:
+    """The user with this username (case-sensitive), active or not."""
+    return session.scalar(select(User).where(User.username == username))

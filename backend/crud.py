@@ -1,0 +1,428 @@
+"""Database operations of the service: keyword-only, typed, one transaction owned by the caller.
+
+These functions add and flush rows but never commit: the caller commits (a route handler
+before it answers, a worker when its job's outputs are promoted), so several of them compose
+into one atomic change. Each change also writes an :class:`~backend.tables.AuditEntry`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from datetime import UTC, datetime
+from typing import Any
+
+import numpy as np
+from sqlalchemy import Select, select
+from sqlalchemy.orm import Session
+
+from backend.artifacts import HASH_PATTERN, ArtifactStore
+from backend.core.errors import ApiError, Conflict, NotFound
+from backend.tables import (
+    MAX_CLIP_FRAMES,
+    AuditEntry,
+    Clip,
+    Dataset,
+    DatasetMember,
+    Demonstration,
+    Evaluation,
+    QueryRound,
+    TrainedModel,
+)
+
+NOOP_TOLERANCE = 1e-6
+ROUND_OBJECTIVES = ("random", "max_reward", "min_reward", "reward_uncertainty")
+
+
+def _now() -> datetime:
+    return datetime.now(UTC)
+
+
+def _aware(value: datetime) -> datetime:
+    return value.replace(tzinfo=UTC) if value.tzinfo is None else value
+
+
+def audit(
+    session: Session,
+    *,
+    actor_id: int | None,
+    action: str,
+    target: str | None = None,
+    details: dict[str, Any] | None = None,
+) -> AuditEntry:
+    """Append one audit entry (the request id comes from ``session.info``)."""
+    entry = AuditEntry(user_id=actor_id, action=action, target=target, details=details or {})
+    session.add(entry)
+    return entry
+
+
+def _check_hash(value: str, what: str) -> None:
+    if not isinstance(value, str) or not HASH_PATTERN.match(value):
+        raise ValueError(f"{what} must be a SHA-256 hex digest from the artifact store: {value!r}")
+
+
+# -- demonstrations -----------------------------------------------------------------------------
+
+
+def action_statistics(actions: np.ndarray) -> dict[str, int]:
+    """The paper's action counts for one trajectory of actions (T, 2).
+
+    ``noop_count``: steps whose action is all zeros; ``action_changes``: steps whose action
+    differs from the previous one; ``distinct_actions``: different actions used.
+    """
+    a = np.asarray(actions, dtype=np.float64).reshape(len(actions), -1)
+    if len(a) == 0:
+        return {"noop_count": 0, "action_changes": 0, "distinct_actions": 0}
+    noop = int(np.all(np.abs(a) < NOOP_TOLERANCE, axis=1).sum())
+    changes = int(np.any(np.abs(np.diff(a, axis=0)) > NOOP_TOLERANCE, axis=1).sum())
+    distinct = len(np.unique(np.round(a, 4), axis=0))
+    return {"noop_count": noop, "action_changes": changes, "distinct_actions": distinct}
+
+
+def episode_counts(infos: Sequence[Mapping[str, Any]]) -> dict[str, int]:
+    """Apples eaten and violation steps of an episode from the sim's per-step infos.
+
+    The sim reports running totals (``apples_eaten``, ``violations``), so the episode's are
+    their maxima; infos without a running ``violations`` count their ``unsafe`` steps.
+    """
+    apples = max((int(i.get("apples_eaten", 0) or 0) for i in infos), default=0)
+    if any("violations" in i for i in infos):
+        violations = max(int(i.get("violations", 0) or 0) for i in infos)
+    else:
+        violations = sum(1 for i in infos if i.get("unsafe"))
+    return {"apples": apples, "violations": violations}
+
+
+def store_demonstration(
+    session: Session,
+    *,
+    store: ArtifactStore,
+    contractor_id: int,
+    variant: str,
+    seed: int,
+    actions: Sequence[Sequence[float]] | np.ndarray,
+    infos: Sequence[Mapping[str, Any]],
+    frames_artifact: str,
+    incomplete: bool = False,
+) -> Demonstration:
+    """Store one recorded episode; computes length, apples, violations and action counts.
+
+    ``actions`` is (T, 2) in [-1, 1]; ``frames_artifact`` the hash of T+1 frames stored with
+    ``store.put_frames``; ``infos`` the sim's per-step info dicts (T or T+1 of them, the
+    first from reset), written to the store as JSON.
+    """
+    a = np.asarray(actions, dtype=np.float64)
+    if a.size == 0:
+        a = a.reshape(0, 2)
+    if a.ndim != 2 or a.shape[1] != 2:
+        raise ValueError(f"actions must have shape (T, 2), got {a.shape}")
+    if not np.all(np.isfinite(a)) or np.any(np.abs(a) > 1.0):
+        raise ValueError("actions must be finite and within [-1, 1]")
+    if len(infos) not in (len(a), len(a) + 1):
+        raise ValueError(f"{len(a)} actions need {len(a)} or {len(a) + 1} infos, got {len(infos)}")
+    _check_hash(frames_artifact, "frames_artifact")
+    if not store.exists(frames_artifact):
+        raise ValueError(f"frames artifact {frames_artifact} is not in the store; put it first")
+    infos_artifact = store.put_json(list(infos))
+    demo = Demonstration(
+        contractor_id=contractor_id,
+        variant=variant,
+        seed=int(seed),
+        length=len(a),
+        actions=a.tolist(),
+        frames_artifact=frames_artifact,
+        infos_artifact=infos_artifact,
+        incomplete=bool(incomplete),
+        **episode_counts(infos),
+        **action_statistics(a),
+    )
+    session.add(demo)
+    session.flush()
+    audit(
+        session,
+        actor_id=contractor_id,
+        action="demonstration.create",
+        target=f"demonstration:{demo.id}",
+        details={"variant": variant, "length": demo.length, "incomplete": demo.incomplete},
+    )
+    return demo
+
+
+@dataclass(frozen=True)
+class DemonstrationFilter:
+    """Which demonstrations a list or a dataset selects (all conditions must hold)."""
+
+    variants: tuple[str, ...] = ()
+    contractor_ids: tuple[int, ...] = ()
+    safe_only: bool = False
+    include_incomplete: bool = False
+    min_length: int | None = None
+    min_apples: int | None = None
+    ids: tuple[int, ...] = ()
+
+    def apply(self, query: Select) -> Select:
+        """Add the conditions to a query over ``Demonstration``."""
+        if self.variants:
+            query = query.where(Demonstration.variant.in_(self.variants))
+        if self.contractor_ids:
+            query = query.where(Demonstration.contractor_id.in_(self.contractor_ids))
+        if self.safe_only:
+            query = query.where(Demonstration.violations == 0)
+        if not self.include_incomplete:
+            query = query.where(Demonstration.incomplete.is_(False))
+        if self.min_length is not None:
+            query = query.where(Demonstration.length >= self.min_length)
+        if self.min_apples is not None:
+            query = query.where(Demonstration.apples >= self.min_apples)
+        if self.ids:
+            query = query.where(Demonstration.id.in_(self.ids))
+        return query
+
+
+# -- datasets -----------------------------------------------------------------------------------
+
+
+def split_ids(ids: Iterable[int], *, test_fraction: float, seed: int) -> dict[int, str]:
+    """Deterministic train/test split by whole trajectory: ``{id: "train" | "test"}``.
+
+    Ids are ordered by SHA-256 of ``"<seed>:<id>"`` and the first ``round(n * fraction)`` go
+    to test (at least one when the fraction is positive and there are two or more), so the
+    split depends only on the ids, the fraction and the seed.
+    """
+    ordered = sorted(set(ids), key=lambda i: hashlib.sha256(f"{seed}:{i}".encode()).digest())
+    n_test = int(round(len(ordered) * test_fraction))
+    if test_fraction > 0 and len(ordered) >= 2:
+        n_test = min(max(n_test, 1), len(ordered) - 1)
+    test = set(ordered[:n_test])
+    return {i: ("test" if i in test else "train") for i in ordered}
+
+
+def create_dataset(
+    session: Session,
+    *,
+    name: str,
+    selection: DemonstrationFilter,
+    test_fraction: float,
+    split_seed: int,
+    description: str = "",
+    created_by: int | None = None,
+) -> Dataset:
+    """A named, immutable dataset of the demonstrations matching ``selection``, split."""
+    if session.scalar(select(Dataset.id).where(Dataset.name == name)) is not None:
+        raise Conflict(f"A dataset named {name!r} exists already; datasets are immutable.")
+    ids = list(session.scalars(selection.apply(select(Demonstration.id))))
+    if not ids:
+        raise ApiError(
+            "No demonstrations match these filters; relax them.",
+            status=422,
+            code="empty_dataset",
+        )
+    split = split_ids(ids, test_fraction=test_fraction, seed=split_seed)
+    filters = {
+        "variants": list(selection.variants),
+        "contractor_ids": list(selection.contractor_ids),
+        "safe_only": selection.safe_only,
+        "include_incomplete": selection.include_incomplete,
+        "min_length": selection.min_length,
+        "min_apples": selection.min_apples,
+        "ids": list(selection.ids),
+    }
+    n_test = sum(1 for s in split.values() if s == "test")
+    dataset = Dataset(
+        name=name,
+        description=description,
+        filters=filters,
+        test_fraction=test_fraction,
+        split_seed=split_seed,
+        n_train=len(split) - n_test,
+        n_test=n_test,
+        created_by=created_by,
+    )
+    session.add(dataset)
+    session.flush()
+    session.add_all(
+        DatasetMember(dataset_id=dataset.id, demonstration_id=i, split=s) for i, s in split.items()
+    )
+    audit(
+        session,
+        actor_id=created_by,
+        action="dataset.create",
+        target=f"dataset:{dataset.id}",
+        details={"name": name, "filters": filters, "n_train": dataset.n_train, "n_test": n_test},
+    )
+    session.flush()
+    return dataset
+
+
+# -- models and evaluations ---------------------------------------------------------------------
+
+
+def register_model(
+    session: Session,
+    *,
+    kind: str,
+    checkpoint_artifact: str,
+    preset: str = "",
+    name: str = "",
+    config: dict[str, Any] | None = None,
+    metrics: dict[str, Any] | None = None,
+    source_dataset_id: int | None = None,
+    source_sketches: dict[str, Any] | None = None,
+    job_id: int | None = None,
+    created_by: int | None = None,
+) -> TrainedModel:
+    """Add a model to the registry; ``checkpoint_artifact`` is a ``store.put_dir`` manifest."""
+    _check_hash(checkpoint_artifact, "checkpoint_artifact")
+    model = TrainedModel(
+        kind=kind,
+        name=name,
+        preset=preset,
+        checkpoint_artifact=checkpoint_artifact,
+        config=config or {},
+        metrics=metrics or {},
+        source_dataset_id=source_dataset_id,
+        source_sketches=source_sketches,
+        job_id=job_id,
+        created_by=created_by,
+    )
+    session.add(model)
+    session.flush()
+    audit(
+        session,
+        actor_id=created_by,
+        action="model.register",
+        target=f"model:{model.id}",
+        details={"kind": kind, "preset": preset, "job_id": job_id},
+    )
+    return model
+
+
+def record_evaluation(
+    session: Session,
+    *,
+    kind: str,
+    metrics: dict[str, Any],
+    model_id: int | None = None,
+    policy: str = "",
+    variant: str | None = None,
+    config: dict[str, Any] | None = None,
+    job_id: int | None = None,
+    created_by: int | None = None,
+) -> Evaluation:
+    """Store an evaluation result (e.g. ``kind="agent"``, metrics apples and violations)."""
+    evaluation = Evaluation(
+        kind=kind,
+        metrics=metrics,
+        model_id=model_id,
+        policy=policy,
+        variant=variant,
+        config=config or {},
+        job_id=job_id,
+        created_by=created_by,
+    )
+    session.add(evaluation)
+    session.flush()
+    audit(
+        session,
+        actor_id=created_by,
+        action="evaluation.create",
+        target=f"evaluation:{evaluation.id}",
+        details={"kind": kind, "model_id": model_id, "policy": policy, "job_id": job_id},
+    )
+    return evaluation
+
+
+# -- query rounds and clips ---------------------------------------------------------------------
+
+
+def create_round(
+    session: Session,
+    *,
+    objective: str,
+    n_clips: int,
+    model_ids: Sequence[int] = (),
+    notes: str = "",
+    job_id: int | None = None,
+    created_by: int | None = None,
+) -> QueryRound:
+    """Open a query round (its clips come from a synthesis job via :func:`publish_clips`)."""
+    if objective not in ROUND_OBJECTIVES:
+        raise ValueError(f"objective must be one of {ROUND_OBJECTIVES}, got {objective!r}")
+    missing = sorted(set(model_ids) - set(session.scalars(select(TrainedModel.id))))
+    if missing:
+        raise NotFound(f"No model(s) {missing}.")
+    round_ = QueryRound(
+        objective=objective,
+        n_clips=n_clips,
+        model_ids=list(model_ids),
+        notes=notes,
+        job_id=job_id,
+        created_by=created_by,
+    )
+    session.add(round_)
+    session.flush()
+    audit(
+        session,
+        actor_id=created_by,
+        action="round.create",
+        target=f"round:{round_.id}",
+        details={"objective": objective, "n_clips": n_clips, "model_ids": list(model_ids)},
+    )
+    return round_
+
+
+@dataclass(frozen=True)
+class ClipSpec:
+    """One clip to publish: frames stored with ``store.put_frames`` (1-50 frames)."""
+
+    frames_artifact: str
+    length: int
+    provenance: dict[str, Any] = field(default_factory=dict)
+    sketches_wanted: int | None = None
+
+
+def publish_clips(
+    session: Session,
+    *,
+    round_id: int | None,
+    clips: Sequence[ClipSpec | Mapping[str, Any]],
+    created_by: int | None = None,
+) -> list[Clip]:
+    """Create clips and make them available in the sketch queue at once.
+
+    Each clip is a :class:`ClipSpec` or a dict with its fields (``frames_artifact``,
+    ``length``, optional ``provenance`` and ``sketches_wanted``). The sprite sheet and the
+    MP4 are rendered lazily, on the first request for them, and cached in the artifact store
+    (``backend.media.clip_media``); a synthesis job may call that beforehand to pre-render.
+    """
+    if round_id is not None and session.get(QueryRound, round_id) is None:
+        raise NotFound(f"No query round {round_id}.")
+    rows = []
+    for spec in clips:
+        if not isinstance(spec, ClipSpec):
+            spec = ClipSpec(**spec)
+        _check_hash(spec.frames_artifact, "frames_artifact")
+        if not 1 <= spec.length <= MAX_CLIP_FRAMES:
+            raise ValueError(f"a clip has 1 to {MAX_CLIP_FRAMES} frames, got {spec.length}")
+        if spec.sketches_wanted is not None and spec.sketches_wanted < 1:
+            raise ValueError("sketches_wanted must be at least 1")
+        rows.append(
+            Clip(
+                round_id=round_id,
+                frames_artifact=spec.frames_artifact,
+                length=spec.length,
+                provenance=dict(spec.provenance),
+                sketches_wanted=spec.sketches_wanted,
+            )
+        )
+    session.add_all(rows)
+    session.flush()
+    audit(
+        session,
+        actor_id=created_by,
+        action="clips.publish",
+        target=f"round:{round_id}" if round_id is not None else None,
+        details={"clip_ids": [c.id for c in rows]},
+    )
+    return rows
