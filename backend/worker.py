@@ -1,22 +1,94 @@
-"""The job worker process (``request3d worker``)."""
+"""The job worker process (``request3d worker``).
+
+One worker runs one job at a time: it claims the next runnable job (see
+``backend.jobs.queue``), runs it in a subprocess (``backend.jobs.runner``) and claims the
+next. Run as many workers as you like, on as many machines, against one PostgreSQL database
+and a shared jobs folder; on a machine with several GPUs one worker trains across all of them
+with torchrun (or run one worker per GPU with ``CUDA_VISIBLE_DEVICES``).
+
+SIGTERM or SIGINT stop the worker gracefully: the running job's subprocess is stopped and
+the job is handed back without using up an attempt; the next worker resumes it.
+"""
 
 from __future__ import annotations
 
 import logging
+import os
+import secrets
 import signal
+import socket
 import threading
 
+from sqlalchemy.exc import SQLAlchemyError
+
 from backend.core.config import Settings
+from backend.core.db import make_engine, make_sessionmaker, transaction
+from backend.jobs import queue
+from backend.jobs.kinds import load_kinds
+from backend.jobs.runner import JobRunner, Outcome
 
 log = logging.getLogger("request3d.worker")
 
 
-def run_worker(settings: Settings, *, once: bool = False) -> None:
-    """Run until SIGTERM/SIGINT. The claiming loop lands with the backend's job queue."""
-    stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *_: stop.set())
-    signal.signal(signal.SIGINT, lambda *_: stop.set())
-    log.info("worker started (database %s)", settings.resolved_database_url.split("@")[-1])
-    while not stop.is_set() and not once:
-        stop.wait(1.0)
-    log.info("worker stopped")
+def make_worker_id() -> str:
+    """A readable id that is unique per worker process: host, pid, a random suffix."""
+    return f"{socket.gethostname()}:{os.getpid()}:{secrets.token_hex(2)}"
+
+
+def run_worker(
+    settings: Settings,
+    *,
+    once: bool = False,
+    kinds: list[str] | None = None,
+    stop: threading.Event | None = None,
+    install_signal_handlers: bool = True,
+) -> list[Outcome]:
+    """Claim and run jobs until stopped (or, with ``once``, at most one job).
+
+    ``kinds`` limits the worker to those job kinds (e.g. keep CPU-only machines off
+    training). Returns the outcomes of the jobs it ran.
+    """
+    stop = stop or threading.Event()
+    if install_signal_handlers:
+        signal.signal(signal.SIGTERM, lambda *_: stop.set())
+        signal.signal(signal.SIGINT, lambda *_: stop.set())
+    registry = load_kinds(settings.extra_job_kinds)
+    # Never claim a job this worker cannot run (a kind from a plugin it did not load).
+    kinds = sorted(set(kinds) & set(registry)) if kinds else sorted(registry)
+    engine = make_engine(settings.resolved_database_url)
+    sessions = make_sessionmaker(engine)
+    worker_id = make_worker_id()
+    outcomes: list[Outcome] = []
+    log.info(
+        "worker %s started (database %s, jobs in %s)",
+        worker_id,
+        settings.resolved_database_url.split("@")[-1],
+        settings.resolved_jobs_dir,
+    )
+    try:
+        while not stop.is_set():
+            try:
+                with transaction(sessions) as session:
+                    lease = queue.claim(
+                        session,
+                        worker_id=worker_id,
+                        lease_seconds=settings.job_lease_seconds,
+                        kinds=kinds,
+                    )
+            except SQLAlchemyError as exc:
+                log.warning("worker %s: could not claim a job: %s", worker_id, exc)
+                stop.wait(settings.job_poll_seconds)
+                continue
+            if lease is None:
+                if once:
+                    break
+                stop.wait(settings.job_poll_seconds)
+                continue
+            log.info("worker %s claimed job %s attempt %s", worker_id, lease.job_id, lease.attempt)
+            outcomes.append(JobRunner(settings, sessions, lease, stop=stop).run())
+            if once:
+                break
+    finally:
+        engine.dispose()
+        log.info("worker %s stopped", worker_id)
+    return outcomes
