@@ -1,5 +1,203 @@
-"""`request3d models ...`: command-line entry points of the learned models."""
+"""`request3d models ...`: command-line entry points of the learned models.
+
+Also runnable as ``python -m models ...`` and under torchrun, e.g.
+``torchrun --nproc-per-node 2 -m models train-dynamics --preset small --data D --out O``.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Annotated
 
 import typer
 
 app = typer.Typer(help="Inspect and train the dynamics and reward models.", no_args_is_help=True)
+
+Preset = Annotated[str, typer.Option(help="tiny, small or paper.")]
+DataDir = Annotated[Path, typer.Option("--data", help="Directory of .npz files (see models.data).")]
+OutDir = Annotated[Path, typer.Option("--out", help="Output directory (checkpoints, logs).")]
+Steps = Annotated[int | None, typer.Option("--steps", help="Override the preset's total steps.")]
+Seed = Annotated[int, typer.Option(help="Seed of the run and of the train/test split.")]
+TestFraction = Annotated[float, typer.Option(help="Share of the data held out for the test loss.")]
+Device = Annotated[str, typer.Option(help="auto, cpu or cuda.")]
+Amp = Annotated[str | None, typer.Option(help="Override mixed precision: auto, bf16 or none.")]
+Threads = Annotated[int, typer.Option(help="CPU threads per process (0 = default).")]
+Progress = Annotated[bool, typer.Option("--progress/--no-progress", help="tqdm progress bar.")]
+Resume = Annotated[bool, typer.Option("--resume/--no-resume", help="Continue from --out.")]
+DataVersion = Annotated[str | None, typer.Option(help="Data version to record (default: a hash).")]
+
+
+def _overrides(steps, seed, device, amp, threads, progress, data_version, **more) -> dict:
+    changes = {"seed": seed, "device": device, "num_threads": threads, "progress": progress}
+    if steps is not None:
+        changes["total_steps"] = steps
+    if amp is not None:
+        changes["amp"] = amp
+    if data_version is not None:
+        changes["data_version"] = data_version
+    changes.update({k: v for k, v in more.items() if v is not None})
+    return changes
+
+
+def _print_metrics(metrics: dict) -> None:
+    import torch.distributed as dist
+
+    if not dist.is_initialized() or dist.get_rank() == 0:
+        typer.echo(json.dumps(metrics, indent=2, default=float))
+
+
+@app.command()
+def params(preset: Preset = "paper") -> None:
+    """Print the parameter counts of a preset's models as JSON."""
+    from models import presets
+
+    typer.echo(json.dumps(presets.parameter_counts(preset), indent=2))
+
+
+@app.command("train-dynamics")
+def train_dynamics_cmd(
+    data: DataDir,
+    out: OutDir,
+    preset: Preset = "tiny",
+    steps: Steps = None,
+    batch_size: Annotated[int | None, typer.Option(help="Override the batch size.")] = None,
+    seed: Seed = 0,
+    test_fraction: TestFraction = 0.1,
+    device: Device = "auto",
+    amp: Amp = None,
+    num_threads: Threads = 0,
+    progress: Progress = True,
+    resume: Resume = True,
+    data_version: DataVersion = None,
+) -> None:
+    """Train the dynamics model on the trajectory files in --data."""
+    from models import presets, train_dynamics
+    from models.configs import replace
+    from models.data import TrajectorySource
+
+    source = TrajectorySource.from_dir(data)
+    train, test = source.split(test_fraction, seed)
+    config = replace(
+        presets.get(preset).dynamics_train,
+        **_overrides(
+            steps, seed, device, amp, num_threads, progress, data_version, batch_size=batch_size
+        ),
+    )
+    _print_metrics(train_dynamics.train(config, train=train, test=test, out_dir=out, resume=resume))
+
+
+@app.command("train-reward")
+def train_reward_cmd(
+    data: DataDir,
+    out: OutDir,
+    preset: Preset = "tiny",
+    steps: Steps = None,
+    seeds: Annotated[int | None, typer.Option(help="Override the ensemble size.")] = None,
+    seed: Seed = 0,
+    test_fraction: TestFraction = 0.1,
+    device: Device = "auto",
+    amp: Amp = None,
+    num_threads: Threads = 0,
+    progress: Progress = True,
+    resume: Resume = True,
+    data_version: DataVersion = None,
+) -> None:
+    """Train a reward-model ensemble on the sketch files in --data."""
+    from models import presets, train_reward
+    from models.configs import replace
+    from models.data import SketchSource
+
+    sketches = SketchSource.from_dir(data)
+    train, test = sketches.split(test_fraction, seed)
+    config = replace(
+        presets.get(preset).reward_train,
+        **_overrides(
+            steps, seed, device, amp, num_threads, progress, data_version, num_seeds=seeds
+        ),
+    )
+    _print_metrics(train_reward.train(config, train=train, test=test, out_dir=out, resume=resume))
+
+
+@app.command("train-sparse-reward")
+def train_sparse_reward_cmd(
+    data: DataDir,
+    out: OutDir,
+    preset: Preset = "tiny",
+    steps: Steps = None,
+    seed: Seed = 0,
+    test_fraction: TestFraction = 0.1,
+    device: Device = "auto",
+    amp: Amp = None,
+    num_threads: Threads = 0,
+    progress: Progress = True,
+    resume: Resume = True,
+    data_version: DataVersion = None,
+) -> None:
+    """Train the sparse-feedback classifier on the label files in --data."""
+    from models import presets, train_sparse_reward
+    from models.configs import replace
+    from models.data import LabelSource
+
+    config = replace(
+        presets.get(preset).sparse_train,
+        **_overrides(steps, seed, device, amp, num_threads, progress, data_version),
+    )
+    labels = LabelSource.from_dir(data, stack=config.model.stack)
+    train, test = labels.split(test_fraction, seed)
+    _print_metrics(
+        train_sparse_reward.train(config, train=train, test=test, out_dir=out, resume=resume)
+    )
+
+
+@app.command()
+def rollouts(
+    checkpoint: Annotated[Path, typer.Option(help="Dynamics checkpoint directory.")],
+    data: DataDir,
+    out: OutDir,
+    horizon: Annotated[int, typer.Option(help="Predicted steps per rollout.")] = 50,
+    context: Annotated[int, typer.Option(help="Observed frames before predicting.")] = 1,
+    count: Annotated[int, typer.Option(help="Number of trajectories to roll out.")] = 4,
+    every: Annotated[int, typer.Option(help="Strip shows every n-th step.")] = 5,
+    test_fraction: TestFraction = 0.1,
+    seed: Seed = 0,
+) -> None:
+    """Open-loop rollouts on held-out trajectories: strip.png, rollout.mp4, mse.json/png."""
+    from models import diagnostics
+    from models.checkpoint import load_dynamics
+    from models.data import TrajectorySource
+
+    model = load_dynamics(checkpoint)
+    source = TrajectorySource.from_dir(data)
+    _, test = source.split(test_fraction, seed)
+    held = test if len(test) else source
+    trajs = [held[i] for i in range(min(count, len(held)))]
+    r = diagnostics.open_loop_rollouts(model, trajs, horizon, context)
+    diagnostics.save_rollout_strip(r, out / "strip.png", every)
+    diagnostics.save_rollout_video(r, out / "rollout.mp4")
+    data_ = diagnostics.save_mse_curve(r, out / "mse.json", out / "mse.png")
+    typer.echo(json.dumps({"mse_per_pixel_last": data_["mse_per_pixel"][-1], "out": str(out)}))
+
+
+@app.command("reward-report")
+def reward_report(
+    checkpoint: Annotated[Path, typer.Option(help="Reward ensemble (or model) directory.")],
+    data: DataDir,
+    out: OutDir,
+    test_fraction: TestFraction = 0.1,
+    seed: Seed = 0,
+) -> None:
+    """Reward checks: test loss per group, scatter.png/json, ranking.json of train sketches."""
+    from models import diagnostics
+    from models.checkpoint import load_reward_ensemble
+    from models.data import SketchSource
+
+    model = load_reward_ensemble(checkpoint)
+    train, test = SketchSource.from_dir(data).split(test_fraction, seed)
+    held = test if len(test) else train
+    losses = diagnostics.reward_group_losses(model, held)
+    diagnostics.reward_scatter(model, held, out / "scatter.png", out / "scatter.json")
+    ranking = diagnostics.rank_sketches_by_loss(model, train)
+    (out / "ranking.json").write_text(json.dumps(ranking, indent=2))
+    (out / "group_losses.json").write_text(json.dumps(losses, indent=2))
+    typer.echo(json.dumps(losses, indent=2))

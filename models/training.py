@@ -78,13 +78,18 @@ def setup_runtime(device: str = "auto", num_threads: int = 0) -> Runtime:
 
 
 def cpu_supports_bf16() -> bool:
-    """Whether this CPU has native bfloat16 matmuls (AVX-512 BF16 or AMX)."""
+    """Whether this CPU has native bfloat16 dot products (AVX-512 BF16 or AMX), the case
+    where bf16 autocast pays off (PLATFORM-NOTES: about 2.4x the float32 matmul peak)."""
     try:
-        return bool(
-            torch._C._cpu._is_avx512_bf16_supported() or torch._C._cpu._is_amx_tile_supported()
-        )
-    except AttributeError:  # older PyTorch
+        if not torch.ops.mkldnn._is_mkldnn_bf16_supported():
+            return False
+    except (AttributeError, RuntimeError):
         return False
+    try:
+        flags = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+    return "avx512_bf16" in flags or "amx_bf16" in flags
 
 
 def resolve_amp(amp: str, device: torch.device) -> torch.dtype | None:

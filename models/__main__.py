@@ -1,0 +1,5 @@
+"""``python -m models ...`` (also under ``torchrun -m models ...``): the models CLI."""
+
+from models.cli import app
+
+app()

@@ -1,0 +1,98 @@
+"""Shapes and contracts of the dynamics model that planners and query synthesis rely on."""
+
+import pytest
+import torch
+
+from models import presets
+from models.dynamics import DynamicsModel, Latent
+
+
+@pytest.mark.parametrize("name", ["tiny", "small", "paper"])
+def test_shapes_every_preset(name, make_frames):
+    torch.manual_seed(0)
+    model = DynamicsModel(presets.get(name).dynamics).eval()
+    d = model.config.latent_size
+    obs, actions = make_frames(2, 2)
+    with torch.no_grad():
+        latent = model.encode(obs[:, :2], actions[:, :1])
+        assert latent.h.shape == latent.c.shape == (2, d)
+        nxt = model.next(latent, actions[:, 1])
+        assert nxt.h.shape == (2, d)
+        frame = model.decode(nxt)
+        assert frame.shape == (2, 3, 72, 96)
+        assert float(frame.min()) >= 0 and float(frame.max()) <= 1
+        frames = model.imagine(obs[:, :2], actions[:, :1], actions[:, 1:])
+        assert frames.shape == (2, 1, 3, 72, 96)
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    torch.manual_seed(0)
+    return DynamicsModel(presets.get("tiny").dynamics)
+
+
+def test_gradients_reach_future_actions(tiny, make_frames):
+    obs, actions = make_frames(2, 3)
+    future = torch.zeros(2, 4, 2, requires_grad=True)
+    tiny.imagine(obs, actions, future).mean().backward()
+    assert future.grad is not None
+    # every future action influences some later frame, and the last frame depends on all
+    assert (future.grad.abs().sum(-1) > 0).all()
+
+
+def test_imagine_equals_encode_next_decode(tiny, make_frames):
+    obs, actions = make_frames(3, 4, seed=1)
+    future = torch.rand(3, 5, 2) * 2 - 1
+    with torch.no_grad():
+        batched = tiny.imagine(obs, actions, future)
+        latent = tiny.encode(obs, actions)
+        stepwise = []
+        for k in range(5):
+            latent = tiny.next(latent, future[:, k])
+            stepwise.append(tiny.decode(latent))
+    torch.testing.assert_close(batched, torch.stack(stepwise, 1), atol=1e-5, rtol=1e-4)
+
+
+def test_encoder_uses_previous_actions(tiny, make_frames):
+    obs, actions = make_frames(1, 3)
+    with torch.no_grad():
+        a = tiny.encode(obs, actions).h
+        b = tiny.encode(obs, -actions).h
+    assert not torch.allclose(a, b)
+
+
+def test_encode_at_matches_prefix_encodes(tiny, make_frames):
+    obs, actions = make_frames(2, 6, seed=2)
+    steps = torch.tensor([[1, 4, 6], [3, 2, 5]])
+    with torch.no_grad():
+        lat = tiny.encode_at(obs, actions, steps)
+        for b in range(2):
+            for n in range(3):
+                s = int(steps[b, n])
+                ref = tiny.encode(obs[b : b + 1, :s], actions[b : b + 1, : s - 1])
+                torch.testing.assert_close(lat.h[b, n], ref.h[0], atol=1e-5, rtol=1e-4)
+                torch.testing.assert_close(lat.c[b, n], ref.c[0], atol=1e-5, rtol=1e-4)
+
+
+def test_latent_helpers(tiny, make_frames):
+    obs, actions = make_frames(2, 2)
+    latent = tiny.encode(obs, actions)
+    fan = latent.repeat(128)
+    assert fan.batch_size == 256
+    torch.testing.assert_close(fan.h[:128], latent.h[:1].expand(128, -1))
+    torch.testing.assert_close(fan.c[128:], latent.c[1:].expand(128, -1))
+    assert latent[1].batch_size == 1 and latent[-1].batch_size == 1
+    torch.testing.assert_close(latent[-1].h, latent.h[1:])
+    assert Latent.cat([latent, latent[0]]).batch_size == 3
+    assert latent.h.requires_grad and not latent.detach().h.requires_grad
+    # 128 planner rollouts from one start state, batched
+    with torch.no_grad():
+        feats, last = tiny.rollout(latent[0].repeat(128), torch.zeros(128, 5, 2))
+        assert feats.shape == (128, 5, tiny.config.latent_size) and last.batch_size == 128
+        assert tiny.decode(feats).shape == (128, 5, 3, 72, 96)
+
+
+def test_encode_rejects_mismatched_actions(tiny, make_frames):
+    obs, actions = make_frames(1, 3)
+    with pytest.raises(ValueError, match="T-1"):
+        tiny.encode(obs, actions[:, :2])  # 4 frames need 3 actions
