@@ -192,6 +192,18 @@ class ArtifactStore:
         with np.load(self._existing(digest), allow_pickle=False) as z:
             return z["frames"]
 
+    def frames_shape(self, digest: str) -> tuple[int, ...]:
+        """The shape of frames stored by :meth:`put_frames`, read from the npy header only."""
+        with zipfile.ZipFile(self._existing(digest)) as zf, zf.open("frames.npy") as f:
+            major, _ = np.lib.format.read_magic(f)
+            read = (
+                np.lib.format.read_array_header_1_0
+                if major == 1
+                else np.lib.format.read_array_header_2_0
+            )
+            shape, _, _ = read(f)
+        return tuple(shape)
+
     def read_manifest(self, digest: str) -> dict:
         """The manifest of a folder stored by :meth:`put_dir`."""
         manifest = self.load_json(digest)

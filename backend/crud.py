@@ -8,13 +8,14 @@ into one atomic change. Each change also writes an :class:`~backend.tables.Audit
 from __future__ import annotations
 
 import hashlib
+import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
-from datetime import UTC, datetime
+from datetime import UTC, datetime, timedelta
 from typing import Any
 
 import numpy as np
-from sqlalchemy import Select, select
+from sqlalchemy import Select, exists, func, or_, select
 from sqlalchemy.orm import Session
 
 from backend.artifacts import HASH_PATTERN, ArtifactStore
@@ -28,6 +29,8 @@ from backend.tables import (
     Demonstration,
     Evaluation,
     QueryRound,
+    Sketch,
+    SketchAssignment,
     TrainedModel,
 )
 
@@ -426,3 +429,267 @@ def publish_clips(
         details={"clip_ids": [c.id for c in rows]},
     )
     return rows
+
+
+# -- the sketch queue ---------------------------------------------------------------------------
+
+
+def _taken(now: datetime):  # noqa: ANN202
+    """Assignments that use up one of a clip's sketch slots: sketched, or leased and live."""
+    return or_(SketchAssignment.completed_at.is_not(None), SketchAssignment.expires_at > now)
+
+
+def _slots_left(clip_id_column, now: datetime, default_wanted: int):  # noqa: ANN001, ANN202
+    taken = (
+        select(func.count())
+        .select_from(SketchAssignment)
+        .where(SketchAssignment.clip_id == clip_id_column, _taken(now))
+        .scalar_subquery()
+    )
+    return func.coalesce(Clip.sketches_wanted, default_wanted) - taken
+
+
+def next_assignment(
+    session: Session,
+    *,
+    contractor_id: int,
+    lease_minutes: float,
+    default_wanted: int,
+) -> SketchAssignment | None:
+    """Lease the next clip for a contractor, or return the live lease they hold already.
+
+    Never a clip this contractor was ever assigned (a unique constraint backs this), never
+    more live leases plus sketches per clip than it wants. Oldest clips first. On
+    PostgreSQL the candidate clip row is locked (``FOR UPDATE SKIP LOCKED``) while its
+    slots are recounted, so two contractors racing for the last slot do not both get it;
+    SQLite's ``BEGIN IMMEDIATE`` serialises the whole transaction instead.
+    """
+    now = _now()
+    held = session.scalar(
+        select(SketchAssignment)
+        .where(
+            SketchAssignment.contractor_id == contractor_id,
+            SketchAssignment.completed_at.is_(None),
+            SketchAssignment.expires_at > now,
+        )
+        .order_by(SketchAssignment.id)
+        .limit(1)
+    )
+    if held is not None:
+        return held
+    mine = exists().where(
+        SketchAssignment.clip_id == Clip.id, SketchAssignment.contractor_id == contractor_id
+    )
+    candidates = select(Clip.id).where(~mine, _slots_left(Clip.id, now, default_wanted) > 0)
+    postgres = session.get_bind().dialect.name == "postgresql"
+    for clip_id in session.scalars(candidates.order_by(Clip.id).limit(20)):
+        if postgres:
+            locked = session.scalar(
+                select(Clip.id).where(Clip.id == clip_id).with_for_update(skip_locked=True)
+            )
+            if locked is None:
+                continue
+            left = session.scalar(
+                select(_slots_left(Clip.id, now, default_wanted)).where(Clip.id == clip_id)
+            )
+            if not left or left <= 0:
+                continue
+        assignment = SketchAssignment(
+            clip_id=clip_id,
+            contractor_id=contractor_id,
+            leased_at=now,
+            expires_at=now + timedelta(minutes=lease_minutes),
+        )
+        session.add(assignment)
+        session.flush()
+        audit(
+            session,
+            actor_id=contractor_id,
+            action="assignment.create",
+            target=f"clip:{clip_id}",
+            details={"assignment_id": assignment.id},
+        )
+        return assignment
+    return None
+
+
+def renew_assignment(
+    session: Session, *, assignment_id: int, contractor_id: int, lease_minutes: float
+) -> SketchAssignment:
+    """Extend a live lease by ``lease_minutes`` from now."""
+    assignment = session.get(SketchAssignment, assignment_id)
+    if assignment is None or assignment.contractor_id != contractor_id:
+        raise NotFound(f"No assignment {assignment_id} of yours.")
+    now = _now()
+    if assignment.completed_at is not None:
+        raise Conflict("This clip is sketched already; take the next one.", code="already_sketched")
+    if _aware(assignment.expires_at) <= now:
+        raise Conflict(
+            "This lease has expired and the clip may be someone else's now; take the next one.",
+            code="lease_expired",
+        )
+    assignment.expires_at = now + timedelta(minutes=lease_minutes)
+    audit(
+        session,
+        actor_id=contractor_id,
+        action="assignment.renew",
+        target=f"clip:{assignment.clip_id}",
+        details={"assignment_id": assignment.id},
+    )
+    session.flush()
+    return assignment
+
+
+class InvalidSketch(ApiError):
+    """The sketch values do not fit the clip."""
+
+    status = 422
+    code = "invalid_sketch"
+
+
+def check_sketch_values(values: Sequence[float], length: int) -> list[float]:
+    """The values as floats if there is one finite value in [-1, 1] per clip frame."""
+    if len(values) != length:
+        raise InvalidSketch(
+            f"This clip has {length} frames, so a sketch needs {length} values; got {len(values)}.",
+            details={"expected": length, "got": len(values)},
+        )
+    out = []
+    for i, v in enumerate(values):
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+            raise InvalidSketch(f"values[{i}] is {v!r}; every value must be a finite number.")
+        if not -1.0 <= v <= 1.0:
+            raise InvalidSketch(f"values[{i}] is {v}; every value must be within [-1, 1].")
+        out.append(float(v))
+    return out
+
+
+def find_sketch_by_key(session: Session, *, contractor_id: int, key: str) -> Sketch | None:
+    """The sketch a contractor stored with this idempotency key, if any."""
+    return session.scalar(
+        select(Sketch).where(Sketch.contractor_id == contractor_id, Sketch.idempotency_key == key)
+    )
+
+
+def submit_sketch(
+    session: Session,
+    *,
+    contractor_id: int,
+    clip_id: int,
+    values: Sequence[float],
+    time_spent_s: float | None,
+    idempotency_key: str,
+) -> tuple[Sketch, bool]:
+    """Store a sketch; returns it and True, or the one stored with this key and False.
+
+    A retry with the same idempotency key (same clip, same values) returns the stored
+    sketch; the same key for a different sketch is a conflict. Otherwise the caller must
+    hold a live lease on the clip. Nothing is written unless everything checks out.
+    """
+    stored = find_sketch_by_key(session, contractor_id=contractor_id, key=idempotency_key)
+    if stored is not None:
+        if stored.clip_id != clip_id or [float(v) for v in values] != stored.values:
+            raise Conflict(
+                "This Idempotency-Key was used for a different sketch; use a new key for a new "
+                "sketch.",
+                code="idempotency_key_reused",
+            )
+        return stored, False
+    clip = session.get(Clip, clip_id)
+    if clip is None:
+        raise NotFound(f"No clip {clip_id}.")
+    clean = check_sketch_values(values, clip.length)
+    assignment = session.scalar(
+        select(SketchAssignment).where(
+            SketchAssignment.clip_id == clip_id, SketchAssignment.contractor_id == contractor_id
+        )
+    )
+    now = _now()
+    if assignment is None:
+        raise Conflict(
+            f"You hold no lease on clip {clip_id}; take clips from GET /api/v1/sketch-queue/next.",
+            code="no_lease",
+        )
+    if assignment.completed_at is not None:
+        raise Conflict(f"You sketched clip {clip_id} already.", code="already_sketched")
+    if _aware(assignment.expires_at) <= now:
+        raise Conflict(
+            f"Your lease on clip {clip_id} expired; renew leases before they run out.",
+            code="lease_expired",
+        )
+    sketch = Sketch(
+        clip_id=clip_id,
+        contractor_id=contractor_id,
+        assignment_id=assignment.id,
+        values=clean,
+        time_spent_s=time_spent_s,
+        idempotency_key=idempotency_key,
+        created_at=now,
+    )
+    session.add(sketch)
+    assignment.completed_at = now
+    session.flush()
+    audit(
+        session,
+        actor_id=contractor_id,
+        action="sketch.create",
+        target=f"sketch:{sketch.id}",
+        details={"clip_id": clip_id, "assignment_id": assignment.id},
+    )
+    session.flush()
+    return sketch, True
+
+
+def sketch_statistics(values_per_sketch: Iterable[Sequence[float]]) -> dict[str, Any]:
+    """The paper's sketch statistics (appendix "Evaluating data and model quality").
+
+    Counts of sketches (and of timesteps) with all values near zero, any value above or
+    below zero, any above 0.7 or below -0.7; histograms of all values, returns, maxima,
+    minima, ranges and distinct binned values per sketch.
+    """
+    sketches = [np.asarray(v, dtype=np.float64) for v in values_per_sketch]
+    near = 0.05
+    criteria = {
+        "all_near_zero": lambda v: np.abs(v) < near,
+        "above_zero": lambda v: v > near,
+        "below_zero": lambda v: v < -near,
+        "above_0.7": lambda v: v > 0.7,
+        "below_-0.7": lambda v: v < -0.7,
+    }
+    counts = {}
+    for name, test in criteria.items():
+        hits = [test(v) for v in sketches]
+        if name == "all_near_zero":
+            counts[name] = {
+                "sketches": int(sum(bool(h.all()) for h in hits if len(h))),
+                "timesteps": int(sum(h.sum() for h in hits)),
+            }
+        else:
+            counts[name] = {
+                "sketches": int(sum(bool(h.any()) for h in hits)),
+                "timesteps": int(sum(h.sum() for h in hits)),
+            }
+
+    def hist(data: list[float] | np.ndarray, lo: float, hi: float, bins: int = 20) -> dict:
+        counts_, edges = np.histogram(np.asarray(data, dtype=np.float64), bins=bins, range=(lo, hi))
+        return {"counts": counts_.tolist(), "edges": [round(e, 6) for e in edges.tolist()]}
+
+    pooled = np.concatenate(sketches) if sketches else np.zeros(0)
+    maxima = [float(v.max()) for v in sketches if len(v)]
+    minima = [float(v.min()) for v in sketches if len(v)]
+    returns = [float(v.sum()) for v in sketches]
+    distinct = [len(np.unique(np.round(v * 10))) for v in sketches]
+    longest = max((len(v) for v in sketches), default=MAX_CLIP_FRAMES)
+    return {
+        "sketches": len(sketches),
+        "timesteps": int(len(pooled)),
+        "counts": counts,
+        "histograms": {
+            "values": hist(pooled, -1, 1),
+            "returns": hist(returns, -longest, longest),
+            "max": hist(maxima, -1, 1),
+            "min": hist(minima, -1, 1),
+            "range": hist([a - b for a, b in zip(maxima, minima, strict=True)], 0, 2),
+            "distinct_binned_values": hist(distinct, 0, 21, bins=21),
+        },
+    }

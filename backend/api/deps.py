@@ -20,8 +20,9 @@ from dataclasses import dataclass, field
 from datetime import UTC, datetime, timedelta
 from typing import Annotated, Literal
 
-from fastapi import Depends, Request
-from sqlalchemy import select, update
+from fastapi import Depends, Query, Request
+from pydantic import BaseModel
+from sqlalchemy import Select, func, select, update
 from sqlalchemy.orm import Session
 from starlette.requests import HTTPConnection
 
@@ -41,6 +42,7 @@ from backend.core.security import (
 from backend.tables import ApiToken, Role, User
 
 TOKEN_TOUCH_INTERVAL = timedelta(minutes=5)
+MAX_PAGE_SIZE = 500
 
 
 def get_settings_dep(conn: HTTPConnection) -> Settings:
@@ -187,15 +189,19 @@ def authenticate(conn: HTTPConnection, *, strict: bool = True) -> Principal:
     return principal
 
 
-def require(permission: Permission) -> Callable[[HTTPConnection], Principal]:
-    """A dependency that lets the request through only with ``permission``.
+def require(*permissions: Permission) -> Callable[[HTTPConnection], Principal]:
+    """A dependency that lets the request through with any one of ``permissions``.
 
     Returns the :class:`Principal`. ``Permission.public`` admits everyone (anonymous
-    included) and never fails on a bad credential.
+    included) and never fails on a bad credential. Several permissions mean any of them
+    (e.g. clip media: ``clips:read`` for everyone's clips, ``sketch`` for one's own leases;
+    the handler narrows what the latter sees).
     """
+    if not permissions:
+        raise TypeError("require() needs at least one Permission")
 
     def dependency(conn: HTTPConnection) -> Principal:
-        if permission == Permission.public:
+        if Permission.public in permissions:
             return authenticate(conn, strict=False)
         principal = authenticate(conn)
         if principal.user is None:
@@ -203,18 +209,38 @@ def require(permission: Permission) -> Callable[[HTTPConnection], Principal]:
                 "Sign in (POST /api/v1/auth/login) or send Authorization: Bearer <token>.",
                 headers={"WWW-Authenticate": "Bearer"},
             )
-        if not principal.can(permission):
+        if not any(principal.can(p) for p in permissions):
             how = "token's scopes" if principal.via == "token" else "role"
+            has = ", ".join(principal.scopes) if principal.via == "token" else principal.role
+            needs = " or ".join(repr(p.value) for p in permissions)
             raise Forbidden(
-                f"Your {how} ({', '.join(principal.scopes) or principal.user.role.value}) "
-                f"does not allow {permission.value!r}.",
-                details={"needs": permission.value},
+                f"Your {how} ({has}) does not allow {needs}.",
+                details={"needs": [p.value for p in permissions]},
             )
         return principal
 
-    dependency.permission = permission  # type: ignore[attr-defined]  # read by the matrix test
-    dependency.__name__ = f"require_{permission.name}"
+    # Read by the role x route matrix test (tests/backend/test_permissions.py).
+    dependency.permissions = permissions  # type: ignore[attr-defined]
+    dependency.__name__ = "require_" + "_or_".join(p.name for p in permissions)
     return dependency
+
+
+class PageParams(BaseModel):
+    """limit/offset pagination of a list."""
+
+    limit: int
+    offset: int
+
+
+def page_params(
+    limit: Annotated[int, Query(ge=1, le=MAX_PAGE_SIZE, description="Items per page.")] = 50,
+    offset: Annotated[int, Query(ge=0, le=2**31, description="Items to skip.")] = 0,
+) -> PageParams:
+    """Pagination query parameters (``limit`` at most 500)."""
+    return PageParams(limit=limit, offset=offset)
+
+
+Pagination = Annotated[PageParams, Depends(page_params)]
 
 
 def origin_allowed(conn: HTTPConnection) -> bool:
@@ -244,3 +270,15 @@ CurrentUser = Annotated[User, Depends(current_user)]
 def active_user_by_username(session: Session, username: str) -> User | None:
     """The user with this username (case-sensitive), active or not."""
     return session.scalar(select(User).where(User.username == username))
+
+
+def paginate(session: Session, query: Select, page: PageParams, convert: Callable) -> dict:
+    """Run ``query`` for one page; returns the fields of a ``Page`` (items, total, ...)."""
+    total = session.scalar(select(func.count()).select_from(query.order_by(None).subquery()))
+    rows = session.scalars(query.limit(page.limit).offset(page.offset))
+    return {
+        "items": [convert(r) for r in rows],
+        "total": total or 0,
+        "limit": page.limit,
+        "offset": page.offset,
+    }

@@ -2,7 +2,47 @@
 
 from fastapi import APIRouter
 
-from backend.api.routes import health
+from backend.api.routes import (
+    artifacts,
+    audit,
+    auth,
+    clips,
+    datasets,
+    demonstrations,
+    evaluations,
+    health,
+    jobs,
+    me,
+    models,
+    rounds,
+    sketch_queue,
+    sketches,
+    tokens,
+    users,
+)
+from backend.api.schemas import ERROR_RESPONSES
 
 api_router = APIRouter()
 api_router.include_router(health.router)
+
+# The research and people-facing API; every route documents the one error shape.
+v1 = APIRouter(prefix="/api/v1", responses=ERROR_RESPONSES)
+for module in (
+    auth,
+    me,
+    users,
+    tokens,
+    audit,
+    artifacts,
+    demonstrations,
+    datasets,
+    models,
+    rounds,
+    clips,
+    sketch_queue,
+    sketches,
+    evaluations,
+    jobs,
+):
+    v1.include_router(module.router)
+api_router.include_router(v1)

@@ -1,10 +1,12 @@
 """Liveness and readiness."""
 
-from fastapi import APIRouter, Request
+from fastapi import APIRouter, Depends, Request
 from pydantic import BaseModel
 from sqlalchemy import text
 
 from backend import __version__
+from backend.api.deps import require
+from backend.core.permissions import Permission
 
 router = APIRouter(tags=["health"])
 
@@ -17,7 +19,7 @@ class Health(BaseModel):
     database: str
 
 
-@router.get("/healthz", response_model=Health)
+@router.get("/healthz", response_model=Health, dependencies=[Depends(require(Permission.public))])
 def healthz(request: Request) -> Health:
     """Report that the server runs and the database answers a query."""
     engine = request.app.state.engine

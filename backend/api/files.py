@@ -1,0 +1,47 @@
+"""Responses for immutable files: long cache lifetimes, ETags, 304s."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from fastapi import Request
+from fastapi.responses import FileResponse, Response
+
+from backend.artifacts import IMMUTABLE_CACHE
+
+# Clip media and exports are behind per-user checks, so shared caches must not keep them.
+PRIVATE_IMMUTABLE_CACHE = "private, max-age=31536000, immutable"
+
+
+def immutable_file(
+    request: Request,
+    path: Path,
+    *,
+    etag: str,
+    media_type: str,
+    filename: str | None = None,
+    private: bool = False,
+    headers: dict[str, str] | None = None,
+) -> Response:
+    """Serve a file that never changes at its URL; answers 304 to a matching If-None-Match."""
+    quoted = f'"{etag}"'
+    all_headers = {
+        "Cache-Control": PRIVATE_IMMUTABLE_CACHE if private else IMMUTABLE_CACHE,
+        "ETag": quoted,
+        **(headers or {}),
+    }
+    presented = request.headers.get("if-none-match", "")
+    if quoted in {t.strip() for t in presented.split(",")} or presented.strip() == "*":
+        return Response(status_code=304, headers=all_headers)
+    return FileResponse(path, media_type=media_type, filename=filename, headers=all_headers)
+
+
+def binary_response(media_type: str, description: str) -> dict:
+    """OpenAPI ``responses`` entry for a binary 200 answer."""
+    return {
+        200: {
+            "content": {media_type: {"schema": {"type": "string", "format": "binary"}}},
+            "description": description,
+        },
+        304: {"description": "Not modified (If-None-Match matched the ETag)"},
+    }

@@ -1,0 +1,230 @@
+"""Clips to sketch: metadata, sprite sheet, H.264 video, and sketch submission.
+
+Contractors see only clips they hold (or held) a lease on; operators, researchers and
+admins see every clip. The provenance of a clip (which model, which objective) is hidden
+from contractors so it cannot bias their sketch.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from typing import Annotated, Any
+
+from fastapi import APIRouter, Depends, Header, Query, Request, status
+from fastapi.responses import JSONResponse, Response
+from pydantic import Field
+from sqlalchemy import select
+from sqlalchemy.exc import IntegrityError
+
+from backend import crud, media
+from backend.api.deps import Pagination, Principal, SessionDep, StoreDep, paginate, require
+from backend.api.files import binary_response, immutable_file
+from backend.api.schemas import Body, Out, Page, UtcDatetime
+from backend.artifacts import ArtifactStore
+from backend.core.errors import NotFound
+from backend.core.permissions import Permission
+from backend.tables import Clip, SketchAssignment
+
+router = APIRouter(prefix="/clips", tags=["clips"])
+ClipViewer = Annotated[Principal, Depends(require(Permission.clips_read, Permission.sketch))]
+
+IDEMPOTENCY_KEY_PATTERN = r"^[\x21-\x7e]{1,128}$"
+
+
+class SpriteInfo(Out):
+    """How to cut the sprite sheet: frame i is at column i % columns, row i // columns."""
+
+    url: str
+    frames: int
+    columns: int
+    rows: int
+    frame_width: int
+    frame_height: int
+
+
+class ClipOut(Out):
+    """A clip and where its media are."""
+
+    id: int
+    round_id: int | None
+    length: int
+    created_at: UtcDatetime
+    provenance: dict[str, Any] | None = None
+    sprite: SpriteInfo
+    video_url: str
+
+
+class SketchCreate(Body):
+    """One value in [-1, 1] per clip frame, and how long drawing took."""
+
+    values: list[Annotated[float, Field(ge=-1, le=1, allow_inf_nan=False)]] = Field(
+        min_length=1, max_length=50
+    )
+    time_spent_s: float | None = Field(None, ge=0, le=86_400, allow_inf_nan=False)
+
+
+class SketchOut(Out):
+    """A stored sketch."""
+
+    id: int
+    clip_id: int
+    contractor_id: int
+    values: list[float]
+    time_spent_s: float | None
+    created_at: UtcDatetime
+
+
+@lru_cache(maxsize=4096)
+def _frame_size(store_root: str, frames_artifact: str) -> tuple[int, int]:
+    shape = ArtifactStore(store_root).frames_shape(frames_artifact)
+    return shape[2], shape[1]
+
+
+def clip_out(store: ArtifactStore, clip: Clip, *, with_provenance: bool) -> ClipOut:
+    """The JSON of a clip."""
+    width, height = _frame_size(str(store.root), clip.frames_artifact)
+    layout = media.sprite_layout(clip.length, width, height)
+    base = f"/api/v1/clips/{clip.id}"
+    return ClipOut(
+        id=clip.id,
+        round_id=clip.round_id,
+        length=clip.length,
+        created_at=clip.created_at,
+        provenance=clip.provenance if with_provenance else None,
+        sprite=SpriteInfo(
+            url=f"{base}/sprite",
+            frames=layout.frames,
+            columns=layout.columns,
+            rows=layout.rows,
+            frame_width=layout.frame_width,
+            frame_height=layout.frame_height,
+        ),
+        video_url=f"{base}/video.mp4",
+    )
+
+
+def visible_clip(session: SessionDep, who: Principal, clip_id: int) -> Clip:
+    """The clip if the caller may see it (contractors: only clips leased to them)."""
+    clip = session.get(Clip, clip_id)
+    if clip is not None and not who.can(Permission.clips_read):
+        leased = session.scalar(
+            select(SketchAssignment.id).where(
+                SketchAssignment.clip_id == clip_id,
+                SketchAssignment.contractor_id == who.user_id,
+            )
+        )
+        if leased is None:
+            clip = None
+    if clip is None:
+        raise NotFound(f"No clip {clip_id} (or it is not assigned to you).")
+    return clip
+
+
+@router.get(
+    "",
+    response_model=Page[ClipOut],
+    dependencies=[Depends(require(Permission.clips_read))],
+)
+def list_clips(
+    session: SessionDep,
+    store: StoreDep,
+    page: Pagination,
+    round_id: Annotated[int | None, Query()] = None,
+) -> Page[ClipOut]:
+    """List clips, oldest first."""
+    query = select(Clip)
+    if round_id is not None:
+        query = query.where(Clip.round_id == round_id)
+    query = query.order_by(Clip.id)
+    convert = lambda c: clip_out(store, c, with_provenance=True)  # noqa: E731
+    return Page(**paginate(session, query, page, convert))
+
+
+@router.get("/{clip_id}", response_model=ClipOut)
+def read_clip(clip_id: int, session: SessionDep, store: StoreDep, who: ClipViewer) -> ClipOut:
+    """One clip with its sprite layout and media URLs."""
+    clip = visible_clip(session, who, clip_id)
+    return clip_out(store, clip, with_provenance=who.can(Permission.clips_read))
+
+
+@router.get(
+    "/{clip_id}/sprite",
+    response_class=Response,
+    responses=binary_response("image/png", "PNG sprite sheet, frames in rows of 10"),
+)
+def clip_sprite(
+    clip_id: int, request: Request, session: SessionDep, store: StoreDep, who: ClipViewer
+) -> Response:
+    """The clip's frames as one PNG sprite sheet (X-Sprite-* headers give the grid)."""
+    clip = visible_clip(session, who, clip_id)
+    info = clip_out(store, clip, with_provenance=False).sprite
+    path = media.sprite_path(store, clip.frames_artifact)
+    return immutable_file(
+        request,
+        path,
+        etag=path.name,
+        media_type="image/png",
+        private=True,
+        headers={
+            "X-Frame-Count": str(info.frames),
+            "X-Sprite-Columns": str(info.columns),
+            "X-Sprite-Rows": str(info.rows),
+            "X-Frame-Width": str(info.frame_width),
+            "X-Frame-Height": str(info.frame_height),
+        },
+    )
+
+
+@router.get(
+    "/{clip_id}/video.mp4",
+    response_class=Response,
+    responses=binary_response("video/mp4", "H.264 yuv420p MP4 with +faststart"),
+)
+def clip_video(
+    clip_id: int, request: Request, session: SessionDep, store: StoreDep, who: ClipViewer
+) -> Response:
+    """The clip as an H.264 MP4 (plays in browsers; use the sprite for exact frames)."""
+    clip = visible_clip(session, who, clip_id)
+    path = media.video_path(store, clip.frames_artifact)
+    return immutable_file(request, path, etag=path.name, media_type="video/mp4", private=True)
+
+
+@router.post(
+    "/{clip_id}/sketches",
+    response_model=SketchOut,
+    status_code=status.HTTP_201_CREATED,
+    responses={200: {"model": SketchOut, "description": "A retry: the sketch stored before"}},
+)
+def submit_sketch(
+    clip_id: int,
+    body: SketchCreate,
+    session: SessionDep,
+    who: Annotated[Principal, Depends(require(Permission.sketch))],
+    idempotency_key: Annotated[
+        str,
+        Header(
+            alias="Idempotency-Key",
+            pattern=IDEMPOTENCY_KEY_PATTERN,
+            description="A key you choose per sketch (e.g. a UUID); retry with the same one.",
+        ),
+    ],
+) -> Any:
+    """Submit a sketch of a clip you hold a lease on; answers only after it is committed."""
+    assert who.user_id is not None
+    kwargs = {
+        "contractor_id": who.user_id,
+        "clip_id": clip_id,
+        "values": body.values,
+        "time_spent_s": body.time_spent_s,
+        "idempotency_key": idempotency_key,
+    }
+    try:
+        sketch, created = crud.submit_sketch(session, **kwargs)
+        session.commit()
+    except IntegrityError:
+        # A concurrent retry with the same key committed first: answer with its sketch.
+        session.rollback()
+        sketch, created = crud.submit_sketch(session, **kwargs)
+        session.commit()
+    out = SketchOut.model_validate(sketch).model_dump(mode="json")
+    return JSONResponse(out, status_code=201 if created else 200)

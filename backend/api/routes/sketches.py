@@ -1,0 +1,213 @@
+"""Everyone's sketches for research and review: JSON, CSV and npz exports, statistics.
+
+Contractors have no access here: they never see other people's sketches.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Annotated, Any
+
+from fastapi import APIRouter, BackgroundTasks, Depends, Query
+from fastapi.responses import FileResponse, Response, StreamingResponse
+from sqlalchemy import Select, func, select
+
+from backend import crud
+from backend.api.deps import Pagination, SessionDep, StoreDep, require
+from backend.api.files import binary_response
+from backend.api.schemas import Out, Page, UtcDatetime
+from backend.core.errors import NotFound
+from backend.core.permissions import Permission
+from backend.exports import write_sketches_npz
+from backend.tables import Clip, QueryRound, Sketch
+
+router = APIRouter(
+    prefix="/sketches",
+    tags=["sketches"],
+    dependencies=[Depends(require(Permission.sketches_read))],
+)
+CSV_COLUMNS = [
+    "sketch_id",
+    "clip_id",
+    "round_id",
+    "objective",
+    "contractor_id",
+    "created_at",
+    "time_spent_s",
+    "frame_index",
+    "value",
+    "clip_provenance",
+]
+
+
+class ProvenanceOut(Out):
+    """Where the sketched clip came from."""
+
+    clip_id: int
+    round_id: int | None
+    objective: str | None
+    clip_length: int
+    clip_provenance: dict[str, Any]
+
+
+class ResearchSketchOut(Out):
+    """A sketch with its provenance."""
+
+    id: int
+    clip_id: int
+    contractor_id: int
+    values: list[float]
+    time_spent_s: float | None
+    created_at: UtcDatetime
+    provenance: ProvenanceOut
+
+
+class SketchStats(Out):
+    """The paper's sketch statistics (counts and histograms)."""
+
+    sketches: int
+    timesteps: int
+    counts: dict[str, dict[str, int]]
+    histograms: dict[str, dict[str, list[float]]]
+
+
+def _query(
+    round_id: Annotated[list[int] | None, Query(max_length=100)] = None,
+    clip_id: Annotated[list[int] | None, Query(max_length=1000)] = None,
+    contractor_id: Annotated[list[int] | None, Query(max_length=100)] = None,
+) -> Select:
+    query = (
+        select(Sketch, Clip, QueryRound.objective)
+        .join(Clip, Clip.id == Sketch.clip_id)
+        .outerjoin(QueryRound, QueryRound.id == Clip.round_id)
+    )
+    if round_id:
+        query = query.where(Clip.round_id.in_(round_id))
+    if clip_id:
+        query = query.where(Sketch.clip_id.in_(clip_id))
+    if contractor_id:
+        query = query.where(Sketch.contractor_id.in_(contractor_id))
+    return query.order_by(Sketch.id)
+
+
+Filtered = Annotated[Select, Depends(_query)]
+
+
+def _out(sketch: Sketch, clip: Clip, objective: str | None) -> ResearchSketchOut:
+    return ResearchSketchOut(
+        id=sketch.id,
+        clip_id=sketch.clip_id,
+        contractor_id=sketch.contractor_id,
+        values=sketch.values,
+        time_spent_s=sketch.time_spent_s,
+        created_at=sketch.created_at,
+        provenance=ProvenanceOut(
+            clip_id=clip.id,
+            round_id=clip.round_id,
+            objective=objective,
+            clip_length=clip.length,
+            clip_provenance=clip.provenance,
+        ),
+    )
+
+
+@router.get("", response_model=Page[ResearchSketchOut])
+def list_sketches(
+    session: SessionDep, page: Pagination, query: Filtered
+) -> Page[ResearchSketchOut]:
+    """List sketches with provenance, oldest first (the JSON export; page through it)."""
+    page_rows = session.execute(query.limit(page.limit).offset(page.offset)).all()
+    counted = query.with_only_columns(Sketch.id).order_by(None).subquery()
+    total = session.scalar(select(func.count()).select_from(counted)) or 0
+    return Page(
+        items=[_out(s, c, o) for s, c, o in page_rows],
+        total=total,
+        limit=page.limit,
+        offset=page.offset,
+    )
+
+
+@router.get(
+    "/export.csv",
+    response_class=Response,
+    responses=binary_response("text/csv", "One row per sketched frame, with provenance"),
+)
+def export_csv(session: SessionDep, query: Filtered) -> StreamingResponse:
+    """Every matching sketch as CSV, one row per frame, with provenance columns."""
+    rows = session.execute(query).all()
+
+    def lines() -> Iterator[str]:
+        buf = io.StringIO()
+        writer = csv.writer(buf)
+        writer.writerow(CSV_COLUMNS)
+        for sketch, clip, objective in rows:
+            created = _out(sketch, clip, objective).model_dump(mode="json")["created_at"]
+            provenance = json.dumps(clip.provenance, sort_keys=True)
+            for i, value in enumerate(sketch.values):
+                writer.writerow(
+                    [
+                        sketch.id,
+                        clip.id,
+                        clip.round_id if clip.round_id is not None else "",
+                        objective or "",
+                        sketch.contractor_id,
+                        created,
+                        "" if sketch.time_spent_s is None else sketch.time_spent_s,
+                        i,
+                        repr(float(value)),
+                        provenance,
+                    ]
+                )
+            yield buf.getvalue()
+            buf.seek(0)
+            buf.truncate()
+        yield buf.getvalue()
+
+    return StreamingResponse(
+        lines(),
+        media_type="text/csv",
+        headers={"Content-Disposition": 'attachment; filename="sketches.csv"'},
+    )
+
+
+@router.get(
+    "/export.npz",
+    response_class=Response,
+    responses=binary_response("application/octet-stream", "frames, values, sketch_ids"),
+)
+def export_npz(
+    session: SessionDep, store: StoreDep, query: Filtered, background: BackgroundTasks
+) -> FileResponse:
+    """Every matching sketched timestep with its frame, for reward-model training."""
+    rows = [(s, c) for s, c, _ in session.execute(query).all()]
+    (store.root / "tmp").mkdir(parents=True, exist_ok=True)
+    fd, name = tempfile.mkstemp(prefix="sketches-", suffix=".npz", dir=store.root / "tmp")
+    os.close(fd)
+    path = Path(name)
+    write_sketches_npz(store, rows, path)
+    background.add_task(path.unlink, missing_ok=True)
+    return FileResponse(
+        path, media_type="application/octet-stream", filename="sketches.npz", background=background
+    )
+
+
+@router.get("/stats", response_model=SketchStats)
+def sketch_stats(session: SessionDep, query: Filtered) -> SketchStats:
+    """Counts and histograms of sketch values (paper appendix, "Sketch statistics")."""
+    values = session.scalars(query.with_only_columns(Sketch.values)).all()
+    return SketchStats(**crud.sketch_statistics(values))
+
+
+@router.get("/{sketch_id}", response_model=ResearchSketchOut)
+def read_sketch(sketch_id: int, session: SessionDep) -> ResearchSketchOut:
+    """One sketch with its provenance."""
+    row = session.execute(_query(clip_id=None).where(Sketch.id == sketch_id)).first()
+    if row is None:
+        raise NotFound(f"No sketch {sketch_id}.")
+    return _out(*row)

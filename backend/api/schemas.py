@@ -1,0 +1,78 @@
+"""Request and response bodies shared by several routes."""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime
+from typing import Annotated, Any, Generic, TypeVar
+
+from pydantic import BaseModel, ConfigDict, PlainSerializer
+
+from backend.core.errors import ErrorResponse
+from backend.tables import Role
+
+
+def _utc(value: datetime) -> str:
+    # SQLite returns naive datetimes (stored as UTC); always answer with an explicit offset.
+    if value.tzinfo is None:
+        value = value.replace(tzinfo=UTC)
+    return value.astimezone(UTC).isoformat()
+
+
+T = TypeVar("T")
+
+UtcDatetime = Annotated[datetime, PlainSerializer(_utc, return_type=str)]
+
+
+class Body(BaseModel):
+    """Base of every request body: unknown fields are an error, not silently dropped."""
+
+    model_config = ConfigDict(extra="forbid")
+
+
+class Out(BaseModel):
+    """Base of response bodies read from table rows."""
+
+    model_config = ConfigDict(from_attributes=True)
+
+
+class Page(BaseModel, Generic[T]):
+    """One page of a list: ``items``, the ``total`` matching, and where the page starts."""
+
+    items: list[T]
+    total: int
+    limit: int
+    offset: int
+
+
+class UserOut(Out):
+    """A user account as the API shows it."""
+
+    id: int
+    username: str
+    role: Role
+    is_active: bool
+    created_at: UtcDatetime
+
+
+class Deleted(BaseModel):
+    """Acknowledgement of a removal or revocation."""
+
+    ok: bool = True
+
+
+Json = dict[str, Any]
+
+ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
+    code: {"model": ErrorResponse, "description": description}
+    for code, description in {
+        400: "Bad request",
+        401: "Not signed in, or the token is invalid, expired or revoked",
+        403: "Signed in, but not allowed (role, token scope or CSRF token)",
+        404: "Not found (or not visible to you)",
+        409: "Conflicts with the current state",
+        413: "Request body too large",
+        422: "Invalid request (body, query or path)",
+        429: "Too many requests; see Retry-After",
+    }.items()
+}
+"""Documented on every API route, so the OpenAPI schema says what errors look like."""
