@@ -1,0 +1,113 @@
+"""A lean offscreen camera renderer, tuned for tiny frames on a CPU (Mesa llvmpipe).
+
+The measured facts behind the settings (``../shared/PLATFORM-NOTES.md``): the default shadow
+map and multisampling make a 96x72 frame cost 30-45 ms; with shadows, multisampling,
+reflections and the skybox off and an offscreen buffer the size of the image it costs a few
+tenths of a millisecond, dominated by the number of vertices, which is why the model also
+asks for one quad per box face and coarse spheres. Each renderer owns its GL context, sized
+to its image, so the first-person camera never clears a bigger buffer than it reads.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+_OFF_FLAGS = (
+    mujoco.mjtRndFlag.mjRND_SHADOW,
+    mujoco.mjtRndFlag.mjRND_REFLECTION,
+    mujoco.mjtRndFlag.mjRND_SKYBOX,
+    mujoco.mjtRndFlag.mjRND_HAZE,
+)
+
+
+def _gl_context_class() -> type:
+    from mujoco.rendering.classic import gl_context
+
+    if getattr(gl_context, "GLContext", None) is None:
+        raise RuntimeError(
+            "MuJoCo found no OpenGL backend. Set MUJOCO_GL=egl (Debian packages libegl1 "
+            "libegl-mesa0 libgl1-mesa-dri) or MUJOCO_GL=osmesa (libosmesa6) before importing "
+            "sim or mujoco."
+        )
+    return gl_context.GLContext
+
+
+class CameraRenderer:
+    """Renders one fixed camera of ``model`` to ``(height, width, 3)`` uint8 frames.
+
+    ``geomgroups`` says which of MuJoCo's six geom groups this camera sees (1 = visible).
+    Call :meth:`close` when done: the OSMesa backend complains at exit otherwise.
+    """
+
+    def __init__(
+        self,
+        model: mujoco.MjModel,
+        camera: str,
+        *,
+        width: int,
+        height: int,
+        geomgroups: tuple[int, int, int, int, int, int],
+    ) -> None:
+        self._model = model
+        self._gl = None
+        self._context: mujoco.MjrContext | None = None
+        camera_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+        if camera_id < 0:
+            raise ValueError(f"the model has no camera named {camera!r}")
+        self.width, self.height = width, height
+        self._camera = mujoco.MjvCamera()
+        self._camera.type = mujoco.mjtCamera.mjCAMERA_FIXED
+        self._camera.fixedcamid = camera_id
+        self._option = mujoco.MjvOption()
+        self._option.geomgroup[:] = geomgroups
+        self._scene = mujoco.MjvScene(model, maxgeom=model.ngeom + 8)
+        for flag in _OFF_FLAGS:
+            self._scene.flags[flag] = 0
+        self._rect = mujoco.MjrRect(0, 0, width, height)
+        self._buffer = np.empty((height, width, 3), dtype=np.uint8)
+
+        # MjrContext sizes its offscreen buffer from the model when it is created; size it to
+        # this camera's image and put the model's numbers back.
+        saved = (model.vis.global_.offwidth, model.vis.global_.offheight)
+        model.vis.global_.offwidth, model.vis.global_.offheight = width, height
+        try:
+            self._gl = _gl_context_class()(width, height)
+            self._gl.make_current()
+            self._context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_100)
+            mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._context)
+        except Exception:
+            self.close()
+            raise
+        finally:
+            model.vis.global_.offwidth, model.vis.global_.offheight = saved
+
+    def render(self, data: mujoco.MjData) -> np.ndarray:
+        """A new ``(height, width, 3)`` uint8 frame of ``data`` (kinematics must be current)."""
+        if self._context is None:
+            raise RuntimeError("this renderer was closed; make a new environment to render again")
+        # Several environments (or this one's two cameras) may share the thread.
+        self._gl.make_current()
+        mujoco.mjv_updateScene(
+            self._model,
+            data,
+            self._option,
+            None,
+            self._camera,
+            mujoco.mjtCatBit.mjCAT_ALL,
+            self._scene,
+        )
+        mujoco.mjr_render(self._rect, self._scene, self._context)
+        mujoco.mjr_readPixels(self._buffer, None, self._rect, self._context)
+        # OpenGL's rows run bottom-up.
+        return self._buffer[::-1].copy()
+
+    def close(self) -> None:
+        """Free the GL resources (idempotent)."""
+        if self._context is not None and self._gl is not None:
+            self._gl.make_current()
+            self._context.free()
+        self._context = None
+        if self._gl is not None:
+            self._gl.free()
+        self._gl = None
