@@ -96,6 +96,10 @@ class JobKind:
     def check(self, config: JobConfig) -> None:
         """Cross-field checks beyond the schema; raise ``InvalidJobConfig`` to refuse."""
 
+    def check_references(self, session: Session, config: JobConfig) -> None:
+        """At launch: check that the datasets and models the config names exist (and are of
+        the right kind); raise ``InvalidJobConfig`` to refuse."""
+
     def run(self, config: JobConfig, ctx: JobContext) -> dict[str, Any]:
         """Do the work in the job's subprocess; return a JSON-able result for ``promote``."""
         raise NotImplementedError(
