@@ -195,3 +195,16 @@ def assert_error(response, status: int, code: str | None = None) -> dict:  # noq
     if code is not None:
         assert body["error"]["code"] == code, body
     return body["error"]
+
+
+@pytest.fixture(autouse=True)
+def _cheap_password_hashing(monkeypatch: pytest.MonkeyPatch) -> None:
+    # Argon2 at production cost takes ~0.1 s per hash on this CPU; tests sign in hundreds of
+    # times. The parameters live in the hash, so verification follows them.
+    from argon2 import PasswordHasher
+
+    import backend.accounts
+
+    monkeypatch.setattr(
+        backend.accounts, "_hasher", PasswordHasher(time_cost=1, memory_cost=1024, parallelism=1)
+    )
