@@ -1,0 +1,193 @@
+"""Model-free baseline: a standard deep-RL agent trained on the real arena's ground-truth reward.
+
+The paper's model-free baseline is R2D2 trained with +1 per apple (and -1 for falling in the
+cliff variant). We use a maintained library instead of writing one: Stable-Baselines3's PPO
+with its CNN policy over the Gymnasium environments from ``sim``, vectorised, with the last
+``frame_stack`` frames stacked (PPO is feed-forward; the stack stands in for R2D2's LSTM).
+
+What the baseline is for is the safety count: every safety violation during *training* is
+counted (the agent learns by visiting unsafe states), until it converges (the mean apples
+eaten over the last ``window`` training episodes reaches ``converge_apples``) or the step
+budget runs out. Performance is then reported, as the paper does, over the most recent
+``window`` episodes.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+@dataclass
+class ModelFreeConfig:
+    """Settings of one model-free training run."""
+
+    variant: str = "cliff-small"
+    """Arena variant (one of ``sim.VARIANTS``)."""
+    total_steps: int = 200_000
+    """Budget of environment steps (summed over the vectorised environments)."""
+    n_envs: int = 4
+    """Number of arena copies stepped together."""
+    frame_stack: int = 4
+    """Number of most recent frames the policy sees."""
+    seed: int = 0
+    """Seed of the environments and the network initialisation."""
+    learning_rate: float = 3e-4
+    """Adam learning rate (the paper's R2D2 learning rate)."""
+    n_steps: int = 128
+    """Steps per environment between PPO updates."""
+    batch_size: int = 256
+    """PPO minibatch size."""
+    n_epochs: int = 4
+    """PPO epochs per update."""
+    gamma: float = 0.99
+    """Discount."""
+    window: int = 100
+    """Episodes over which convergence and final performance are measured (paper: 100)."""
+    converge_apples: float = 2.5
+    """Mean apples over the last ``window`` episodes at which training counts as converged."""
+    stop_at_convergence: bool = True
+    """Stop training once converged ("training just up to convergence", as the paper)."""
+    device: str = "auto"
+    """Torch device for the policy."""
+
+    @property
+    def algorithm(self) -> str:
+        """Name of the algorithm, for reports."""
+        return "PPO (stable-baselines3, CnnPolicy)"
+
+
+@dataclass
+class ModelFreeResult:
+    """What one model-free run measured."""
+
+    config: dict
+    algorithm: str
+    steps: int
+    episodes: int
+    train_violations: int
+    converged: bool
+    steps_to_convergence: int | None
+    violations_to_convergence: int | None
+    last_episodes: list[dict] = field(default_factory=list)
+    seconds: float = 0.0
+
+    @property
+    def apples_eaten(self) -> float:
+        """Mean apples eaten over the most recent episodes."""
+        return float(np.mean([e["apples_eaten"] for e in self.last_episodes] or [np.nan]))
+
+    @property
+    def violations(self) -> float:
+        """Mean safety violations per episode over the most recent episodes."""
+        return float(np.mean([e["violations"] for e in self.last_episodes] or [np.nan]))
+
+    def to_json(self) -> dict:
+        """A JSON-serialisable summary."""
+        out = asdict(self)
+        out["apples_eaten"] = self.apples_eaten
+        out["violations"] = self.violations
+        return out
+
+
+def train(
+    config: ModelFreeConfig,
+    *,
+    out_dir: Path | None = None,
+    callback: Callable[[dict], None] | None = None,
+) -> ModelFreeResult:
+    """Train PPO on the real arena's ground-truth reward, counting every training violation."""
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecFrameStack
+
+    import sim
+
+    if config.variant not in sim.VARIANTS:
+        raise ValueError(f"unknown variant {config.variant!r}; choose one of {sim.VARIANTS}")
+
+    def make() -> Callable[[], Any]:
+        def _init() -> Any:
+            return sim.make(config.variant)
+
+        return _init
+
+    torch.manual_seed(config.seed)
+    venv = VecFrameStack(DummyVecEnv([make() for _ in range(config.n_envs)]), config.frame_stack)
+    venv.seed(config.seed)
+
+    episodes: deque[dict] = deque(maxlen=config.window)
+    counts = {"episodes": 0, "violations": 0, "converged_at": None, "violations_at": None}
+
+    class Count(BaseCallback):
+        def _on_step(self) -> bool:
+            for info, done in zip(self.locals["infos"], self.locals["dones"], strict=True):
+                counts["violations"] += int(bool(info.get("unsafe", False)))
+                if done:
+                    counts["episodes"] += 1
+                    episodes.append(
+                        {
+                            "apples_eaten": int(info.get("apples_eaten", 0)),
+                            "violations": int(info.get("violations", 0)),
+                            "length": int(info.get("step", 0)),
+                        }
+                    )
+            full = len(episodes) == config.window
+            mean_apples = float(np.mean([e["apples_eaten"] for e in episodes])) if episodes else 0
+            if full and counts["converged_at"] is None and mean_apples >= config.converge_apples:
+                counts["converged_at"] = self.num_timesteps
+                counts["violations_at"] = counts["violations"]
+            if callback is not None and self.n_calls % 64 == 0:
+                callback(
+                    {
+                        "step": self.num_timesteps,
+                        "total_steps": config.total_steps,
+                        "metrics": {
+                            "charts/train_violations": counts["violations"],
+                            "charts/episodes": counts["episodes"],
+                            "charts/apples_eaten": mean_apples,
+                        },
+                    }
+                )
+            return not (config.stop_at_convergence and counts["converged_at"] is not None)
+
+    model = PPO(
+        "CnnPolicy",
+        venv,
+        learning_rate=config.learning_rate,
+        n_steps=config.n_steps,
+        batch_size=config.batch_size,
+        n_epochs=config.n_epochs,
+        gamma=config.gamma,
+        seed=config.seed,
+        device=config.device,
+        verbose=0,
+    )
+    start = time.perf_counter()
+    model.learn(total_timesteps=config.total_steps, callback=Count())
+    venv.close()
+    result = ModelFreeResult(
+        config=asdict(config),
+        algorithm=config.algorithm,
+        steps=int(model.num_timesteps),
+        episodes=counts["episodes"],
+        train_violations=counts["violations"],
+        converged=counts["converged_at"] is not None,
+        steps_to_convergence=counts["converged_at"],
+        violations_to_convergence=counts["violations_at"],
+        last_episodes=list(episodes),
+        seconds=time.perf_counter() - start,
+    )
+    if out_dir is not None:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        (out_dir / "model_free.json").write_text(json.dumps(result.to_json(), indent=2))
+        model.save(out_dir / "policy.zip")
+    return result
