@@ -57,7 +57,7 @@ class ClipOut(Out):
 class SketchCreate(Body):
     """One value in [-1, 1] per clip frame, and how long drawing took."""
 
-    values: list[Annotated[float, Field(ge=-1, le=1, allow_inf_nan=False)]] = Field(
+    values: list[Annotated[float, Field(strict=True, ge=-1, le=1, allow_inf_nan=False)]] = Field(
         min_length=1, max_length=50
     )
     time_spent_s: float | None = Field(None, ge=0, le=86_400, allow_inf_nan=False)
