@@ -222,7 +222,7 @@ class Explorer:
                     "reach": 0.25,
                 }
         if kind == "straight":
-            back = rng.random() < 0.25
+            back = rng.random() < 0.4
             return {
                 "kind": "hold",
                 "keys": KeyState(s=True) if back else KeyState(w=True),
@@ -283,7 +283,10 @@ class Explorer:
             target = path[0]
             distance = float(np.hypot(*(target - xy)))
         error = _wrap(math.atan2(target[1] - xy[1], target[0] - xy[0]) - yaw)
-        if abs(error) > 0.8:
+        backwards = abs(error) > 2.5 and distance < 1.5 and not b.get("careless")
+        if backwards:  # close behind: back up to it, as people do
+            error = _wrap(error - math.pi)
+        elif abs(error) > 0.8:
             return KeyState(a=error > 0, d=error < 0)
         if not b.get("careless"):
             # Give up on a destination that W stops bringing closer (the body is stuck).
@@ -294,7 +297,7 @@ class Explorer:
                 if b["stall"] > 60:
                     return None
             b["lookahead"] = min(LOOKAHEAD, distance + 0.1)
-        return KeyState(w=True, a=error > 0.08, d=error < -0.08)
+        return KeyState(w=not backwards, s=backwards, a=error > 0.08, d=error < -0.08)
 
     # --- destinations ---------------------------------------------------------------------
 

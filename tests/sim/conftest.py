@@ -24,9 +24,11 @@ class Driver:
         self.observation, self.info = env.reset(seed=seed)
         self.infos = [self.info]
         self.rewards: list[float] = []
+        self.actions: list[np.ndarray] = []
         self.done = False
 
     def step(self, action: Any) -> dict[str, Any]:
+        self.actions.append(np.asarray(action, dtype=np.float32))
         self.observation, reward, terminated, truncated, self.info = self.env.step(action)
         self.infos.append(self.info)
         self.rewards.append(reward)
