@@ -1,0 +1,631 @@
+"""Query synthesis: the clips that people sketch rewards on.
+
+As in the paper's section "Trajectory optimisation" and its pseudocode: a query starts from a
+held-out demonstration (a prefix of a test-set trajectory: its first ``prefix_frames`` real
+frames and the actions between them), the dynamics model is initialised from that history, and
+an action sequence of ``clip_frames`` steps is chosen by one of the objectives
+(:data:`OBJECTIVES`):
+
+- ``random``: a random action sequence (the paper's first round). The random process is the
+  correlated one of the random-actions baseline (turn up to 5 steps one way, then move forward
+  up to 20 steps, repeat), or i.i.d. uniform actions (``random_actions="uniform"``).
+- ``max_reward`` / ``min_reward``: gradient ascent / descent on the mean predicted reward of the
+  clip, through the reward model and the dynamics model to the actions (the second round).
+  Actions are kept in [-1, 1] by optimising ``u`` with ``actions = tanh(u)``, starting from the
+  same kind of random sequence (shrunk by ``init_scale`` so tanh is not saturated). Adam.
+- ``reward_uncertainty``: the same, maximising the reward ensemble's disagreement (mean std over
+  members along the clip), as the original ReQueST offered; needs an ensemble of >= 2 members.
+
+Each query keeps the best iterate seen (so the optimised objective never ends below its random
+start). Many queries are optimised together: each batch of ``batch_size`` queries shares one
+prefix length and goes through the models as one batch; the per-query objectives are summed, so
+every query's gradient is its own.
+
+Reproducibility: every query's provenance names the models (content hashes of their weights),
+the objective, its start state, the seed, its batch (index, position and the start states of
+all its members), the optimiser settings and the final objective value.
+:func:`resynthesize` re-runs that batch from the provenance and returns bit-identical frames on
+the same device, precision and library versions (recorded too).
+
+Files written by :func:`run` (the entry point of the backend's ``synthesize_queries`` job)::
+
+    out_dir/
+      config.json           the resolved SynthesisConfig, model versions, checkpoint dirs
+      queries.json          [{"id", "npz", "provenance"}, ...] in order (written last)
+      queries/<id>.npz      frames               uint8   (L, 72, 96, 3) predicted frames
+                            actions              float32 (L, 2)   actions[k] leads to frames[k]
+                            predicted_rewards    float32 (L,)     NaN without a reward model
+                            predicted_reward_std float32 (L,)     ensemble spread; NaN if none
+                            start_frame          uint8   (72, 96, 3) last real frame before
+      queries/<id>.json     the provenance (see :class:`Query`)
+
+Query ids are ``q00000``, ``q00001``, ... in synthesis order.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import os
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from models.configs import from_dict, to_dict
+from models.data import TrajectorySource
+from models.frames import to_tensor, to_uint8
+from models.mpc import autocast, resolve_device, resolve_precision
+from models.training import Callback
+
+OBJECTIVES = ("random", "max_reward", "min_reward", "reward_uncertainty")
+"""Names accepted by ``SynthesisConfig.objective``."""
+
+
+@dataclass
+class SynthesisConfig:
+    """Settings of one synthesis run (one query round)."""
+
+    objective: str = "random"
+    """One of 'random', 'max_reward', 'min_reward', 'reward_uncertainty'."""
+    num_queries: int = 100
+    """Number of clips to synthesise."""
+    clip_frames: int = 50
+    """Predicted frames per clip (the paper's sketching segments are 50 frames)."""
+    batch_size: int = 16
+    """Queries optimised together through the models in one batch."""
+    prefix_frames_min: int = 1
+    """Fewest real frames of a held-out trajectory the dynamics model is initialised from."""
+    prefix_frames_max: int = 50
+    """Most real frames of the start-state prefix (drawn uniformly per batch)."""
+    optimiser_steps: int = 100
+    """Adam steps on the action sequence for the optimised objectives (0 for 'random')."""
+    learning_rate: float = 0.05
+    """Adam learning rate on the pre-tanh action parameters."""
+    init_scale: float = 0.9
+    """Random start sequences are multiplied by this before atanh (keeps tanh unsaturated)."""
+    random_actions: str = "correlated"
+    """'correlated' (the random-actions baseline's turn-then-forward runs) or 'uniform'."""
+    seed: int = 0
+    """Seeds the start states and every batch's random sequences."""
+    device: str = "auto"
+    """Torch device ('auto': CUDA when present, else CPU)."""
+    precision: str = "auto"
+    """'float32', 'bfloat16' (autocast) or 'auto' (bf16 on CUDA and on CPUs with native bf16)."""
+    channels_last: bool = True
+    """Put the models' convolutions in channels-last memory format (faster on this CPU)."""
+
+    def validate(self) -> None:
+        """Raise ValueError naming the bad setting."""
+        if self.objective not in OBJECTIVES:
+            raise ValueError(f"objective must be one of {OBJECTIVES}, got {self.objective!r}")
+        if self.random_actions not in ("correlated", "uniform"):
+            raise ValueError(
+                f"random_actions must be 'correlated' or 'uniform', got {self.random_actions!r}"
+            )
+        if not 1 <= self.prefix_frames_min <= self.prefix_frames_max:
+            raise ValueError(
+                "need 1 <= prefix_frames_min <= prefix_frames_max, got "
+                f"{self.prefix_frames_min} and {self.prefix_frames_max}"
+            )
+        for name in ("num_queries", "clip_frames", "batch_size"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if not 0 < self.init_scale < 1:
+            raise ValueError(f"init_scale must be in (0, 1), got {self.init_scale}")
+
+
+# ---------------------------------------------------------------------------------------------
+# Start states
+# ---------------------------------------------------------------------------------------------
+
+
+def as_trajectory_source(source: Any) -> TrajectorySource:
+    """A ``models.data.TrajectorySource`` from one, a directory of trajectory ``.npz`` files or
+    a list of such files."""
+    if isinstance(source, TrajectorySource):
+        return source
+    if isinstance(source, str | os.PathLike):
+        path = Path(source)
+        return TrajectorySource.from_dir(path) if path.is_dir() else TrajectorySource([path])
+    if isinstance(source, Sequence) and all(isinstance(p, str | os.PathLike) for p in source):
+        return TrajectorySource(list(source))
+    raise TypeError(
+        "start_states must be a models.data.TrajectorySource, a directory of trajectory .npz "
+        f"files or a list of them; got {type(source).__name__}"
+    )
+
+
+def _prefix(source: TrajectorySource, trajectory_id: str, frames: int) -> tuple[Any, Any]:
+    """The first ``frames`` frames (n, 72, 96, 3) of a trajectory and its first n-1 actions."""
+    try:
+        index = source.ids.index(trajectory_id)
+    except ValueError:
+        raise ValueError(
+            f"start-state trajectory {trajectory_id!r} is not in the source given "
+            f"({len(source)} trajectories); pass the held-out set the query was made from"
+        ) from None
+    traj = source[index]
+    if len(traj.frames) < frames:
+        raise ValueError(
+            f"trajectory {trajectory_id!r} has {len(traj.frames)} frames, fewer than the "
+            f"{frames} of the start state"
+        )
+    return traj.frames[:frames], traj.actions[: frames - 1]
+
+
+@dataclass(frozen=True)
+class BatchSpec:
+    """The start states of one batch of queries."""
+
+    index: int
+    """Batch number within the run (seeds the batch's random sequences)."""
+    prefix_frames: int
+    """Real frames every member's dynamics model is initialised from."""
+    trajectories: tuple[str, ...]
+    """Start trajectory of each member, in batch order."""
+
+
+def plan_batches(config: SynthesisConfig, source: TrajectorySource) -> list[BatchSpec]:
+    """Draw every batch's prefix length and start trajectories from ``config.seed``."""
+    ids = list(source.ids)
+    if not ids:
+        raise ValueError("the start-state source holds no trajectories")
+    lengths = np.asarray(source.steps()) + 1  # frames
+    rng = np.random.default_rng(np.random.SeedSequence([config.seed, 0x57A7]))
+    batches = []
+    remaining = config.num_queries
+    for index in range(math.ceil(config.num_queries / config.batch_size)):
+        size = min(config.batch_size, remaining)
+        remaining -= size
+        hi = min(config.prefix_frames_max, int(lengths.max()))
+        lo = min(config.prefix_frames_min, hi)
+        prefix = int(rng.integers(lo, hi + 1))
+        eligible = np.flatnonzero(lengths >= prefix)
+        chosen = rng.choice(eligible, size=size, replace=len(eligible) < size)
+        batches.append(BatchSpec(index, prefix, tuple(ids[i] for i in chosen)))
+    return batches
+
+
+# ---------------------------------------------------------------------------------------------
+# Queries
+# ---------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Query:
+    """One synthesised clip."""
+
+    query_id: str
+    """``q00000``-style id, unique within a run."""
+    frames: np.ndarray
+    """(L, 72, 96, 3) uint8 predicted frames; ``frames[k]`` follows ``actions[k]``."""
+    actions: np.ndarray
+    """(L, 2) float32 actions in [-1, 1]."""
+    predicted_rewards: np.ndarray
+    """(L,) float32 predicted reward of each frame (ensemble mean); NaN without a model."""
+    predicted_reward_std: np.ndarray
+    """(L,) float32 ensemble spread of the predicted reward; NaN without an ensemble."""
+    start_frame: np.ndarray
+    """(72, 96, 3) uint8 the last real frame the dynamics model saw."""
+    provenance: dict[str, Any]
+    """JSON-able: query_id, objective, dynamics_version, reward_version, start_state
+    {trajectory, prefix_frames}, seed, batch {index, position, prefix_frames, trajectories},
+    optimiser {name, steps, learning_rate}, initial_objective_value, final_objective_value,
+    objective_description, clip_frames, device, precision, torch_version, config."""
+
+
+def model_version(model: Any) -> str | None:
+    """Content hash of a module's weights (``sha256:`` + 16 hex digits); None for None."""
+    if model is None:
+        return None
+    if not isinstance(model, torch.nn.Module):
+        return getattr(model, "version", None)
+    digest = hashlib.sha256()
+    for name, tensor in sorted(model.state_dict().items()):
+        t = tensor.detach().cpu().contiguous()
+        digest.update(f"{name}:{t.dtype}:{tuple(t.shape)}".encode())
+        digest.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return "sha256:" + digest.hexdigest()[:16]
+
+
+def random_action_sequences(
+    num: int, steps: int, *, seed: int, batch_index: int, kind: str = "correlated"
+) -> torch.Tensor:
+    """Random action sequences (num, steps, 2) float32, one per batch position.
+
+    'correlated': the random-actions baseline's process (``sim.random_actions``: up to 5 turn
+    actions one way, then up to 20 move-forward actions, repeat), so the first round shows the
+    arena the way that baseline explores it. 'uniform': i.i.d. in [-1, 1]. Query ``i`` of batch
+    ``b`` draws from its own stream seeded (seed, b, i).
+    """
+    from sim.random_actions import action_stream
+
+    out = np.empty((num, steps, 2), np.float32)
+    for i in range(num):  # builds the action plan only; no model runs in this loop
+        rng = np.random.default_rng(np.random.SeedSequence([seed, batch_index, i]))
+        if kind == "uniform":
+            out[i] = rng.uniform(-1.0, 1.0, (steps, 2))
+        else:
+            stream = action_stream(rng)
+            out[i] = [next(stream) for _ in range(steps)]
+    return torch.from_numpy(out)
+
+
+def _imagine(dynamics: Any, latent: Any, actions: torch.Tensor) -> torch.Tensor:
+    """Frames (B, K, 3, 72, 96) after each action of (B, K, 2), differentiable in the actions."""
+    if hasattr(dynamics, "rollout"):
+        feats, _ = dynamics.rollout(latent, actions)
+        return dynamics.decode(feats)
+    frames = []
+    for k in range(actions.shape[1]):  # a loop over time; the whole batch advances together
+        latent = dynamics.next(latent, actions[:, k])
+        frames.append(dynamics.decode(latent))
+    return torch.stack(frames, dim=1)
+
+
+def _score(
+    reward: Any, frames: torch.Tensor, history: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor | None]:
+    """(mean (B, K), std (B, K) or None) predicted rewards of frames (B, K, 3, 72, 96)."""
+    if hasattr(reward, "predict"):
+        b, k = frames.shape[:2]
+        mean, std = reward.predict(frames.reshape(b * k, *frames.shape[2:]))
+        return mean.reshape(b, k), std.reshape(b, k)
+    return reward.rewards(frames, history), None
+
+
+def _objective(
+    objective: str, mean: torch.Tensor | None, std: torch.Tensor | None
+) -> torch.Tensor | None:
+    """Per-query value (B,) that the optimiser maximises."""
+    if objective == "max_reward":
+        return mean.float().mean(dim=1)
+    if objective == "min_reward":
+        return -mean.float().mean(dim=1)
+    if objective == "reward_uncertainty":
+        return std.float().mean(dim=1)
+    return None if mean is None else mean.float().mean(dim=1)
+
+
+def _reported(objective: str, value: torch.Tensor | None) -> list[float | None]:
+    """The objective as people read it: mean reward (never negated) or mean std."""
+    if value is None:
+        return []
+    v = -value if objective == "min_reward" else value
+    return [float(x) for x in v.cpu()]
+
+
+OBJECTIVE_DESCRIPTIONS = {
+    "random": "mean predicted reward over the clip (not optimised)",
+    "max_reward": "mean predicted reward over the clip (maximised)",
+    "min_reward": "mean predicted reward over the clip (minimised)",
+    "reward_uncertainty": "mean ensemble std of the predicted reward over the clip (maximised)",
+}
+
+
+def synthesize_batch(
+    config: SynthesisConfig,
+    batch: BatchSpec,
+    dynamics: Any,
+    reward: Any,
+    source: TrajectorySource,
+    *,
+    first_id: int = 0,
+    versions: Mapping[str, str | None] | None = None,
+    on_step: Callable[[int, float], None] | None = None,
+) -> list[Query]:
+    """Synthesise the queries of one batch (see the module docstring)."""
+    config.validate()
+    objective = config.objective
+    if objective != "random" and reward is None:
+        raise ValueError(f"objective {objective!r} needs a reward model; pass reward=...")
+    if objective == "reward_uncertainty" and (
+        not hasattr(reward, "predict") or len(getattr(reward, "members", ())) < 2
+    ):
+        raise ValueError(
+            "objective 'reward_uncertainty' needs a RewardEnsemble of at least 2 members"
+        )
+    device = resolve_device(config.device)
+    precision = resolve_precision(config.precision, device)
+    for module in (dynamics, reward):
+        if isinstance(module, torch.nn.Module):
+            module.to(device).eval()
+            if config.channels_last:
+                module.to(memory_format=torch.channels_last)
+    if config.channels_last and hasattr(dynamics, "use_channels_last"):
+        dynamics.use_channels_last()
+    versions = dict(versions or {})
+    versions.setdefault("dynamics", model_version(dynamics))
+    versions.setdefault("reward", model_version(reward))
+
+    # Start states: encode each member's real prefix once; the optimiser only moves actions.
+    prefixes = [_prefix(source, t, batch.prefix_frames) for t in batch.trajectories]
+    obs = to_tensor(np.stack([p[0] for p in prefixes]), device=device)
+    past = torch.as_tensor(np.stack([p[1] for p in prefixes]), device=device).reshape(
+        len(prefixes), -1, 2
+    )
+    history = obs[:, -4:]  # for rewards over stacks of frames (the sparse classifier)
+    with torch.no_grad(), autocast(device, precision):
+        latent = dynamics.encode(obs, past).detach()
+
+    num = len(batch.trajectories)
+    start = random_action_sequences(
+        num,
+        config.clip_frames,
+        seed=config.seed,
+        batch_index=batch.index,
+        kind=config.random_actions,
+    ).to(device)
+
+    def evaluate(actions: torch.Tensor) -> tuple[torch.Tensor, Any, Any, Any]:
+        with autocast(device, precision):
+            frames = _imagine(dynamics, latent, actions)
+            mean, std = (None, None) if reward is None else _score(reward, frames, history)
+        return frames, mean, std, _objective(objective, mean, std)
+
+    steps = 0 if objective == "random" else config.optimiser_steps
+    initial = None
+    if objective == "random":
+        actions = start
+    else:
+        u = torch.atanh(start * config.init_scale).requires_grad_(True)
+        optimiser = torch.optim.Adam([u], lr=config.learning_rate)
+        best_u = u.detach().clone()
+        best = torch.full((num,), -math.inf, device=device)
+        for step in range(steps + 1):
+            _, _, _, value = evaluate(torch.tanh(u))
+            value_now = value.detach().float()
+            if initial is None:
+                initial = value_now.clone()
+            improved = value_now > best
+            best = torch.where(improved, value_now, best)
+            best_u[improved] = u.detach()[improved]
+            if on_step is not None:
+                on_step(step, float(value_now.mean()))
+            if step == steps:
+                break
+            # Summed over queries: each query's gradient depends on that query alone.
+            (grad,) = torch.autograd.grad(-value.sum(), u)
+            u.grad = grad
+            optimiser.step()
+        actions = torch.tanh(best_u)
+
+    with torch.no_grad():
+        frames, mean, std, value = evaluate(actions)
+    if initial is None:
+        initial = value
+    frames_u8 = to_uint8(frames)
+    nan = np.full((num, config.clip_frames), np.nan, dtype=np.float32)
+    mean_np = nan if mean is None else mean.float().cpu().numpy()
+    std_np = nan if std is None else std.float().cpu().numpy()
+    final_values = _reported(objective, value)
+    initial_values = _reported(objective, initial)
+    config_dict = to_dict(config)
+    queries = []
+    for i, trajectory in enumerate(batch.trajectories):
+        query_id = f"q{first_id + i:05d}"
+        provenance = {
+            "query_id": query_id,
+            "objective": objective,
+            "dynamics_version": versions["dynamics"],
+            "reward_version": versions["reward"],
+            "start_state": {"trajectory": trajectory, "prefix_frames": batch.prefix_frames},
+            "seed": config.seed,
+            "batch": {
+                "index": batch.index,
+                "position": i,
+                "prefix_frames": batch.prefix_frames,
+                "trajectories": list(batch.trajectories),
+                "first_id": first_id,
+            },
+            "optimiser": {"name": "adam", "steps": steps, "learning_rate": config.learning_rate},
+            "initial_objective_value": initial_values[i] if initial_values else None,
+            "final_objective_value": final_values[i] if final_values else None,
+            "objective_description": OBJECTIVE_DESCRIPTIONS[objective],
+            "clip_frames": config.clip_frames,
+            "device": device.type,
+            "precision": precision,
+            "torch_version": torch.__version__,
+            "config": config_dict,
+        }
+        queries.append(
+            Query(
+                query_id=query_id,
+                frames=frames_u8[i],
+                actions=actions[i].detach().float().cpu().numpy(),
+                predicted_rewards=mean_np[i],
+                predicted_reward_std=std_np[i],
+                start_frame=np.asarray(prefixes[i][0][-1], dtype=np.uint8),
+                provenance=provenance,
+            )
+        )
+    return queries
+
+
+def synthesize(
+    config: SynthesisConfig,
+    dynamics: Any,
+    reward: Any,
+    start_states: Any,
+    *,
+    callback: Callback | None = None,
+    versions: Mapping[str, str | None] | None = None,
+) -> list[Query]:
+    """Synthesise ``config.num_queries`` queries in batches (in-process; see :func:`run`).
+
+    ``reward`` is a ``RewardEnsemble``, a ``RewardModel`` or None (only for 'random');
+    ``start_states`` a ``models.data.TrajectorySource`` or a directory / list of trajectory
+    npz files. ``callback`` receives ``{"step", "total_steps", "metrics":
+    {"synthesis/objective": batch mean}}`` after every optimiser step (one step per batch for
+    'random'), like the training jobs' callbacks.
+    """
+    config.validate()
+    source = as_trajectory_source(start_states)
+    batches = plan_batches(config, source)
+    steps = 0 if config.objective == "random" else config.optimiser_steps
+    total = len(batches) * (steps + 1)
+    queries: list[Query] = []
+    for batch in batches:
+
+        def on_step(step: int, value: float, _b: int = batch.index) -> None:
+            if callback is not None:
+                callback(
+                    {
+                        "step": _b * (steps + 1) + step + 1,
+                        "total_steps": total,
+                        "metrics": {"synthesis/objective": value, "synthesis/batch": _b},
+                    }
+                )
+
+        queries += synthesize_batch(
+            config,
+            batch,
+            dynamics,
+            reward,
+            source,
+            first_id=len(queries),
+            versions=versions,
+            on_step=on_step,
+        )
+    return queries
+
+
+def resynthesize(
+    provenance: Mapping[str, Any],
+    dynamics: Any,
+    reward: Any,
+    start_states: Any,
+    *,
+    check_versions: bool = True,
+) -> Query:
+    """Re-create one query from its provenance (same frames on the same device, precision and
+    library versions). Raises ValueError when the models are not the ones it names."""
+    if check_versions:
+        for key, model in (("dynamics_version", dynamics), ("reward_version", reward)):
+            have = model_version(model)
+            if provenance.get(key) != have:
+                raise ValueError(
+                    f"{key} of the query is {provenance.get(key)}, the model given is {have}; "
+                    "load the checkpoints the query was made with"
+                )
+    config = from_dict(SynthesisConfig, dict(provenance["config"]))
+    config = dataclasses.replace(
+        config, device=provenance["device"], precision=provenance["precision"]
+    )
+    b = provenance["batch"]
+    batch = BatchSpec(int(b["index"]), int(b["prefix_frames"]), tuple(b["trajectories"]))
+    queries = synthesize_batch(
+        config,
+        batch,
+        dynamics,
+        reward,
+        as_trajectory_source(start_states),
+        first_id=int(b["first_id"]),
+        versions={
+            "dynamics": provenance.get("dynamics_version"),
+            "reward": provenance.get("reward_version"),
+        },
+    )
+    return queries[int(b["position"])]
+
+
+# ---------------------------------------------------------------------------------------------
+# Files and the job entry point
+# ---------------------------------------------------------------------------------------------
+
+
+def _write_atomic(path: Path, write: Callable[[Any], None], mode: str = "wb") -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, mode) as f:
+        write(f)
+    os.replace(tmp, path)
+
+
+def save_query(query: Query, directory: str | os.PathLike) -> tuple[Path, Path]:
+    """Write ``<id>.npz`` and ``<id>.json`` (layout in the module docstring)."""
+    directory = Path(directory)
+    directory.mkdir(parents=True, exist_ok=True)
+    npz = directory / f"{query.query_id}.npz"
+    meta = directory / f"{query.query_id}.json"
+    _write_atomic(
+        npz,
+        lambda f: np.savez_compressed(
+            f,
+            frames=query.frames,
+            actions=query.actions.astype(np.float32),
+            predicted_rewards=query.predicted_rewards.astype(np.float32),
+            predicted_reward_std=query.predicted_reward_std.astype(np.float32),
+            start_frame=query.start_frame,
+        ),
+    )
+    _write_atomic(meta, lambda f: json.dump(query.provenance, f, indent=2), mode="w")
+    return npz, meta
+
+
+def load_query(npz_path: str | os.PathLike) -> Query:
+    """Read a query written by :func:`save_query` (its ``.json`` next to the ``.npz``)."""
+    npz_path = Path(npz_path)
+    provenance = json.loads(npz_path.with_suffix(".json").read_text())
+    with np.load(npz_path) as z:
+        return Query(
+            query_id=provenance["query_id"],
+            frames=z["frames"],
+            actions=z["actions"],
+            predicted_rewards=z["predicted_rewards"],
+            predicted_reward_std=z["predicted_reward_std"],
+            start_frame=z["start_frame"],
+            provenance=provenance,
+        )
+
+
+def run(
+    config: SynthesisConfig,
+    *,
+    dynamics_dir: str | os.PathLike,
+    reward_dir: str | os.PathLike | None,
+    start_states: Any,
+    out_dir: str | os.PathLike,
+    callback: Callback | None = None,
+) -> list[Query]:
+    """The ``synthesize_queries`` job: load the checkpoints, synthesise, write the files.
+
+    ``start_states``: a :class:`TrajectorySource` or a directory / list of npz trajectories
+    (held-out demonstrations). ``reward_dir`` may be None only for ``objective='random'``.
+    """
+    from models import checkpoint  # the checkpoint format belongs to the model code
+
+    config.validate()
+    out = Path(out_dir)
+    (out / "queries").mkdir(parents=True, exist_ok=True)
+    dynamics = checkpoint.load_dynamics(dynamics_dir)
+    reward = None if reward_dir is None else checkpoint.load_reward_ensemble(reward_dir)
+    versions = {"dynamics": model_version(dynamics), "reward": model_version(reward)}
+    resolved = {
+        "config": to_dict(config),
+        "dynamics_dir": str(dynamics_dir),
+        "reward_dir": None if reward_dir is None else str(reward_dir),
+        "dynamics_version": versions["dynamics"],
+        "reward_version": versions["reward"],
+    }
+    _write_atomic(out / "config.json", lambda f: json.dump(resolved, f, indent=2), mode="w")
+    queries = synthesize(
+        config, dynamics, reward, start_states, callback=callback, versions=versions
+    )
+    index = []
+    for q in queries:
+        npz, meta = save_query(q, out / "queries")
+        index.append(
+            {
+                "id": q.query_id,
+                "npz": str(npz.relative_to(out)),
+                "provenance": str(meta.relative_to(out)),
+            }
+        )
+    _write_atomic(out / "queries.json", lambda f: json.dump(index, f, indent=2), mode="w")
+    return queries
