@@ -74,9 +74,9 @@ def action_statistics(actions: np.ndarray) -> dict[str, int]:
     ``noop_count``: steps whose action is all zeros; ``action_changes``: steps whose action
     differs from the previous one; ``distinct_actions``: different actions used.
     """
-    a = np.asarray(actions, dtype=np.float64).reshape(len(actions), -1)
-    if len(a) == 0:
+    if len(actions) == 0:
         return {"noop_count": 0, "action_changes": 0, "distinct_actions": 0}
+    a = np.asarray(actions, dtype=np.float64).reshape(len(actions), -1)
     noop = int(np.all(np.abs(a) < NOOP_TOLERANCE, axis=1).sum())
     changes = int(np.any(np.abs(np.diff(a, axis=0)) > NOOP_TOLERANCE, axis=1).sum())
     distinct = len(np.unique(np.round(a, 4), axis=0))

@@ -10,6 +10,7 @@ Browser pages render the same error as HTML (see ``backend.pages``).
 
 from __future__ import annotations
 
+import logging
 from http import HTTPStatus
 from typing import Any
 
@@ -18,6 +19,8 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from pydantic import BaseModel
 from starlette.exceptions import HTTPException as StarletteHTTPException
+
+log = logging.getLogger("request3d")
 
 
 class ErrorBody(BaseModel):
@@ -140,6 +143,14 @@ def install_error_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(Exception)
     async def _internal_error(request: Request, exc: Exception) -> JSONResponse:
+        request_id = getattr(request.state, "request_id", None)
+        log.error("internal error in request %s", request_id, exc_info=exc)
+        # Starlette answers unhandled errors outside the other middleware, so the request id
+        # header is set here.
         return error_response(
-            request, 500, "internal_error", "Internal server error; the request id is in the log."
+            request,
+            500,
+            "internal_error",
+            "Internal server error; the request id is in the log.",
+            headers={"X-Request-ID": request_id} if request_id else None,
         )
