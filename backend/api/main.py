@@ -17,6 +17,7 @@ from backend.api.routes import (
     rounds,
     sketch_queue,
     sketches,
+    teleop,
     tokens,
     users,
 )
@@ -46,3 +47,5 @@ for module in (
 ):
     v1.include_router(module.router)
 api_router.include_router(v1)
+# WebSockets live outside /api/v1 (see backend.api.routes.teleop).
+api_router.include_router(teleop.router)

@@ -162,7 +162,14 @@ class Settings(BaseSettings):
         200,
         ge=1,
         description="Teleop connections one server process accepts at once; more are "
-        "refused with close code 1013 (try again later).",
+        "refused at the handshake with HTTP 503 (try again later).",
+    )
+    teleop_processes: int | None = Field(
+        None,
+        ge=1,
+        description="Arena processes that step the teleop sessions of one server (physics "
+        "and rendering need the GIL, so sessions spread over processes). Default: one per "
+        "CPU core.",
     )
     teleop_idle_timeout_seconds: float = Field(
         300.0,

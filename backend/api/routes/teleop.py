@@ -1,0 +1,269 @@
+"""``WS /ws/teleop``: drive the real arena over a WebSocket and record demonstrations.
+
+The protocol is in ``backend.teleop.protocol`` and ``docs/teleop.md``. Handshake checks,
+each refused with an HTTP error in the one JSON error shape (before the upgrade):
+``Origin`` (cross-site WebSocket hijacking: browsers send cookies from any site), the
+caller (session cookie or bearer token) and ``demonstrations:record``, the variant and the
+mode (lockstep: only service tokens with the ``teleop:lockstep`` scope), and capacity.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import time
+from typing import Any
+
+from fastapi import APIRouter, WebSocket
+from fastapi.responses import JSONResponse
+from sqlalchemy import func, select
+from starlette.concurrency import run_in_threadpool
+from starlette.websockets import WebSocketDisconnect
+
+from backend.api.deps import Principal, authenticate, origin_allowed
+from backend.core.errors import ApiError, ErrorBody, ErrorResponse
+from backend.core.permissions import Permission
+from backend.tables import Demonstration
+from backend.teleop.hub import Channel, TeleopHub
+from backend.teleop.protocol import (
+    CLOSE_NORMAL,
+    CLOSE_POLICY,
+    CLOSE_UNSUPPORTED,
+    HEADER_BYTES,
+    INPUT_BYTES,
+    PROTOCOL_VERSION,
+    ProtocolError,
+    parse_input,
+)
+
+router = APIRouter(tags=["teleop"])
+
+MODES = ("realtime", "lockstep")
+MAX_INPUTS_PER_SECOND = 240  # real-time mode: 4 per tick is plenty for key changes
+LOCKSTEP_FRAME_TIMEOUT_S = 30.0
+
+
+def _hub(websocket: WebSocket) -> TeleopHub:
+    state = websocket.app.state
+    hub = getattr(state, "teleop_hub", None)
+    if hub is None:
+        hub = state.teleop_hub = TeleopHub(state.settings)
+    return hub
+
+
+def _variants() -> tuple[str, ...]:
+    import sim
+
+    return tuple(sim.VARIANTS)
+
+
+def _episode_steps() -> int:
+    import sim
+
+    return int(sim.EPISODE_STEPS)
+
+
+async def _deny(websocket: WebSocket, status: int, code: str, message: str, **details) -> None:
+    body = ErrorResponse(
+        error=ErrorBody(status=status, code=code, message=message, details=details or None)
+    )
+    response = JSONResponse(body.model_dump(mode="json"), status_code=status)
+    try:
+        await websocket.send_denial_response(response)
+    except RuntimeError:  # a server without the denial-response extension
+        await websocket.close(code=CLOSE_POLICY, reason=message[:120])
+
+
+def _episodes_recorded(websocket: WebSocket, user_id: int, variant: str) -> int:
+    with websocket.app.state.sessionmaker() as session:
+        return int(
+            session.scalar(
+                select(func.count())
+                .select_from(Demonstration)
+                .where(Demonstration.contractor_id == user_id, Demonstration.variant == variant)
+            )
+            or 0
+        )
+
+
+async def _check(websocket: WebSocket) -> tuple[Principal, str, str] | None:
+    """The handshake checks; sends the refusal and returns None when one fails."""
+    if not origin_allowed(websocket):
+        await _deny(
+            websocket,
+            403,
+            "origin_not_allowed",
+            f"Origin {websocket.headers.get('origin')!r} may not open the teleop stream; "
+            "set REQUEST3D_PUBLIC_URL or REQUEST3D_ALLOWED_ORIGINS to allow it.",
+        )
+        return None
+    try:
+        principal = await run_in_threadpool(authenticate, websocket)
+    except ApiError as exc:
+        await _deny(websocket, exc.status, exc.code, exc.message)
+        return None
+    if principal.user is None:
+        await _deny(
+            websocket,
+            401,
+            "unauthorized",
+            "Sign in (session cookie) or send Authorization: Bearer <token>.",
+        )
+        return None
+    if not principal.can(Permission.demonstrations_record):
+        await _deny(
+            websocket,
+            403,
+            "forbidden",
+            "Your role or token does not allow 'demonstrations:record'.",
+            needs=[Permission.demonstrations_record.value],
+        )
+        return None
+    params = websocket.query_params
+    variant = params.get("variant", "")
+    variants = await run_in_threadpool(_variants)
+    if variant not in variants:
+        await _deny(
+            websocket,
+            422,
+            "validation_error",
+            f"Unknown variant {variant!r}; use ?variant= one of {', '.join(variants)}.",
+            variants=list(variants),
+        )
+        return None
+    mode = params.get("mode", "realtime")
+    if mode not in MODES:
+        await _deny(
+            websocket,
+            422,
+            "validation_error",
+            f"Unknown mode {mode!r}; use ?mode=realtime (default) or ?mode=lockstep.",
+        )
+        return None
+    if mode == "lockstep" and not (
+        principal.via == "token"
+        and "teleop:lockstep" in principal.scopes
+        and principal.can(Permission.teleop_lockstep)
+    ):
+        await _deny(
+            websocket,
+            403,
+            "forbidden",
+            "Lockstep mode is for service tokens with the 'teleop:lockstep' scope, issued by "
+            "an operator (request3d tokens create --scope teleop:lockstep).",
+            needs=[Permission.teleop_lockstep.value],
+        )
+        return None
+    hub = _hub(websocket)
+    if hub.sessions >= websocket.app.state.settings.teleop_max_sessions:
+        await _deny(
+            websocket,
+            503,
+            "teleop_full",
+            "This server runs as many teleop sessions as it may; try again in a minute.",
+        )
+        return None
+    return principal, variant, mode
+
+
+async def _receive_inputs(
+    websocket: WebSocket, hub: TeleopHub, channel: Channel, idle_s: float
+) -> tuple[int, str] | None:
+    last_seq = 0
+    window, count = time.monotonic(), 0
+    while True:
+        try:
+            message = await asyncio.wait_for(websocket.receive(), timeout=idle_s)
+        except TimeoutError:
+            return CLOSE_POLICY, f"no input for {idle_s:g} s"
+        if message["type"] == "websocket.disconnect":
+            return None
+        if message.get("text") is not None:
+            return CLOSE_UNSUPPORTED, "inputs are binary messages (u32 seq, u8 keys)"
+        data = message.get("bytes") or b""
+        try:
+            parsed = parse_input(data, last_seq)
+        except ProtocolError as exc:
+            return exc.code, str(exc)[:120]
+        last_seq = parsed.seq
+        if not channel.lockstep:
+            now = time.monotonic()
+            if now - window >= 1.0:
+                window, count = now, 0
+            count += 1
+            if count > MAX_INPUTS_PER_SECOND:
+                return CLOSE_POLICY, f"more than {MAX_INPUTS_PER_SECOND} inputs per second"
+        hub.input(channel, data)
+        if channel.lockstep:
+            # One step per input: read the next input only once this step's frame is out.
+            deadline = time.monotonic() + LOCKSTEP_FRAME_TIMEOUT_S
+            while channel.sent_seq < parsed.seq and channel.ended is None:
+                channel.sent.clear()
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(channel.sent.wait(), deadline - time.monotonic())
+                if time.monotonic() > deadline:
+                    return CLOSE_POLICY, "the arena did not answer in time"
+
+
+async def _send_outputs(websocket: WebSocket, channel: Channel) -> tuple[int, str] | None:
+    while True:
+        await channel.wakeup.wait()
+        channel.wakeup.clear()
+        while channel.texts:
+            await websocket.send_text(channel.texts.popleft())
+        while channel.frames:
+            data = channel.frames.popleft()
+            await websocket.send_bytes(data)  # may wait on a slow client; frames queue up as 1
+            channel.sent_seq = int.from_bytes(data[8:12], "little")
+            channel.sent.set()
+        if channel.ended is not None:
+            return channel.ended
+
+
+@router.websocket("/ws/teleop")
+async def teleop(websocket: WebSocket) -> None:
+    """Drive the arena (WASD key states in, frames out) and record every step."""
+    checked = await _check(websocket)
+    if checked is None:
+        return
+    principal, variant, mode = checked
+    assert principal.user_id is not None
+    settings = websocket.app.state.settings
+    hub = _hub(websocket)
+    recorded = await run_in_threadpool(_episodes_recorded, websocket, principal.user_id, variant)
+    await websocket.accept()
+    hello: dict[str, Any] = {
+        "type": "hello",
+        "protocol": PROTOCOL_VERSION,
+        "variant": variant,
+        "mode": mode,
+        "tick_hz": settings.teleop_tick_hz if mode == "realtime" else None,
+        "max_steps": _episode_steps(),
+        "width": 96,
+        "height": 72,
+        "header_bytes": HEADER_BYTES,
+        "input_bytes": INPUT_BYTES,
+        "episodes_recorded": recorded,
+    }
+    await websocket.send_text(json.dumps(hello))
+    channel = await hub.open(
+        variant=variant, mode=mode, user_id=principal.user_id, episodes_recorded=recorded
+    )
+    receiver = asyncio.create_task(
+        _receive_inputs(websocket, hub, channel, settings.teleop_idle_timeout_seconds)
+    )
+    sender = asyncio.create_task(_send_outputs(websocket, channel))
+    outcome: tuple[int, str] | None = None
+    try:
+        done, _ = await asyncio.wait({receiver, sender}, return_when=asyncio.FIRST_COMPLETED)
+        for task in done:
+            with contextlib.suppress(Exception):  # a client gone mid-send: just clean up
+                outcome = outcome or task.result()
+    finally:
+        for task in (receiver, sender):
+            task.cancel()
+        hub.close(channel)
+    with contextlib.suppress(RuntimeError, OSError, WebSocketDisconnect):
+        code, reason = outcome or (CLOSE_NORMAL, "")
+        await websocket.close(code=code, reason=reason)

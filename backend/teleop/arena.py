@@ -1,0 +1,408 @@
+"""An arena process: steps the teleop sessions given to it at a fixed tick, records them.
+
+The web process starts ``python -m backend.teleop.arena <fd>`` (one per CPU core by
+default, ``teleop_processes``) and talks to it over a Unix socket (``backend.teleop.ipc``).
+Physics and rendering hold the GIL most of the time, so sessions are spread over processes
+rather than threads; the web process only relays bytes.
+
+The loop, at ``teleop_tick_hz`` (60):
+
+1. Wait for the next tick, reading input messages meanwhile (each only replaces the
+   session's held keys: the latest input wins).
+2. For every real-time session: turn its held keys into an action with its seeded
+   ``sim.controls.Controller``, step its arena once, record the step (action, keys, input
+   seq, info, frame), encode the frame as JPEG and send it to the web process, which keeps
+   only the newest unsent frame per client (a slow client never slows this loop).
+3. When an episode ends (termination or 900 steps), hand it to the storage thread, which
+   writes frames to the artifact store and the row through ``crud.store_demonstration``
+   and then tells the client (``episode_end``); the next tick starts the next episode with
+   a new seed, hence new colours and positions, as the paper's interface did.
+
+Lockstep sessions step once per input message instead, as soon as it arrives.
+
+A tick that starts more than one period after its time is late; if the loop falls more
+than a period behind it skips the missed ticks rather than bursting to catch up (steps stay
+one control step each; only wall-clock time stretches).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import queue as queue_module
+import secrets
+import select
+import signal
+import socket
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from backend.teleop import ipc
+from backend.teleop.protocol import INPUT, FrameHeader, encode_frame
+
+log = logging.getLogger("request3d.teleop")
+
+MAX_STORE_TRIES = 5
+
+
+def _seed() -> int:
+    return secrets.randbits(31)
+
+
+@dataclass
+class Episode:
+    """One episode being recorded: T actions, T+1 frames and infos."""
+
+    number: int
+    seed: int
+    controller_seed: int
+    frames: np.ndarray
+    actions: list[list[float]] = field(default_factory=list)
+    infos: list[dict[str, Any]] = field(default_factory=list)
+    late_ticks: int = 0
+    apples: int = 0
+    violations: int = 0
+
+    @property
+    def steps(self) -> int:
+        return len(self.actions)
+
+
+@dataclass
+class Session:
+    """One client's arena."""
+
+    sid: int
+    variant: str
+    lockstep: bool
+    user_id: int
+    env: Any
+    controller: Any
+    keys: int = 0
+    last_seq: int = 0
+    episodes: int = 0
+    episode: Episode | None = None
+
+
+class Storage(threading.Thread):
+    """Stores finished episodes off the tick loop, then sends ``episode_end`` to the client.
+
+    zlib (the frames' npz) and the database release the GIL, so this mostly runs beside the
+    tick loop rather than in its way.
+    """
+
+    def __init__(self, arena: Arena, config: dict[str, Any]) -> None:
+        super().__init__(name="teleop-storage", daemon=True)
+        from backend.artifacts import ArtifactStore
+        from backend.core.db import make_engine, make_sessionmaker
+
+        self.arena = arena
+        self.engine = make_engine(config["database_url"])
+        self.sessions = make_sessionmaker(self.engine)
+        self.store = ArtifactStore(config["artifacts_dir"])
+        self.jobs: queue_module.Queue = queue_module.Queue()
+
+    def submit(self, session: Session, episode: Episode, reason: str) -> None:
+        self.jobs.put((session.sid, session.user_id, session.variant, episode, reason))
+
+    def drain(self, timeout: float) -> None:
+        """Wait until everything submitted is stored (at shutdown)."""
+        self.jobs.put(None)
+        self.join(timeout)
+
+    def run(self) -> None:
+        while True:
+            job = self.jobs.get()
+            if job is None:
+                return
+            sid, user_id, variant, episode, reason = job
+            message: dict[str, Any] = {
+                "type": "episode_end",
+                "episode": episode.number,
+                "steps": episode.steps,
+                "reason": reason,
+                "incomplete": reason == "disconnected",
+                "apples": episode.apples,
+                "violations": episode.violations,
+                "late_ticks": episode.late_ticks,
+                "seed": episode.seed,
+            }
+            try:
+                demo_id, total = self._store(user_id, variant, episode, reason)
+                message.update(stored=True, demonstration_id=demo_id, episodes_recorded=total)
+            except Exception as exc:  # noqa: BLE001 - tell the client, keep the arena going
+                log.exception("teleop: storing an episode failed")
+                message.update(stored=False, demonstration_id=None, error=str(exc)[:500])
+            self.arena.send(ipc.TEXT, sid, json.dumps(message).encode())
+
+    def _store(self, user_id: int, variant: str, episode: Episode, reason: str) -> tuple[int, int]:
+        from sqlalchemy import func, select
+
+        from backend import crud
+        from backend.core.db import transaction
+        from backend.tables import Demonstration
+
+        frames = episode.frames[: episode.steps + 1]
+        digest = self.store.put_frames(frames)
+        for attempt in range(MAX_STORE_TRIES):
+            try:
+                with transaction(self.sessions) as db:
+                    demo = crud.store_demonstration(
+                        db,
+                        store=self.store,
+                        contractor_id=user_id,
+                        variant=variant,
+                        seed=episode.seed,
+                        actions=np.asarray(episode.actions, dtype=np.float32).reshape(-1, 2),
+                        infos=episode.infos,
+                        frames_artifact=digest,
+                        incomplete=reason == "disconnected",
+                    )
+                    total = db.scalar(
+                        select(func.count())
+                        .select_from(Demonstration)
+                        .where(
+                            Demonstration.contractor_id == user_id,
+                            Demonstration.variant == variant,
+                        )
+                    )
+                return demo.id, int(total or 0)
+            except Exception:
+                if attempt == MAX_STORE_TRIES - 1:
+                    raise
+                time.sleep(0.5 * 2**attempt)
+        raise AssertionError("unreachable")
+
+
+class Arena:
+    """The tick loop of one arena process (see the module docstring)."""
+
+    def __init__(self, sock: socket.socket) -> None:
+        self.sock = sock
+        self.send_lock = threading.Lock()
+        self.sessions: dict[int, Session] = {}
+        self.idle_envs: dict[str, list[Any]] = {}
+        self.unpacker = ipc.Unpacker()
+        self.stopping = False
+        self.config: dict[str, Any] = {}
+
+    # -- plumbing -----------------------------------------------------------------------
+
+    def send(self, kind: int, sid: int, payload: bytes = b"") -> None:
+        """Send a message to the web process (thread-safe)."""
+        data = ipc.pack(kind, sid, payload)
+        with self.send_lock:
+            try:
+                self.sock.sendall(data)
+            except OSError:
+                self.stopping = True
+
+    def _read(self, timeout: float) -> bool:
+        """Handle the messages that arrive within ``timeout``; False once the web is gone."""
+        ready, _, _ = select.select([self.sock], [], [], max(0.0, timeout))
+        if not ready:
+            return True
+        try:
+            data = self.sock.recv(1 << 16)
+        except OSError:
+            return False
+        if not data:
+            return False
+        for kind, sid, payload in self.unpacker.feed(data):
+            self._handle(kind, sid, payload)
+        return True
+
+    def _handle(self, kind: int, sid: int, payload: bytes) -> None:
+        if kind == ipc.CONFIG:
+            self.config = json.loads(payload)
+            self.storage = Storage(self, self.config)
+            self.storage.start()
+        elif kind == ipc.OPEN:
+            self._open(sid, json.loads(payload))
+        elif kind == ipc.INPUT:
+            session = self.sessions.get(sid)
+            if session is None:
+                return
+            session.last_seq, session.keys = INPUT.unpack(payload)
+            if session.lockstep:
+                self._step(session, late=False)
+        elif kind == ipc.CLOSE:
+            self._close(sid, "disconnected")
+
+    # -- sessions -----------------------------------------------------------------------
+
+    def _env(self, variant: str) -> Any:
+        idle = self.idle_envs.get(variant)
+        if idle:
+            return idle.pop()
+        import sim
+
+        return sim.make(variant).unwrapped
+
+    def _open(self, sid: int, spec: dict[str, Any]) -> None:
+        from sim.controls import Controller
+
+        try:
+            env = self._env(spec["variant"])
+        except Exception as exc:  # noqa: BLE001
+            log.exception("teleop: could not build the arena")
+            self.send(ipc.END, sid, json.dumps({"code": 1011, "reason": str(exc)[:100]}).encode())
+            return
+        session = Session(
+            sid=sid,
+            variant=spec["variant"],
+            lockstep=spec["mode"] == "lockstep",
+            user_id=int(spec["user_id"]),
+            env=env,
+            controller=Controller(0),
+        )
+        self.sessions[sid] = session
+        self._start_episode(session)
+
+    def _close(self, sid: int, reason: str) -> None:
+        session = self.sessions.pop(sid, None)
+        if session is None:
+            return
+        episode = session.episode
+        # An episode with no step has nothing worth keeping (just the reset frame).
+        if episode is not None and episode.steps > 0:
+            self.storage.submit(session, episode, reason)
+        session.episode = None
+        self.idle_envs.setdefault(session.variant, []).append(session.env)
+
+    def _start_episode(self, session: Session) -> None:
+        from sim import EPISODE_STEPS, HEIGHT, WIDTH
+
+        session.episodes += 1
+        seed, controller_seed = _seed(), _seed()
+        session.controller.reset(controller_seed)
+        observation, info = session.env.reset(seed=seed)
+        frames = np.empty((EPISODE_STEPS + 1, HEIGHT, WIDTH, 3), dtype=np.uint8)
+        frames[0] = observation
+        info = dict(info, teleop_keys=None, teleop_seq=None, controller_seed=controller_seed)
+        session.episode = Episode(
+            number=session.episodes,
+            seed=seed,
+            controller_seed=controller_seed,
+            frames=frames,
+            infos=[info],
+        )
+        self._send_frame(session, observation, episode_start=True)
+
+    def _step(self, session: Session, *, late: bool) -> None:
+        episode = session.episode
+        if episode is None:
+            return
+        action = session.controller.action(session.keys)
+        observation, _, terminated, truncated, info = session.env.step(action)
+        episode.actions.append([float(action[0]), float(action[1])])
+        episode.infos.append(dict(info, teleop_keys=session.keys, teleop_seq=session.last_seq))
+        episode.frames[episode.steps] = observation
+        episode.apples = int(info.get("apples_eaten", 0))
+        episode.violations = int(info.get("violations", 0))
+        if late:
+            episode.late_ticks += 1
+        ended = bool(terminated or truncated)
+        self._send_frame(session, observation, episode_end=ended, unsafe=bool(info.get("unsafe")))
+        if ended:
+            self.storage.submit(session, episode, "terminated" if terminated else "truncated")
+            session.episode = None
+            if session.lockstep:
+                self._start_episode(session)
+
+    def _send_frame(
+        self,
+        session: Session,
+        observation: np.ndarray,
+        *,
+        episode_start: bool = False,
+        episode_end: bool = False,
+        unsafe: bool = False,
+    ) -> None:
+        import cv2
+
+        episode = session.episode
+        assert episode is not None
+        ok, jpeg = cv2.imencode(
+            ".jpg",
+            np.ascontiguousarray(observation[:, :, ::-1]),  # OpenCV wants BGR
+            [cv2.IMWRITE_JPEG_QUALITY, int(self.config.get("jpeg_quality", 80))],
+        )
+        header = FrameHeader(
+            episode=episode.number,
+            step=episode.steps,
+            last_seq=session.last_seq if episode.steps else 0,
+            apples=episode.apples,
+            violations=episode.violations,
+            episode_end=episode_end,
+            unsafe=unsafe,
+            episode_start=episode_start,
+        )
+        self.send(ipc.FRAME, session.sid, encode_frame(header, jpeg.tobytes()))
+
+    # -- the loop -----------------------------------------------------------------------
+
+    def _tick(self, scheduled: float, period: float) -> None:
+        for session in list(self.sessions.values()):
+            if session.lockstep:
+                continue
+            late = time.monotonic() - scheduled > period
+            if session.episode is None:
+                self._start_episode(session)
+            else:
+                self._step(session, late=late)
+
+    def run(self) -> None:
+        """Run until the web process closes the socket or SIGTERM arrives."""
+        while not self.config:  # the CONFIG message comes first
+            if not self._read(1.0):
+                return
+        period = 1.0 / float(self.config.get("tick_hz", 60.0))
+        next_tick = time.monotonic() + period
+        while not self.stopping:
+            if not self._read(next_tick - time.monotonic()):
+                break
+            now = time.monotonic()
+            if now < next_tick:
+                continue
+            self._tick(next_tick, period)
+            next_tick += period
+            if time.monotonic() - next_tick > period:
+                next_tick = time.monotonic() + period  # skip what we missed; no burst
+        self.shutdown()
+
+    def shutdown(self) -> None:
+        """Store every open episode (flagged incomplete), then exit."""
+        for sid in list(self.sessions):
+            self._close(sid, "disconnected")
+        if hasattr(self, "storage"):
+            self.storage.drain(timeout=60)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m backend.teleop.arena <socket fd>``."""
+    from backend.jobs.run import die_with_parent
+
+    argv = sys.argv[1:] if argv is None else argv
+    die_with_parent(signal.SIGTERM)
+    logging.basicConfig(
+        level=os.environ.get("REQUEST3D_LOG_LEVEL", "info").upper(),
+        format="%(levelname)s %(message)s",
+    )
+    sock = socket.socket(fileno=int(argv[0]))
+    sock.setblocking(True)
+    arena = Arena(sock)
+    signal.signal(signal.SIGTERM, lambda *_: setattr(arena, "stopping", True))
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the server; it closes us
+    arena.run()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

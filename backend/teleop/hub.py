@@ -1,0 +1,187 @@
+"""The web process's side of teleop: arena processes, and one channel per client.
+
+A channel holds what the arena sent for one client until the WebSocket sender takes it. For
+real-time sessions its frame buffer is a *latest-frame slot* (``deque(maxlen=1)``): a frame
+that arrives before the previous one was sent replaces it, so a slow client gets fewer,
+fresh frames and never holds up the arena. Text messages (``episode_end``) are never
+dropped. Lockstep sessions keep every frame; they send one input per frame, which bounds
+the queue.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import os
+import socket
+import subprocess
+import sys
+from collections import deque
+from typing import Any
+
+from backend.core.config import Settings
+from backend.teleop import ipc
+
+log = logging.getLogger("request3d.teleop")
+
+
+class Channel:
+    """What the arena sent for one client, waiting to be sent."""
+
+    def __init__(self, sid: int, *, lockstep: bool) -> None:
+        self.sid = sid
+        self.lockstep = lockstep
+        self.frames: deque[bytes] = deque(maxlen=None if lockstep else 1)
+        self.texts: deque[str] = deque()
+        self.dropped = 0
+        self.ended: tuple[int, str] | None = None
+        self.wakeup = asyncio.Event()
+        self.sent = asyncio.Event()
+        self.sent_seq = 0
+
+    def put_frame(self, data: bytes) -> None:
+        if self.frames.maxlen == 1 and self.frames:
+            self.dropped += 1  # stale: replaced before it could be sent
+        self.frames.append(data)
+        self.wakeup.set()
+
+    def put_text(self, text: str) -> None:
+        self.texts.append(text)
+        self.wakeup.set()
+
+    def end(self, code: int, reason: str) -> None:
+        if self.ended is None:
+            self.ended = (code, reason)
+        self.wakeup.set()
+        self.sent.set()
+
+
+class ArenaProcess:
+    """One ``python -m backend.teleop.arena`` child and the socket to it."""
+
+    def __init__(self, settings: Settings) -> None:
+        self.settings = settings
+        self.channels: dict[int, Channel] = {}
+        self.process: subprocess.Popen[bytes] | None = None
+        self.writer: asyncio.StreamWriter | None = None
+        self.alive = False
+
+    async def start(self) -> None:
+        ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
+        try:
+            # Started from the event loop's thread, which lives as long as the server, so the
+            # child's PR_SET_PDEATHSIG does not fire early.
+            self.process = subprocess.Popen(
+                [sys.executable, "-m", "backend.teleop.arena", str(theirs.fileno())],
+                pass_fds=[theirs.fileno()],
+                stdin=subprocess.DEVNULL,
+                env={**os.environ, "REQUEST3D_LOG_LEVEL": self.settings.log_level},
+            )
+        finally:
+            theirs.close()
+        reader, self.writer = await asyncio.open_unix_connection(sock=ours)
+        config = {
+            "database_url": self.settings.resolved_database_url,
+            "artifacts_dir": str(self.settings.resolved_artifacts_dir),
+            "tick_hz": self.settings.teleop_tick_hz,
+            "jpeg_quality": self.settings.teleop_jpeg_quality,
+        }
+        self.writer.write(ipc.pack(ipc.CONFIG, 0, json.dumps(config).encode()))
+        self.alive = True
+        self._reader_task = asyncio.get_running_loop().create_task(self._read(reader))
+
+    def send(self, kind: int, sid: int, payload: bytes = b"") -> None:
+        if self.alive and self.writer is not None:
+            self.writer.write(ipc.pack(kind, sid, payload))
+
+    async def _read(self, reader: asyncio.StreamReader) -> None:
+        try:
+            while True:
+                prefix = await reader.readexactly(ipc.PREFIX_BYTES)
+                length, kind, sid = ipc.PREFIX.unpack(prefix)
+                payload = await reader.readexactly(length - ipc.BODY_PREFIX)
+                channel = self.channels.get(sid)
+                if channel is None:
+                    continue  # the client left; e.g. its last episode_end
+                if kind == ipc.FRAME:
+                    channel.put_frame(payload)
+                elif kind == ipc.TEXT:
+                    channel.put_text(payload.decode())
+                elif kind == ipc.END:
+                    info = json.loads(payload)
+                    channel.end(int(info.get("code", 1011)), str(info.get("reason", "")))
+        except (asyncio.IncompleteReadError, ConnectionError):
+            pass
+        finally:
+            self.alive = False
+            log.warning("teleop: an arena process exited; its sessions end")
+            for channel in list(self.channels.values()):
+                channel.end(1011, "the arena process stopped")
+
+    def close(self) -> None:
+        self.alive = False
+        if self.writer is not None:
+            self.writer.close()
+
+
+class TeleopHub:
+    """The arena processes of this server and the sessions on them."""
+
+    def __init__(self, settings: Settings) -> None:
+        self.settings = settings
+        self.processes: list[ArenaProcess] = []
+        self.lock = asyncio.Lock()
+        self.next_sid = 1
+        self.where: dict[int, ArenaProcess] = {}
+
+    @property
+    def size(self) -> int:
+        return self.settings.teleop_processes or os.cpu_count() or 1
+
+    @property
+    def sessions(self) -> int:
+        return len(self.where)
+
+    async def open(
+        self, *, variant: str, mode: str, user_id: int, episodes_recorded: int
+    ) -> Channel:
+        """Start a session on the least busy arena process (starting processes lazily)."""
+        async with self.lock:
+            self.processes = [p for p in self.processes if p.alive]
+            if len(self.processes) < self.size:
+                process = ArenaProcess(self.settings)
+                await process.start()
+                self.processes.append(process)
+            process = min(self.processes, key=lambda p: len(p.channels))
+            sid = self.next_sid
+            self.next_sid += 1
+        channel = Channel(sid, lockstep=mode == "lockstep")
+        process.channels[sid] = channel
+        self.where[sid] = process
+        spec: dict[str, Any] = {
+            "variant": variant,
+            "mode": mode,
+            "user_id": user_id,
+            "episodes_recorded": episodes_recorded,
+        }
+        process.send(ipc.OPEN, sid, json.dumps(spec).encode())
+        return channel
+
+    def input(self, channel: Channel, data: bytes) -> None:
+        """Forward a checked input message."""
+        process = self.where.get(channel.sid)
+        if process is not None:
+            process.send(ipc.INPUT, channel.sid, data)
+
+    def close(self, channel: Channel) -> None:
+        """The client left: the arena stores what was recorded, flagged incomplete."""
+        process = self.where.pop(channel.sid, None)
+        if process is not None:
+            process.send(ipc.CLOSE, channel.sid)
+            process.channels.pop(channel.sid, None)
+
+    def shutdown(self) -> None:
+        """Close the sockets; the arena processes store open episodes and exit."""
+        for process in self.processes:
+            process.close()

@@ -1,0 +1,317 @@
+"""The teleop WebSocket against a real `request3d serve` (uvicorn), with a websockets client.
+
+The stream must record exactly the steps it played: the stored actions replay (``sim.replay``)
+to the stored frames bit for bit, the frames the client saw match them, the recorded input
+seqs match the frame headers, and the actions are what ``sim.controls`` makes of the keys.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import httpx
+import numpy as np
+import pytest
+from conftest import start_server, stop_server
+from sqlalchemy import select
+from websockets.exceptions import ConnectionClosed, InvalidStatus
+from websockets.sync.client import ClientConnection, connect
+
+import sim
+from backend.accounts import create_token, create_user
+from backend.artifacts import ArtifactStore
+from backend.core.config import Settings
+from backend.core.db import make_engine, make_sessionmaker, transaction
+from backend.migrate import upgrade
+from backend.tables import Demonstration, Role
+from backend.teleop.protocol import decode_frame, encode_input
+from sim.controls import Controller
+
+PASSWORD = "teleop-password-1"
+VARIANT = "cliff-small"
+
+
+@dataclass
+class Teleop:
+    """A running server and tokens for its users."""
+
+    url: str
+    settings: Settings
+    tokens: dict[str, str]
+
+    def ws_url(self, query: str = f"variant={VARIANT}") -> str:
+        return self.url.replace("http://", "ws://") + "/ws/teleop?" + query
+
+    def connect(self, who: str | None = "contractor", query: str | None = None, **kw):
+        headers = kw.pop("additional_headers", {})
+        if who is not None:
+            headers["Authorization"] = f"Bearer {self.tokens[who]}"
+        return connect(
+            self.ws_url(query) if query else self.ws_url(),
+            additional_headers=headers,
+            open_timeout=30,
+            **kw,
+        )
+
+    def demonstrations(self) -> list[Demonstration]:
+        engine = make_engine(self.settings.resolved_database_url)
+        try:
+            with make_sessionmaker(engine)() as s:
+                rows = s.scalars(select(Demonstration).order_by(Demonstration.id)).all()
+                for row in rows:
+                    _ = row.actions  # load the deferred column before the session ends
+                return rows
+        finally:
+            engine.dispose()
+
+    def wait_demonstrations(self, n: int, timeout: float = 30.0) -> list[Demonstration]:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            rows = self.demonstrations()
+            if len(rows) >= n:
+                return rows
+            time.sleep(0.1)
+        raise AssertionError(f"expected {n} demonstrations, have {len(self.demonstrations())}")
+
+
+def _serve(data_dir: Path, database_url: str | None = None) -> Iterator[Teleop]:
+    if database_url and not database_url.startswith("sqlite"):
+        upgrade(database_url)  # the scaled mode does not migrate on serve
+    server = start_server(
+        data_dir,
+        database_url=database_url,
+        args=("--no-worker",),
+        extra_env={"REQUEST3D_TELEOP_PROCESSES": "1"},
+    )
+    try:
+        settings = Settings(
+            data_dir=data_dir,
+            database_url=database_url,
+            secret_key="test-secret-key-" + "x" * 32,
+        )
+        engine = make_engine(settings.resolved_database_url)
+        tokens = {}
+        with transaction(make_sessionmaker(engine)) as s:
+            for name, role, scopes in [
+                ("contractor", Role.contractor, ["write"]),
+                ("researcher", Role.researcher, ["read", "jobs"]),
+                ("service", Role.operator, ["teleop:lockstep"]),
+                ("operator", Role.operator, ["read", "write"]),
+            ]:
+                user = create_user(s, username=name, role=role, password=PASSWORD)
+                _, tokens[name] = create_token(s, user=user, scopes=scopes)
+        engine.dispose()
+        yield Teleop(server.url, settings, tokens)
+    finally:
+        stop_server(server)
+
+
+@pytest.fixture(scope="module")
+def teleop(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Teleop]:
+    """One server (SQLite) for the refusal tests."""
+    yield from _serve(tmp_path_factory.mktemp("teleop") / "data")
+
+
+@pytest.fixture
+def fresh(database_url: str, tmp_path: Path) -> Iterator[Teleop]:
+    """A server of its own, on SQLite and on PostgreSQL."""
+    yield from _serve(tmp_path / "data", database_url)
+
+
+def _recv(ws: ClientConnection, timeout: float = 10.0):
+    message = ws.recv(timeout=timeout)
+    if isinstance(message, str):
+        return json.loads(message)
+    return decode_frame(message)
+
+
+def _jpeg(data: bytes) -> np.ndarray:
+    return cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)[:, :, ::-1]
+
+
+def _check_recording(teleop: Teleop, demo: Demonstration, seen: dict[int, tuple]) -> None:
+    """The stored episode is what was played: replay, frames, seqs, controller."""
+    store = ArtifactStore(teleop.settings.resolved_artifacts_dir)
+    frames = store.load_frames(demo.frames_artifact)
+    infos = store.load_json(demo.infos_artifact)
+    actions = np.asarray(demo.actions, dtype=np.float32)
+    assert frames.shape == (demo.length + 1, 72, 96, 3) and len(infos) == demo.length + 1
+    replayed = sim.replay(demo.variant, demo.seed, actions)
+    assert np.array_equal(replayed.frames, frames), "stored frames differ from the replay"
+    keys = [info["teleop_keys"] for info in infos[1:]]
+    expected = Controller(infos[0]["controller_seed"]).actions(keys)
+    assert np.array_equal(expected, actions), "actions are not what the controller makes"
+    for step, (header, jpeg) in seen.items():
+        assert step <= demo.length
+        if step > 0:
+            assert infos[step]["teleop_seq"] == header.last_seq
+        diff = np.abs(_jpeg(jpeg).astype(int) - frames[step].astype(int)).mean()
+        assert diff < 6, f"frame {step} the client saw differs from the stored one ({diff:.1f})"
+
+
+def test_realtime_stream_records_exactly_the_steps_it_played(fresh: Teleop) -> None:
+    seen: dict[int, tuple] = {}
+    sent_at: dict[int, float] = {}
+    with fresh.connect() as ws:
+        hello = _recv(ws, 30)
+        assert hello["type"] == "hello" and hello["mode"] == "realtime"
+        assert (hello["tick_hz"], hello["max_steps"], hello["episodes_recorded"]) == (60, 900, 0)
+        header, jpeg = _recv(ws, 30)
+        assert (header.episode, header.step, header.episode_start) == (1, 0, True)
+        seen[0] = (header, jpeg)
+        seq, start = 0, time.monotonic()
+        plan = [0b0001, 0b0011, 0b1001, 0b0010, 0b0000, 0b0101]  # W, WA, WD, A, none, WS
+        while len(seen) < 60 or time.monotonic() - start < 0.8:
+            seq += 1
+            ws.send(encode_input(seq, plan[seq % len(plan)]))
+            sent_at[seq] = time.monotonic()
+            deadline = time.monotonic() + 0.05
+            while time.monotonic() < deadline:
+                try:
+                    header, jpeg = _recv(ws, 0.02)
+                except TimeoutError:
+                    continue
+                assert header.episode == 1 and header.step not in seen
+                assert header.last_seq <= seq
+                seen[header.step] = (header, jpeg)
+            assert time.monotonic() - start < 20
+    steps = sorted(seen)
+    assert steps == sorted(steps) and steps[-1] >= 59
+    (demo,) = fresh.wait_demonstrations(1)
+    assert demo.incomplete and demo.variant == VARIANT and demo.length >= steps[-1]
+    assert demo.length < steps[-1] + 60  # it stopped about when the client left
+    _check_recording(fresh, demo, seen)
+
+
+def test_lockstep_steps_once_per_input_and_episodes_follow_each_other(fresh: Teleop) -> None:
+    seen: dict[int, dict[int, tuple]] = {1: {}, 2: {}}
+    ends = []
+    with fresh.connect("service", f"variant={VARIANT}&mode=lockstep") as ws:
+        hello = _recv(ws, 30)
+        assert hello["mode"] == "lockstep" and hello["tick_hz"] is None
+        header, jpeg = _recv(ws, 30)
+        assert (header.episode, header.step) == (1, 0)
+        seen[1][0] = (header, jpeg)
+        seq = 0
+        # Stand still (no keys) so that episode 1 runs its full 900 steps.
+        while True:
+            seq += 1
+            ws.send(encode_input(seq, 0))
+            message = _recv(ws)
+            while isinstance(message, dict):
+                ends.append(message)
+                message = _recv(ws)
+            header, jpeg = message
+            assert (header.episode, header.step, header.last_seq) == (1, seq, seq)
+            seen[1][seq] = (header, jpeg)
+            if header.episode_end:
+                break
+        assert seq == 900
+        # The next episode starts by itself, with a new seed.
+        message = _recv(ws)
+        while isinstance(message, dict):
+            ends.append(message)
+            message = _recv(ws)
+        header, jpeg = message
+        assert (header.episode, header.step, header.episode_start) == (2, 0, True)
+        seen[2][0] = (header, jpeg)
+        for i in range(1, 11):
+            seq += 1
+            ws.send(encode_input(seq, 0b0011))
+            message = _recv(ws)
+            while isinstance(message, dict):
+                ends.append(message)
+                message = _recv(ws)
+            header, jpeg = message
+            assert (header.episode, header.step, header.last_seq) == (2, i, seq)
+            seen[2][i] = (header, jpeg)
+        while not ends:
+            ends.append(_recv(ws))
+    first, second = fresh.wait_demonstrations(2)
+    (end,) = ends
+    assert end["type"] == "episode_end" and end["episode"] == 1 and end["reason"] == "truncated"
+    assert end["demonstration_id"] == first.id and end["episodes_recorded"] == 1
+    assert end["steps"] == 900 and end["stored"] is True and end["incomplete"] is False
+    assert (first.length, first.incomplete) == (900, False)
+    assert (second.length, second.incomplete) == (10, True)
+    assert first.seed != second.seed
+    _check_recording(fresh, first, seen[1])
+    _check_recording(fresh, second, seen[2])
+
+
+def _refused(teleop: Teleop, who: str | None, query: str | None = None, **kw) -> tuple:
+    with pytest.raises(InvalidStatus) as info:
+        with teleop.connect(who, query, **kw):
+            pass
+    response = info.value.response
+    return response.status_code, json.loads(response.body)["error"]
+
+
+def test_origin_is_checked(teleop: Teleop) -> None:
+    status, error = _refused(teleop, "contractor", origin="https://evil.example")
+    assert (status, error["code"]) == (403, "origin_not_allowed")
+    # The server's own origin may connect (a browser with its session cookie).
+    login = httpx.post(
+        teleop.url + "/api/v1/auth/login", json={"username": "contractor", "password": PASSWORD}
+    )
+    assert login.status_code == 200, login.text
+    cookie = "; ".join(f"{k}={v}" for k, v in login.cookies.items())
+    with teleop.connect(None, origin=teleop.url, additional_headers={"Cookie": cookie}) as ws:  # noqa: SIM117
+        assert _recv(ws, 30)["type"] == "hello"
+    status, error = _refused(
+        teleop, None, origin="https://evil.example", additional_headers={"Cookie": cookie}
+    )
+    assert status == 403
+
+
+def test_handshake_refusals_use_the_error_shape(teleop: Teleop) -> None:
+    assert _refused(teleop, None)[0] == 401
+    status, error = _refused(teleop, None, additional_headers={"Authorization": "Bearer nope"})
+    assert (status, error["code"]) == (401, "unauthorized")  # an unknown token
+    assert _refused(teleop, "researcher")[0] == 403  # may not record
+    status, error = _refused(teleop, "contractor", "variant=nope")
+    assert (status, error["code"]) == (422, "validation_error") and VARIANT in error["message"]
+    assert _refused(teleop, "contractor", f"variant={VARIANT}&mode=fast")[0] == 422
+
+
+def test_lockstep_needs_a_service_token_with_its_scope(teleop: Teleop) -> None:
+    lockstep = f"variant={VARIANT}&mode=lockstep"
+    status, error = _refused(teleop, "contractor", lockstep)
+    assert status == 403 and error["details"]["needs"] == ["teleop:lockstep"]
+    assert _refused(teleop, "operator", lockstep)[0] == 403  # right role, scope missing
+    login = httpx.post(
+        teleop.url + "/api/v1/auth/login", json={"username": "service", "password": PASSWORD}
+    )
+    cookie = "; ".join(f"{k}={v}" for k, v in login.cookies.items())
+    # The same operator signed in by cookie: lockstep is for tokens only.
+    assert _refused(teleop, None, lockstep, additional_headers={"Cookie": cookie})[0] == 403
+
+
+@pytest.mark.parametrize(
+    ("message", "code"),
+    [(b"\x01\x00", 1007), (b"\x01\x00\x00\x00\x10", 1007), (b"x" * 100, 1009), ("hi", 1003)],
+)
+def test_bad_input_messages_close_the_connection(teleop: Teleop, message, code: int) -> None:
+    with teleop.connect() as ws:
+        assert _recv(ws, 30)["type"] == "hello"
+        ws.send(message)
+        with pytest.raises(ConnectionClosed) as info:
+            while True:
+                ws.recv(timeout=10)
+    assert info.value.rcvd.code == code
+
+
+def test_input_seq_must_increase(teleop: Teleop) -> None:
+    with teleop.connect() as ws:
+        _recv(ws, 30)
+        ws.send(encode_input(5, 1))
+        ws.send(encode_input(5, 2))
+        with pytest.raises(ConnectionClosed) as info:
+            while True:
+                ws.recv(timeout=10)
+    assert info.value.rcvd.code == 1007 and "does not increase" in info.value.rcvd.reason
