@@ -229,6 +229,10 @@ def train(
         save_train_state(out_dir, runtime, step, model, optimizer, rng_state(np_rng, generators))
 
     try:
+        if step == 0 and test_batches is not None:
+            # The untrained model's test loss starts the curve.
+            metrics["losses/test"] = evaluate(model, test_batches, config, runtime, amp_dtype)
+            reporter.report(0, dict(metrics))
         while step < config.total_steps:
             frames_np, actions_np = train.sample_windows(
                 local_batch, config.sequence_length, np_rng
@@ -266,7 +270,7 @@ def train(
                 reporter.report(step, now)
             if step % config.checkpoint_every == 0 or last:
                 save(final=last)
-        if loaded is not None and step == loaded[0]["step"] and not metrics:
+        if loaded is not None and step == loaded[0]["step"] and not metrics:  # nothing to do
             # Already finished: report the stored final metrics.
             metrics = checkpoint.read_meta(out_dir)["extra"].get("metrics", {})
     finally:

@@ -208,7 +208,9 @@ def save_train_state(
 ) -> None:
     """Model + optimiser + step (rank 0) and per-rank RNG state, each in one atomic file."""
     shared, mine = train_state_paths(out_dir, runtime)
-    atomic_torch_save({"step": step, "rng": rng}, mine)
+    # The checksum lets anyone check that the processes hold the same (synchronised) weights.
+    checksum = float(sum(p.detach().double().sum() for p in model.parameters()))
+    atomic_torch_save({"step": step, "rng": rng, "param_checksum": checksum}, mine)
     if runtime.is_main:
         module = getattr(model, "module", model)
         atomic_torch_save(

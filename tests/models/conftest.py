@@ -12,7 +12,8 @@ import torch
 from models import synthetic
 from models.data import SketchSource, TrajectorySource, save_trajectory
 
-torch.set_num_threads(2)
+# One thread: this machine is shared, and oversubscribed OpenMP threads spin (3x slower here).
+torch.set_num_threads(1)
 
 
 @pytest.fixture(scope="session")

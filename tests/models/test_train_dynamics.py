@@ -1,0 +1,124 @@
+"""Training the dynamics model end to end on synthetic trajectories (tiny preset)."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+
+import pytest
+import torch
+
+from models import checkpoint, presets, synthetic, train_dynamics
+from models.configs import replace
+from models.data import TrajectorySource
+
+
+def tiny_config(**changes):
+    base = replace(presets.get("tiny").dynamics_train, progress=False, tensorboard=False)
+    return replace(base, **changes)
+
+
+def losses(out_dir):
+    rows = [json.loads(line) for line in (out_dir / "metrics.jsonl").read_text().splitlines()]
+    return [
+        (r["step"], {k: v for k, v in r["metrics"].items() if k.startswith("losses/")})
+        for r in rows
+    ]
+
+
+def test_tiny_overfits_handful_of_trajectories(tmp_path):
+    # 12 short trajectories of a square moved by the actions; 3 held out.
+    source = TrajectorySource.from_arrays(synthetic.trajectories(12, 24, seed=1))
+    train, test = source.split(0.25, seed=0)
+    seen = []
+    metrics = train_dynamics.train(
+        tiny_config(total_steps=60, eval_every=30, tensorboard=True),
+        train=train,
+        test=test,
+        out_dir=tmp_path,
+        callback=seen.append,
+    )
+    initial = seen[0]["metrics"]["losses/test"]
+    assert seen[0]["step"] == 0 and seen[-1]["step"] == 60
+    assert all(d["total_steps"] == 60 for d in seen)
+    # Stated factor: the held-out loss falls at least 8x within 60 steps (observed ~14x).
+    assert metrics["losses/test"] < initial / 8, (initial, metrics)
+    assert metrics["losses/train"] < seen[1]["metrics"]["losses/train"]
+    # outputs: loadable checkpoint with provenance, TensorBoard events, metrics log
+    meta = checkpoint.read_meta(tmp_path)
+    assert meta["kind"] == "dynamics" and meta["preset"] == "tiny"
+    assert meta["data_version"] == train.fingerprint()
+    assert meta["code_version"]["package"] == "0.1.0"
+    assert meta["train_config"]["loss"]["predictions_length"] == 6
+    assert meta["extra"]["finished"] and meta["extra"]["step"] == 60
+    assert list((tmp_path / "tb").glob("events.out.tfevents.*"))
+    model = checkpoint.load_dynamics(tmp_path)
+    assert not model.training
+    assert model.config == presets.get("tiny").dynamics
+
+
+def test_seeded_training_is_reproducible(tmp_path, trajectories):
+    train, test = trajectories.split(0.25, seed=0)
+    runs = {}
+    for name, seed in [("a", 0), ("b", 0), ("c", 1)]:
+        cfg = tiny_config(total_steps=4, log_every=1, eval_every=2, seed=seed)
+        train_dynamics.train(cfg, train=train, test=test, out_dir=tmp_path / name)
+        runs[name] = losses(tmp_path / name)
+    assert runs["a"] == runs["b"]
+    assert runs["a"] != runs["c"]
+    wa = checkpoint.load_dynamics(tmp_path / "a").state_dict()
+    wb = checkpoint.load_dynamics(tmp_path / "b").state_dict()
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
+
+
+CHILD = textwrap.dedent(
+    """
+    import os, signal, sys
+    import torch
+    torch.set_num_threads(1)
+    from models import train_dynamics, presets
+    from models.configs import replace
+    from models.data import TrajectorySource
+    cfg = replace(presets.get("tiny").dynamics_train, progress=False, tensorboard=True,
+                  total_steps=12, log_every=1, eval_every=3, checkpoint_every=5)
+    train, test = TrajectorySource.from_dir(sys.argv[1]).split(0.25, seed=0)
+
+    def die(progress):
+        if progress["step"] == 8:  # three steps after the checkpoint at 5
+            os.kill(os.getpid(), signal.SIGKILL)
+
+    train_dynamics.train(cfg, train=train, test=test, out_dir=sys.argv[2], callback=die)
+    """
+)
+
+
+@pytest.mark.slow
+def test_killed_run_resumes_on_the_same_curve(tmp_path, traj_dir):
+    cfg = tiny_config(total_steps=12, log_every=1, eval_every=3, checkpoint_every=5)
+    train, test = TrajectorySource.from_dir(traj_dir).split(0.25, seed=0)
+    train_dynamics.train(cfg, train=train, test=test, out_dir=tmp_path / "straight")
+
+    killed = tmp_path / "killed"
+    env = {**os.environ, "PYTHONPATH": os.getcwd()}
+    proc = subprocess.run([sys.executable, "-c", CHILD, str(traj_dir), str(killed)], env=env)
+    assert proc.returncode == -signal.SIGKILL
+    assert torch.load(killed / "train_state.pt", weights_only=False)["step"] == 5
+    assert losses(killed)[-1][0] == 8  # it got past the checkpoint before dying
+
+    resumed = []
+    train_dynamics.train(cfg, train=train, test=test, out_dir=killed, callback=resumed.append)
+    assert resumed[0]["step"] == 6  # continued after the checkpoint, not from scratch
+    assert losses(killed) == losses(tmp_path / "straight")  # the same curve, step by step
+    a = checkpoint.load_dynamics(killed).state_dict()
+    b = checkpoint.load_dynamics(tmp_path / "straight").state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_finished_run_is_not_retrained(tmp_path, trajectories):
+    cfg = tiny_config(total_steps=2, log_every=1)
+    first = train_dynamics.train(cfg, train=trajectories, out_dir=tmp_path)
+    again = []
+    second = train_dynamics.train(cfg, train=trajectories, out_dir=tmp_path, callback=again.append)
+    assert again == [] and second["losses/train"] == first["losses/train"]

@@ -1,0 +1,110 @@
+"""Reward ensemble training on synthetic sketches; the ensemble API the planner uses."""
+
+import numpy as np
+import torch
+
+from models import checkpoint, diagnostics, presets, train_reward
+from models.configs import replace
+from models.frames import to_tensor
+from models.reward import RewardEnsemble, RewardModel
+
+
+def tiny_config(**changes):
+    base = replace(presets.get("tiny").reward_train, progress=False, tensorboard=False)
+    return replace(base, **changes)
+
+
+def test_reward_model_learns_sketches(tmp_path, sketches):
+    train, test = sketches.split(0.2, seed=0)
+    metrics = train_reward.train(
+        tiny_config(total_steps=125, eval_every=125, num_seeds=1),
+        train=train,
+        test=test,
+        out_dir=tmp_path,
+    )
+    for g in ("apple", "hazard", "neither"):
+        assert f"losses/test_{g}" in metrics
+    # losses/test is the mean of the group losses; the best constant prediction scores the
+    # mean over groups of E[(v - c)^2]. Stated margin: at most half of that (observed ~0.3x).
+    c = float(test.values.mean())
+    constant = float(np.mean([((test.values[test.groups == g] - c) ** 2).mean() for g in range(3)]))
+    assert metrics["losses/test"] < 0.5 * constant, (metrics, constant)
+    # the diagnostics agree with the training job's per-group numbers
+    ensemble = checkpoint.load_reward_ensemble(tmp_path)
+    report = diagnostics.reward_group_losses(ensemble, test)
+    assert abs(report["groups"]["apple"]["loss"] - metrics["losses/test_apple"]) < 1e-5
+    assert abs(report["loss"] - metrics["losses/test"]) < 1e-5
+
+
+def test_ensemble_of_seeds(tmp_path, sketches):
+    train, test = sketches.split(0.2, seed=0)
+    seen = []
+    train_reward.train(
+        tiny_config(total_steps=3, log_every=1, num_seeds=2),
+        train=train,
+        test=test,
+        out_dir=tmp_path,
+        callback=seen.append,
+    )
+    assert [(d["member"], d["step"]) for d in seen] == [(m, s) for m in (0, 1) for s in (1, 2, 3)]
+    ensemble = checkpoint.load_reward_ensemble(tmp_path)
+    assert len(ensemble) == 2 and not ensemble.training
+    meta = checkpoint.read_meta(tmp_path)
+    assert meta["kind"] == "reward_ensemble" and meta["members"] == ["member_0", "member_1"]
+    member_meta = checkpoint.read_meta(tmp_path / "member_1")
+    assert member_meta["extra"]["seed"] == 1 and member_meta["preset"] == "tiny"
+    # different seeds -> different members -> a non-zero spread
+    with torch.no_grad():
+        mean, std = ensemble.predict(to_tensor(test.frames[:8]))
+    assert mean.shape == std.shape == (8,) and float(std.mean()) > 0
+
+
+def test_rerun_skips_finished_members(tmp_path, sketches):
+    cfg = tiny_config(total_steps=3, log_every=1, num_seeds=2)
+    train_reward.train(cfg, train=sketches, out_dir=tmp_path)
+    again = []
+    train_reward.train(cfg, train=sketches, out_dir=tmp_path, callback=again.append)
+    assert again == []
+
+
+def test_ensemble_predict_has_gradients():
+    torch.manual_seed(0)
+    cfg = presets.get("tiny").reward
+    ens = RewardEnsemble([RewardModel(cfg), RewardModel(cfg), RewardModel(cfg)]).eval()
+    frames = torch.rand(4, 3, 72, 96, requires_grad=True)
+    mean, std = ens.predict(frames)
+    (mean.sum() - std.sum()).backward()
+    assert frames.grad is not None and float(frames.grad.abs().sum()) > 0
+    seq = torch.rand(2, 5, 3, 72, 96)
+    torch.testing.assert_close(
+        ens.rewards(seq), ens.predict(seq.reshape(10, 3, 72, 96))[0].reshape(2, 5)
+    )
+    single, _ = RewardEnsemble([ens.members[0]]).predict(frames)
+    torch.testing.assert_close(single, ens.members[0](frames))
+
+
+def test_ranking_finds_mis_sketched_clip(sketches):
+    # Flip the sign of one sketch: a model fit to the others ranks it worst.
+    values = sketches.values.copy()
+    bad = sketches.sketch_ids == "sketch3"
+    values[bad] = -values[bad]
+
+    class Oracle(torch.nn.Module):
+        """Stands in for a model that learned the true values (frames come in order)."""
+
+        def __init__(self):
+            super().__init__()
+            self.seen = 0
+
+        def forward(self, x):
+            out = torch.as_tensor(sketches.values[self.seen : self.seen + len(x)])
+            self.seen += len(x)
+            return out
+
+    from models.data import SketchSource
+
+    corrupted = SketchSource(sketches.frames[:160], values[:160], sketches.sketch_ids[:160])
+    ranking = diagnostics.rank_sketches_by_loss(Oracle(), corrupted)
+    assert ranking[0]["sketch_id"] == "sketch3" and ranking[0]["loss"] > 0
+    assert all(r["loss"] < 1e-9 for r in ranking[1:])
+    assert sum(r["timesteps"] for r in ranking) == 160
