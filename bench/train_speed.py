@@ -1,0 +1,257 @@
+"""Training-step speed of the learned models: frames/s, model FLOP utilisation, peak memory.
+
+For the ``tiny`` and ``small`` presets, one optimiser step of the dynamics model (latent
+overshooting loss, Adam) and of the reward model (MSE, AdamW), in float32 and in bfloat16
+autocast, each in a fresh subprocess (so peak RSS belongs to that configuration). Utilisation
+is achieved FLOP/s over the float32 and the bfloat16 peak of a 2048x2048 matmul measured in the
+same run with the same threads (before and after the workers; the higher is used).
+
+FLOPs per step: convolutions and matmuls counted by ``torch.utils.flop_counter`` (forward and
+backward), plus the LSTMs analytically (PyTorch's CPU LSTM kernel is invisible to the
+counter): 8 H (I + H) per LSTM step forward, twice that backward.
+
+Usage (repository root)::
+
+    .venv/bin/python bench/train_speed.py --threads 2 --steps 5 [--write-docs]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+DOCS = ROOT / "docs" / "benchmarks.md"
+BEGIN, END = "<!-- train_speed:begin -->", "<!-- train_speed:end -->"
+
+
+def matmul_peak(threads: int, dtype_name: str, reps: int = 5) -> float:
+    """Best GFLOP/s of a 2048x2048 matmul."""
+    import torch
+
+    torch.set_num_threads(threads)
+    dtype = {"f32": torch.float32, "bf16": torch.bfloat16}[dtype_name]
+    a = torch.rand(2048, 2048).to(dtype)
+    b = torch.rand(2048, 2048).to(dtype)
+    a @ b
+    best = float("inf")
+    for _ in range(reps):
+        t = time.perf_counter()
+        a @ b
+        best = min(best, time.perf_counter() - t)
+    return 2 * 2048**3 / best / 1e9
+
+
+def _lstm_flops(hidden: int, inputs: int, steps: int) -> float:
+    return 3 * 8 * hidden * (inputs + hidden) * steps  # forward + 2x backward
+
+
+def worker(kind: str, preset: str, precision: str, threads: int, steps: int) -> dict:
+    """Time ``steps`` training steps (after 2 warm-up steps) of one configuration."""
+    import numpy as np
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from models import presets
+    from models.dynamics import DynamicsModel, overshooting_loss, sample_overshooting
+    from models.reward import RewardModel
+
+    torch.set_num_threads(threads)
+    torch.manual_seed(0)
+    amp = precision == "bf16"
+    p = presets.get(preset)
+    if kind == "dynamics":
+        cfg = p.dynamics_train
+        model = DynamicsModel(cfg.model).use_channels_last(cfg.channels_last)
+        opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+        b, t = cfg.batch_size, cfg.sequence_length
+        frames = torch.rand(b, t + 1, 3, 72, 96)
+        actions = torch.rand(b, t, 2) * 2 - 1
+        gen = torch.Generator().manual_seed(0)
+        draws = [sample_overshooting(b, t, cfg.loss, gen) for _ in range(steps + 3)]
+
+        def loss_of(i):
+            s, o = draws[i]
+            return overshooting_loss(model, frames, actions, s, o, cfg.loss.predictions_length)
+
+        def extra_flops(i):
+            s, _ = draws[i]
+            m = cfg.model
+            enc_in = model.encoder_resnet.out_features + m.action_size
+            n, length = cfg.loss.num_prediction_sequences, cfg.loss.predictions_length
+            return _lstm_flops(m.latent_size, enc_in, b * int(s.max())) + _lstm_flops(
+                m.latent_size, m.action_size, b * n * length
+            )
+
+        def frames_of(i):
+            s, o = draws[i]
+            return b * (t + 1), b * int(s.max()) + o.numel()
+
+    else:
+        cfg = p.reward_train
+        model = RewardModel(cfg.model).to(memory_format=torch.channels_last)
+        opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=cfg.betas)
+        b = cfg.batch_size
+        x = torch.rand(b, 3, 72, 96).contiguous(memory_format=torch.channels_last)
+        y = torch.rand(b) * 2 - 1
+
+        def loss_of(i):
+            return torch.nn.functional.mse_loss(model(x).float(), y)
+
+        def extra_flops(i):
+            return 0.0
+
+        def frames_of(i):
+            return b, b
+
+    def step(i):
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=amp):
+            loss = loss_of(i)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+
+    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    step(0)
+    step(1)
+    counter = FlopCounterMode(display=False)
+    with counter:
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=amp):
+            loss = loss_of(2)
+        loss.backward()
+    opt.zero_grad(set_to_none=True)
+    times, flops, window, model_frames = [], [], [], []
+    for i in range(3, steps + 3):
+        t0 = time.perf_counter()
+        step(i)
+        times.append(time.perf_counter() - t0)
+        w, mf = frames_of(i)
+        window.append(w)
+        model_frames.append(mf)
+        flops.append(counter.get_total_flops() + extra_flops(i))  # counted once; draws vary
+    med = statistics.median(times)
+    return {
+        "kind": kind,
+        "preset": preset,
+        "precision": precision,
+        "threads": threads,
+        "batch": b,
+        "step_s": med,
+        "step_s_min": min(times),
+        "gflop_per_step": float(np.mean(flops)) / 1e9,
+        "gflop_s": float(np.mean(flops)) / 1e9 / med,
+        "frames_per_s": float(np.mean(window)) / med,
+        "model_frames_per_s": float(np.mean(model_frames)) / med,
+        "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "rss_before_mb": rss0 / 1024,
+    }
+
+
+def cpu_name() -> str:
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
+        for line in out.splitlines():
+            if line.startswith("Model name:"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def table(results: list[dict], peaks: dict[str, float]) -> str:
+    rows = [
+        "| model | preset | precision | batch | step (s, median) | frames/s | model frames/s "
+        "| GFLOP/step | GFLOP/s | % of f32 peak | % of bf16 peak | peak RSS (MB) |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in results:
+        rows.append(
+            f"| {r['kind']} | {r['preset']} | {r['precision']} | {r['batch']} "
+            f"| {r['step_s']:.3f} | {r['frames_per_s']:.0f} | {r['model_frames_per_s']:.0f} "
+            f"| {r['gflop_per_step']:.1f} "
+            f"| {r['gflop_s']:.1f} | {100 * r['gflop_s'] / peaks['f32']:.0f}% "
+            f"| {100 * r['gflop_s'] / peaks['bf16']:.0f}% | {r['peak_rss_mb']:.0f} |"
+        )
+    return "\n".join(rows)
+
+
+def write_docs(block: str) -> None:
+    text = DOCS.read_text() if DOCS.exists() else "# Benchmarks\n"
+    if BEGIN in text and END in text:
+        head, rest = text.split(BEGIN, 1)
+        _, tail = rest.split(END, 1)
+        text = head + BEGIN + "\n" + block + "\n" + END + tail
+    else:
+        text = (
+            text.rstrip()
+            + "\n\n## Models (training)\n\n"
+            + BEGIN
+            + "\n"
+            + block
+            + "\n"
+            + END
+            + "\n"
+        )
+    DOCS.write_text(text)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--presets", nargs="+", default=["tiny", "small"])
+    parser.add_argument("--kinds", nargs="+", default=["dynamics", "reward"])
+    parser.add_argument("--precisions", nargs="+", default=["f32", "bf16"])
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--steps", type=int, default=5)
+    parser.add_argument("--write-docs", action="store_true")
+    parser.add_argument("--worker", nargs=3, metavar=("KIND", "PRESET", "PRECISION"))
+    args = parser.parse_args()
+    if args.worker:
+        print(json.dumps(worker(*args.worker, args.threads, args.steps)))
+        return
+
+    load0 = os.getloadavg()[0]
+    peaks = {k: matmul_peak(args.threads, k) for k in ("f32", "bf16")}
+    results = []
+    for kind in args.kinds:
+        for preset in args.presets:
+            for precision in args.precisions:
+                cmd = [sys.executable, __file__, "--worker", kind, preset, precision]
+                cmd += ["--threads", str(args.threads), "--steps", str(args.steps)]
+                out = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, check=True)
+                r = json.loads(out.stdout.strip().splitlines()[-1])
+                results.append(r)
+                print(json.dumps(r), flush=True)
+    after = {k: matmul_peak(args.threads, k) for k in ("f32", "bf16")}
+    used = {k: max(peaks[k], after[k]) for k in peaks}
+    import torch
+
+    cmd = "bench/train_speed.py " + " ".join(a for a in sys.argv[1:] if a != "--write-docs")
+    block = "\n".join(
+        [
+            table(results, used),
+            "",
+            f"Machine: {cpu_name()}, {os.cpu_count()} cores, {args.threads} threads; "
+            f"1-min load average at start {load0:.2f} (the machine is shared). "
+            f"PyTorch {torch.__version__}, Python {platform.python_version()}.",
+            f"Matmul peak (2048x2048, best of 5) before / after the workers: float32 "
+            f"{peaks['f32']:.0f} / {after['f32']:.0f} GFLOP/s, bfloat16 {peaks['bf16']:.0f} / "
+            f"{after['bf16']:.0f} GFLOP/s; the higher of each is the denominator.",
+            f"Command: `.venv/bin/python {cmd.strip()} --write-docs`; {args.steps} timed steps "
+            f"after 2 warm-up steps, median reported.",
+        ]
+    )
+    print(block)
+    if args.write_docs:
+        write_docs(block)
+
+
+if __name__ == "__main__":
+    main()
