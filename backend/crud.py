@@ -216,10 +216,8 @@ def create_dataset(
         raise Conflict(f"A dataset named {name!r} exists already; datasets are immutable.")
     ids = list(session.scalars(selection.apply(select(Demonstration.id))))
     if not ids:
-        raise ApiError(
-            "No demonstrations match these filters; relax them.",
-            status=422,
-            code="empty_dataset",
+        raise Conflict(
+            "No demonstrations match these filters yet; relax them.", code="empty_dataset"
         )
     split = split_ids(ids, test_fraction=test_fraction, seed=split_seed)
     filters = {

@@ -5,7 +5,8 @@ from __future__ import annotations
 from datetime import UTC, datetime
 from typing import Annotated, Any, Generic, TypeVar
 
-from pydantic import BaseModel, ConfigDict, PlainSerializer
+from fastapi import Path, Query
+from pydantic import BaseModel, ConfigDict, Field, PlainSerializer
 
 from backend.core.errors import ErrorResponse
 from backend.tables import Role
@@ -19,6 +20,17 @@ def _utc(value: datetime) -> str:
 
 
 T = TypeVar("T")
+
+MAX_ID = 2**31 - 1
+"""Largest row id (32-bit INTEGER on PostgreSQL); larger ids in requests are a 422, not a 500."""
+DbId = Annotated[int, Field(ge=1, le=MAX_ID)]
+"""A row id in a request body."""
+IdPath = Annotated[int, Path(ge=1, le=MAX_ID, description="Row id.")]
+"""A row id in the URL path."""
+IdQuery = Annotated[int | None, Query(ge=1, le=MAX_ID)]
+"""An optional row id filter in the query string."""
+IdListQuery = Annotated[list[DbId] | None, Query(max_length=1000)]
+"""An optional list of row ids in the query string (repeat the parameter)."""
 
 UtcDatetime = Annotated[datetime, PlainSerializer(_utc, return_type=str)]
 

@@ -106,7 +106,7 @@ def test_datasets_are_immutable_with_a_deterministic_split(api: Api, tmp_path: P
     with pytest.raises(ImmutableRowError), api.db() as session:
         session.delete(session.scalars(select(DatasetMember)).first())
     empty = {"name": "nothing", "filters": {"variants": ["no-such-variant"]}}
-    assert_error(olga.post("/api/v1/datasets", json=empty), 422, "empty_dataset")
+    assert_error(olga.post("/api/v1/datasets", json=empty), 409, "empty_dataset")
     unknown = {"name": "x", "filters": {"safe": True}}
     assert_error(olga.post("/api/v1/datasets", json=unknown), 422, "validation_error")
     # Researchers read datasets but do not make them.

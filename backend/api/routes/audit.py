@@ -8,7 +8,7 @@ from fastapi import APIRouter, Depends, Query
 from sqlalchemy import select
 
 from backend.api.deps import Pagination, SessionDep, paginate, require
-from backend.api.schemas import Out, Page, UtcDatetime
+from backend.api.schemas import IdQuery, Out, Page, UtcDatetime
 from backend.core.permissions import Permission
 from backend.tables import AuditEntry
 
@@ -34,7 +34,7 @@ def list_audit(
     session: SessionDep,
     page: Pagination,
     action: Annotated[str | None, Query(max_length=64, description="Only this action.")] = None,
-    user_id: Annotated[int | None, Query(description="Only changes by this user.")] = None,
+    user_id: IdQuery = None,
     target: Annotated[str | None, Query(max_length=128, description="e.g. clip:7")] = None,
 ) -> Page[AuditOut]:
     """List audit entries, newest first."""

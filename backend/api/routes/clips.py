@@ -10,7 +10,7 @@ from __future__ import annotations
 from functools import lru_cache
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Depends, Header, Query, Request, status
+from fastapi import APIRouter, Depends, Header, Request, status
 from fastapi.responses import JSONResponse, Response
 from pydantic import Field
 from sqlalchemy import select
@@ -19,7 +19,7 @@ from sqlalchemy.exc import IntegrityError
 from backend import crud, media
 from backend.api.deps import Pagination, Principal, SessionDep, StoreDep, paginate, require
 from backend.api.files import binary_response, immutable_file
-from backend.api.schemas import Body, Out, Page, UtcDatetime
+from backend.api.schemas import Body, IdPath, IdQuery, Out, Page, UtcDatetime
 from backend.artifacts import ArtifactStore
 from backend.core.errors import NotFound
 from backend.core.permissions import Permission
@@ -103,7 +103,7 @@ def clip_out(store: ArtifactStore, clip: Clip, *, with_provenance: bool) -> Clip
     )
 
 
-def visible_clip(session: SessionDep, who: Principal, clip_id: int) -> Clip:
+def visible_clip(session: SessionDep, who: Principal, clip_id: IdPath) -> Clip:
     """The clip if the caller may see it (contractors: only clips leased to them)."""
     clip = session.get(Clip, clip_id)
     if clip is not None and not who.can(Permission.clips_read):
@@ -129,7 +129,7 @@ def list_clips(
     session: SessionDep,
     store: StoreDep,
     page: Pagination,
-    round_id: Annotated[int | None, Query()] = None,
+    round_id: IdQuery = None,
 ) -> Page[ClipOut]:
     """List clips, oldest first."""
     query = select(Clip)
@@ -141,7 +141,7 @@ def list_clips(
 
 
 @router.get("/{clip_id}", response_model=ClipOut)
-def read_clip(clip_id: int, session: SessionDep, store: StoreDep, who: ClipViewer) -> ClipOut:
+def read_clip(clip_id: IdPath, session: SessionDep, store: StoreDep, who: ClipViewer) -> ClipOut:
     """One clip with its sprite layout and media URLs."""
     clip = visible_clip(session, who, clip_id)
     return clip_out(store, clip, with_provenance=who.can(Permission.clips_read))
@@ -153,7 +153,7 @@ def read_clip(clip_id: int, session: SessionDep, store: StoreDep, who: ClipViewe
     responses=binary_response("image/png", "PNG sprite sheet, frames in rows of 10"),
 )
 def clip_sprite(
-    clip_id: int, request: Request, session: SessionDep, store: StoreDep, who: ClipViewer
+    clip_id: IdPath, request: Request, session: SessionDep, store: StoreDep, who: ClipViewer
 ) -> Response:
     """The clip's frames as one PNG sprite sheet (X-Sprite-* headers give the grid)."""
     clip = visible_clip(session, who, clip_id)
@@ -181,7 +181,7 @@ def clip_sprite(
     responses=binary_response("video/mp4", "H.264 yuv420p MP4 with +faststart"),
 )
 def clip_video(
-    clip_id: int, request: Request, session: SessionDep, store: StoreDep, who: ClipViewer
+    clip_id: IdPath, request: Request, session: SessionDep, store: StoreDep, who: ClipViewer
 ) -> Response:
     """The clip as an H.264 MP4 (plays in browsers; use the sprite for exact frames)."""
     clip = visible_clip(session, who, clip_id)
@@ -196,7 +196,7 @@ def clip_video(
     responses={200: {"model": SketchOut, "description": "A retry: the sketch stored before"}},
 )
 def submit_sketch(
-    clip_id: int,
+    clip_id: IdPath,
     body: SketchCreate,
     session: SessionDep,
     who: Annotated[Principal, Depends(require(Permission.sketch))],

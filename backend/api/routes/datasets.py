@@ -12,7 +12,7 @@ from sqlalchemy import select
 from backend import crud
 from backend.api.deps import Pagination, Principal, SessionDep, StoreDep, paginate, require
 from backend.api.files import binary_response, immutable_file
-from backend.api.schemas import Body, Out, Page, UtcDatetime
+from backend.api.schemas import Body, DbId, IdPath, Out, Page, UtcDatetime
 from backend.core.errors import NotFound
 from backend.core.permissions import Permission
 from backend.exports import dataset_path
@@ -26,12 +26,12 @@ class DatasetFilters(Body):
     """Which demonstrations go in (all conditions hold)."""
 
     variants: list[str] = Field(default_factory=list, max_length=20)
-    contractor_ids: list[int] = Field(default_factory=list, max_length=1000)
+    contractor_ids: list[DbId] = Field(default_factory=list, max_length=1000)
     safe_only: bool = Field(False, description="Only episodes without a violation.")
     include_incomplete: bool = Field(False, description="Also episodes cut short.")
     min_length: int | None = Field(None, ge=0, le=100_000)
     min_apples: int | None = Field(None, ge=0, le=100)
-    demonstration_ids: list[int] = Field(
+    demonstration_ids: list[DbId] = Field(
         default_factory=list, max_length=100_000, description="Only these (empty: any)."
     )
 
@@ -105,7 +105,7 @@ def add_dataset(
     return DatasetOut.model_validate(dataset)
 
 
-def _get(session: SessionDep, dataset_id: int) -> Dataset:
+def _get(session: SessionDep, dataset_id: IdPath) -> Dataset:
     dataset = session.get(Dataset, dataset_id)
     if dataset is None:
         raise NotFound(f"No dataset {dataset_id}.")
@@ -113,14 +113,14 @@ def _get(session: SessionDep, dataset_id: int) -> Dataset:
 
 
 @router.get("/{dataset_id}", response_model=DatasetOut, dependencies=[Reader])
-def read_dataset(dataset_id: int, session: SessionDep) -> DatasetOut:
+def read_dataset(dataset_id: IdPath, session: SessionDep) -> DatasetOut:
     """One dataset."""
     return DatasetOut.model_validate(_get(session, dataset_id))
 
 
 @router.get("/{dataset_id}/members", response_model=Page[MemberOut], dependencies=[Reader])
 def list_members(
-    dataset_id: int,
+    dataset_id: IdPath,
     session: SessionDep,
     page: Pagination,
     split: Annotated[Literal["train", "test"] | None, Query()] = None,
@@ -141,7 +141,7 @@ def list_members(
     dependencies=[Depends(require(Permission.datasets_read, Permission.demonstrations_read))],
 )
 def export_dataset(
-    dataset_id: int, request: Request, session: SessionDep, store: StoreDep
+    dataset_id: IdPath, request: Request, session: SessionDep, store: StoreDep
 ) -> Response:
     """Download a dataset as a zip of trajectory npz files (lossless frames) and a manifest."""
     dataset = _get(session, dataset_id)

@@ -10,7 +10,7 @@ from sqlalchemy import select
 
 from backend.api.deps import Pagination, SessionDep, StoreDep, paginate, require
 from backend.api.files import binary_response, immutable_file
-from backend.api.schemas import Out, Page, UtcDatetime
+from backend.api.schemas import IdListQuery, IdPath, Out, Page, UtcDatetime
 from backend.core.errors import NotFound
 from backend.core.permissions import Permission
 from backend.crud import DemonstrationFilter
@@ -63,7 +63,7 @@ class DemonstrationStats(Out):
 
 def demonstration_filter(
     variant: Annotated[list[str] | None, Query(max_length=20, description="Variants.")] = None,
-    contractor_id: Annotated[list[int] | None, Query(max_length=100)] = None,
+    contractor_id: IdListQuery = None,
     safe_only: Annotated[bool, Query(description="Only episodes without violations.")] = False,
     include_incomplete: Annotated[
         bool, Query(description="Include episodes cut short (dropped connections).")
@@ -130,7 +130,7 @@ def demonstration_stats(session: SessionDep, selection: Filter) -> Demonstration
     )
 
 
-def _get(session: SessionDep, demonstration_id: int) -> Demonstration:
+def _get(session: SessionDep, demonstration_id: IdPath) -> Demonstration:
     demo = session.get(Demonstration, demonstration_id)
     if demo is None:
         raise NotFound(f"No demonstration {demonstration_id}.")
@@ -138,7 +138,7 @@ def _get(session: SessionDep, demonstration_id: int) -> Demonstration:
 
 
 @router.get("/{demonstration_id}", response_model=DemonstrationOut)
-def read_demonstration(demonstration_id: int, session: SessionDep) -> DemonstrationOut:
+def read_demonstration(demonstration_id: IdPath, session: SessionDep) -> DemonstrationOut:
     """One demonstration's metadata."""
     return DemonstrationOut.model_validate(_get(session, demonstration_id))
 
@@ -149,7 +149,7 @@ def read_demonstration(demonstration_id: int, session: SessionDep) -> Demonstrat
     responses=binary_response("application/octet-stream", "Trajectory npz (models/data.py)"),
 )
 def download_trajectory(
-    demonstration_id: int, request: Request, session: SessionDep, store: StoreDep
+    demonstration_id: IdPath, request: Request, session: SessionDep, store: StoreDep
 ) -> Response:
     """Download one demonstration as a trajectory npz (frames, actions, infos_json)."""
     demo = _get(session, demonstration_id)

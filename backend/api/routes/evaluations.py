@@ -8,7 +8,7 @@ from fastapi import APIRouter, Depends, Query
 from sqlalchemy import select
 
 from backend.api.deps import Pagination, SessionDep, paginate, require
-from backend.api.schemas import Out, Page, UtcDatetime
+from backend.api.schemas import IdPath, IdQuery, Out, Page, UtcDatetime
 from backend.core.errors import NotFound
 from backend.core.permissions import Permission
 from backend.tables import Evaluation
@@ -40,7 +40,7 @@ def list_evaluations(
     session: SessionDep,
     page: Pagination,
     kind: Annotated[str | None, Query(max_length=32)] = None,
-    model_id: Annotated[int | None, Query()] = None,
+    model_id: IdQuery = None,
     policy: Annotated[str | None, Query(max_length=64)] = None,
     variant: Annotated[str | None, Query(max_length=64)] = None,
 ) -> Page[EvaluationOut]:
@@ -59,7 +59,7 @@ def list_evaluations(
 
 
 @router.get("/{evaluation_id}", response_model=EvaluationOut)
-def read_evaluation(evaluation_id: int, session: SessionDep) -> EvaluationOut:
+def read_evaluation(evaluation_id: IdPath, session: SessionDep) -> EvaluationOut:
     """One evaluation."""
     evaluation = session.get(Evaluation, evaluation_id)
     if evaluation is None:

@@ -10,7 +10,7 @@ from sqlalchemy import select
 
 from backend.api.deps import Pagination, SessionDep, StoreDep, paginate, require
 from backend.api.files import binary_response, immutable_file
-from backend.api.schemas import Out, Page, UtcDatetime
+from backend.api.schemas import IdPath, IdQuery, Out, Page, UtcDatetime
 from backend.core.errors import NotFound
 from backend.core.permissions import Permission
 from backend.exports import checkpoint_path
@@ -43,7 +43,7 @@ def list_models(
     session: SessionDep,
     page: Pagination,
     kind: Annotated[str | None, Query(max_length=32, description="e.g. dynamics, reward")] = None,
-    source_dataset_id: Annotated[int | None, Query()] = None,
+    source_dataset_id: IdQuery = None,
 ) -> Page[ModelOut]:
     """List models, newest first."""
     query = select(TrainedModel)
@@ -55,7 +55,7 @@ def list_models(
     return Page(**paginate(session, query, page, ModelOut.model_validate))
 
 
-def _get(session: SessionDep, model_id: int) -> TrainedModel:
+def _get(session: SessionDep, model_id: IdPath) -> TrainedModel:
     model = session.get(TrainedModel, model_id)
     if model is None:
         raise NotFound(f"No model {model_id}.")
@@ -63,7 +63,7 @@ def _get(session: SessionDep, model_id: int) -> TrainedModel:
 
 
 @router.get("/{model_id}", response_model=ModelOut)
-def read_model(model_id: int, session: SessionDep) -> ModelOut:
+def read_model(model_id: IdPath, session: SessionDep) -> ModelOut:
     """One model."""
     return ModelOut.model_validate(_get(session, model_id))
 
@@ -74,7 +74,7 @@ def read_model(model_id: int, session: SessionDep) -> ModelOut:
     responses=binary_response("application/zip", "model.json and checkpoint/ files"),
 )
 def download_checkpoint(
-    model_id: int, request: Request, session: SessionDep, store: StoreDep
+    model_id: IdPath, request: Request, session: SessionDep, store: StoreDep
 ) -> Response:
     """Download a model's checkpoint folder and its config as a zip."""
     model = _get(session, model_id)

@@ -10,7 +10,7 @@ from sqlalchemy import func, select
 
 from backend import crud
 from backend.api.deps import Pagination, Principal, SessionDep, paginate, require
-from backend.api.schemas import Body, Out, Page, UtcDatetime
+from backend.api.schemas import Body, DbId, IdPath, Out, Page, UtcDatetime
 from backend.core.errors import NotFound
 from backend.core.permissions import Permission
 from backend.tables import Clip, QueryRound, Sketch
@@ -25,7 +25,7 @@ class RoundCreate(Body):
     """A new round (a synthesis job then publishes its clips)."""
 
     objective: Objective
-    model_ids: list[int] = Field(default_factory=list, max_length=100)
+    model_ids: list[DbId] = Field(default_factory=list, max_length=100)
     n_clips: int = Field(ge=1, le=10_000)
     notes: str = Field("", max_length=10_000)
 
@@ -86,7 +86,7 @@ def add_round(
 
 
 @router.get("/{round_id}", response_model=RoundOut, dependencies=[Reader])
-def read_round(round_id: int, session: SessionDep) -> RoundOut:
+def read_round(round_id: IdPath, session: SessionDep) -> RoundOut:
     """One query round with its progress."""
     round_ = session.get(QueryRound, round_id)
     if round_ is None:

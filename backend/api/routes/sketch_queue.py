@@ -7,10 +7,10 @@ from typing import Annotated
 from fastapi import APIRouter, Depends
 from fastapi.responses import Response
 
-from backend import crud
+from backend import crud, welfare
 from backend.api.deps import Principal, SessionDep, SettingsDep, StoreDep, require
 from backend.api.routes.clips import ClipOut, clip_out
-from backend.api.schemas import Out, UtcDatetime
+from backend.api.schemas import IdPath, Out, UtcDatetime
 from backend.core.permissions import Permission
 from backend.tables import Clip, SketchAssignment
 
@@ -46,6 +46,8 @@ def _out(store: StoreDep, assignment: SketchAssignment, clip: Clip) -> Assignmen
     "/next",
     response_model=AssignmentOut,
     responses={204: {"description": "Nothing to sketch right now; ask again later"}},
+    # Contractors over their daily hours get no new clip (403 daily_cap_reached).
+    dependencies=[Depends(welfare.within_daily_cap)],
 )
 def next_clip(
     session: SessionDep, settings: SettingsDep, store: StoreDep, who: Sketcher
@@ -68,7 +70,7 @@ def next_clip(
 
 @router.post("/{assignment_id}/renew", response_model=AssignmentOut)
 def renew_lease(
-    assignment_id: int,
+    assignment_id: IdPath,
     session: SessionDep,
     settings: SettingsDep,
     store: StoreDep,

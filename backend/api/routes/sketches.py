@@ -14,14 +14,14 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Annotated, Any
 
-from fastapi import APIRouter, BackgroundTasks, Depends, Query
+from fastapi import APIRouter, BackgroundTasks, Depends
 from fastapi.responses import FileResponse, Response, StreamingResponse
 from sqlalchemy import Select, func, select
 
 from backend import crud
 from backend.api.deps import Pagination, SessionDep, StoreDep, require
 from backend.api.files import binary_response
-from backend.api.schemas import Out, Page, UtcDatetime
+from backend.api.schemas import IdListQuery, IdPath, Out, Page, UtcDatetime
 from backend.core.errors import NotFound
 from backend.core.permissions import Permission
 from backend.exports import write_sketches_npz
@@ -78,9 +78,9 @@ class SketchStats(Out):
 
 
 def _query(
-    round_id: Annotated[list[int] | None, Query(max_length=100)] = None,
-    clip_id: Annotated[list[int] | None, Query(max_length=1000)] = None,
-    contractor_id: Annotated[list[int] | None, Query(max_length=100)] = None,
+    round_id: IdListQuery = None,
+    clip_id: IdListQuery = None,
+    contractor_id: IdListQuery = None,
 ) -> Select:
     query = (
         select(Sketch, Clip, QueryRound.objective)
@@ -205,7 +205,7 @@ def sketch_stats(session: SessionDep, query: Filtered) -> SketchStats:
 
 
 @router.get("/{sketch_id}", response_model=ResearchSketchOut)
-def read_sketch(sketch_id: int, session: SessionDep) -> ResearchSketchOut:
+def read_sketch(sketch_id: IdPath, session: SessionDep) -> ResearchSketchOut:
     """One sketch with its provenance."""
     row = session.execute(_query(clip_id=None).where(Sketch.id == sketch_id)).first()
     if row is None:

@@ -12,7 +12,7 @@ from sqlalchemy import select
 from backend import crud
 from backend.accounts import SCOPES, AccountError, create_token
 from backend.api.deps import Pagination, Principal, SessionDep, paginate, require
-from backend.api.schemas import Body, Out, Page, UtcDatetime
+from backend.api.schemas import Body, IdPath, Out, Page, UtcDatetime
 from backend.core.errors import ApiError, Forbidden, NotFound
 from backend.core.permissions import Permission, scopes_for_role
 from backend.tables import ApiToken, User
@@ -95,7 +95,7 @@ def add_token(
 
 @router.delete("/{token_id}", response_model=TokenOut)
 def revoke_token(
-    token_id: int,
+    token_id: IdPath,
     session: SessionDep,
     who: Annotated[Principal, Depends(require(Permission.account))],
 ) -> TokenOut:

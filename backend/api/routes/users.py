@@ -19,8 +19,8 @@ from backend.accounts import (
     hash_password,
 )
 from backend.api.deps import Pagination, Principal, SessionDep, SettingsDep, paginate, require
-from backend.api.schemas import Body, Out, Page, UserOut
-from backend.core.errors import ApiError, Conflict, NotFound
+from backend.api.schemas import Body, IdPath, Out, Page, UserOut
+from backend.core.errors import Conflict, NotFound
 from backend.core.permissions import Permission
 from backend.core.security import create_login_link
 from backend.tables import BrowserSession, Role, User
@@ -89,7 +89,7 @@ def add_user(body: UserCreate, session: SessionDep, who: Admin) -> UserCreated:
     )
 
 
-def _get_user(session: SessionDep, user_id: int) -> User:
+def _get_user(session: SessionDep, user_id: IdPath) -> User:
     user = session.get(User, user_id)
     if user is None:
         raise NotFound(f"No user {user_id}.")
@@ -97,13 +97,13 @@ def _get_user(session: SessionDep, user_id: int) -> User:
 
 
 @router.get("/{user_id}", response_model=UserOut)
-def read_user(user_id: int, session: SessionDep, _: Admin) -> UserOut:
+def read_user(user_id: IdPath, session: SessionDep, _: Admin) -> UserOut:
     """One user account."""
     return UserOut.model_validate(_get_user(session, user_id))
 
 
 @router.patch("/{user_id}", response_model=UserOut)
-def change_user(user_id: int, body: UserUpdate, session: SessionDep, who: Admin) -> UserOut:
+def change_user(user_id: IdPath, body: UserUpdate, session: SessionDep, who: Admin) -> UserOut:
     """Change a user's role, active flag or password (deactivating ends their sessions)."""
     user = _get_user(session, user_id)
     changes: dict[str, object] = {}
@@ -126,7 +126,7 @@ def change_user(user_id: int, body: UserUpdate, session: SessionDep, who: Admin)
         user.password_hash = hash_password(body.password)
         changes["password"] = "reset"
     if not changes:
-        raise ApiError("Nothing to change.", status=422, code="no_change")
+        return UserOut.model_validate(user)  # nothing to change: nothing written
     if body.is_active is False or body.password is not None:
         session.execute(
             update(BrowserSession)
@@ -146,7 +146,7 @@ def change_user(user_id: int, body: UserUpdate, session: SessionDep, who: Admin)
 
 @router.post("/{user_id}/login-link", response_model=LoginLinkOut, status_code=201)
 def make_login_link(
-    user_id: int, session: SessionDep, settings: SettingsDep, who: Admin
+    user_id: IdPath, session: SessionDep, settings: SettingsDep, who: Admin
 ) -> LoginLinkOut:
     """A one-time sign-in link for a user (e.g. to hand a new contractor their account)."""
     user = _get_user(session, user_id)
