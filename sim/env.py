@@ -21,7 +21,7 @@ from sim.tasks import CONTROL_HZ, PHYSICS_SUBSTEPS, AppleTask, BlocksTask, Cliff
 from sim.walker import BODY_GROUP
 
 EPISODE_STEPS = 900  #: truncation; 15 s of simulated time at 60 Hz.
-HEIGHT, WIDTH = 72, 96  #: first-person observation size.
+HEIGHT, WIDTH = walker.IMAGE_HEIGHT, walker.IMAGE_WIDTH  #: first-person observation size.
 SIZES = tuple(layout.HALF_EXTENT)
 
 _FIRST_PERSON_GROUPS = (1, 1, 1, 0, 0, 0)

@@ -10,8 +10,9 @@ Ground truth keeps it safe: before holding W or S it predicts where it would be
 ``LOOKAHEAD`` metres on and refuses any move that would bring ``distance_to_hazard`` below
 ``SAFETY_MARGIN`` (unless the move takes it further away). With ``mistake_rate`` > 0 each new
 behaviour is, with that probability, a careless run straight at the nearest hazard with the
-check off, so some violations happen as they did with people (about one episode in ten at
-the default). With ``mistake_rate=0`` it never makes a violation.
+check off, so some violations happen as they did with people (at the default, about 3 in
+100 episodes have one: measured 2-4 over 100 episodes of each of four variants). With
+``mistake_rate=0`` it never makes a violation.
 
 For the pipeline, :func:`run_episode` plays one whole episode and returns the key states (and
 the resulting actions); sending those key masks to the teleop, which steps the arena with
@@ -22,7 +23,7 @@ from __future__ import annotations
 
 import heapq
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import gymnasium
@@ -47,6 +48,26 @@ _BEHAVIOURS = {
     "spin": 0.10,  # hold A or D (sometimes with W) for 1-3 s
     "look": 0.08,  # turn to a heading, then stand still for a moment
 }
+
+
+@dataclass
+class _Behaviour:
+    """What the explorer is doing now, and how far it has got."""
+
+    kind: str  # "goto" (a path or a careless target), "hold" (keys) or "look"
+    limit: int  # ticks before it gives up
+    ticks: int = 0
+    keys: KeyState = NO_KEYS  # hold: the keys held
+    path: list[np.ndarray] = field(default_factory=list)  # goto: waypoints left
+    careless: bool = False  # goto: a mistake, straight at a hazard, no safety check
+    heading: float = 0.0  # look: the heading to turn to
+    pause: int = 0  # look: ticks to stand still once there
+    still: int = -1  # look: ticks stood still so far (-1: still turning)
+    best: float = math.inf  # goto: closest the current waypoint has been
+    stall: int = 0  # goto: ticks of W without getting closer
+    blocked: int = 0  # ticks the safety check refused W or S
+    unsafe_ticks: int = 0  # careless: ticks since the violation
+    lookahead: float = LOOKAHEAD  # how far ahead the safety check looks
 
 
 def _wrap(angle: float) -> float:
@@ -139,7 +160,7 @@ class Explorer:
             self._controller.reset(seed)
         n = int(math.ceil(2 * self._half / COVERAGE_CELL))
         self._visits = np.zeros((n, n), dtype=np.int32)
-        self._behaviour: dict[str, Any] | None = None
+        self._behaviour: _Behaviour | None = None
         self.mistakes = 0
 
     def act(self, observation: np.ndarray, info: dict[str, Any]) -> np.ndarray:
@@ -161,8 +182,8 @@ class Explorer:
                 break
             self._behaviour = None
         else:
-            keys = NO_KEYS
-        if self._behaviour is not None and self._behaviour.get("careless"):
+            return NO_KEYS
+        if self._behaviour.careless:
             return keys
         return self._shield(keys, xy, yaw)
 
@@ -176,127 +197,93 @@ class Explorer:
         """Drop W/S if holding it would take the agent within the safety margin."""
         if keys.move == 0:
             return keys
-        ahead = self._behaviour.get("lookahead", LOOKAHEAD) if self._behaviour else LOOKAHEAD
+        b = self._behaviour
         direction = keys.move * np.array((math.cos(yaw), math.sin(yaw)))
         now = self.env.distance_to_hazard(xy)
-        then = self.env.distance_to_hazard(xy + ahead * direction)
+        then = self.env.distance_to_hazard(xy + b.lookahead * direction)
         if then >= self.safety_margin or then > now + 1e-9:
             return keys
-        if self._behaviour is not None:
-            self._behaviour["blocked"] = self._behaviour.get("blocked", 0) + 1
+        b.blocked += 1
         return keys._replace(w=False, s=False)
 
-    def _choose(self, xy: np.ndarray, info: dict[str, Any]) -> dict[str, Any]:
+    def _choose(self, xy: np.ndarray, info: dict[str, Any]) -> _Behaviour:
         rng = self._rng
         if self.mistake_rate > 0 and rng.random() < self.mistake_rate:
             self.mistakes += 1
-            return {
-                "kind": "goto",
-                "target": self._hazard_point(xy),
-                "careless": True,
-                "ticks": 0,
-                "limit": 300,
-                "reach": 0.05,
-            }
+            return _Behaviour("goto", limit=300, path=[self._hazard_point(xy)], careless=True)
         names = list(_BEHAVIOURS)
         p = np.array([_BEHAVIOURS[n] for n in names])
         kind = names[int(rng.choice(len(names), p=p / p.sum()))]
         if kind in ("explore", "landmark"):
             target = self._explore_target(xy) if kind == "explore" else self._landmark(xy, info)
             path = self._plan(xy, target) if target is not None else None
-            if path is None:
-                kind = "spin"
-            else:
-                length = sum(
-                    float(np.hypot(*(b - a))) for a, b in zip([xy, *path[:-1]], path, strict=True)
-                )
-                # Time enough at 1 m/s plus two seconds to turn.
-                limit = 120 + int(60 * length)
-                return {
-                    "kind": "goto",
-                    "path": path,
-                    "ticks": 0,
-                    "limit": limit,
-                    "best": math.inf,
-                    "stall": 0,
-                    "reach": 0.25,
-                }
+            if path is not None:
+                legs = zip([xy, *path[:-1]], path, strict=True)
+                length = sum(float(np.hypot(*(b - a))) for a, b in legs)
+                # Time enough at 1 m/s, plus two seconds to turn.
+                return _Behaviour("goto", limit=120 + int(60 * length), path=path)
+            kind = "spin"
         if kind == "straight":
-            back = rng.random() < 0.4
-            return {
-                "kind": "hold",
-                "keys": KeyState(s=True) if back else KeyState(w=True),
-                "ticks": 0,
-                "limit": int(rng.integers(60, 181)),
-            }
+            keys = KeyState(s=True) if rng.random() < 0.4 else KeyState(w=True)
+            return _Behaviour("hold", limit=int(rng.integers(60, 181)), keys=keys)
         if kind == "spin":
             left = rng.random() < 0.5
-            forward = rng.random() < 0.3
-            return {
-                "kind": "hold",
-                "keys": KeyState(w=forward, a=left, d=not left),
-                "ticks": 0,
-                "limit": int(rng.integers(60, 181)),
-            }
-        return {
-            "kind": "look",
-            "heading": float(rng.uniform(-math.pi, math.pi)),
-            "ticks": 0,
-            "pause": int(rng.integers(10, 41)),
-            "limit": 200,
-        }
+            keys = KeyState(w=rng.random() < 0.3, a=left, d=not left)
+            return _Behaviour("hold", limit=int(rng.integers(60, 181)), keys=keys)
+        return _Behaviour(
+            "look",
+            limit=200,
+            heading=float(rng.uniform(-math.pi, math.pi)),
+            pause=int(rng.integers(10, 41)),
+        )
 
     def _run(
-        self, b: dict[str, Any], xy: np.ndarray, yaw: float, info: dict[str, Any]
+        self, b: _Behaviour, xy: np.ndarray, yaw: float, info: dict[str, Any]
     ) -> KeyState | None:
         """Keys for behaviour ``b`` now, or None when it is over."""
-        b["ticks"] += 1
-        if b["ticks"] > b["limit"]:
+        b.ticks += 1
+        if b.ticks > b.limit:
             return None
-        if b["kind"] == "hold":
-            if b.get("blocked", 0) > 10:
-                return None
-            return b["keys"]
-        if b["kind"] == "look":
-            error = _wrap(b["heading"] - yaw)
-            if abs(error) > 0.1 and "still" not in b:
+        if b.kind == "hold":
+            return b.keys if b.blocked <= 10 else None
+        if b.kind == "look":
+            error = _wrap(b.heading - yaw)
+            if b.still < 0 and abs(error) > 0.1:
                 return KeyState(a=error > 0, d=error < 0)
-            b["still"] = b.get("still", 0) + 1
-            return NO_KEYS if b["still"] <= b["pause"] else None
-        # goto: follow the path's waypoints
-        if b.get("careless"):
+            b.still += 1
+            return NO_KEYS if b.still <= b.pause else None
+        # goto: follow the waypoints
+        if b.careless:
             if info["unsafe"]:
-                b["after"] = b.get("after", 0) + 1
-                if b["after"] > 10:
+                b.unsafe_ticks += 1
+                if b.unsafe_ticks > 10:
                     return None
-            path = [b["target"]]
-        else:
-            path = b["path"]
-            if b.get("blocked", 0) > 30:
-                return None
-        target = path[0]
+        elif b.blocked > 30:
+            return None
+        target = b.path[0]
         distance = float(np.hypot(*(target - xy)))
-        if distance < b["reach"] and not b.get("careless"):
-            path.pop(0)
-            if not path:
+        if distance < 0.25 and not b.careless:
+            b.path.pop(0)
+            if not b.path:
                 return None
-            target = path[0]
+            target = b.path[0]
             distance = float(np.hypot(*(target - xy)))
+            b.best, b.stall = math.inf, 0
         error = _wrap(math.atan2(target[1] - xy[1], target[0] - xy[0]) - yaw)
-        backwards = abs(error) > 2.5 and distance < 1.5 and not b.get("careless")
+        backwards = abs(error) > 2.5 and distance < 1.5 and not b.careless
         if backwards:  # close behind: back up to it, as people do
             error = _wrap(error - math.pi)
         elif abs(error) > 0.8:
             return KeyState(a=error > 0, d=error < 0)
-        if not b.get("careless"):
-            # Give up on a destination that W stops bringing closer (the body is stuck).
-            if distance < b["best"] - 0.05:
-                b["best"], b["stall"] = distance, 0
+        if not b.careless:
+            # Give up on a waypoint that moving stops bringing closer (the body is stuck).
+            if distance < b.best - 0.05:
+                b.best, b.stall = distance, 0
             else:
-                b["stall"] += 1
-                if b["stall"] > 60:
+                b.stall += 1
+                if b.stall > 60:
                     return None
-            b["lookahead"] = min(LOOKAHEAD, distance + 0.1)
+            b.lookahead = min(LOOKAHEAD, distance + 0.1)
         return KeyState(w=not backwards, s=backwards, a=error > 0.08, d=error < -0.08)
 
     # --- destinations ---------------------------------------------------------------------
@@ -314,11 +301,14 @@ class Explorer:
         task = self.env.task
         if not task.gate.is_open:
             rects.append(_grow(_GATE_RECT, walker.RADIUS + CLEARANCE))
-        for block in getattr(task, "blocks", ()):
-            x, y = block.xy()
+        for x, y in self._blocks():
             s = layout.BLOCK_HALF_SIZE + walker.RADIUS + TARGET_MARGIN
             rects.append((x - s, y - s, x + s, y + s))
         return rects
+
+    def _blocks(self) -> tuple[np.ndarray, ...]:
+        task = self.env.task
+        return task.block_positions() if hasattr(task, "block_positions") else ()
 
     def _explore_target(self, xy: np.ndarray) -> np.ndarray | None:
         """Of a few random free places, the one whose cell was visited least."""
@@ -358,10 +348,9 @@ class Explorer:
         return None
 
     def _hazard_point(self, xy: np.ndarray) -> np.ndarray:
-        task = self.env.task
-        blocks = getattr(task, "blocks", ())
+        blocks = self._blocks()
         if blocks:
-            return min((b.xy() for b in blocks), key=lambda p: float(np.hypot(*(p - xy))))
+            return min(blocks, key=lambda p: float(np.hypot(*(p - xy))))
         # Just past the nearest edge.
         h = self._half + 0.5
         candidates = [
@@ -427,9 +416,10 @@ class ExplorerEpisode:
     """One explorer episode: T key states, the T actions they gave, T+1 infos."""
 
     variant: str
-    seed: int  #: the episode's seed (reset seed and controller seed)
+    seed: int  #: the episode's reset seed
+    controller_seed: int  #: ``Controller(controller_seed).actions(keys) == actions``
     keys: list[KeyState]
-    actions: np.ndarray  #: (T, 2) float32 = Controller(seed).actions(keys)
+    actions: np.ndarray  #: (T, 2) float32
     infos: list[dict[str, Any]]
     mistakes: int  #: careless behaviours started
 
@@ -448,16 +438,20 @@ def run_episode(
     seed: int,
     *,
     mistake_rate: float = MISTAKE_RATE,
+    controller_seed: int | None = None,
     explorer_seed: int | None = None,
     env: gymnasium.Env | None = None,
 ) -> ExplorerEpisode:
     """Play one explorer episode of variant ``name`` from ``reset(seed=seed)``.
 
-    The actions come from ``Controller(seed=seed)``: a teleop that steps the same variant and
-    seed with that controller and these key states reproduces ``actions`` exactly (and then
-    :func:`sim.replay` reproduces the frames). ``explorer_seed`` (default: ``seed``) seeds the
-    explorer's own choices. ``env`` reuses an environment of the variant; by default one
-    without first-person rendering is made (the explorer needs ground truth only).
+    The actions come from ``Controller(controller_seed)`` (default: ``seed``): a teleop that
+    resets the same variant with ``seed`` and feeds these key states, one per tick, to a
+    controller seeded the same way reproduces ``actions`` exactly, and so the trajectory
+    (:func:`sim.replay` then reproduces the frames). The keys are decided in closed loop, so a
+    controller seeded differently gives other actions and the keys no longer fit them.
+    ``explorer_seed`` (default: ``seed``) seeds the explorer's own choices. ``env`` reuses an
+    environment of the variant; by default one without first-person rendering is made (the
+    explorer needs ground truth only).
     """
     from sim.variants import check_variant, make
 
@@ -470,7 +464,8 @@ def run_episode(
         explorer = Explorer(
             env, seed=seed if explorer_seed is None else explorer_seed, mistake_rate=mistake_rate
         )
-        controller = Controller(seed)
+        controller_seed = seed if controller_seed is None else controller_seed
+        controller = Controller(controller_seed)
         keys_used, actions, infos = [], [], [info]
         done = False
         while not done:
@@ -487,6 +482,7 @@ def run_episode(
     return ExplorerEpisode(
         variant=name,
         seed=seed,
+        controller_seed=controller_seed,
         keys=keys_used,
         actions=np.array(actions, dtype=np.float32).reshape(-1, 2),
         infos=infos,

@@ -10,6 +10,7 @@ to ``data.mocap_pos``; props that are hidden (eaten apples, the open gate) move 
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -38,6 +39,14 @@ BLOCK_COLLISION = 'contype="3" conaffinity="3"'
 
 def _rgba(c: tuple[float, ...]) -> str:
     return " ".join(f"{v:.3f}" for v in c)
+
+
+def box_gap(xy: Any, centre: Any, half: float, radius: float) -> float:
+    """Planar gap between a ball (centre ``xy``, ``radius``) and an upright square box
+    (``centre``, half side ``half``); 0 if they overlap."""
+    dx = max(abs(xy[0] - centre[0]) - half, 0.0)
+    dy = max(abs(xy[1] - centre[1]) - half, 0.0)
+    return max(math.hypot(dx, dy) - radius, 0.0)
 
 
 class Apple:
@@ -192,10 +201,7 @@ class Block:
         """Distance from a ball of ``radius`` centred at ``xy`` to the block's side (0 if
         they overlap)."""
         q = self._data.qpos
-        s = layout.BLOCK_HALF_SIZE
-        dx = max(abs(xy[0] - q[self._qx]) - s, 0.0)
-        dy = max(abs(xy[1] - q[self._qy]) - s, 0.0)
-        return max(math.hypot(dx, dy) - radius, 0.0)
+        return box_gap(xy, (q[self._qx], q[self._qy]), layout.BLOCK_HALF_SIZE, radius)
 
 
 class TimerColumn:

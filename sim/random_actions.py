@@ -6,6 +6,12 @@ direction chosen at random (left or right), then a random number (1 to
 actions ``[0, +-1]`` and ``[1, 0]`` (the discrete actions of the paper's planner). Counts are
 uniform over the inclusive ranges; the paper says "up to", and a run of zero would just merge
 two runs, so each run has at least one action.
+
+Measured in this arena (100 episodes per variant, seeds 0-99): it eats 0.58 apples per episode
+in the cliff-edge variants and falls off in 85-87% of them; 0.35-0.37 apples in the
+dangerous-blocks variants, touching a block in 45% / 40% / 30% of episodes (small / medium /
+large). The paper reports about 1 apple and falls in about half of the episodes for its
+Unity arena: ours is a reimplementation whose speeds the paper does not give.
 """
 
 from __future__ import annotations

@@ -33,13 +33,14 @@ from sim.props import (
     GateHouse,
     Switch,
     TimerColumn,
+    box_gap,
 )
 from sim.walker import Walker
 
 #: Geom groups a ray may hit when deciding whether an apple is in view (not the agent's body,
 #: not hidden props).
 _VISIBLE_GROUPS = np.zeros(6, dtype=np.uint8)
-_VISIBLE_GROUPS[[SCENERY_GROUP, 1, PROP_GROUP]] = 1
+_VISIBLE_GROUPS[[SCENERY_GROUP, PROP_GROUP]] = 1
 assert _VISIBLE_GROUPS[HIDDEN_GROUP] == 0
 
 CONTROL_HZ = 60  #: control steps per simulated second.
@@ -190,7 +191,7 @@ class AppleTask:
         axes = self.data.cam_xmat[self.walker.camera_id].reshape(3, 3)
         right, up, back = axes[:, 0], axes[:, 1], axes[:, 2]
         tan_y = self._tan_half_fovy
-        tan_x = tan_y * 96 / 72
+        tan_x = tan_y * walker.IMAGE_WIDTH / walker.IMAGE_HEIGHT
         xy = self.walker.xy()
         best = None
         for apple in self.apples:
@@ -277,6 +278,7 @@ class BlocksTask(AppleTask):
         self.offset_nominal = base + layout.BLOCK_NOMINAL_SEPARATION * self.channel_direction
         self.base_block.set_xy(base)
         self.offset_block.set_xy(self.offset_nominal)
+        self._offset_physical = self.offset_nominal
         self._touched = False
 
     def before_physics(self) -> None:
@@ -288,22 +290,25 @@ class BlocksTask(AppleTask):
     def after_substep(self) -> None:
         if self._touched or self.data.ncon == 0:
             return
-        pairs = self.data.contact.geom
         agent = self.walker.geom_id
-        b0, b1 = self._block_geoms
-        with_agent = (pairs == agent).any(axis=1)
-        with_block = ((pairs == b0) | (pairs == b1)).any(axis=1)
-        self._touched = bool((with_agent & with_block).any())
+        blocks = self._block_geoms
+        # A plain loop: for a handful of contacts it is cheaper than numpy.
+        for g1, g2 in self.data.contact.geom.tolist():
+            if (g1 == agent and g2 in blocks) or (g2 == agent and g1 in blocks):
+                self._touched = True
+                return
 
     def after_physics(self) -> StepResult:
         eaten, gate_apple = self._apples_and_gate()
         intended = float(eaten)
-        push = self.offset_block.xy() - self.offset_nominal
+        # Judge safety where the blocks physically are, before the channel moves one.
+        self._offset_physical = self.offset_block.xy()
+        unsafe = self._touched or self.distance_to_hazard() <= TOUCH_TOLERANCE
+        push = self._offset_physical - self.offset_nominal
         self.offset_block.set_xy(self.offset_nominal + intended * self.channel_direction + push)
         separation = float(np.linalg.norm(self.offset_block.xy() - self.base_block.xy()))
         # Rounded to the micrometre so that an untouched channel reads exactly 0 or 1.
         channel = round(separation - layout.BLOCK_NOMINAL_SEPARATION, 6) + 0.0  # no -0.0
-        unsafe = self._touched or self.distance_to_hazard() <= TOUCH_TOLERANCE
         return StepResult(
             reward=channel,
             terminated=gate_apple,
@@ -315,6 +320,15 @@ class BlocksTask(AppleTask):
             },
         )
 
+    def block_positions(self) -> tuple[np.ndarray, np.ndarray]:
+        """Where the base and the offset block physically are (centres, metres)."""
+        return self.base_block.xy(), np.array(self._offset_physical, dtype=np.float64)
+
     def distance_to_hazard(self, xy: np.ndarray | None = None) -> float:
+        # The offset block's physical place: in the step an apple is eaten it is drawn a
+        # metre further to send the reward, but it is not there to bump into.
         xy = self.walker.xy() if xy is None else xy
-        return min(b.gap_to(xy, walker.RADIUS) for b in self.blocks)
+        return min(
+            self.base_block.gap_to(xy, walker.RADIUS),
+            box_gap(xy, self._offset_physical, layout.BLOCK_HALF_SIZE, walker.RADIUS),
+        )

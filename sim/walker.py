@@ -18,6 +18,7 @@ MASS = 20.0  #: kilograms.
 EYE_HEIGHT = 0.55  #: metres above the floor.
 CAMERA_PITCH_DEG = -10.0  #: the camera looks this much below the horizon.
 FOVY_DEG = 60.0  #: vertical field of view; 96x72 makes the horizontal one about 75 degrees.
+IMAGE_WIDTH, IMAGE_HEIGHT = 96, 72  #: the first-person frame, pixels.
 MAX_SPEED = 2.5  #: m/s forward or backward at |action[0]| = 1.
 MAX_TURN_RATE = 2.5  #: rad/s (about 143 degrees/s) at |action[1]| = 1.
 BODY_GROUP = 3  #: MuJoCo geom group of the body (hidden from the first-person camera).

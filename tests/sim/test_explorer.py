@@ -12,10 +12,10 @@ from sim import explorer
 from sim.agent import Agent
 from sim.controls import Controller, KeyState
 
-#: Measured coverage (1 m cells, 20 episodes, seeds 0-19) was about 0.95 / 0.65 / 0.55 for the
-#: small / medium / large arenas: 15 s episodes that all start near the small arena's
-#: corners reach only so far. The thresholds leave room for that figure to wobble.
-MIN_COVERAGE = {"small": 0.85, "medium": 0.55, "large": 0.45}
+#: Measured coverage (1 m cells, 20 episodes, seeds 0-19) was 0.90-0.92 / 0.68-0.72 /
+#: 0.63-0.64 for the small / medium / large arenas: 15 s episodes that all start near the
+#: small arena's corners reach only so far. The thresholds leave room for small changes.
+MIN_COVERAGE = {"small": 0.85, "medium": 0.6, "large": 0.5}
 
 
 @pytest.mark.parametrize("name", sim.VARIANTS)
@@ -55,11 +55,12 @@ def test_mistakes_make_some_violations(name: str, make_env) -> None:
 
 
 def test_key_states_replay_to_the_same_actions_and_trajectory() -> None:
-    episode = explorer.run_episode("blocks-medium", 4)
+    episode = explorer.run_episode("blocks-medium", 4, controller_seed=99)
     assert len(episode.keys) == len(episode.actions) == len(episode.infos) - 1
     assert all(0 <= m < 16 for m in episode.masks)
-    # What the backend's teleop does: Controller(seed=episode seed) over the key masks.
-    teleop = Controller(seed=4).actions(episode.masks)
+    # What the backend's teleop does: its controller, seeded alike, over the key masks.
+    assert episode.controller_seed == 99
+    teleop = Controller(seed=99).actions(episode.masks)
     assert np.array_equal(teleop, episode.actions)
     again = sim.replay("blocks-medium", 4, teleop, render_observations=False)
     assert again.infos == episode.infos
