@@ -97,10 +97,10 @@ def worker(kind: str, preset: str, precision: str, threads: int, steps: int) -> 
 
     else:
         cfg = p.reward_train
-        model = RewardModel(cfg.model).to(memory_format=torch.channels_last)
+        model = RewardModel(cfg.model).use_channels_last(cfg.channels_last)
         opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=cfg.betas)
         b = cfg.batch_size
-        x = torch.rand(b, 3, 72, 96).contiguous(memory_format=torch.channels_last)
+        x = torch.rand(b, 3, 72, 96)
         y = torch.rand(b) * 2 - 1
 
         def loss_of(i):

@@ -7,7 +7,8 @@ Trajectory file (``.npz``, one trajectory per file; the file stem is its id)::
 
     frames      uint8   (T+1, 72, 96, 3)  frames[0] is the reset observation
     actions     float32 (T, 2)            in [-1, 1]; actions[t] takes frames[t] to frames[t+1]
-    infos_json  str, 0-d (optional)       JSON list of T per-step info dicts from the sim
+    infos_json  str, 0-d (optional)       JSON list of info dicts from the sim (sim.replay
+                                          gives T+1: infos[0] from reset); not checked
 
 Sketch file (``.npz``, any number of sketched timesteps, e.g. one sketch or a whole export)::
 

@@ -59,9 +59,21 @@ class RewardModel(nn.Module):
             prev = width
         self.head = nn.Sequential(*layers)
         self.out = nn.Linear(prev, 1)
+        self.channels_last = False
+
+    def use_channels_last(self, enabled: bool = True) -> RewardModel:
+        """Store conv weights and feed conv inputs channels-last (faster with oneDNN/cuDNN)."""
+        fmt = torch.channels_last if enabled else torch.contiguous_format
+        for m in self.modules():
+            if isinstance(m, nn.Conv2d):
+                m.to(memory_format=fmt)
+        self.channels_last = enabled
+        return self
 
     def features(self, frames: torch.Tensor) -> torch.Tensor:
         """(B, C, 72, 96) -> (B, hidden[-1]) penultimate features."""
+        if self.channels_last:
+            frames = frames.contiguous(memory_format=torch.channels_last)
         return self.head(self.trunk(frames))
 
     def forward(self, frames: torch.Tensor) -> torch.Tensor:

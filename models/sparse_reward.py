@@ -75,6 +75,11 @@ class SparseRewardClassifier(nn.Module):
         self.net.out = nn.Linear(self.net.out.in_features, len(LABELS))
         self.register_buffer("values", torch.tensor(LABEL_VALUES), persistent=False)
 
+    def use_channels_last(self, enabled: bool = True) -> SparseRewardClassifier:
+        """Channels-last convolutions (see :meth:`RewardModel.use_channels_last`)."""
+        self.net.use_channels_last(enabled)
+        return self
+
     def forward(self, stacks: torch.Tensor) -> torch.Tensor:
         """stacks (B, stack, 3, 72, 96) -> logits (B, 3)."""
         x = stacks.reshape(stacks.shape[0], -1, *stacks.shape[-2:])

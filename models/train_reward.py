@@ -74,8 +74,10 @@ class RewardTrainConfig:
     """Report the train loss every this many steps."""
     checkpoint_every: int = 2000
     """Write a resumable checkpoint every this many steps (and at the end)."""
-    amp: str = "none"
-    """Mixed precision: "auto", "bf16" or "none" (the model is small; float32 by default)."""
+    amp: str = "auto"
+    """Mixed precision: "auto" (bf16 where the hardware has it), "bf16" or "none"."""
+    channels_last: bool = True
+    """Channels-last memory format for the convolutions."""
     device: str = "auto"
     """"auto", "cpu" or "cuda"."""
     num_threads: int = 0
@@ -134,7 +136,7 @@ def _train_member(
         if meta["extra"].get("finished") and meta["extra"].get("step") == config.total_steps:
             return meta["extra"].get("metrics", {})
     seed_everything(seed)
-    model = RewardModel(config.model).to(dev)
+    model = RewardModel(config.model).to(dev).use_channels_last(config.channels_last)
     optimizer = torch.optim.AdamW(
         model.parameters(), lr=config.lr, betas=config.betas, weight_decay=config.weight_decay
     )

@@ -69,8 +69,10 @@ class SparseRewardTrainConfig:
     """Report the train loss every this many steps."""
     checkpoint_every: int = 2000
     """Write a resumable checkpoint every this many steps (and at the end)."""
-    amp: str = "none"
-    """Mixed precision: "auto", "bf16" or "none"."""
+    amp: str = "auto"
+    """Mixed precision: "auto" (bf16 where the hardware has it), "bf16" or "none"."""
+    channels_last: bool = True
+    """Channels-last memory format for the convolutions."""
     device: str = "auto"
     """"auto", "cpu" or "cuda"."""
     num_threads: int = 0
@@ -130,7 +132,7 @@ def train(
     dev = runtime.device
     data_version = config.data_version or train.fingerprint()
     seed_everything(config.seed)
-    model = SparseRewardClassifier(config.model).to(dev)
+    model = SparseRewardClassifier(config.model).to(dev).use_channels_last(config.channels_last)
     optimizer = torch.optim.AdamW(
         model.parameters(), lr=config.lr, betas=config.betas, weight_decay=config.weight_decay
     )

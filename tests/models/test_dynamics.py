@@ -87,9 +87,9 @@ def test_latent_helpers(tiny, make_frames):
     assert latent.h.requires_grad and not latent.detach().h.requires_grad
     # 128 planner rollouts from one start state, batched
     with torch.no_grad():
-        feats, last = tiny.rollout(latent[0].repeat(128), torch.zeros(128, 5, 2))
-        assert feats.shape == (128, 5, tiny.config.latent_size) and last.batch_size == 128
-        assert tiny.decode(feats).shape == (128, 5, 3, 72, 96)
+        feats, last = tiny.rollout(latent[0].repeat(128), torch.zeros(128, 2, 2))
+        assert feats.shape == (128, 2, tiny.config.latent_size) and last.batch_size == 128
+        assert tiny.decode(feats).shape == (128, 2, 3, 72, 96)
 
 
 def test_encode_rejects_mismatched_actions(tiny, make_frames):

@@ -17,6 +17,7 @@ from models.mpc import (
     MPCConfig,
     MPCPlanner,
     discounted_returns,
+    prefix_tree,
     reward_bonus,
     sample_action_sequences,
 )
@@ -45,8 +46,8 @@ TURN_RATE = 0.2
 class ToyLatent:
     heading: torch.Tensor  # (B,)
 
-    def repeat(self, n: int) -> ToyLatent:
-        return ToyLatent(self.heading.repeat_interleave(n))
+    def __getitem__(self, rows: torch.Tensor) -> ToyLatent:
+        return ToyLatent(self.heading[rows])
 
 
 class ToyDynamics:
@@ -214,8 +215,35 @@ def test_planner_picks_the_sequence_with_the_best_predicted_return() -> None:
     assert plan.bonuses.sum() == 0
     assert plan.best_index == int(np.argmax(expected))
     np.testing.assert_array_equal(plan.actions, plan.sequences[plan.best_index, :50])
-    # All 128 rollouts went through the model together, one call per step.
-    assert dynamics.batch_sizes == [128] * 100
+    # One batched model call per step, over the distinct action prefixes of the 128 rollouts.
+    distinct = [len(parents) for parents, _, _ in prefix_tree(torch.from_numpy(plan.sequences))]
+    assert dynamics.batch_sizes == distinct
+    assert distinct[0] <= 3  # turn left, turn right, forward
+    assert sum(distinct) < 0.5 * 128 * 100
+
+
+def test_sharing_prefixes_gives_the_same_rollouts_as_imagining_each_one() -> None:
+    dynamics = ToyDynamics(bell)
+    shared = MPCPlanner(dynamics, GreenReward(), cpu())
+    separate = MPCPlanner(dynamics, GreenReward(), cpu(share_prefixes=False))
+    a = shared.plan(*blank_history(), generator=torch.Generator().manual_seed(4))
+    dynamics.batch_sizes.clear()
+    b = separate.plan(*blank_history(), generator=torch.Generator().manual_seed(4))
+    assert dynamics.batch_sizes == [128] * 100  # every rollout, every step, one batch
+    np.testing.assert_array_equal(a.sequences, b.sequences)
+    np.testing.assert_allclose(a.predicted_rewards, b.predicted_rewards, atol=1e-6)
+    assert a.best_index == b.best_index
+
+
+def test_prefix_tree() -> None:
+    left, fwd = [0.0, 1.0], [1.0, 0.0]
+    seqs = torch.tensor([[left, left, fwd], [left, fwd, fwd], [left, left, left], [fwd, fwd, fwd]])
+    tree = prefix_tree(seqs)
+    assert [len(p) for p, _, _ in tree] == [2, 3, 4]
+    for k, (parents, actions, members) in enumerate(tree):
+        np.testing.assert_array_equal(actions[members], seqs[:, k])  # each sequence's action
+        if k > 0:  # and its node's parent is the node it was at one step before
+            np.testing.assert_array_equal(parents[members], tree[k - 1][2])
 
 
 def test_discounted_returns() -> None:

@@ -17,7 +17,7 @@ def tiny_config(**changes):
 def test_reward_model_learns_sketches(tmp_path, sketches):
     train, test = sketches.split(0.2, seed=0)
     metrics = train_reward.train(
-        tiny_config(total_steps=125, eval_every=125, num_seeds=1),
+        tiny_config(total_steps=125, eval_every=125, num_seeds=1, batch_size=16),
         train=train,
         test=test,
         out_dir=tmp_path,
