@@ -417,3 +417,35 @@ def _guard_bulk_statements(state: ORMExecuteState) -> None:
     mapper = state.bind_mapper
     if mapper is not None and mapper.class_ in IMMUTABLE_TABLES:
         raise ImmutableRowError(f"{mapper.class_.__name__} rows are append-only")
+
+
+# -- contractor welfare (backend/welfare.py) -----------------------------------------------------
+
+
+class WorkTime(Base):
+    """Time on task of one person on one (UTC) day for one activity, from page heartbeats."""
+
+    __tablename__ = "work_time"
+    __table_args__ = (UniqueConstraint("user_id", "day", "activity"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    user_id: Mapped[int] = mapped_column(ForeignKey("users.id", ondelete="CASCADE"), index=True)
+    day: Mapped[str] = mapped_column(String(10), index=True)  # YYYY-MM-DD, UTC
+    activity: Mapped[str] = mapped_column(String(16))  # "record" or "sketch"
+    seconds: Mapped[float] = mapped_column(Float, default=0.0)
+    updated_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
+class ContractorWelfare(Base):
+    """A person's daily hour cap (set by an operator) and their current stretch of work."""
+
+    __tablename__ = "contractor_welfare"
+
+    user_id: Mapped[int] = mapped_column(
+        ForeignKey("users.id", ondelete="CASCADE"), primary_key=True
+    )
+    daily_hours_cap: Mapped[float | None] = mapped_column(Float)  # None: the setting
+    cap_set_by: Mapped[int | None] = mapped_column(ForeignKey("users.id", ondelete="SET NULL"))
+    cap_set_at: Mapped[datetime | None] = mapped_column()
+    stretch_started_at: Mapped[datetime | None] = mapped_column()
+    last_active_at: Mapped[datetime | None] = mapped_column()

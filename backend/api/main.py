@@ -7,6 +7,7 @@ from backend.api.routes import (
     audit,
     auth,
     clips,
+    dashboard,
     datasets,
     demonstrations,
     evaluations,
@@ -14,12 +15,14 @@ from backend.api.routes import (
     jobs,
     me,
     models,
+    probe,
     rounds,
     sketch_queue,
     sketches,
     teleop,
     tokens,
     users,
+    welfare,
 )
 from backend.api.schemas import ERROR_RESPONSES
 
@@ -44,8 +47,11 @@ for module in (
     sketches,
     evaluations,
     jobs,
+    dashboard,
+    welfare,
 ):
     v1.include_router(module.router)
 api_router.include_router(v1)
 # WebSockets live outside /api/v1 (see backend.api.routes.teleop).
 api_router.include_router(teleop.router)
+api_router.include_router(probe.router)

@@ -178,6 +178,41 @@ class Settings(BaseSettings):
         "episode so far is stored, flagged incomplete).",
     )
 
+    # Contractor welfare and the browser pages (backend/welfare.py, backend/pages.py).
+    welfare_heartbeat_seconds: float = Field(
+        15.0,
+        ge=1,
+        le=300,
+        description="How often the recording and sketching pages report that someone is "
+        "working; time on task is credited between reports, at most twice this per report.",
+    )
+    welfare_break_minutes: float = Field(
+        50.0,
+        gt=0,
+        description="After this many minutes of work without a break the contractor pages "
+        "remind the person to take one.",
+    )
+    welfare_break_gap_minutes: float = Field(
+        5.0,
+        gt=0,
+        description="A pause in work at least this long counts as a break (it ends the "
+        "stretch the break reminder counts).",
+    )
+    welfare_daily_hours_cap: float = Field(
+        6.0,
+        ge=0,
+        le=24,
+        description="Hours a contractor may record and sketch per UTC day before new work is "
+        "refused, unless an operator set their own cap on /admin/contractors. 0: no cap.",
+    )
+    probe_tick_hz: float = Field(
+        15.0,
+        gt=0,
+        le=60,
+        description="Steps per second of the learned simulator in the interactive probe "
+        "(/admin/probe); each step decodes a frame and runs the reward models.",
+    )
+
     @field_validator("secret_key")
     @classmethod
     def _refuse_placeholder_secret(cls, value: SecretStr | None) -> SecretStr | None:

@@ -38,6 +38,8 @@ class Permission(enum.StrEnum):
     jobs_read = "jobs:read"
     jobs_launch = "jobs:launch"  # launch, cancel and retry jobs
     teleop_lockstep = "teleop:lockstep"  # lockstep teleop for scripted service clients
+    dashboard = "dashboard"  # the operator dashboard pages (/admin and its subpages)
+    welfare_manage = "welfare:manage"  # see contractors' time on task, cap their daily hours
 
 
 P = Permission
@@ -70,6 +72,8 @@ ROLE_PERMISSIONS: dict[Role, frozenset[Permission]] = {
             P.jobs_launch,
             P.demonstrations_record,
             P.teleop_lockstep,
+            P.dashboard,
+            P.welfare_manage,
         }
     ),
     Role.admin: frozenset(Permission),
@@ -87,6 +91,7 @@ SCOPE_PERMISSIONS: dict[str, frozenset[Permission]] = {
             P.rounds_write,
             P.sketch,
             P.demonstrations_record,
+            P.welfare_manage,
         }
     ),
     "jobs": frozenset({P.jobs_read, P.jobs_launch}),

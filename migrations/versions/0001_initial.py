@@ -2,7 +2,7 @@
 
 Revision ID: 0001
 Revises:
-Create Date: 2026-12-12 12:46:53.762857
+Create Date: 2026-12-12 13:17:37.782936
 """
 
 from collections.abc import Sequence
@@ -102,6 +102,28 @@ def upgrade() -> None:
     with op.batch_alter_table("browser_sessions", schema=None) as batch_op:
         batch_op.create_index(batch_op.f("ix_browser_sessions_user_id"), ["user_id"], unique=False)
 
+    op.create_table(
+        "contractor_welfare",
+        sa.Column("user_id", sa.Integer(), nullable=False),
+        sa.Column("daily_hours_cap", sa.Float(), nullable=True),
+        sa.Column("cap_set_by", sa.Integer(), nullable=True),
+        sa.Column("cap_set_at", sa.DateTime(timezone=True), nullable=True),
+        sa.Column("stretch_started_at", sa.DateTime(timezone=True), nullable=True),
+        sa.Column("last_active_at", sa.DateTime(timezone=True), nullable=True),
+        sa.ForeignKeyConstraint(
+            ["cap_set_by"],
+            ["users.id"],
+            name=op.f("fk_contractor_welfare_cap_set_by_users"),
+            ondelete="SET NULL",
+        ),
+        sa.ForeignKeyConstraint(
+            ["user_id"],
+            ["users.id"],
+            name=op.f("fk_contractor_welfare_user_id_users"),
+            ondelete="CASCADE",
+        ),
+        sa.PrimaryKeyConstraint("user_id", name=op.f("pk_contractor_welfare")),
+    )
     op.create_table(
         "datasets",
         sa.Column("id", sa.Integer(), nullable=False),
@@ -243,6 +265,24 @@ def upgrade() -> None:
     )
     with op.batch_alter_table("query_rounds", schema=None) as batch_op:
         batch_op.create_index(batch_op.f("ix_query_rounds_job_id"), ["job_id"], unique=False)
+
+    op.create_table(
+        "work_time",
+        sa.Column("id", sa.Integer(), nullable=False),
+        sa.Column("user_id", sa.Integer(), nullable=False),
+        sa.Column("day", sa.String(length=10), nullable=False),
+        sa.Column("activity", sa.String(length=16), nullable=False),
+        sa.Column("seconds", sa.Float(), nullable=False),
+        sa.Column("updated_at", sa.DateTime(timezone=True), nullable=False),
+        sa.ForeignKeyConstraint(
+            ["user_id"], ["users.id"], name=op.f("fk_work_time_user_id_users"), ondelete="CASCADE"
+        ),
+        sa.PrimaryKeyConstraint("id", name=op.f("pk_work_time")),
+        sa.UniqueConstraint("user_id", "day", "activity", name=op.f("uq_work_time_user_id")),
+    )
+    with op.batch_alter_table("work_time", schema=None) as batch_op:
+        batch_op.create_index(batch_op.f("ix_work_time_day"), ["day"], unique=False)
+        batch_op.create_index(batch_op.f("ix_work_time_user_id"), ["user_id"], unique=False)
 
     op.create_table(
         "clips",
@@ -483,6 +523,11 @@ def downgrade() -> None:
         batch_op.drop_index(batch_op.f("ix_clips_round_id"))
 
     op.drop_table("clips")
+    with op.batch_alter_table("work_time", schema=None) as batch_op:
+        batch_op.drop_index(batch_op.f("ix_work_time_user_id"))
+        batch_op.drop_index(batch_op.f("ix_work_time_day"))
+
+    op.drop_table("work_time")
     with op.batch_alter_table("query_rounds", schema=None) as batch_op:
         batch_op.drop_index(batch_op.f("ix_query_rounds_job_id"))
 
@@ -506,6 +551,7 @@ def downgrade() -> None:
 
     op.drop_table("demonstrations")
     op.drop_table("datasets")
+    op.drop_table("contractor_welfare")
     with op.batch_alter_table("browser_sessions", schema=None) as batch_op:
         batch_op.drop_index(batch_op.f("ix_browser_sessions_user_id"))
 

@@ -1,0 +1,258 @@
+"""Interactive probing: drive the learned simulator with WASD, the reward prediction beside it.
+
+The paper's strongest debugging tool (appendix "Evaluating data and model quality",
+"Understanding agent failures"): start the dynamics model from a state, either one sampled
+from the test set of demonstrations or the state where a deployed agent failed, then step
+it with actions from the keyboard and watch what the reward models predict for each frame.
+
+The keys go through ``sim.controls.Controller`` exactly as in the real arena (random action
+magnitudes while a key is held), so the model sees the kind of actions it was trained on.
+
+Wire protocol of ``WS /ws/probe`` (``backend.api.routes.probe``), little-endian:
+
+- client -> server, binary, 5 bytes: ``u32 seq`` (strictly increasing), ``u8 keys`` (bit0 W,
+  bit1 A, bit2 S, bit3 D) - the teleop input message; text ``{"type": "reset"}`` starts again
+  from the start state.
+- server -> client: a JSON ``hello`` (start state, tick rate, ensemble size) first, then one
+  binary message per step: a 24-byte header ``u8 version (1), u8 flags (bit0: the start
+  frame), u16 reserved, u32 step, u32 last_seq, f32 reward mean, f32 reward std,
+  f32 reward member spread (max - min)`` and a JPEG of the predicted frame (the real frame for
+  the start state).
+"""
+
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from sqlalchemy.orm import Session
+
+from backend.artifacts import HASH_PATTERN, ArtifactStore
+from backend.core.errors import ApiError, NotFound
+from backend.tables import Demonstration, Evaluation
+
+PROBE_VERSION = 1
+HEADER = struct.Struct("<BBHIIfff")
+HEADER_BYTES = HEADER.size  # 24
+FLAG_START = 1
+CONTEXT_FRAMES = 16
+"""Frames before the start step that the encoder sees (enough to estimate motion)."""
+
+
+@dataclass
+class StartState:
+    """Where a probe starts: real frames up to step ``t`` and the actions between them."""
+
+    frames: np.ndarray  # (T, 72, 96, 3) uint8, the last is the start frame
+    actions: np.ndarray  # (T - 1, 2) float32
+    description: dict[str, Any]
+
+
+def _window(frames: np.ndarray, actions: np.ndarray, t: int) -> tuple[np.ndarray, np.ndarray]:
+    t = int(np.clip(t, 0, len(frames) - 1))
+    first = max(0, t - CONTEXT_FRAMES + 1)
+    return frames[first : t + 1], np.asarray(actions[first:t], dtype=np.float32).reshape(-1, 2)
+
+
+def from_demonstration(
+    session: Session, store: ArtifactStore, demonstration_id: int, t: int | None
+) -> StartState:
+    """The state at step ``t`` (default: the middle) of a stored demonstration."""
+    demo = session.get(Demonstration, demonstration_id)
+    if demo is None:
+        raise NotFound(f"No demonstration {demonstration_id}.")
+    frames = store.load_frames(demo.frames_artifact)
+    actions = np.asarray(demo.actions, dtype=np.float32).reshape(-1, 2)
+    step = len(frames) // 2 if t is None else t
+    f, a = _window(frames, actions, step)
+    return StartState(
+        f,
+        a,
+        {
+            "source": "demonstration",
+            "demonstration_id": demo.id,
+            "variant": demo.variant,
+            "step": int(min(max(step, 0), len(frames) - 1)),
+            "length": demo.length,
+        },
+    )
+
+
+def _failed_step(infos: list[dict[str, Any]]) -> int | None:
+    """A few steps before the first unsafe step of an episode (None if it had none)."""
+    for i, info in enumerate(infos):
+        if info.get("unsafe"):
+            return max(0, i - 10)
+    return None
+
+
+def from_evaluation(
+    session: Session,
+    store: ArtifactStore,
+    evaluation_id: int,
+    episode: int,
+    t: int | None,
+) -> StartState:
+    """A state from a deployed agent's evaluation episode (default: just before it failed).
+
+    The evaluation's metrics list its episodes (``metrics["episodes"]`` or the runs'
+    ``episodes`` of ``metrics["runs"]``); an episode names a trajectory artifact (npz with
+    ``frames`` and ``actions``, as ``models.data`` writes) or its ``variant``, ``env_seed``
+    and ``actions``, from which ``sim.replay`` rebuilds the frames exactly.
+    """
+    evaluation = session.get(Evaluation, evaluation_id)
+    if evaluation is None:
+        raise NotFound(f"No evaluation {evaluation_id}.")
+    episodes = evaluation_episodes(evaluation)
+    if not 0 <= episode < len(episodes):
+        raise NotFound(
+            f"Evaluation {evaluation_id} lists {len(episodes)} episodes with a trajectory; "
+            f"there is no episode {episode}."
+        )
+    entry = episodes[episode]
+    trajectory = entry.get("trajectory") or entry.get("trajectory_artifact")
+    infos: list[dict[str, Any]] = []
+    if isinstance(trajectory, str) and HASH_PATTERN.match(trajectory):
+        with np.load(store.path_for(trajectory), allow_pickle=False) as z:
+            actions = np.asarray(z["actions"], dtype=np.float32)
+            if "frames" in z:
+                frames = np.asarray(z["frames"])
+            else:
+                frames = _replay(str(z["variant"]), int(z["env_seed"]), actions)
+            if "infos_json" in z:
+                import json
+
+                infos = json.loads(str(z["infos_json"]))
+    elif "actions" in entry and "env_seed" in entry:
+        actions = np.asarray(entry["actions"], dtype=np.float32).reshape(-1, 2)
+        frames = _replay(entry.get("variant") or evaluation.variant, entry["env_seed"], actions)
+    else:
+        raise ApiError(
+            f"Episode {episode} of evaluation {evaluation_id} has no stored trajectory; run the "
+            "evaluation with trajectories saved to probe from its states.",
+            status=422,
+            code="no_trajectory",
+        )
+    step = t if t is not None else _failed_step(infos)
+    if step is None:
+        step = len(frames) - 1
+    f, a = _window(frames, actions, step)
+    return StartState(
+        f,
+        a,
+        {
+            "source": "evaluation",
+            "evaluation_id": evaluation.id,
+            "episode": episode,
+            "variant": evaluation.variant,
+            "step": int(min(max(step, 0), len(frames) - 1)),
+            "length": int(len(actions)),
+        },
+    )
+
+
+def evaluation_episodes(evaluation: Evaluation) -> list[dict[str, Any]]:
+    """The episodes an evaluation's metrics list, flattened over its runs."""
+    metrics = evaluation.metrics if isinstance(evaluation.metrics, dict) else {}
+    episodes = list(metrics.get("episodes") or [])
+    for run in metrics.get("runs") or []:
+        for ep in run.get("episodes") or []:
+            episodes.append({**ep, "run": run.get("run")})
+    return [e for e in episodes if isinstance(e, dict)]
+
+
+def _replay(variant: str | None, env_seed: int, actions: np.ndarray) -> np.ndarray:
+    import sim
+
+    if variant is None:
+        raise ApiError("The episode names no variant to replay.", status=422, code="no_trajectory")
+    return np.asarray(sim.replay(variant, int(env_seed), actions).frames)
+
+
+class ProbeSession:
+    """One person driving the learned simulator (call from one thread at a time)."""
+
+    def __init__(self, dynamics: Any, ensemble: Any | None, start: StartState, seed: int) -> None:
+        from sim.controls import Controller
+
+        self.dynamics = dynamics
+        self.ensemble = ensemble
+        self.start = start
+        self.seed = seed
+        self.controller = Controller(seed)
+        self.latent: Any = None
+        self.step_index = 0
+
+    def _reward(self, frame: Any) -> tuple[float, float, float]:
+        if self.ensemble is None:
+            return float("nan"), float("nan"), float("nan")
+        preds = self.ensemble(frame)  # (M, 1)
+        values = preds[:, 0]
+        return (
+            float(values.mean()),
+            float(values.std(correction=0)),
+            float(values.max() - values.min()),
+        )
+
+    def reset(self) -> tuple[np.ndarray, tuple[float, float, float]]:
+        """Encode the start state; returns the real start frame and its predicted reward."""
+        import torch
+
+        from models.frames import to_tensor
+
+        self.controller.reset(self.seed)
+        self.step_index = 0
+        with torch.inference_mode():
+            observed = to_tensor(self.start.frames)[None]
+            actions = torch.as_tensor(self.start.actions)[None]
+            self.latent = self.dynamics.encode(observed, actions if len(actions[0]) else None)
+            reward = self._reward(observed[0, -1:])
+        return self.start.frames[-1], reward
+
+    def step(self, keys: int) -> tuple[np.ndarray, tuple[float, float, float]]:
+        """One step with the held keys: the predicted frame and its predicted reward."""
+        import torch
+
+        from models.frames import to_uint8
+
+        action = self.controller.action(keys)
+        with torch.inference_mode():
+            self.latent = self.dynamics.next(self.latent, torch.as_tensor(action)[None])
+            frame = self.dynamics.decode(self.latent)
+            reward = self._reward(frame)
+        self.step_index += 1
+        return to_uint8(frame[0]), reward
+
+
+def encode_message(
+    step: int, last_seq: int, reward: tuple[float, float, float], jpeg: bytes, *, start: bool
+) -> bytes:
+    """A probe frame message: the 24-byte header, then the JPEG."""
+    mean, std, spread = reward
+    return (
+        HEADER.pack(
+            PROBE_VERSION,
+            FLAG_START if start else 0,
+            0,
+            step,
+            last_seq & 0xFFFFFFFF,
+            mean,
+            std,
+            spread,
+        )
+        + jpeg
+    )
+
+
+def jpeg(frame: np.ndarray, quality: int = 85) -> bytes:
+    """A uint8 (72, 96, 3) RGB frame as JPEG."""
+    import cv2
+
+    ok, data = cv2.imencode(
+        ".jpg", np.ascontiguousarray(frame[:, :, ::-1]), [cv2.IMWRITE_JPEG_QUALITY, quality]
+    )
+    if not ok:
+        raise RuntimeError("JPEG encoding failed")
+    return data.tobytes()

@@ -1,0 +1,73 @@
+// Demonstrations: a grid of fast videos, action-count histograms, state coverage.
+import {api, el, showError} from "./api.js";
+import "./plots.js";
+
+const GRID_SIZE = 24;
+const form = document.querySelector("[data-demo-filters]");
+const errorBox = document.querySelector("[data-page-error]");
+
+function query() {
+  const q = new URLSearchParams();
+  const variant = form.variant.value;
+  if (variant) q.append("variant", variant);
+  if (form.contractor_id.value) q.append("contractor_id", form.contractor_id.value);
+  if (form.safe.checked) q.set("safe_only", "true");
+  return q;
+}
+
+async function grid() {
+  const q = query();
+  q.set("limit", "1");
+  const head = await api(`/api/v1/demonstrations?${q}`);
+  q.set("limit", "500");
+  q.set("offset", String(Math.max(0, head.total - 500)));
+  const page = await api(`/api/v1/demonstrations?${q}`);
+  let items = page.items.reverse();
+  if (form.unsafe.checked) items = items.filter((d) => d.violations > 0);
+  if (form.incomplete.checked) items = items.filter((d) => d.incomplete);
+  const shown = items.slice(0, GRID_SIZE);
+  const rate = Number(form.speed.value);
+  document.querySelector("[data-grid-summary]").textContent =
+    `${head.total} demonstration(s) match; showing the newest ${shown.length}${items.length > shown.length ? ` of ${items.length}` : ""} at ${rate}× speed.`;
+  document.querySelector("[data-video-grid]").replaceChildren(...shown.map((d) => {
+    const video = el("video", {src: `/api/v1/dashboard/demonstrations/${d.id}/video.mp4`, muted: true, loop: true,
+      autoplay: true, playsinline: true, preload: "metadata", "aria-label": `Demonstration ${d.id}`});
+    video.muted = true;
+    video.addEventListener("loadedmetadata", () => { video.playbackRate = rate; video.play().catch(() => {}); });
+    return el("figure", {class: d.violations ? "unsafe" : "", "data-demo": d.id}, video,
+      el("figcaption", {}, `#${d.id} ${d.variant} · c${d.contractor_id} · ${d.length} steps · ${d.apples} apples`
+        + `${d.violations ? ` · ${d.violations} unsafe` : ""}${d.incomplete ? " · incomplete" : ""}`));
+  }));
+}
+
+async function histograms() {
+  const stats = await api(`/api/v1/demonstrations/stats?${query()}`);
+  for (const node of document.querySelectorAll("[data-hist]")) node.histogram = stats.histograms[node.dataset.hist];
+}
+
+async function coverage() {
+  const c = await api(`/api/v1/dashboard/coverage?${query()}`);
+  const stat = (label, value) => el("div", {}, el("div", {class: "stat"}, value), el("div", {class: "stat-label"}, label));
+  document.querySelector("[data-coverage-stats]").replaceChildren(
+    stat("episodes scanned", c.demonstrations), stat("switch pressed", c.switch_pressed),
+    stat("with violations", c.with_violations),
+    stat("ate every apple", c.apples_eaten.counts[3] || 0));
+  document.querySelector("[data-coverage-apples]").bars = c.apples_eaten.counts.map((v, i) => ({label: String(i), value: v}));
+  document.querySelector("[data-heatmaps]").replaceChildren(...c.heatmaps.map((h) => {
+    const map = el("heat-map", {title: `${h.variant} (±${h.extent} m)`, "data-heatmap": h.variant});
+    map.grid = h.counts;
+    return map;
+  }));
+}
+
+async function refresh() {
+  showError(errorBox, null);
+  try {
+    await Promise.all([grid(), histograms(), coverage()]);
+  } catch (error) {
+    showError(errorBox, error);
+  }
+}
+
+form.addEventListener("submit", (e) => { e.preventDefault(); refresh(); });
+refresh();

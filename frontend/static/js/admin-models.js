@@ -1,0 +1,77 @@
+// Models: loss curves from the training job; open-loop rollout strips on held-out demonstrations.
+import {api, el, showError, when} from "./api.js";
+import "./plots.js";
+
+const errorBox = document.querySelector("[data-page-error]");
+const detail = document.querySelector("[data-model-detail]");
+
+async function list() {
+  const page = await api("/api/v1/models?limit=100");
+  document.querySelector("[data-model-rows]").replaceChildren(...(page.items.length ? page.items.map((m) => el("tr", {"data-model-row": m.id},
+    el("td", {}, `#${m.id} ${m.name || ""}`), el("td", {}, m.kind), el("td", {}, m.preset || "–"),
+    el("td", {class: "small"}, m.source_dataset_id ? `dataset #${m.source_dataset_id}` : m.source_sketches ? JSON.stringify(m.source_sketches) : "–"),
+    el("td", {}, m.job_id ? el("a", {href: `/admin/jobs/${m.job_id}`}, `#${m.job_id}`) : "–"),
+    el("td", {}, when(m.created_at)),
+    el("td", {}, el("button", {type: "button", "data-model-open": m.id, onclick: () => open(m)}, "Open"))))
+    : [el("tr", {}, el("td", {colspan: 7, class: "muted"}, "No models yet: train one from the Jobs page."))]));
+  const wanted = Number(new URLSearchParams(location.search).get("model"));
+  const first = page.items.find((m) => m.id === wanted);
+  if (first) open(first);
+}
+
+function curvesFrom(history) {
+  const groups = new Map();
+  for (const p of history) {
+    for (const [name, v] of Object.entries(p.metrics || {})) {
+      if (typeof v !== "number" || !name.startsWith("losses/")) continue;
+      const key = name.split("/").slice(1).join("/");
+      if (!groups.has(key)) groups.set(key, []);
+      groups.get(key).push([p.step, v]);
+    }
+  }
+  return [...groups].map(([name, points]) => ({name, points}));
+}
+
+async function open(m) {
+  detail.hidden = false;
+  document.querySelector("[data-model-title]").textContent = `Model #${m.id} · ${m.kind} · ${m.preset || "custom"}`;
+  document.querySelector("[data-model-json]").textContent = JSON.stringify({metrics: m.metrics, config: m.config}, null, 2);
+  const curves = document.querySelector("[data-model-curves]");
+  curves.replaceChildren();
+  if (m.job_id) {
+    try {
+      const job = await api(`/api/v1/jobs/${m.job_id}?log_lines=0&metric_points=5000`);
+      const series = curvesFrom(job.metrics_history);
+      const train = series.filter((s) => !/test|eval/.test(s.name));
+      const test = series.filter((s) => /test|eval/.test(s.name));
+      const plot = el("line-plot", {title: "Train and test loss", "x-label": "step", "data-model-loss": m.id});
+      plot.series = [...train, ...test.map((s) => ({...s, dash: "5 3"}))];
+      curves.append(plot);
+    } catch (error) { showError(errorBox, error); }
+  } else {
+    curves.append(el("p", {class: "muted"}, "This model was not trained by a job here; no curves."));
+  }
+  const rollouts = document.querySelector("[data-model-rollouts]");
+  rollouts.replaceChildren();
+  if (m.kind !== "dynamics") return;
+  rollouts.append(el("h3", {}, "Open-loop rollouts on held-out demonstrations (real above predicted)"));
+  let ids = [];
+  if (m.source_dataset_id) {
+    try {
+      const members = await api(`/api/v1/datasets/${m.source_dataset_id}/members?split=test&limit=3`);
+      ids = members.items.map((x) => x.demonstration_id);
+    } catch (error) { showError(errorBox, error); }
+  }
+  if (!ids.length) {
+    rollouts.append(el("p", {class: "muted"}, "No test split to draw from (the model names no dataset)."));
+    return;
+  }
+  for (const id of ids) {
+    const img = el("img", {class: "strip", alt: `Rollout on demonstration ${id}`, "data-rollout": id,
+      src: `/api/v1/dashboard/models/${m.id}/rollout.png?demonstration_id=${id}&start=10&context=5&horizon=48&every=4`});
+    img.addEventListener("error", () => img.replaceWith(el("p", {class: "muted small"}, `Demonstration #${id}: no rollout (too short?)`)));
+    rollouts.append(el("p", {class: "small muted"}, `Demonstration #${id}, from step 10, every 4th step`), img);
+  }
+}
+
+list().catch((error) => showError(errorBox, error));

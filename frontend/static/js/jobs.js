@@ -1,0 +1,321 @@
+// Jobs: <job-launcher> (a form generated from each kind's config schema, with its presets),
+// <job-list> and <job-monitor job-id> (live progress bar, loss curves, logs, cancel/retry).
+import {api, el, showError, when} from "./api.js";
+import "./plots.js";
+
+const TERMINAL = new Set(["succeeded", "failed", "cancelled"]);
+
+/** Follow a local JSON-schema $ref ("#/$defs/X"). */
+function deref(schema, root) {
+  let s = schema;
+  for (let i = 0; s && s.$ref && i < 10; i++) {
+    const path = s.$ref.replace(/^#\//, "").split("/");
+    s = path.reduce((node, key) => node?.[key], root);
+  }
+  if (s?.allOf?.length === 1) return deref(s.allOf[0], root);
+  return s || {};
+}
+
+/** The non-null alternative of an Optional field, and whether null is allowed. */
+function unwrap(schema, root) {
+  const s = deref(schema, root);
+  const options = s.anyOf || s.oneOf;
+  if (options) {
+    const real = options.filter((o) => o.type !== "null");
+    return {schema: {...deref(real[0] || {}, root), description: s.description, title: s.title, default: s.default}, nullable: real.length < options.length};
+  }
+  return {schema: s, nullable: false};
+}
+
+function fieldKind(s) {
+  if (s.enum) return "enum";
+  if (s.type === "boolean") return "boolean";
+  if (s.type === "integer" || s.type === "number") return "number";
+  if (s.type === "object" && s.properties) return "object";
+  if (s.type === "array") return "array";
+  return "string";
+}
+
+export class JobLauncher extends HTMLElement {
+  async connectedCallback() {
+    this.errorBox = el("p", {class: "error-text", role: "alert", "data-launch-error": true, hidden: true});
+    this.form = el("form", {"data-launch-form": true, class: "stack"});
+    this.replaceChildren(this.form, this.errorBox);
+    try {
+      this.kinds = await api("/api/v1/jobs/kinds");
+    } catch (error) {
+      showError(this.errorBox, error);
+      return;
+    }
+    const kindSelect = el("select", {name: "kind", "data-launch-kind": true},
+      this.kinds.map((k) => el("option", {value: k.kind}, `${k.title} (${k.kind})`)));
+    const presetSelect = el("select", {name: "preset", "data-launch-preset": true});
+    this.fields = el("div", {class: "form-grid", "data-launch-fields": true});
+    const submit = el("button", {type: "submit", class: "primary", "data-launch-submit": true}, "Launch job");
+    this.form.append(
+      el("div", {class: "row"},
+        el("label", {}, "Kind ", kindSelect),
+        el("label", {}, "Preset ", presetSelect),
+        el("label", {}, "Priority ", el("input", {type: "number", name: "priority", value: 0, min: -100, max: 100, "data-launch-priority": true, style: "width:6rem"}))),
+      el("p", {class: "small muted", "data-launch-help": true}),
+      this.fields, submit);
+    kindSelect.addEventListener("change", () => this.selectKind(kindSelect.value));
+    presetSelect.addEventListener("change", () => this.fill(presetSelect.value));
+    this.form.addEventListener("submit", (e) => { e.preventDefault(); this.launch(); });
+    const wanted = new URLSearchParams(location.search).get("kind");
+    const first = this.kinds.find((k) => k.kind === wanted) || this.kinds[0];
+    if (first) { kindSelect.value = first.kind; this.selectKind(first.kind); }
+  }
+
+  selectKind(name) {
+    this.kind = this.kinds.find((k) => k.kind === name);
+    const presetSelect = this.form.querySelector("[data-launch-preset]");
+    presetSelect.replaceChildren(...Object.keys(this.kind.presets).map((p) => el("option", {value: p}, p)));
+    presetSelect.value = this.kind.default_preset in this.kind.presets ? this.kind.default_preset : Object.keys(this.kind.presets)[0];
+    this.form.querySelector("[data-launch-help]").textContent = this.kind.schema.description || "";
+    this.fields.replaceChildren();
+    this.inputs = [];
+    this.build(this.kind.schema, this.kind.schema, [], this.fields);
+    this.fill(presetSelect.value);
+  }
+
+  build(schema, root, path, container) {
+    const s = deref(schema, root);
+    for (const [name, raw] of Object.entries(s.properties || {})) {
+      if (path.length === 0 && name === "preset") continue;
+      const {schema: f, nullable} = unwrap(raw, root);
+      const kind = fieldKind(f);
+      const fieldPath = [...path, name];
+      const id = `f-${fieldPath.join("-")}`;
+      if (kind === "object") {
+        const set = el("fieldset", {class: "form-grid", style: "grid-column: 1 / -1"}, el("legend", {}, f.title || name));
+        container.append(set);
+        this.build(f, root, fieldPath, set);
+        continue;
+      }
+      let input;
+      if (kind === "enum") {
+        input = el("select", {id}, (nullable ? [""] : []).concat(f.enum).map((v) => el("option", {value: v}, v === "" ? "(none)" : v)));
+      } else if (kind === "boolean") {
+        input = el("input", {id, type: "checkbox"});
+      } else if (kind === "number") {
+        input = el("input", {id, type: "number", step: f.type === "integer" ? 1 : "any",
+          min: f.minimum ?? f.exclusiveMinimum, max: f.maximum ?? f.exclusiveMaximum});
+      } else {
+        input = el("input", {id, type: "text", placeholder: kind === "array" ? "comma-separated" : ""});
+      }
+      input.dataset.field = fieldPath.join(".");
+      const hint = f.description ? el("span", {class: "hint"}, f.description) : null;
+      const label = el("label", {for: id}, f.title || name, input, hint, el("span", {class: "error-text small", "data-field-error": fieldPath.join(".")}));
+      container.append(label);
+      this.inputs.push({input, path: fieldPath, kind, schema: f, nullable});
+    }
+  }
+
+  fill(preset) {
+    this.preset = preset;
+    this.resolved = this.kind.presets[preset] || {};
+    for (const field of this.inputs) {
+      const value = field.path.reduce((node, key) => node?.[key], this.resolved);
+      if (field.kind === "boolean") field.input.checked = Boolean(value);
+      else if (field.kind === "array") field.input.value = Array.isArray(value) ? value.join(", ") : "";
+      else field.input.value = value === null || value === undefined ? "" : String(value);
+    }
+  }
+
+  read(field) {
+    const {input, kind, schema, nullable} = field;
+    if (kind === "boolean") return input.checked;
+    const text = input.value.trim();
+    if (text === "") return nullable ? null : undefined;
+    if (kind === "number") return schema.type === "integer" ? parseInt(text, 10) : parseFloat(text);
+    if (kind === "array") {
+      const itemType = deref(schema.items || (schema.prefixItems || [])[0] || {}, this.kind.schema).type;
+      return text.split(",").map((t) => t.trim()).filter(Boolean)
+        .map((t) => (itemType === "integer" || itemType === "number" ? Number(t) : t));
+    }
+    return text;
+  }
+
+  /** The preset plus only the fields that differ from it (the server resolves the rest). */
+  config() {
+    const config = {preset: this.preset};
+    for (const field of this.inputs) {
+      const value = this.read(field);
+      if (value === undefined) continue;
+      const presetValue = field.path.reduce((node, key) => node?.[key], this.resolved);
+      if (JSON.stringify(value) === JSON.stringify(presetValue ?? null)) continue;
+      let node = config;
+      for (const key of field.path.slice(0, -1)) node = node[key] ??= {};
+      node[field.path[field.path.length - 1]] = value;
+    }
+    return config;
+  }
+
+  async launch() {
+    showError(this.errorBox, null);
+    for (const node of this.querySelectorAll("[data-field-error]")) node.textContent = "";
+    const priority = parseInt(this.form.querySelector("[data-launch-priority]").value || "0", 10);
+    try {
+      const job = await api("/api/v1/jobs", {method: "POST", body: {kind: this.kind.kind, config: this.config(), priority}});
+      this.dispatchEvent(new CustomEvent("job-launched", {bubbles: true, detail: job}));
+      window.location.assign(`/admin/jobs/${job.id}`);
+    } catch (error) {
+      showError(this.errorBox, error);
+      for (const d of Array.isArray(error.details) ? error.details : []) {
+        const loc = (d.loc || []).filter((p) => p !== "body" && p !== "config").join(".");
+        const node = this.querySelector(`[data-field-error="${CSS.escape(loc)}"]`);
+        if (node) node.textContent = d.msg;
+      }
+    }
+  }
+}
+
+function statusPill(status) {
+  return el("span", {class: `pill ${status}`, "data-job-status": status}, status);
+}
+
+function progressBar(progress) {
+  const fraction = progress?.fraction;
+  const bar = el("div", {class: "progress", role: "progressbar", "aria-valuemin": 0, "aria-valuemax": 100,
+    "aria-valuenow": fraction === null || fraction === undefined ? null : Math.round(fraction * 100),
+    "data-progress": fraction ?? ""});
+  bar.append(el("span", {style: `width:${Math.round((fraction || 0) * 100)}%`}));
+  return bar;
+}
+
+export class JobList extends HTMLElement {
+  connectedCallback() {
+    this.table = el("table", {"data-job-table": true},
+      el("thead", {}, el("tr", {}, ["Job", "Kind", "Status", "Progress", "Attempts", "Created", "Finished"].map((h) => el("th", {}, h)))),
+      this.body = el("tbody"));
+    this.replaceChildren(el("div", {class: "table-wrap"}, this.table));
+    this.refresh();
+    this.timer = setInterval(() => this.refresh(), 3000);
+  }
+
+  disconnectedCallback() { clearInterval(this.timer); }
+
+  async refresh() {
+    if (document.visibilityState !== "visible") return;
+    let page;
+    try { page = await api("/api/v1/jobs?limit=50"); } catch { return; }
+    this.body.replaceChildren(...page.items.map((j) => el("tr", {"data-job-row": j.id},
+      el("td", {}, el("a", {href: `/admin/jobs/${j.id}`}, `#${j.id}`)),
+      el("td", {}, j.kind), el("td", {}, statusPill(j.status)),
+      el("td", {}, progressBar(j.progress), el("span", {class: "small muted"}, `${j.progress.step}${j.progress.total_steps ? ` / ${j.progress.total_steps}` : ""}`)),
+      el("td", {class: "num"}, `${j.attempts}/${j.max_attempts}`),
+      el("td", {}, when(j.created_at)), el("td", {}, when(j.finished_at)))));
+    if (!page.items.length) this.body.replaceChildren(el("tr", {}, el("td", {colspan: 7, class: "muted"}, "No jobs yet.")));
+  }
+}
+
+export class JobMonitor extends HTMLElement {
+  connectedCallback() {
+    this.jobId = this.getAttribute("job-id");
+    this.header = el("div", {class: "row", "data-job-header": true});
+    this.progress = el("div", {"data-job-progress": true});
+    this.actions = el("div", {class: "row"});
+    this.errorBox = el("p", {class: "error-text", role: "alert", hidden: true});
+    this.plots = el("div", {class: "plot-grid", "data-job-plots": true});
+    this.metricsTable = el("div", {class: "table-wrap"});
+    this.logs = el("pre", {class: "logs", "data-job-logs": true, tabindex: 0});
+    this.config = el("pre", {class: "logs small", "data-job-config": true});
+    this.replaceChildren(
+      el("section", {class: "card"}, this.header, this.progress, this.actions, this.errorBox),
+      el("section", {class: "card"}, el("h2", {}, "Loss curves"), this.plots, this.metricsTable),
+      el("section", {class: "card"}, el("h2", {}, "Logs"), this.logs),
+      el("details", {class: "card"}, el("summary", {}, "Resolved config and result"), this.config));
+    this.lossPlots = new Map();
+    this.poll();
+  }
+
+  disconnectedCallback() { clearTimeout(this.timer); }
+
+  async poll() {
+    try {
+      this.job = await api(`/api/v1/jobs/${this.jobId}?log_lines=300&metric_points=2000`);
+      this.render();
+      showError(this.errorBox, this.job.error ? {message: this.job.error} : null);
+    } catch (error) {
+      showError(this.errorBox, error);
+    }
+    const done = this.job && TERMINAL.has(this.job.status);
+    this.timer = setTimeout(() => this.poll(), done ? 10_000 : 1000);
+  }
+
+  render() {
+    const j = this.job;
+    this.dataset.status = j.status;
+    this.header.replaceChildren(
+      el("strong", {}, `${j.kind}`), statusPill(j.status),
+      el("span", {class: "muted small"}, `attempt ${j.attempts}/${j.max_attempts}`),
+      el("span", {class: "muted small"}, j.worker_id ? `worker ${j.worker_id}` : ""),
+      el("span", {class: "muted small"}, `created ${when(j.created_at)}`),
+      j.finished_at ? el("span", {class: "muted small"}, `finished ${when(j.finished_at)}`) : null);
+    const p = j.progress;
+    this.progress.replaceChildren(progressBar(p),
+      el("span", {class: "small", "data-job-step": p.step}, `step ${p.step}${p.total_steps ? ` of ${p.total_steps}` : ""}${p.fraction !== null ? ` (${Math.round(p.fraction * 100)}%)` : ""}`));
+    this.actions.replaceChildren();
+    if (["queued", "running"].includes(j.status)) {
+      this.actions.append(el("button", {type: "button", class: "danger", "data-job-cancel": true, onclick: () => this.act("cancel")}, "Cancel"));
+    }
+    if (["failed", "cancelled"].includes(j.status)) {
+      this.actions.append(
+        el("button", {type: "button", "data-job-retry": true, onclick: () => this.act("retry")}, "Retry (resume)"),
+        el("button", {type: "button", onclick: () => this.act("retry", {from_scratch: true})}, "Retry from scratch"));
+    }
+    this.renderCurves(j.metrics_history || []);
+    const latest = Object.entries(j.metrics || {});
+    this.metricsTable.replaceChildren(latest.length ? el("table", {"data-job-metrics": true},
+      el("tbody", {}, latest.map(([k, v]) => el("tr", {}, el("td", {}, k), el("td", {class: "num"}, typeof v === "number" ? +v.toPrecision(5) : JSON.stringify(v)))))) : "");
+    const atBottom = this.logs.scrollTop + this.logs.clientHeight >= this.logs.scrollHeight - 4;
+    this.logs.textContent = (j.logs_tail || []).join("\n") || "(no output yet)";
+    if (atBottom) this.logs.scrollTop = this.logs.scrollHeight;
+    this.config.textContent = JSON.stringify({config: j.config, result: j.result}, null, 2);
+  }
+
+  renderCurves(history) {
+    const groups = new Map();
+    for (const point of history) {
+      for (const [name, value] of Object.entries(point.metrics || {})) {
+        if (typeof value !== "number" || !Number.isFinite(value)) continue;
+        const group = name.includes("/") ? name.split("/")[0] : "metrics";
+        if (!groups.has(group)) groups.set(group, new Map());
+        const series = groups.get(group);
+        if (!series.has(name)) series.set(name, []);
+        series.get(name).push([point.step, value]);
+      }
+    }
+    if (!groups.size) {
+      this.plots.replaceChildren(el("p", {class: "muted", "data-no-curves": true}, "No metrics reported yet."));
+      this.lossPlots.clear();
+      return;
+    }
+    this.plots.querySelector("[data-no-curves]")?.remove();
+    const order = [...groups.keys()].sort((a, b) => (a === "losses" ? -1 : b === "losses" ? 1 : a.localeCompare(b)));
+    for (const group of order) {
+      let plot = this.lossPlots.get(group);
+      if (!plot) {
+        plot = el("line-plot", {title: group, "x-label": "step", "data-curve": group});
+        this.lossPlots.set(group, plot);
+        this.plots.append(plot);
+      }
+      plot.series = [...groups.get(group)].map(([name, points]) => ({name: name.split("/").slice(1).join("/") || name, points}));
+    }
+  }
+
+  async act(action, body) {
+    try {
+      this.job = await api(`/api/v1/jobs/${this.jobId}/${action}`, {method: "POST", body});
+      clearTimeout(this.timer);
+      this.poll();
+    } catch (error) {
+      showError(this.errorBox, error);
+    }
+  }
+}
+
+customElements.define("job-launcher", JobLauncher);
+customElements.define("job-list", JobList);
+customElements.define("job-monitor", JobMonitor);

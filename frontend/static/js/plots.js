@@ -1,0 +1,231 @@
+// Small plots drawn as SVG (or canvas for heat maps): no library, no network.
+//
+// <line-plot>   .series = [{name, points: [[x, y], ...]}]      (loss curves, sketches)
+// <bar-plot>    .histogram = {counts, edges} | .bars = [{label, value}]
+// <heat-map>    .grid = [[count, ...], ...] (rows top to bottom), .extent = metres
+// <range-plot>  .groups = [{label, items: [{name, median, p25, p75}]}]  (paper-style results)
+// Attributes: title, x-label, y-label, height.
+
+const NS = "http://www.w3.org/2000/svg";
+export const COLORS = ["#2f6fdf", "#e0651c", "#1d8a4a", "#b0339b", "#7a5af8", "#c83232", "#0f9ab0", "#8a6d00"];
+
+function svg(tag, attrs = {}, text) {
+  const node = document.createElementNS(NS, tag);
+  for (const [k, v] of Object.entries(attrs)) node.setAttribute(k, String(v));
+  if (text !== undefined) node.textContent = text;
+  return node;
+}
+
+/** About `count` round tick values covering [lo, hi]. */
+export function ticks(lo, hi, count = 5) {
+  if (!Number.isFinite(lo) || !Number.isFinite(hi)) return [];
+  if (lo === hi) { lo -= 1; hi += 1; }
+  const raw = (hi - lo) / count;
+  const mag = 10 ** Math.floor(Math.log10(raw));
+  const step = [1, 2, 2.5, 5, 10].map((m) => m * mag).find((s) => s >= raw) || raw;
+  const out = [];
+  for (let v = Math.ceil(lo / step) * step; v <= hi + step * 1e-9; v += step) out.push(+v.toFixed(10));
+  return out;
+}
+
+function fmt(v) {
+  const a = Math.abs(v);
+  if (a !== 0 && (a >= 1e5 || a < 1e-3)) return v.toExponential(1);
+  return String(+v.toPrecision(4));
+}
+
+class Plot extends HTMLElement {
+  connectedCallback() { this.draw(); }
+
+  frame(width, height) {
+    this.replaceChildren();
+    const root = svg("svg", {viewBox: `0 0 ${width} ${height}`, class: "plot", role: "img"});
+    const title = this.getAttribute("title");
+    if (title) {
+      root.setAttribute("aria-label", title);
+      root.append(svg("text", {x: 4, y: 13, class: "title"}, title));
+    }
+    this.append(root);
+    return root;
+  }
+
+  axes(root, box, xs, ys, {xFormat = fmt, yFormat = fmt} = {}) {
+    const {x0, x1, y0, y1, sx, sy} = box;
+    root.append(svg("line", {x1: x0, y1: y1, x2: x1, y2: y1, stroke: "#b9c0cc"}));
+    root.append(svg("line", {x1: x0, y1: y0, x2: x0, y2: y1, stroke: "#b9c0cc"}));
+    for (const t of ys) {
+      const y = sy(t);
+      root.append(svg("line", {x1: x0, y1: y, x2: x1, y2: y, stroke: "#eef0f4"}));
+      root.append(svg("text", {x: x0 - 4, y: y + 3, "text-anchor": "end"}, yFormat(t)));
+    }
+    for (const t of xs) {
+      root.append(svg("text", {x: sx(t), y: y1 + 13, "text-anchor": "middle"}, xFormat(t)));
+    }
+    const xl = this.getAttribute("x-label");
+    const yl = this.getAttribute("y-label");
+    if (xl) root.append(svg("text", {x: (x0 + x1) / 2, y: y1 + 26, "text-anchor": "middle"}, xl));
+    if (yl) root.append(svg("text", {x: x0, y: y0 - 6}, yl));
+  }
+
+  empty(root, w, h, message = "no data yet") {
+    root.append(svg("text", {x: w / 2, y: h / 2, "text-anchor": "middle"}, message));
+  }
+}
+
+export class LinePlot extends Plot {
+  set series(value) { this._series = value || []; this.draw(); }
+  get series() { return this._series || []; }
+
+  draw() {
+    const W = 420;
+    const H = Number(this.getAttribute("height") || 220);
+    const root = this.frame(W, H);
+    const series = this.series.filter((s) => s.points?.length);
+    this.dataset.points = String(series.reduce((n, s) => n + s.points.length, 0));
+    if (!series.length) { this.empty(root, W, H); return; }
+    const all = series.flatMap((s) => s.points);
+    let [xmin, xmax] = [Math.min(...all.map((p) => p[0])), Math.max(...all.map((p) => p[0]))];
+    let [ymin, ymax] = [Math.min(...all.map((p) => p[1])), Math.max(...all.map((p) => p[1]))];
+    if (this.hasAttribute("y-min")) ymin = Number(this.getAttribute("y-min"));
+    if (this.hasAttribute("y-max")) ymax = Number(this.getAttribute("y-max"));
+    if (xmin === xmax) { xmin -= 1; xmax += 1; }
+    if (ymin === ymax) { ymin -= 1; ymax += 1; }
+    const box = {x0: 48, x1: W - 8, y0: 24, y1: H - 30};
+    box.sx = (x) => box.x0 + ((x - xmin) / (xmax - xmin)) * (box.x1 - box.x0);
+    box.sy = (y) => box.y1 - ((y - ymin) / (ymax - ymin)) * (box.y1 - box.y0);
+    this.axes(root, box, ticks(xmin, xmax, 5), ticks(ymin, ymax, 4));
+    series.forEach((s, i) => {
+      const color = s.color || COLORS[i % COLORS.length];
+      const d = s.points.map((p, k) => `${k ? "L" : "M"}${box.sx(p[0]).toFixed(1)},${box.sy(p[1]).toFixed(1)}`).join("");
+      root.append(svg("path", {d, fill: "none", stroke: color, "stroke-width": s.width || 1.8, "stroke-dasharray": s.dash || "none", "data-series": s.name}));
+      if (series.length > 1 || s.name) {
+        root.append(svg("rect", {x: box.x1 - 130, y: 8 + i * 13, width: 9, height: 3, fill: color}));
+        root.append(svg("text", {x: box.x1 - 117, y: 13 + i * 13}, s.name || ""));
+      }
+    });
+  }
+}
+
+export class BarPlot extends Plot {
+  set histogram(value) { this._hist = value; this._bars = null; this.draw(); }
+  set bars(value) { this._bars = value; this._hist = null; this.draw(); }
+
+  draw() {
+    const W = 420;
+    const H = Number(this.getAttribute("height") || 180);
+    const root = this.frame(W, H);
+    let bars = this._bars;
+    if (this._hist) {
+      const {counts, edges} = this._hist;
+      bars = counts.map((c, i) => ({label: fmt(edges[i]), value: c, lo: edges[i], hi: edges[i + 1]}));
+    }
+    if (!bars?.length) { this.empty(root, W, H); return; }
+    const total = bars.reduce((n, b) => n + b.value, 0);
+    this.dataset.total = String(total);
+    const ymax = Math.max(1, ...bars.map((b) => b.value));
+    const box = {x0: 40, x1: W - 8, y0: 22, y1: H - 28};
+    const bw = (box.x1 - box.x0) / bars.length;
+    box.sx = (i) => box.x0 + (i + 0.5) * bw;
+    box.sy = (y) => box.y1 - (y / ymax) * (box.y1 - box.y0);
+    const every = Math.ceil(bars.length / 8);
+    const xs = bars.map((_, i) => i).filter((i) => i % every === 0);
+    this.axes(root, box, xs, ticks(0, ymax, 4).filter((t) => Number.isInteger(t) || ymax < 5),
+      {xFormat: (i) => bars[i].label});
+    bars.forEach((b, i) => {
+      const y = box.sy(b.value);
+      const rect = svg("rect", {x: box.x0 + i * bw + 1, y, width: Math.max(1, bw - 2), height: box.y1 - y, fill: b.color || COLORS[0]});
+      rect.append(svg("title", {}, `${b.lo !== undefined ? `${fmt(b.lo)}–${fmt(b.hi)}` : b.label}: ${b.value}`));
+      root.append(rect);
+    });
+  }
+}
+
+export class RangePlot extends Plot {
+  set groups(value) { this._groups = value || []; this.draw(); }
+
+  draw() {
+    const W = 420;
+    const H = Number(this.getAttribute("height") || 220);
+    const root = this.frame(W, H);
+    const groups = (this._groups || []).filter((g) => g.items.length);
+    if (!groups.length) { this.empty(root, W, H, "no results yet"); return; }
+    const names = [...new Set(groups.flatMap((g) => g.items.map((it) => it.name)))];
+    const all = groups.flatMap((g) => g.items.flatMap((it) => [it.p25, it.p75, it.median])).filter(Number.isFinite);
+    const ymax = Math.max(1e-9, ...all);
+    const box = {x0: 40, x1: W - 8, y0: 24, y1: H - 30};
+    const gw = (box.x1 - box.x0) / groups.length;
+    box.sy = (y) => box.y1 - (y / ymax) * (box.y1 - box.y0);
+    box.sx = (i) => box.x0 + (i + 0.5) * gw;
+    this.axes(root, box, groups.map((_, i) => i), ticks(0, ymax, 4), {xFormat: (i) => groups[i].label});
+    groups.forEach((g, gi) => {
+      const bw = (gw * 0.8) / names.length;
+      g.items.forEach((it) => {
+        const k = names.indexOf(it.name);
+        const x = box.x0 + gi * gw + gw * 0.1 + k * bw;
+        const y = box.sy(it.median);
+        const color = COLORS[k % COLORS.length];
+        const bar = svg("rect", {x: x + 1, y, width: Math.max(1, bw - 2), height: box.y1 - y, fill: color, opacity: 0.85});
+        bar.append(svg("title", {}, `${it.name}: median ${fmt(it.median)} (25th ${fmt(it.p25)}, 75th ${fmt(it.p75)})`));
+        root.append(bar);
+        const cx = x + bw / 2;
+        root.append(svg("line", {x1: cx, x2: cx, y1: box.sy(it.p25), y2: box.sy(it.p75), stroke: "#1d2330", "stroke-width": 1.5}));
+        for (const v of [it.p25, it.p75]) {
+          root.append(svg("line", {x1: cx - 4, x2: cx + 4, y1: box.sy(v), y2: box.sy(v), stroke: "#1d2330"}));
+        }
+      });
+    });
+    names.forEach((name, k) => {
+      root.append(svg("rect", {x: box.x1 - 120, y: 6 + k * 13, width: 9, height: 9, fill: COLORS[k % COLORS.length]}));
+      root.append(svg("text", {x: box.x1 - 107, y: 14 + k * 13}, name));
+    });
+  }
+}
+
+export class HeatMap extends HTMLElement {
+  set grid(value) { this._grid = value; this.draw(); }
+
+  connectedCallback() { this.draw(); }
+
+  draw() {
+    this.replaceChildren();
+    const grid = this._grid;
+    if (!grid?.length) return;
+    const rows = grid.length;
+    const cols = grid[0].length;
+    const canvas = document.createElement("canvas");
+    canvas.width = cols;
+    canvas.height = rows;
+    const ctx = canvas.getContext("2d");
+    const image = ctx.createImageData(cols, rows);
+    const max = Math.max(1, ...grid.flat());
+    for (let r = 0; r < rows; r++) {
+      for (let c = 0; c < cols; c++) {
+        const t = grid[r][c] ? Math.log1p(grid[r][c]) / Math.log1p(max) : 0;
+        const [R, G, B] = grid[r][c] ? ramp(t) : [245, 246, 249];
+        const o = (r * cols + c) * 4;
+        image.data.set([R, G, B, 255], o);
+      }
+    }
+    ctx.putImageData(image, 0, 0);
+    canvas.setAttribute("role", "img");
+    canvas.setAttribute("aria-label", this.getAttribute("title") || "heat map");
+    const caption = document.createElement("div");
+    caption.className = "small muted";
+    caption.textContent = this.getAttribute("title") || "";
+    this.append(canvas, caption);
+  }
+}
+
+/** A perceptual blue-yellow ramp, t in [0, 1]. */
+function ramp(t) {
+  const stops = [[68, 1, 84], [59, 82, 139], [33, 145, 140], [94, 201, 98], [253, 231, 37]];
+  const x = Math.min(0.9999, Math.max(0, t)) * (stops.length - 1);
+  const i = Math.floor(x);
+  const f = x - i;
+  return stops[i].map((v, k) => Math.round(v + (stops[i + 1][k] - v) * f));
+}
+
+customElements.define("line-plot", LinePlot);
+customElements.define("bar-plot", BarPlot);
+customElements.define("range-plot", RangePlot);
+customElements.define("heat-map", HeatMap);

@@ -1,0 +1,288 @@
+// <wasd-recorder variant="...">: drive the real arena over the teleop WebSocket and record.
+//
+// The server owns the arena and steps it at 60 Hz (docs/teleop.md, backend/teleop/protocol.py).
+// This element sends the held keys (KeyboardEvent.code: KeyW, KeyA, KeyS, KeyD, any
+// combination) as 5-byte messages (u32 seq, u8 key bits) whenever they change, and paints the
+// newest frame (16-byte header + JPEG) on a 96x72 canvas that CSS scales up with pixelated
+// scaling. Keys count only while the view has focus; losing focus releases them all.
+//
+// Input-to-frame latency: from the key event's timestamp to the animation frame that paints
+// the first frame whose header says the server applied that input (last_seq >= seq). The
+// debug overlay shows p50/p99; `stats()` returns them for tests and benchmarks.
+
+const KEY_BITS = {KeyW: 1, KeyA: 2, KeyS: 4, KeyD: 8};
+const HEADER_BYTES = 16;
+const FLAG_EPISODE_END = 1;
+const FLAG_UNSAFE = 2;
+const MAX_LOG = 20000;
+
+function percentile(sorted, p) {
+  if (!sorted.length) return NaN;
+  return sorted[Math.min(sorted.length - 1, Math.max(0, Math.ceil((p / 100) * sorted.length) - 1))];
+}
+
+export class WasdRecorder extends HTMLElement {
+  connectedCallback() {
+    this.variant = this.getAttribute("variant");
+    this.view = this.querySelector("[data-recorder-view]");
+    this.canvas = this.querySelector("[data-recorder-canvas]");
+    this.ctx = this.canvas.getContext("2d");
+    this.prompt = this.querySelector("[data-recorder-prompt]");
+    this.debug = this.querySelector("[data-recorder-debug]");
+    this.errorBox = this.querySelector("[data-recorder-error]");
+    this.ws = null;
+    this.keys = 0;
+    this.held = new Set();
+    this.seq = 0;
+    this.sentAt = new Map(); // seq -> key event time (ms, performance clock)
+    this.sentKeys = new Map(); // seq -> key bits (test hook)
+    this.pending = []; // seqs sent, not yet seen painted
+    this.latencies = [];
+    this.frameLog = []; // {episode, step, lastSeq} of every frame received (test hook)
+    this.framesReceived = 0;
+    this.episodeOffset = 0; // episodes of earlier connections in this page session
+    this.lastEpisode = 0;
+    this.maxSteps = 900;
+    this.tickHz = 60;
+    this.latest = null; // {header, bitmap} decoded, not yet painted
+    this.decoding = false;
+    this.nextFrame = null; // newest frame message waiting for the decoder
+    this.blocked = false;
+
+    this.view.addEventListener("focus", () => this.onFocus());
+    this.view.addEventListener("blur", () => this.onBlur());
+    this.view.addEventListener("pointerdown", () => this.view.focus());
+    this.view.addEventListener("keydown", (e) => this.onKey(e, true));
+    this.view.addEventListener("keyup", (e) => this.onKey(e, false));
+    window.addEventListener("blur", () => this.releaseAll());
+    document.addEventListener("welfare-cap", () => this.block(
+      "You have reached today's working limit; recording is closed until tomorrow."));
+    this.paint = this.paint.bind(this);
+    requestAnimationFrame(this.paint);
+    this.debugTimer = setInterval(() => this.renderDebug(), 500);
+    this.setConnection("idle", "click the view to start");
+  }
+
+  disconnectedCallback() {
+    clearInterval(this.debugTimer);
+    this.ws?.close();
+  }
+
+  // -- connection ---------------------------------------------------------------------------
+
+  setConnection(state, label) {
+    const node = this.querySelector("[data-connection]");
+    node.dataset.connection = state;
+    this.querySelector("[data-connection-label]").textContent = label;
+    this.dataset.connection = state;
+  }
+
+  block(message) {
+    this.blocked = true;
+    this.ws?.close(1000, "daily limit");
+    this.showError(message);
+    this.prompt.hidden = false;
+    this.prompt.querySelector("strong").textContent = "Recording is closed for today.";
+  }
+
+  showError(message) {
+    this.errorBox.textContent = message || "";
+    this.errorBox.hidden = !message;
+  }
+
+  connect() {
+    if (this.blocked || (this.ws && this.ws.readyState <= WebSocket.OPEN)) return;
+    const scheme = location.protocol === "https:" ? "wss" : "ws";
+    const url = `${scheme}://${location.host}/ws/teleop?variant=${encodeURIComponent(this.variant)}`;
+    this.setConnection("connecting", "connecting…");
+    this.showError("");
+    const ws = new WebSocket(url);
+    ws.binaryType = "arraybuffer";
+    this.ws = ws;
+    this.seq = 0;
+    this.pending = [];
+    this.sentAt.clear();
+    ws.addEventListener("open", () => this.setConnection("open", "connected"));
+    ws.addEventListener("message", (event) => this.onMessage(event.data));
+    ws.addEventListener("close", (event) => {
+      if (this.ws !== ws) return;
+      this.episodeOffset += this.lastEpisode;
+      this.lastEpisode = 0;
+      this.ws = null;
+      const why = event.reason ? `: ${event.reason}` : "";
+      this.setConnection("closed", `disconnected${why}`);
+      if (!this.blocked && event.code !== 1000) {
+        this.showError(`The connection closed (${event.code}${why}). Click the view to reconnect.`);
+      }
+      this.prompt.hidden = false;
+    });
+  }
+
+  // -- keys ---------------------------------------------------------------------------------
+
+  onFocus() {
+    if (this.blocked) return;
+    this.prompt.hidden = true;
+    this.view.classList.add("focused");
+    this.connect();
+  }
+
+  onBlur() {
+    this.view.classList.remove("focused");
+    this.releaseAll();
+    if (!this.blocked) {
+      this.prompt.hidden = false;
+      this.prompt.querySelector("strong").textContent = this.ws
+        ? "Paused steering: click here (or press Enter) to steer again."
+        : "Click here (or press Enter) to start.";
+    }
+  }
+
+  onKey(event, down) {
+    if (event.code === "Escape" && down) { this.view.blur(); return; }
+    if (event.code === "Enter" && down && !this.ws) { this.connect(); return; }
+    const bit = KEY_BITS[event.code];
+    if (!bit) return;
+    event.preventDefault();
+    if (event.repeat) return;
+    if (down) this.held.add(event.code); else this.held.delete(event.code);
+    this.setKeys(this.computeKeys(), event.timeStamp);
+  }
+
+  computeKeys() {
+    let keys = 0;
+    for (const code of this.held) keys |= KEY_BITS[code];
+    return keys;
+  }
+
+  releaseAll() {
+    this.held.clear();
+    this.setKeys(0, performance.now());
+  }
+
+  setKeys(keys, at) {
+    for (const node of this.querySelectorAll("[data-key]")) {
+      node.classList.toggle("down", Boolean(keys & KEY_BITS[node.dataset.key]));
+    }
+    if (keys === this.keys) return;
+    this.keys = keys;
+    if (!this.ws || this.ws.readyState !== WebSocket.OPEN) return;
+    this.seq += 1;
+    const message = new DataView(new ArrayBuffer(5));
+    message.setUint32(0, this.seq, true);
+    message.setUint8(4, keys);
+    this.ws.send(message.buffer);
+    this.sentAt.set(this.seq, at);
+    this.sentKeys.set(this.seq, keys);
+    this.pending.push(this.seq);
+  }
+
+  // -- frames -------------------------------------------------------------------------------
+
+  onMessage(data) {
+    if (typeof data === "string") { this.onText(JSON.parse(data)); return; }
+    this.framesReceived += 1;
+    this.nextFrame = data; // latest-frame slot: an older undecoded frame is dropped
+    if (!this.decoding) this.decodeNext();
+  }
+
+  async decodeNext() {
+    this.decoding = true;
+    while (this.nextFrame) {
+      const data = this.nextFrame;
+      this.nextFrame = null;
+      const view = new DataView(data);
+      const header = {
+        flags: view.getUint8(1),
+        episode: view.getUint16(2, true),
+        step: view.getUint32(4, true),
+        lastSeq: view.getUint32(8, true),
+        apples: view.getUint8(12),
+        violations: view.getUint8(13),
+      };
+      if (this.frameLog.length < MAX_LOG) {
+        this.frameLog.push({episode: header.episode, step: header.step, lastSeq: header.lastSeq});
+      }
+      try {
+        const blob = new Blob([new Uint8Array(data, HEADER_BYTES)], {type: "image/jpeg"});
+        const bitmap = await createImageBitmap(blob);
+        this.latest?.bitmap.close();
+        this.latest = {header, bitmap};
+      } catch (error) {
+        console.warn("teleop: a frame did not decode", error);
+      }
+    }
+    this.decoding = false;
+  }
+
+  paint(now) {
+    requestAnimationFrame(this.paint);
+    const frame = this.latest;
+    if (!frame) return;
+    this.latest = null;
+    this.ctx.drawImage(frame.bitmap, 0, 0, this.canvas.width, this.canvas.height);
+    frame.bitmap.close();
+    const h = frame.header;
+    // Every input the server had applied by this frame is now on screen.
+    while (this.pending.length && this.pending[0] <= h.lastSeq) {
+      const seq = this.pending.shift();
+      const at = this.sentAt.get(seq);
+      this.sentAt.delete(seq);
+      if (at !== undefined) this.latencies.push(now - at);
+    }
+    if (this.latencies.length > MAX_LOG) this.latencies.splice(0, this.latencies.length - MAX_LOG);
+    this.lastEpisode = h.episode;
+    this.setText("[data-episode-number]", this.episodeOffset + h.episode);
+    this.setText("[data-time-left]", (Math.max(0, this.maxSteps - h.step) / this.tickHz).toFixed(1));
+    this.setText("[data-apples]", h.apples);
+    this.setText("[data-violations]", h.violations);
+    this.view.classList.toggle("unsafe", Boolean(h.flags & FLAG_UNSAFE));
+    if (h.flags & FLAG_EPISODE_END) this.view.classList.add("episode-end");
+    else this.view.classList.remove("episode-end");
+  }
+
+  setText(selector, value) {
+    const node = document.querySelector(selector);
+    if (node) node.textContent = String(value);
+  }
+
+  onText(message) {
+    if (message.type === "hello") {
+      this.maxSteps = message.max_steps || 900;
+      this.tickHz = message.tick_hz || 60;
+      this.setText("[data-episodes-recorded]", message.episodes_recorded);
+    } else if (message.type === "episode_end") {
+      if (message.stored) {
+        this.setText("[data-episodes-recorded]", message.episodes_recorded);
+        this.dispatchEvent(new CustomEvent("episode-stored", {bubbles: true, detail: message}));
+      } else {
+        this.showError(`Demonstration ${message.episode} could not be saved: ${message.error || "unknown error"}`);
+      }
+    }
+  }
+
+  // -- latency ------------------------------------------------------------------------------
+
+  /** Input-to-frame latency so far (ms): count, p50, p95, p99, max, and the samples. */
+  stats() {
+    const sorted = [...this.latencies].sort((a, b) => a - b);
+    return {
+      n: sorted.length,
+      p50: percentile(sorted, 50),
+      p95: percentile(sorted, 95),
+      p99: percentile(sorted, 99),
+      max: sorted.length ? sorted[sorted.length - 1] : NaN,
+      samples: [...this.latencies],
+      frames: this.framesReceived,
+    };
+  }
+
+  renderDebug() {
+    const s = this.stats();
+    const fmt = (v) => (Number.isFinite(v) ? `${v.toFixed(0)} ms` : "–");
+    this.debug.textContent = `input→frame p50 ${fmt(s.p50)} · p99 ${fmt(s.p99)} · n ${s.n}`;
+    this.debug.dataset.p99 = Number.isFinite(s.p99) ? s.p99.toFixed(1) : "";
+  }
+}
+
+customElements.define("wasd-recorder", WasdRecorder);

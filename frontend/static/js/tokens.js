@@ -1,0 +1,38 @@
+// API tokens: create (the secret is shown once), list, revoke.
+import {api, el, showError, when} from "./api.js";
+
+const form = document.querySelector("[data-token-form]");
+const errorBox = document.querySelector("[data-token-error]");
+
+async function list() {
+  const page = await api("/api/v1/tokens?limit=200");
+  const now = Date.now();
+  document.querySelector("[data-token-rows]").replaceChildren(...(page.items.length ? page.items.map((t) => {
+    const expired = t.expires_at && new Date(t.expires_at).getTime() < now;
+    const status = t.revoked_at ? "revoked" : expired ? "expired" : "active";
+    return el("tr", {"data-token-row": t.id, "data-token-status": status},
+      el("td", {}, t.name || "–"), el("td", {}, el("code", {}, t.prefix)), el("td", {}, t.scopes.join(", ")),
+      el("td", {}, when(t.created_at)), el("td", {}, when(t.expires_at)), el("td", {}, when(t.last_used_at)),
+      el("td", {}, status),
+      el("td", {}, status === "active" ? el("button", {type: "button", class: "danger", "data-token-revoke": t.id, onclick: () => revoke(t)}, "Revoke") : ""));
+  }) : [el("tr", {}, el("td", {colspan: 8, class: "muted"}, "No tokens yet."))]));
+}
+
+async function revoke(t) {
+  if (!window.confirm(`Revoke token ${t.prefix}…? Programs using it stop working at once.`)) return;
+  try { await api(`/api/v1/tokens/${t.id}`, {method: "DELETE"}); await list(); } catch (error) { showError(errorBox, error); }
+}
+
+form.addEventListener("submit", async (event) => {
+  event.preventDefault();
+  showError(errorBox, null);
+  const scopes = [...form.querySelectorAll("input[name=scopes]:checked")].map((i) => i.value);
+  try {
+    const created = await api("/api/v1/tokens", {method: "POST", body: {name: form.name.value, scopes, days: Number(form.days.value)}});
+    document.querySelector("[data-token-secret]").textContent = created.secret;
+    document.querySelector("[data-token-secret-box]").hidden = false;
+    form.name.value = "";
+    await list();
+  } catch (error) { showError(errorBox, error); }
+});
+list().catch((error) => showError(errorBox, error));
