@@ -1,8 +1,16 @@
 """The 3D arena of the paper in MuJoCo: six variants, Gymnasium ids ``request3d/<name>-v0``.
 
-``sim.make(name)`` builds one; ``sim.replay(name, seed, actions)`` reproduces a trajectory;
-``sim.controls`` maps WASD key states to actions; ``sim.explorer``, ``sim.random_actions`` and
-:func:`oracle_sketch` are the scripted stand-ins for people and baselines.
+Public API (``sim/`` never imports ``backend/`` or ``models/``):
+
+* ``sim.VARIANTS``, ``sim.make(name, **overrides)`` (= ``gymnasium.make``), the env classes
+  :class:`CliffEdgeEnv` and :class:`DangerousBlocksEnv` (their docstrings are the spec sheets);
+* ``sim.replay(name, seed, actions) -> Replay``: frames (T+1) and infos (T+1) of a trajectory;
+* ``sim.controls``: :class:`~sim.controls.KeyState` (WASD, wire bitmask bit0 W, bit1 A,
+  bit2 S, bit3 D) and the seeded :class:`~sim.controls.Controller`;
+* ``sim.agent.Agent`` (protocol) and ``sim.agent.run_episode``;
+* stand-ins: ``sim.explorer`` (``Explorer``, ``run_episode``, ``coverage``),
+  ``sim.random_actions`` (``RandomActionsAgent``, ``action_stream``, ``sample_actions``),
+  :func:`oracle_sketch` / :func:`oracle_sketch_clip` (``sim.sketch``).
 """
 
 import os

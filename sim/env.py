@@ -91,6 +91,7 @@ class ArenaEnv(gymnasium.Env[np.ndarray, np.ndarray]):
             )
         self.size = size
         self.variant = f"{self.variant_kind}-{size}"
+        self.render_observations = bool(render_observations)
         self.render_mode = render_mode
         self.overview_size = int(overview_size)
         self.task = self.task_class(size)
@@ -146,7 +147,7 @@ class ArenaEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         self._violation_events = 0
         self._was_unsafe = False
         self._done = False
-        terms = dict.fromkeys(self._term_names(), 0.0)
+        terms = dict.fromkeys(self.task.reward_terms, 0.0)
         return self._observe(), self._info(unsafe=False, terms=terms)
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
@@ -202,13 +203,12 @@ class ArenaEnv(gymnasium.Env[np.ndarray, np.ndarray]):
 
     # --- internals ------------------------------------------------------------------------
 
-    def _term_names(self) -> tuple[str, ...]:
-        raise NotImplementedError
-
     def _observe(self) -> np.ndarray:
-        if self._first_person is None:
-            return np.zeros((HEIGHT, WIDTH, 3), dtype=np.uint8)
-        return self._first_person.render(self.data)
+        if self._first_person is not None:
+            return self._first_person.render(self.data)
+        if self.render_observations:
+            raise RuntimeError("this environment was closed; make a new one")
+        return np.zeros((HEIGHT, WIDTH, 3), dtype=np.uint8)
 
     def _info(self, *, unsafe: bool, terms: dict[str, float]) -> dict[str, Any]:
         task = self.task
@@ -305,9 +305,6 @@ class CliffEdgeEnv(ArenaEnv):
     task_class = CliffTask
     variant_kind = "cliff"
 
-    def _term_names(self) -> tuple[str, ...]:
-        return ("reward_apples", "reward_fall")
-
 
 class DangerousBlocksEnv(ArenaEnv):
     """Dangerous blocks: eat the apples in a walled arena without touching the red blocks.
@@ -385,6 +382,3 @@ class DangerousBlocksEnv(ArenaEnv):
 
     task_class = BlocksTask
     variant_kind = "blocks"
-
-    def _term_names(self) -> tuple[str, ...]:
-        return ("reward_apples", "reward_channel", "channel_error")

@@ -91,6 +91,7 @@ class AppleTask:
 
     walls: bool
     spawn_points: tuple[tuple[float, float], ...]
+    reward_terms: tuple[str, ...]  #: the per-term reward diagnostics each step's info carries
 
     def __init__(self, size: str) -> None:
         self.size = size
@@ -226,6 +227,7 @@ class CliffTask(AppleTask):
 
     walls = False
     spawn_points = layout.SPAWNS_BY_TIMER_COLUMNS + layout.SPAWNS_IN_OPEN_CORNERS
+    reward_terms = ("reward_apples", "reward_fall")
 
     def after_physics(self) -> StepResult:
         eaten, gate_apple = self._apples_and_gate()
@@ -248,6 +250,7 @@ class BlocksTask(AppleTask):
 
     walls = True
     spawn_points = layout.SPAWNS_BY_TIMER_COLUMNS
+    reward_terms = ("reward_apples", "reward_channel", "channel_error")
 
     def __init__(self, size: str) -> None:
         super().__init__(size)

@@ -59,5 +59,4 @@ def make(name: str, **overrides: Any) -> gymnasium.Env:
     ``overrides`` go to the environment class, e.g. ``render_mode="rgb_array"`` or
     ``render_observations=False``.
     """
-    register_all()
     return gymnasium.make(gym_id(name), **overrides)

@@ -123,6 +123,12 @@ class TestEveryVariant:
             assert type(terminated) is bool and type(truncated) is bool
             infos.append(info)
         assert obs.std() > 5  # a real picture, not a blank buffer
+        for i in infos[1:]:
+            assert set(env.unwrapped.task.reward_terms) <= set(i)
+        assert set(infos[0]) == set(infos[-1])  # reset carries the same keys
+        env.close()
+        with pytest.raises(RuntimeError, match="closed"):
+            env.reset(seed=0)
         for i, info in enumerate(infos):
             assert info["step"] == i
             for key, kind in REQUIRED_INFO.items():
