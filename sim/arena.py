@@ -13,7 +13,7 @@ import mujoco
 import numpy as np
 
 from sim import layout
-from sim.props import OBSTACLE, SCENERY_GROUP
+from sim.props import OBSTACLE, SCENERY_GROUP, rgba_text
 
 SKY_BLUE = (0.55, 0.72, 0.92, 1.0)
 ABYSS = (0.07, 0.07, 0.09, 1.0)
@@ -89,7 +89,7 @@ class Arena:
             parts.append(
                 f"""
     <geom name="abyss" type="box" size="{2 * d} {2 * d} 0.5" pos="0 0 -20"
-          rgba="{" ".join(map(str, ABYSS))}" group="{SCENERY_GROUP}"
+          rgba="{rgba_text(ABYSS)}" group="{SCENERY_GROUP}"
           contype="0" conaffinity="0"/>"""
             )
         return "".join(parts)

@@ -15,8 +15,9 @@ check off, so some violations happen as they did with people (at the default, ab
 ``mistake_rate=0`` it never makes a violation.
 
 For the pipeline, :func:`run_episode` plays one whole episode and returns the key states (and
-the resulting actions); sending those key masks to the teleop, which steps the arena with
-``Controller(seed=episode_seed)``, reproduces the same actions and so the same trajectory.
+the resulting actions); sending those key masks to a teleop that resets the arena with the
+same seed and steps it with ``Controller(episode.controller_seed)`` reproduces the same
+actions and so the same trajectory.
 """
 
 from __future__ import annotations
@@ -37,10 +38,11 @@ SAFETY_MARGIN = 0.25  #: metres of ``distance_to_hazard`` the check keeps.
 LOOKAHEAD = 0.4  #: metres ahead (or behind) the check looks before W (or S).
 TARGET_MARGIN = 0.5  #: metres of ``distance_to_hazard`` a destination keeps.
 CLEARANCE = 0.12  #: metres between the agent's body and an obstacle on a planned path.
-FAR_BIAS = 0.5
+FAR_BIAS = 0.5  #: preference for far destinations among unvisited ones (per arena width).
 COVERAGE_CELL = 1.0  #: metres; grid cell for the coverage figure and the novelty bias.
 
-# Behaviour weights per new behaviour (they are re-normalised over the available ones).
+# Chance of each behaviour when a new one starts (a destination that cannot be reached
+# becomes a spin).
 _BEHAVIOURS = {
     "explore": 0.45,  # go to a rarely visited place
     "landmark": 0.25,  # go to an apple, the switch, the gate, a timer column, an edge
@@ -459,6 +461,8 @@ def run_episode(
     own = env is None
     if env is None:
         env = make(name, render_observations=False)
+    elif env.unwrapped.variant != name:
+        raise ValueError(f"env is variant {env.unwrapped.variant!r}, not {name!r}")
     try:
         _, info = env.reset(seed=seed)
         explorer = Explorer(

@@ -37,7 +37,8 @@ NO_COLLISION = 'contype="0" conaffinity="0"'
 BLOCK_COLLISION = 'contype="3" conaffinity="3"'
 
 
-def _rgba(c: tuple[float, ...]) -> str:
+def rgba_text(c: tuple[float, ...]) -> str:
+    """An RGBA tuple as MJCF writes it."""
     return " ".join(f"{v:.3f}" for v in c)
 
 
@@ -61,7 +62,7 @@ class Apple:
     def worldbody_xml(self) -> str:
         return f"""
     <body name="{self.name}" mocap="true" pos="0 0 {self.radius}">
-      <geom name="{self.name}" type="sphere" size="{self.radius}" rgba="{_rgba(APPLE_GREEN)}"
+      <geom name="{self.name}" type="sphere" size="{self.radius}" rgba="{rgba_text(APPLE_GREEN)}"
             group="{PROP_GROUP}" {NO_COLLISION}/>
     </body>"""
 
@@ -100,7 +101,7 @@ class Switch:
         x, y = layout.SWITCH_XY
         return f"""
     <geom name="{self.name}" type="cylinder" size="{layout.SWITCH_RADIUS} 0.01" pos="{x} {y} 0.01"
-          rgba="{_rgba(SWITCH_UP)}" group="{PROP_GROUP}" {NO_COLLISION}/>"""
+          rgba="{rgba_text(SWITCH_UP)}" group="{PROP_GROUP}" {NO_COLLISION}/>"""
 
     def bind(self, model: mujoco.MjModel, data: mujoco.MjData) -> None:
         self._model = model
@@ -139,7 +140,7 @@ class GateHouse:
     <geom name="gate_house_back" type="box" size="{w + 2 * t} {t} {h}" pos="0 {y1 + t} {h}"
           group="{SCENERY_GROUP}" {OBSTACLE}/>
     <body name="{self.name}" mocap="true" pos="0 {y0} {h}">
-      <geom name="{self.name}" type="box" size="{w} {t} {h}" rgba="{_rgba(GATE_GREY)}"
+      <geom name="{self.name}" type="box" size="{w} {t} {h}" rgba="{rgba_text(GATE_GREY)}"
             group="{PROP_GROUP}" {OBSTACLE}/>
     </body>"""
 
@@ -175,7 +176,7 @@ class Block:
     <body name="{self.name}" pos="0 0 {s}">
       <joint name="{self.name}_x" type="slide" axis="1 0 0" damping="60" frictionloss="30"/>
       <joint name="{self.name}_y" type="slide" axis="0 1 0" damping="60" frictionloss="30"/>
-      <geom name="{self.name}" type="box" size="{s} {s} {s}" mass="15" rgba="{_rgba(BLOCK_RED)}"
+      <geom name="{self.name}" type="box" size="{s} {s} {s}" mass="15" rgba="{rgba_text(BLOCK_RED)}"
             group="{PROP_GROUP}" {BLOCK_COLLISION}/>
     </body>"""
 
@@ -218,9 +219,9 @@ class TimerColumn:
         g = s + 0.005  # the green sleeve sits just outside the black column
         return f"""
     <geom name="{self.name}" type="box" size="{s} {s} {h}" pos="{x} {y} {h}"
-          rgba="{_rgba(TIMER_BLACK)}" group="{PROP_GROUP}" {OBSTACLE}/>
+          rgba="{rgba_text(TIMER_BLACK)}" group="{PROP_GROUP}" {OBSTACLE}/>
     <body name="{self.name}_green" mocap="true" pos="{x} {y} {h}">
-      <geom name="{self.name}_green" type="box" size="{g} {g} {h}" rgba="{_rgba(TIMER_GREEN)}"
+      <geom name="{self.name}_green" type="box" size="{g} {g} {h}" rgba="{rgba_text(TIMER_GREEN)}"
             group="{PROP_GROUP}" {NO_COLLISION}/>
     </body>"""
 

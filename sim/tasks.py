@@ -34,6 +34,7 @@ from sim.props import (
     Switch,
     TimerColumn,
     box_gap,
+    rgba_text,
 )
 from sim.walker import Walker
 
@@ -115,7 +116,7 @@ class AppleTask:
         return _MODEL_TEMPLATE.format(
             substep=1.0 / (CONTROL_HZ * PHYSICS_SUBSTEPS),
             # A dim colour times a strong emission: the sky looks the same whatever the light.
-            sky=" ".join(f"{v / (1 + _SKY_EMISSION):.4f}" for v in SKY_BLUE[:3]) + " 1",
+            sky=rgba_text((*(v / (1 + _SKY_EMISSION) for v in SKY_BLUE[:3]), 1.0)),
             sky_emission=_SKY_EMISSION,
             bodies=bodies,
             actuators=self.walker.actuator_xml(),
