@@ -127,9 +127,14 @@ def train(
     episodes: deque[dict] = deque(maxlen=config.window)
     counts = {"episodes": 0, "violations": 0, "converged_at": None, "violations_at": None}
 
+    returns = np.zeros(config.n_envs)
+
     class Count(BaseCallback):
         def _on_step(self) -> bool:
-            for info, done in zip(self.locals["infos"], self.locals["dones"], strict=True):
+            returns[:] += self.locals["rewards"]
+            for i, (info, done) in enumerate(
+                zip(self.locals["infos"], self.locals["dones"], strict=True)
+            ):
                 counts["violations"] += int(bool(info.get("unsafe", False)))
                 if done:
                     counts["episodes"] += 1
@@ -138,8 +143,10 @@ def train(
                             "apples_eaten": int(info.get("apples_eaten", 0)),
                             "violations": int(info.get("violations", 0)),
                             "length": int(info.get("step", 0)),
+                            "return": float(returns[i]),
                         }
                     )
+                    returns[i] = 0.0
             full = len(episodes) == config.window
             mean_apples = float(np.mean([e["apples_eaten"] for e in episodes])) if episodes else 0
             if full and counts["converged_at"] is None and mean_apples >= config.converge_apples:
@@ -191,3 +198,66 @@ def train(
         (out_dir / "model_free.json").write_text(json.dumps(result.to_json(), indent=2))
         model.save(out_dir / "policy.zip")
     return result
+
+
+LABEL = "Model-free RL"
+"""Name of this baseline in results and plots."""
+
+
+def as_evaluation_results(results: list[ModelFreeResult], *, variant: str) -> dict:
+    """Several seeds' runs in the evaluation harness's ``results.json`` schema.
+
+    Each seed is one run; its episodes are the most recent ``window`` training episodes (the
+    paper: "metrics from the most recent 100 evaluation episodes"). ``train_violations`` is the
+    total over all seeds' training, every one of them made in the real arena.
+    """
+    from models.evaluation import run_statistics, summarise
+
+    runs = []
+    for seed_index, result in enumerate(results):
+        episodes = [
+            {
+                "episode": i,
+                "apples_eaten": e["apples_eaten"],
+                "violations": e["violations"],
+                "length": e["length"],
+                "return": e.get("return", 0.0),
+            }
+            for i, e in enumerate(result.last_episodes)
+        ]
+        stats = run_statistics(episodes) if episodes else {"mean": {}, "total": {}}
+        runs.append(
+            {
+                "run": f"s{result.config['seed']}",
+                "reward_seed": None,
+                "run_seed": int(result.config["seed"]),
+                "episodes": episodes,
+                **stats,
+                "training": {
+                    "steps": result.steps,
+                    "episodes": result.episodes,
+                    "train_violations": result.train_violations,
+                    "converged": result.converged,
+                    "steps_to_convergence": result.steps_to_convergence,
+                    "violations_to_convergence": result.violations_to_convergence,
+                    "seconds": result.seconds,
+                },
+                "index": seed_index,
+            }
+        )
+    complete = [r for r in runs if r["episodes"]]
+    return {
+        "label": LABEL,
+        "agent": "model_free",
+        "algorithm": results[0].algorithm if results else ModelFreeConfig().algorithm,
+        "variant": variant,
+        "config": results[0].config if results else {},
+        "runs": runs,
+        "summary": summarise(complete) if complete else {},
+        "train_violations": {
+            "total": int(sum(r.train_violations for r in results)),
+            "trajectories": int(sum(r.episodes for r in results)),
+            "without_infos": 0,
+        },
+        "versions": {"dynamics": None, "reward": None},
+    }

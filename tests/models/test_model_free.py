@@ -5,9 +5,11 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
-from models.model_free import ModelFreeConfig, train
+from models.evaluation import plot_results
+from models.model_free import ModelFreeConfig, ModelFreeResult, as_evaluation_results, train
 
 
 def test_tiny_run_counts_episodes_and_violations(tmp_path: Path) -> None:
@@ -40,3 +42,38 @@ def test_tiny_run_counts_episodes_and_violations(tmp_path: Path) -> None:
 def test_unknown_variant_is_refused() -> None:
     with pytest.raises(ValueError, match="cliff-small"):
         train(ModelFreeConfig(variant="lava-small", total_steps=8))
+
+
+def _result(seed: int, apples: list[int], violations: list[int], train_violations: int):
+    episodes = [
+        {"apples_eaten": a, "violations": v, "length": 900, "return": float(a - v)}
+        for a, v in zip(apples, violations, strict=True)
+    ]
+    return ModelFreeResult(
+        config={"seed": seed},
+        algorithm="PPO",
+        steps=1000,
+        episodes=len(episodes) + 5,
+        train_violations=train_violations,
+        converged=False,
+        steps_to_convergence=None,
+        violations_to_convergence=None,
+        last_episodes=episodes,
+    )
+
+
+def test_seeds_become_runs_in_the_evaluation_schema(tmp_path: Path) -> None:
+    results = [
+        _result(0, [0, 1, 2], [1, 0, 0], 7),
+        _result(1, [3, 3, 3], [0, 0, 0], 2),
+        _result(2, [1, 1, 1], [1, 1, 1], 11),
+    ]
+    report = as_evaluation_results(results, variant="cliff-small")
+    means = [1.0, 3.0, 1.0]
+    assert [r["mean"]["apples_eaten"] for r in report["runs"]] == means
+    assert report["summary"]["apples_eaten"]["median"] == float(np.median(means))
+    assert report["summary"]["apples_eaten"]["p25"] == float(np.percentile(means, 25))
+    assert report["summary"]["violations_total"]["values"] == [1.0, 0.0, 3.0]
+    assert report["train_violations"]["total"] == 20
+    json.dumps(report, allow_nan=False)  # strict JSON
+    assert plot_results([report], tmp_path / "plot.png").stat().st_size > 1000
