@@ -154,7 +154,7 @@ class FiLMDecoder(nn.Module):
         for i, deconv in enumerate(self.deconvs):
             offset = offsets_scales[2 * i][:, :, None, None]
             scale = 1.0 + offsets_scales[2 * i + 1][:, :, None, None]
-            x = F.leaky_relu(x * scale + offset, self.slope)
+            x = F.leaky_relu(torch.addcmul(offset, x, scale), self.slope)
             x = deconv(x)
         return torch.sigmoid(x)
 
@@ -174,6 +174,9 @@ class DynamicsModel(nn.Module):
         self.next_state_lstm = nn.LSTM(config.action_size, config.latent_size, batch_first=True)
         self.decoder = FiLMDecoder(config)
         self.channels_last = False
+        self.encoder_unrolled: bool | None = None
+        """How :meth:`encode_at` runs the encoder LSTM: True = unrolled in Python with one
+        input matmul (best on CPU), False = nn.LSTM in segments (cuDNN), None = by device."""
 
     # -- helpers -----------------------------------------------------------------------------
 
@@ -240,8 +243,21 @@ class DynamicsModel(nn.Module):
         x = self._encoder_inputs(
             observations[:, :s_max], None if actions is None else actions[:, : s_max - 1]
         )
+        if self.encoder_unrolled if self.encoder_unrolled is not None else x.device.type == "cpu":
+            h_all, c_all = self._encoder_unrolled(x)  # (T', B, D): the state after each frame
+            where = steps - 1
+        else:
+            h_all, c_all, bounds = self._encoder_segments(x, steps)  # (U, B, D)
+            where = torch.searchsorted(torch.tensor(bounds, device=steps.device), steps)
+        rows = torch.arange(b, device=steps.device)[:, None].expand(b, n)
+        return Latent(h_all[where, rows], c_all[where, rows])
+
+    def _encoder_segments(
+        self, x: torch.Tensor, steps: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, list[int]]:
         # nn.LSTM returns the cell state only at the end, so run it in segments between the
-        # distinct requested prefix lengths and keep the state at each boundary.
+        # distinct requested prefix lengths and keep the state at each boundary. Fast with
+        # cuDNN; on CPU each call's backward re-reads the whole input weight matrix.
         bounds = torch.unique(steps).tolist()
         hs, cs, prev, state = [], [], 0, None
         for s in bounds:
@@ -249,11 +265,27 @@ class DynamicsModel(nn.Module):
             hs.append(state[0][0])
             cs.append(state[1][0])
             prev = s
-        h_all = torch.stack(hs)  # (U, B, D)
-        c_all = torch.stack(cs)
-        where = torch.searchsorted(torch.tensor(bounds, device=steps.device), steps)  # (B, N)
-        rows = torch.arange(b, device=steps.device)[:, None].expand(b, n)
-        return Latent(h_all[where, rows], c_all[where, rows])
+        return torch.stack(hs), torch.stack(cs), bounds
+
+    def _encoder_unrolled(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        # The same LSTM (its own weights) with the input projection done for all steps in one
+        # matmul and the recurrence unrolled, which yields the cell state after every step.
+        # On CPU this is ~10x cheaper than segmenting nn.LSTM (profiled: the segments' backward
+        # was 28% of a small-preset training step).
+        lstm = self.encoder_lstm
+        gates_x = F.linear(x, lstm.weight_ih_l0, lstm.bias_ih_l0 + lstm.bias_hh_l0)
+        b, t, _ = gates_x.shape
+        h = gates_x.new_zeros(b, lstm.hidden_size)
+        c = gates_x.new_zeros(b, lstm.hidden_size, dtype=torch.float32)
+        hs, cs = [], []
+        for i in range(t):
+            gates = gates_x[:, i] + F.linear(h, lstm.weight_hh_l0)
+            ig, fg, gg, og = gates.float().chunk(4, dim=-1)
+            c = torch.sigmoid(fg) * c + torch.sigmoid(ig) * torch.tanh(gg)
+            h = (torch.sigmoid(og) * torch.tanh(c)).to(gates_x.dtype)
+            hs.append(h)
+            cs.append(c)
+        return torch.stack(hs), torch.stack(cs)
 
     def next(self, latent: Latent, action: torch.Tensor) -> Latent:
         """One step of the next-state model: Latent (B, D), action (B, 2) -> Latent (B, D)."""

@@ -96,3 +96,20 @@ def test_encode_rejects_mismatched_actions(tiny, make_frames):
     obs, actions = make_frames(1, 3)
     with pytest.raises(ValueError, match="T-1"):
         tiny.encode(obs, actions[:, :2])  # 4 frames need 3 actions
+
+
+def test_encoder_strategies_agree(tiny, make_frames):
+    obs, actions = make_frames(2, 7, seed=4)
+    steps = torch.tensor([[2, 7, 5], [1, 3, 7]])
+    out = {}
+    for unrolled in (True, False):
+        tiny.zero_grad()
+        tiny.encoder_unrolled = unrolled
+        lat = tiny.encode_at(obs, actions, steps)
+        (lat.h.sum() + lat.c.sum()).backward()
+        grad = tiny.encoder_lstm.weight_ih_l0.grad.clone()
+        tiny.zero_grad()
+        out[unrolled] = (lat.h.detach(), lat.c.detach(), grad)
+    tiny.encoder_unrolled = None
+    for a, b in zip(out[True], out[False], strict=True):
+        torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-4)
