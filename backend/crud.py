@@ -634,7 +634,6 @@ def submit_sketch(
         target=f"sketch:{sketch.id}",
         details={"clip_id": clip_id, "assignment_id": assignment.id},
     )
-    session.flush()
     return sketch, True
 
 

@@ -15,18 +15,18 @@ token on state-changing cookie requests, and checks the permission table
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator
+from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime, timedelta
 from typing import Annotated, Literal
 
+import anyio.to_thread
 from fastapi import Depends, Query, Request
 from pydantic import BaseModel
 from sqlalchemy import Select, func, select, update
 from sqlalchemy.orm import Session
 from starlette.requests import HTTPConnection
 
-from backend.accounts import find_token
 from backend.artifacts import ArtifactStore
 from backend.core.config import Settings
 from backend.core.db import READ_ONLY
@@ -38,6 +38,7 @@ from backend.core.security import (
     SESSION_COOKIE,
     csrf_valid,
     find_session,
+    secret_hash,
 )
 from backend.tables import ApiToken, Role, User
 
@@ -45,24 +46,37 @@ TOKEN_TOUCH_INTERVAL = timedelta(minutes=5)
 MAX_PAGE_SIZE = 500
 
 
-def get_settings_dep(conn: HTTPConnection) -> Settings:
+# The cheap dependencies are ``async`` so that FastAPI calls them on the event loop instead
+# of sending each through the thread pool (a thread hop per dependency per request).
+
+
+async def get_settings_dep(conn: HTTPConnection) -> Settings:
     """The app's settings."""
     return conn.app.state.settings
 
 
-def get_store(conn: HTTPConnection) -> ArtifactStore:
+async def get_store(conn: HTTPConnection) -> ArtifactStore:
     """The app's artifact store."""
     return conn.app.state.artifacts
 
 
-def get_db(request: Request) -> Iterator[Session]:
+async def get_db(request: Request) -> AsyncIterator[Session]:
     """A database session for one request; commit explicitly before answering.
 
-    The request id rides along in ``session.info`` so audit entries get it.
+    Creating a session does no I/O (it connects at the first query, in the handler's
+    thread). The request id rides along in ``session.info`` so audit entries get it.
     """
-    with request.app.state.sessionmaker() as session:
-        session.info["request_id"] = getattr(request.state, "request_id", None)
+    session = request.app.state.sessionmaker()
+    session.info["request_id"] = getattr(request.state, "request_id", None)
+    try:
         yield session
+    finally:
+        # Usually a no-op (handlers commit); otherwise a rollback and the connection back to
+        # the pool, done in a thread so a slow database never blocks the event loop.
+        if session.in_transaction():
+            await anyio.to_thread.run_sync(session.close)
+        else:
+            session.close()
 
 
 SessionDep = Annotated[Session, Depends(get_db)]
@@ -123,9 +137,13 @@ def _authenticate(conn: HTTPConnection) -> Principal:
     with factory() as db:
         db.connection(execution_options=READ_ONLY)
         if bearer is not None:
-            token = find_token(db, bearer)
-            user = db.get(User, token.user_id) if token is not None else None
-            if token is None or user is None or not user.is_active:
+            found = db.execute(
+                select(ApiToken, User)
+                .join(User, User.id == ApiToken.user_id)
+                .where(ApiToken.token_hash == secret_hash(bearer))
+            ).first()
+            token, user = found if found is not None else (None, None)
+            if token is None or not _token_live(token) or not user.is_active:
                 raise _AuthFailure("The bearer token is invalid, expired or revoked.")
             principal = Principal(
                 user=user, via="token", scopes=tuple(token.scopes), token_id=token.id
@@ -148,6 +166,15 @@ def _authenticate(conn: HTTPConnection) -> Principal:
                 .values(last_used_at=datetime.now(UTC))
             )
     return principal
+
+
+def _token_live(token: ApiToken) -> bool:
+    if token.revoked_at is not None:
+        return False
+    expires = token.expires_at
+    if expires is not None and expires.tzinfo is None:
+        expires = expires.replace(tzinfo=UTC)  # SQLite hands back naive UTC datetimes
+    return expires is None or expires > datetime.now(UTC)
 
 
 def _needs_touch(last_used_at: datetime | None) -> bool:
@@ -222,6 +249,24 @@ def require(*permissions: Permission) -> Callable[[HTTPConnection], Principal]:
     # Read by the role x route matrix test (tests/backend/test_permissions.py).
     dependency.permissions = permissions  # type: ignore[attr-defined]
     dependency.__name__ = "require_" + "_or_".join(p.name for p in permissions)
+    return dependency
+
+
+def declares(*permissions: Permission) -> Callable[[], None]:
+    """A dependency that only *declares* the permission a route checks by itself.
+
+    For routes that must answer a denial their own way (a WebSocket handshake that sends a
+    denial response, say) and call :func:`authenticate` and ``Principal.can`` in the
+    handler. The role x route matrix test reads the declaration like ``require``'s.
+    """
+    if not permissions:
+        raise TypeError("declares() needs at least one Permission")
+
+    async def dependency() -> None:
+        return None
+
+    dependency.permissions = permissions  # type: ignore[attr-defined]
+    dependency.__name__ = "declares_" + "_or_".join(p.name for p in permissions)
     return dependency
 
 

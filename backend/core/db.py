@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -35,13 +36,38 @@ execution_options=READ_ONLY)`` before the first query): on SQLite it begins DEFE
 never waits for, or blocks, the one writer."""
 
 
-def _sqlite_begin_immediate(conn) -> None:  # noqa: ANN001
-    # Take the write lock at BEGIN so read-then-write transactions never fail halfway
-    # with "database is locked" when another writer got there first.
-    if conn.get_execution_options().get("request3d_read_only"):
-        conn.exec_driver_sql("BEGIN")
-        return
-    conn.exec_driver_sql("BEGIN IMMEDIATE")
+class _SqliteWriterGate:
+    """One write transaction at a time per engine inside this process, queued on a lock.
+
+    SQLite allows one writer; a second ``BEGIN IMMEDIATE`` waits in SQLite's busy handler,
+    which polls with sleeps of up to 100 ms, so concurrent request threads got tail latencies
+    of a second. Queueing them on a lock first hands the write lock over at once; other
+    processes (workers) still meet the busy handler. The lock wait is bounded by the busy
+    timeout, after which the transaction proceeds without it (SQLite then decides), so a
+    thread that opens a second write transaction while holding one gets SQLite's "database is
+    locked" as before, never a deadlock.
+    """
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+
+    def begin(self, conn) -> None:  # noqa: ANN001
+        # Take the write lock at BEGIN so read-then-write transactions never fail halfway
+        # with "database is locked" when another writer got there first.
+        if conn.get_execution_options().get("request3d_read_only"):
+            conn.exec_driver_sql("BEGIN")
+            return
+        held = self._lock.acquire(timeout=SQLITE_BUSY_TIMEOUT_MS / 1000)
+        conn.info["request3d_writer_gate"] = held
+        try:
+            conn.exec_driver_sql("BEGIN IMMEDIATE")
+        except BaseException:
+            self.end(conn)
+            raise
+
+    def end(self, conn) -> None:  # noqa: ANN001
+        if conn.info.pop("request3d_writer_gate", False):
+            self._lock.release()
 
 
 def make_engine(url: str, **kwargs) -> Engine:  # noqa: ANN003
@@ -54,7 +80,10 @@ def make_engine(url: str, **kwargs) -> Engine:  # noqa: ANN003
             url, connect_args={"check_same_thread": False, "isolation_level": None}, **kwargs
         )
         event.listen(engine, "connect", _configure_sqlite)
-        event.listen(engine, "begin", _sqlite_begin_immediate)
+        gate = _SqliteWriterGate()
+        event.listen(engine, "begin", gate.begin)
+        event.listen(engine, "commit", gate.end)
+        event.listen(engine, "rollback", gate.end)
         return engine
     return create_engine(url, pool_pre_ping=True, **kwargs)
 

@@ -1,0 +1,256 @@
+"""Sketch submissions per second and latency against a real `request3d serve`.
+
+Runs the same load on SQLite and on PostgreSQL, one after the other, and prints them side
+by side::
+
+    .venv/bin/python bench/api_load.py --postgres postgresql+psycopg://postgres@127.0.0.1:5432/test
+
+For each database it seeds contractors with API tokens, publishes clips and leases every clip
+to every contractor directly in the database (so only submissions are timed), starts the real
+server through the CLI on a free port, and has ``--concurrency`` clients submit sketches over
+keep-alive HTTP/1.1 connections as fast as the server answers. Each submission is a full
+``POST /api/v1/clips/{id}/sketches`` with an ``Idempotency-Key``: bearer-token check, lease
+check, insert, audit entry, commit (``synchronous=FULL`` on SQLite, ``synchronous_commit=on``
+on PostgreSQL), then the 201. The client is a minimal asyncio HTTP client so that it takes
+little of the CPU the server needs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import platform
+import socket
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+import uuid
+from datetime import UTC, datetime, timedelta
+from pathlib import Path
+
+import httpx
+import numpy as np
+from sqlalchemy import create_engine, text
+from sqlalchemy.engine import make_url
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from backend import crud  # noqa: E402
+from backend.accounts import create_token, create_user  # noqa: E402
+from backend.artifacts import ArtifactStore  # noqa: E402
+from backend.core.db import make_engine, make_sessionmaker, transaction  # noqa: E402
+from backend.migrate import upgrade  # noqa: E402
+from backend.tables import Role, SketchAssignment  # noqa: E402
+
+SECRET = "bench-secret-key-" + "y" * 32
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def seed(url: str, data_dir: Path, *, contractors: int, clips: int) -> list[tuple[str, list[int]]]:
+    """Contractors with tokens, clips leased to all of them; returns (token, clip ids) each."""
+    store = ArtifactStore(data_dir / "artifacts")
+    frames = np.random.default_rng(0).integers(0, 256, (50, 72, 96, 3), dtype=np.uint8)
+    digest = store.put_frames(frames)
+    engine = make_engine(url)
+    out = []
+    try:
+        with transaction(make_sessionmaker(engine)) as session:
+            rows = crud.publish_clips(
+                session,
+                round_id=None,
+                clips=[
+                    {"frames_artifact": digest, "length": 50, "sketches_wanted": contractors}
+                    for _ in range(clips)
+                ],
+            )
+            clip_ids = [c.id for c in rows]
+            expires = datetime.now(UTC) + timedelta(hours=2)
+            for i in range(contractors):
+                user = create_user(
+                    session, username=f"bench{i}", role=Role.contractor, password="b" * 12
+                )
+                _, token = create_token(session, user=user, scopes=["write"])
+                session.add_all(
+                    SketchAssignment(clip_id=c, contractor_id=user.id, expires_at=expires)
+                    for c in clip_ids
+                )
+                out.append((token, clip_ids))
+    finally:
+        engine.dispose()
+    return out
+
+
+def start_server(data_dir: Path, url: str) -> tuple[subprocess.Popen, str]:
+    """`request3d serve` through the CLI on a free port, waiting for /healthz."""
+    port = _free_port()
+    env = {
+        **os.environ,
+        "REQUEST3D_DATA_DIR": str(data_dir),
+        "REQUEST3D_DATABASE_URL": url,
+        "REQUEST3D_SECRET_KEY": SECRET,
+        "REQUEST3D_LOG_LEVEL": "warning",
+    }
+    log = open(data_dir / "server.log", "w")  # noqa: SIM115
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "backend.cli", "serve", "--port", str(port), "--no-worker"],
+        env=env,
+        stdout=log,
+        stderr=subprocess.STDOUT,
+        cwd=data_dir,
+    )
+    base = f"http://127.0.0.1:{port}"
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise RuntimeError((data_dir / "server.log").read_text())
+        try:
+            if httpx.get(f"{base}/healthz", timeout=1).status_code == 200:
+                return proc, base
+        except httpx.HTTPError:
+            pass
+        time.sleep(0.2)
+    proc.kill()
+    raise RuntimeError("server did not start")
+
+
+async def _client(
+    port: int, token: str, clip_ids: list[int], count: int, latencies: list[float]
+) -> int:
+    reader, writer = await asyncio.open_connection("127.0.0.1", port)
+    errors = 0
+    values = json.dumps({"values": [0.5] * 50, "time_spent_s": 30.0}).encode()
+    try:
+        for clip_id in clip_ids[:count]:
+            head = (
+                f"POST /api/v1/clips/{clip_id}/sketches HTTP/1.1\r\n"
+                f"Host: 127.0.0.1:{port}\r\nAuthorization: Bearer {token}\r\n"
+                f"Idempotency-Key: {uuid.uuid4().hex}\r\nContent-Type: application/json\r\n"
+                f"Content-Length: {len(values)}\r\n\r\n"
+            ).encode()
+            start = time.perf_counter()
+            writer.write(head + values)
+            status_line = await reader.readline()
+            length = 0
+            while (line := await reader.readline()) not in (b"\r\n", b""):
+                name, _, value = line.decode().partition(":")
+                if name.lower() == "content-length":
+                    length = int(value)
+            await reader.readexactly(length)
+            latencies.append(time.perf_counter() - start)
+            if b" 201 " not in status_line:
+                errors += 1
+    finally:
+        writer.close()
+    return errors
+
+
+async def _load(port: int, accounts: list[tuple[str, list[int]]], per_client: int) -> dict:
+    latencies: list[float] = []
+    start = time.perf_counter()
+    errors = await asyncio.gather(
+        *(_client(port, token, clips, per_client, latencies) for token, clips in accounts)
+    )
+    elapsed = time.perf_counter() - start
+    ms = sorted(x * 1000 for x in latencies)
+    return {
+        "submissions": len(ms),
+        "errors": sum(errors),
+        "seconds": elapsed,
+        "per_second": len(ms) / elapsed,
+        "p50_ms": statistics.median(ms),
+        "p99_ms": ms[min(len(ms) - 1, int(len(ms) * 0.99))],
+        "max_ms": ms[-1],
+    }
+
+
+def run_one(name: str, url: str, args: argparse.Namespace) -> dict:
+    """Seed, start, warm up, measure, stop; returns the measurement."""
+    data_dir = Path(tempfile.mkdtemp(prefix=f"r3d-bench-{name}-"))
+    upgrade(url)
+    clips = args.warmup + args.requests // args.concurrency + 1
+    accounts = seed(url, data_dir, contractors=args.concurrency, clips=clips)
+    proc, base = start_server(data_dir, url)
+    port = int(base.rsplit(":", 1)[1])
+    try:
+        warm = [(t, c[: args.warmup]) for t, c in accounts]
+        asyncio.run(_load(port, warm, args.warmup))
+        timed = [(t, c[args.warmup :]) for t, c in accounts]
+        result = asyncio.run(_load(port, timed, args.requests // args.concurrency))
+    finally:
+        proc.terminate()
+        proc.wait(timeout=30)
+    result["database"] = name
+    return result
+
+
+def _fresh_postgres(base_url: str) -> tuple[str, callable]:
+    url = make_url(base_url)
+    name = f"r3d_bench_{uuid.uuid4().hex[:8]}"
+    admin = create_engine(url.set(database="postgres"), isolation_level="AUTOCOMMIT")
+    with admin.connect() as conn:
+        conn.execute(text(f'CREATE DATABASE "{name}"'))
+
+    def drop() -> None:
+        with admin.connect() as conn:
+            conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+        admin.dispose()
+
+    return url.set(database=name).render_as_string(hide_password=False), drop
+
+
+def main() -> None:
+    """Parse arguments, run SQLite and PostgreSQL, print the table."""
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--requests", type=int, default=3000, help="timed submissions per DB")
+    parser.add_argument("--concurrency", type=int, default=8, help="concurrent clients")
+    parser.add_argument("--warmup", type=int, default=25, help="untimed submissions per client")
+    parser.add_argument(
+        "--postgres",
+        default=os.environ.get("REQUEST3D_TEST_DATABASE_URL"),
+        help="PostgreSQL server URL (a fresh database is created and dropped)",
+    )
+    parser.add_argument("--json", type=Path, help="also write the results here")
+    args = parser.parse_args()
+
+    results = []
+    sqlite_dir = Path(tempfile.mkdtemp(prefix="r3d-bench-sqlite-db-"))
+    results.append(run_one("sqlite", f"sqlite:///{sqlite_dir / 'request3d.db'}", args))
+    if args.postgres:
+        url, drop = _fresh_postgres(args.postgres)
+        try:
+            results.append(run_one("postgresql", url, args))
+        finally:
+            drop()
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        for line in subprocess.run(["lscpu"], capture_output=True, text=True).stdout.splitlines():
+            if line.startswith("Model name:"):
+                cpu = line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    print(f"machine: {cpu}, {os.cpu_count()} cores; concurrency {args.concurrency}")
+    print(
+        f"{'database':<12}{'sketches/s':>12}{'p50 ms':>10}{'p99 ms':>10}{'max ms':>10}{'errors':>8}"
+    )
+    for r in results:
+        print(
+            f"{r['database']:<12}{r['per_second']:>12.0f}{r['p50_ms']:>10.1f}"
+            f"{r['p99_ms']:>10.1f}{r['max_ms']:>10.1f}{r['errors']:>8}"
+        )
+    if args.json:
+        args.json.write_text(json.dumps({"machine": cpu, "results": results}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
