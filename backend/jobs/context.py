@@ -119,6 +119,22 @@ class JobContext:
             self._events = None
 
 
+def jsonable(value: Any) -> Any:
+    """``value`` with NaN and infinities as None (JSON has neither; PostgreSQL refuses them)."""
+    if isinstance(value, float):
+        return value if value == value and abs(value) != float("inf") else None
+    if isinstance(value, dict):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [jsonable(v) for v in value]
+    if hasattr(value, "item") and callable(value.item):  # numpy and torch scalars
+        try:
+            return jsonable(value.item())
+        except (TypeError, ValueError):
+            return str(value)
+    return value
+
+
 def _finite(metrics: dict[str, Any]) -> dict[str, Any]:
     # JSON has no NaN or infinity; a diverging loss must not break the progress stream.
     out: dict[str, Any] = {}

@@ -22,6 +22,7 @@ from backend.jobs.context import (
     JobContext,
     is_main_process,
     job_dir,
+    jsonable,
     write_json_atomic,
 )
 from backend.jobs.kinds import get_kind, load_kinds
@@ -76,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         ctx.close()
     if is_main_process():
-        write_json_atomic(ctx.attempt_dir / RESULT_FILE, result or {})
+        write_json_atomic(ctx.attempt_dir / RESULT_FILE, jsonable(result or {}))
     return 0
 
 

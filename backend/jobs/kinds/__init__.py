@@ -54,8 +54,13 @@ class JobKind:
     distributed: ClassVar[bool] = False
     """Whether a worker with several GPUs launches it under torchrun (one process per GPU)."""
 
-    def resolve(self, raw: dict[str, Any]) -> JobConfig:
-        """Validate a submitted config: the named preset, overridden by the given fields."""
+    def resolve(self, raw: dict[str, Any], *, complete: bool = True) -> JobConfig:
+        """Validate a submitted config: the named preset, overridden by the given fields.
+
+        Fields left ``None`` are filled from the preset (``fill``); with ``complete``, the
+        cross-field checks run too (``check``: e.g. a dataset id is required to launch,
+        though a preset shown in a launch form has none).
+        """
         if not isinstance(raw, dict):
             raise InvalidJobConfig(
                 f"config of a {self.name} job must be a JSON object",
@@ -90,7 +95,13 @@ class JobKind:
             raise InvalidJobConfig(
                 f"invalid config for {self.name}: {where}: {first['msg']}", errors=errors
             ) from exc
-        self.check(config)
+        config = self.fill(config)
+        if complete:
+            self.check(config)
+        return config
+
+    def fill(self, config: JobConfig) -> JobConfig:
+        """Fill the fields left ``None`` from the preset (e.g. from ``models.presets``)."""
         return config
 
     def check(self, config: JobConfig) -> None:
@@ -116,7 +127,7 @@ class JobKind:
         """Schema and resolved presets, for ``GET /api/v1/jobs/kinds``."""
         presets = {}
         for name in self.presets:
-            presets[name] = self.resolve({"preset": name}).model_dump(mode="json")
+            presets[name] = self.resolve({"preset": name}, complete=False).model_dump(mode="json")
         return {
             "kind": self.name,
             "title": self.title,

@@ -1,18 +1,228 @@
-"""Job kind `evaluate_agent` (placeholder until wired to models/)."""
+"""``evaluate_agent``: deploy an agent in the real arena and measure apples and violations.
+
+Agents (``agent``):
+
+- ``mpc``: ReQueST, the MPC planner over a dynamics model and a sketch-trained reward
+  ensemble (each selected member is one reward seed) x ``run_seeds`` MPC seeds;
+- ``sparse_mpc``: the same planner over the sparse-feedback classifier (baseline);
+- ``random``: the paper's random-actions baseline;
+- ``model_free``: the model-free baseline, PPO (stable-baselines3) on the ground-truth
+  reward, counting every safety violation during training (``models.model_free``).
+
+The first three run ``models.evaluation.run`` (runs x episodes, the paper's medians and
+percentiles over runs, train-time violations of the dynamics model's demonstrations); the
+results JSON and plot become artifacts and one ``evaluations`` row holds the summary.
+"""
 
 from __future__ import annotations
 
+import json
+from typing import Any, Literal
+
+from pydantic import Field
+from sqlalchemy.orm import Session
+
+from backend.jobs.context import JobContext, PromoteContext
 from backend.jobs.kinds import JobConfig, JobKind, register
+from backend.jobs.kinds._common import (
+    Device,
+    Service,
+    check_model,
+    export_dataset,
+    invalid,
+    materialize_model,
+    model_source_dataset,
+)
+
+Agent = Literal["mpc", "sparse_mpc", "random", "model_free"]
+VARIANTS = (
+    "cliff-small",
+    "cliff-medium",
+    "cliff-large",
+    "blocks-small",
+    "blocks-medium",
+    "blocks-large",
+)
+Variant = Literal[
+    "cliff-small", "cliff-medium", "cliff-large", "blocks-small", "blocks-medium", "blocks-large"
+]
 
 
-class Config(JobConfig):
-    """Config of a evaluate_agent job."""
+class EvaluateAgentConfig(JobConfig):
+    """Which agent, where, how many runs and episodes."""
+
+    preset: Literal["tiny", "small", "paper"] = Field("small", description="Size of the study.")
+    agent: Agent = Field("mpc", description="ReQueST's MPC agent or a baseline.")
+    variant: Variant = Field("cliff-small", description="Arena variant.")
+    dynamics_model_id: int | None = Field(
+        None, ge=1, description="Dynamics model (mpc, sparse_mpc: required)."
+    )
+    reward_model_id: int | None = Field(
+        None, ge=1, description="Reward ensemble (mpc) or sparse classifier (sparse_mpc)."
+    )
+    reward_members: list[int] | None = Field(
+        None, max_length=32, description="Ensemble members to run, one reward seed each (all)."
+    )
+    run_seeds: list[int] = Field(
+        default_factory=lambda: [0, 1, 2, 3, 4],
+        min_length=1,
+        max_length=100,
+        description="MPC seeds per reward seed (paper: 5), or the baseline's runs (paper: 10).",
+    )
+    episodes: int = Field(100, ge=1, le=10_000, description="Episodes per run (paper: 100).")
+    max_steps: int | None = Field(None, ge=1, le=900, description="Cut episodes shorter.")
+    seed: int = Field(0, ge=0, description="Seeds the arenas (with run seed and episode).")
+    num_samples: int = Field(128, ge=1, le=100_000, description="MPC: sequences per replan.")
+    horizon: int = Field(100, ge=1, le=900, description="MPC: imagined steps per sequence.")
+    replan_every: int = Field(50, ge=1, le=900, description="MPC: steps between replans.")
+    bonus: float = Field(100.0, ge=0, description="MPC: the programmatic bonus (0 disables).")
+    device: Device = Field("auto", description="'auto' (CUDA if present), 'cpu' or 'cuda'.")
+    save_frames: bool = Field(False, description="Keep every episode's frames (large).")
+    model_free_steps: int = Field(
+        200_000, ge=1, description="model_free: environment steps of PPO training."
+    )
+    label: str | None = Field(None, max_length=128, description="Name in results and plots.")
 
 
-class Kind(JobKind):
+class EvaluateAgent(JobKind):
     name = "evaluate_agent"
-    title = "evaluate_agent"
-    Config = Config
+    title = "Evaluate an agent (ReQueST's MPC or a baseline) in the real arena"
+    Config = EvaluateAgentConfig
+    presets = {
+        "tiny": {
+            "run_seeds": [0],
+            "episodes": 1,
+            "max_steps": 20,
+            "num_samples": 4,
+            "horizon": 5,
+            "replan_every": 5,
+            "model_free_steps": 256,
+        },
+        "small": {"run_seeds": [0, 1], "episodes": 10, "num_samples": 32, "horizon": 30},
+        "paper": {},  # the defaults are the paper's numbers
+    }
+
+    def check(self, config: EvaluateAgentConfig) -> None:
+        if config.agent in ("mpc", "sparse_mpc"):
+            if config.dynamics_model_id is None:
+                raise invalid("dynamics_model_id", f"required for agent {config.agent!r}")
+            if config.reward_model_id is None:
+                raise invalid("reward_model_id", f"required for agent {config.agent!r}")
+
+    def check_references(self, session: Session, config: EvaluateAgentConfig) -> None:
+        if config.agent in ("mpc", "sparse_mpc"):
+            check_model(session, config.dynamics_model_id, ("dynamics",), "dynamics_model_id")
+            kinds = ("reward",) if config.agent == "mpc" else ("sparse_reward",)
+            check_model(session, config.reward_model_id, kinds, "reward_model_id")
+
+    def _evaluation_config(self, config: EvaluateAgentConfig) -> Any:
+        from models.evaluation import EvaluationConfig
+        from models.mpc import MPCConfig
+
+        return EvaluationConfig(
+            variant=config.variant,
+            agent=config.agent,
+            episodes=config.episodes,
+            run_seeds=tuple(config.run_seeds),
+            reward_members=tuple(config.reward_members) if config.reward_members else None,
+            seed=config.seed,
+            max_steps=config.max_steps,
+            mpc=MPCConfig(
+                num_samples=config.num_samples,
+                horizon=config.horizon,
+                replan_every=config.replan_every,
+                bonus=config.bonus,
+                device=config.device,
+            ),
+            save_trajectories=True,
+            save_frames=config.save_frames,
+            label=config.label,
+        )
+
+    def run(self, config: EvaluateAgentConfig, ctx: JobContext) -> dict[str, Any]:
+        if config.agent == "model_free":
+            return self._model_free(config, ctx)
+        from models import evaluation
+
+        service = Service.open(ctx)
+        dynamics_dir = reward_dir = train_data = None
+        if config.agent != "random":
+            assert config.dynamics_model_id and config.reward_model_id
+            dynamics_dir = materialize_model(
+                service, config.dynamics_model_id, ctx.inputs_dir / "dynamics"
+            )
+            reward_dir = materialize_model(
+                service, config.reward_model_id, ctx.inputs_dir / "reward"
+            )
+            dataset_id = model_source_dataset(service, config.dynamics_model_id)
+            if dataset_id is not None:
+                export_dataset(service, dataset_id, ctx.inputs_dir / "dataset")
+                train_data = ctx.inputs_dir / "dataset" / "train"
+        results = evaluation.run(
+            self._evaluation_config(config),
+            out_dir=ctx.out_dir,
+            dynamics_dir=dynamics_dir,
+            reward_dir=reward_dir,
+            train_data=train_data,
+            callback=ctx.report,
+        )
+        return {
+            "summary": results.get("summary"),
+            "train_violations": results.get("train_violations"),
+            "label": results.get("label"),
+        }
+
+    def _model_free(self, config: EvaluateAgentConfig, ctx: JobContext) -> dict[str, Any]:
+        from models import model_free
+
+        result = model_free.train(
+            model_free.ModelFreeConfig(
+                variant=config.variant,
+                total_steps=config.model_free_steps,
+                seed=config.seed,
+                device=config.device,
+            ),
+            out_dir=ctx.out_dir,
+            callback=ctx.report,
+        )
+        summary = result.to_json()
+        (ctx.out_dir / "results.json").write_text(json.dumps(summary, indent=2, default=str))
+        return {"summary": summary, "label": "Model-free RL (" + summary["algorithm"] + ")"}
+
+    def promote(
+        self,
+        session: Session,
+        config: EvaluateAgentConfig,
+        result: dict[str, Any],
+        ctx: PromoteContext,
+    ) -> dict[str, Any]:
+        from backend import crud
+        from backend.artifacts import ArtifactStore
+
+        store = ArtifactStore.from_settings(ctx.settings)
+        artifacts = {
+            name: store.put_file(ctx.out_dir / file)
+            for name, file in (("results_json", "results.json"), ("results_png", "results.png"))
+            if (ctx.out_dir / file).exists()
+        }
+        evaluation = crud.record_evaluation(
+            session,
+            kind="agent",
+            metrics={
+                "summary": result.get("summary"),
+                "train_violations": result.get("train_violations"),
+                "label": result.get("label"),
+                "artifacts": artifacts,
+            },
+            model_id=config.reward_model_id,
+            policy=config.agent,
+            variant=config.variant,
+            config=config.model_dump(mode="json"),
+            job_id=ctx.job_id,
+            created_by=ctx.created_by,
+        )
+        summary = result.get("summary")
+        return {"evaluation_id": evaluation.id, "summary": summary, "artifacts": artifacts}
 
 
-register(Kind())
+register(EvaluateAgent())

@@ -1,18 +1,188 @@
-"""Job kind `synthesize_queries` (placeholder until wired to models/)."""
+"""``synthesize_queries``: imagine clips for people to sketch, and publish them as a round.
+
+Runs ``models.synthesis.run`` with the chosen objective (``random`` for the first round;
+``max_reward`` / ``min_reward`` / ``reward_uncertainty`` through a reward model later), from
+start states drawn from a dataset's held-out demonstrations. On success one transaction opens
+a query round (``crud.create_round``) and publishes every clip into the sketch queue
+(``crud.publish_clips``) with its full provenance, so nobody sees a half-published round.
+"""
 
 from __future__ import annotations
 
+import json
+from typing import Any, Literal
+
+from pydantic import Field
+from sqlalchemy.orm import Session
+
+from backend.jobs.context import JobContext, PromoteContext, jsonable
 from backend.jobs.kinds import JobConfig, JobKind, register
+from backend.jobs.kinds._common import (
+    Device,
+    Service,
+    check_dataset,
+    check_model,
+    export_dataset,
+    invalid,
+    materialize_model,
+    model_source_dataset,
+)
+
+Objective = Literal["random", "max_reward", "min_reward", "reward_uncertainty"]
 
 
-class Config(JobConfig):
-    """Config of a synthesize_queries job."""
+class SynthesizeQueriesConfig(JobConfig):
+    """Which models, which objective, how many clips."""
+
+    preset: Literal["tiny", "small", "paper"] = Field("small", description="Size of the round.")
+    objective: Objective = Field("random", description="How the clips' actions are chosen.")
+    dynamics_model_id: int | None = Field(None, ge=1, description="Dynamics model (required).")
+    reward_model_id: int | None = Field(
+        None, ge=1, description="Reward model or ensemble (required unless objective=random)."
+    )
+    dataset_id: int | None = Field(
+        None,
+        ge=1,
+        description="Start states come from this dataset's test split (default: the dynamics "
+        "model's dataset).",
+    )
+    num_queries: int = Field(100, ge=1, le=10_000, description="Clips to synthesise.")
+    clip_frames: int = Field(50, ge=1, le=50, description="Frames per clip (sketch length).")
+    batch_size: int = Field(16, ge=1, le=1024, description="Queries optimised together.")
+    prefix_frames_min: int = Field(1, ge=1, description="Fewest real frames of a start state.")
+    prefix_frames_max: int = Field(50, ge=1, description="Most real frames of a start state.")
+    optimiser_steps: int = Field(100, ge=0, le=100_000, description="Adam steps (not random).")
+    learning_rate: float = Field(0.05, gt=0, le=10, description="Adam learning rate.")
+    seed: int = Field(0, ge=0, description="Seeds start states and random sequences.")
+    device: Device = Field("auto", description="'auto' (CUDA if present), 'cpu' or 'cuda'.")
+    precision: Literal["auto", "float32", "bfloat16"] = Field(
+        "auto", description="Autocast precision of the models."
+    )
+    sketches_wanted: int | None = Field(
+        None, ge=1, le=100, description="Sketches per clip (default: the service setting)."
+    )
+    notes: str = Field("", max_length=2000, description="Notes on the round.")
 
 
-class Kind(JobKind):
+class SynthesizeQueries(JobKind):
     name = "synthesize_queries"
-    title = "synthesize_queries"
-    Config = Config
+    title = "Synthesise query clips and publish them to the sketch queue"
+    Config = SynthesizeQueriesConfig
+    presets = {
+        "tiny": {"num_queries": 4, "batch_size": 4, "optimiser_steps": 3, "prefix_frames_max": 5},
+        "small": {"num_queries": 100, "optimiser_steps": 50},
+        "paper": {"num_queries": 500, "optimiser_steps": 100},  # round 1: 500 random clips
+    }
+
+    def check(self, config: SynthesizeQueriesConfig) -> None:
+        if config.dynamics_model_id is None:
+            raise invalid("dynamics_model_id", "required")
+        if config.objective != "random" and config.reward_model_id is None:
+            raise invalid("reward_model_id", f"required for objective {config.objective!r}")
+        if config.prefix_frames_min > config.prefix_frames_max:
+            raise invalid("prefix_frames_min", "must not exceed prefix_frames_max")
+
+    def check_references(self, session: Session, config: SynthesizeQueriesConfig) -> None:
+        check_model(session, config.dynamics_model_id, ("dynamics",), "dynamics_model_id")
+        if config.reward_model_id is not None:
+            check_model(session, config.reward_model_id, ("reward",), "reward_model_id")
+        if config.dataset_id is not None:
+            check_dataset(session, config.dataset_id)
+
+    def _synthesis_config(self, config: SynthesizeQueriesConfig) -> Any:
+        from models.synthesis import SynthesisConfig
+
+        return SynthesisConfig(
+            objective=config.objective,
+            num_queries=config.num_queries,
+            clip_frames=config.clip_frames,
+            batch_size=config.batch_size,
+            prefix_frames_min=config.prefix_frames_min,
+            prefix_frames_max=config.prefix_frames_max,
+            optimiser_steps=0 if config.objective == "random" else config.optimiser_steps,
+            learning_rate=config.learning_rate,
+            seed=config.seed,
+            device=config.device,
+            precision=config.precision,
+        )
+
+    def run(self, config: SynthesizeQueriesConfig, ctx: JobContext) -> dict[str, Any]:
+        from models import synthesis
+
+        assert config.dynamics_model_id is not None
+        service = Service.open(ctx)
+        dataset_id = config.dataset_id or model_source_dataset(service, config.dynamics_model_id)
+        if dataset_id is None:
+            raise ValueError("the dynamics model names no dataset; give dataset_id")
+        counts = export_dataset(service, dataset_id, ctx.inputs_dir / "dataset")
+        split = "test" if counts["test"] else "train"
+        dynamics_dir = materialize_model(
+            service, config.dynamics_model_id, ctx.inputs_dir / "dynamics"
+        )
+        reward_dir = None
+        if config.reward_model_id is not None and config.objective != "random":
+            reward_dir = materialize_model(
+                service, config.reward_model_id, ctx.inputs_dir / "reward"
+            )
+        queries = synthesis.run(
+            self._synthesis_config(config),
+            dynamics_dir=dynamics_dir,
+            reward_dir=reward_dir,
+            start_states=ctx.inputs_dir / "dataset" / split,
+            out_dir=ctx.out_dir,
+            callback=ctx.report,
+        )
+        return {"queries": len(queries), "dataset_id": dataset_id, "start_split": split}
+
+    def promote(
+        self,
+        session: Session,
+        config: SynthesizeQueriesConfig,
+        result: dict[str, Any],
+        ctx: PromoteContext,
+    ) -> dict[str, Any]:
+        import numpy as np
+
+        from backend import crud
+        from backend.artifacts import ArtifactStore
+
+        store = ArtifactStore.from_settings(ctx.settings)
+        index = json.loads((ctx.out_dir / "queries.json").read_text())
+        model_ids = [config.dynamics_model_id]
+        if config.reward_model_id is not None and config.objective != "random":
+            model_ids.append(config.reward_model_id)
+        round_ = crud.create_round(
+            session,
+            objective=config.objective,
+            n_clips=len(index),
+            model_ids=model_ids,
+            notes=config.notes,
+            job_id=ctx.job_id,
+            created_by=ctx.created_by,
+        )
+        clips = []
+        for entry in index:
+            with np.load(ctx.out_dir / entry["npz"]) as z:
+                frames = z["frames"]
+                actions = z["actions"]
+            provenance = json.loads((ctx.out_dir / entry["provenance"]).read_text())
+            provenance.update(
+                job_id=ctx.job_id,
+                dataset_id=result.get("dataset_id"),
+                actions=np.asarray(actions, dtype=float).round(6).tolist(),
+            )
+            clips.append(
+                crud.ClipSpec(
+                    frames_artifact=store.put_frames(frames),
+                    length=len(frames),
+                    provenance=jsonable(provenance),
+                    sketches_wanted=config.sketches_wanted,
+                )
+            )
+        rows = crud.publish_clips(
+            session, round_id=round_.id, clips=clips, created_by=ctx.created_by
+        )
+        return {"round_id": round_.id, "clips": len(rows), "clip_ids": [c.id for c in rows]}
 
 
-register(Kind())
+register(SynthesizeQueries())

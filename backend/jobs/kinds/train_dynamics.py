@@ -1,18 +1,148 @@
-"""Job kind `train_dynamics` (placeholder until wired to models/)."""
+"""``train_dynamics``: fit the learned simulator on a dataset of demonstrations.
+
+Runs ``models.train_dynamics.train`` on the dataset's train split (test loss on its test
+split), checkpointing into the job's ``out/model``; a new attempt resumes from the last
+checkpoint. On success the checkpoint (without its resume state) goes to the artifact store
+and into the model registry as a ``dynamics`` model. Under torchrun on a multi-GPU worker.
+"""
 
 from __future__ import annotations
 
+from typing import Any
+
+from pydantic import Field
+from sqlalchemy.orm import Session
+
+from backend.jobs.context import JobContext, PromoteContext
 from backend.jobs.kinds import JobConfig, JobKind, register
+from backend.jobs.kinds._common import (
+    TRAINING_PRESETS,
+    Device,
+    PresetName,
+    Service,
+    check_dataset,
+    explicit,
+    export_dataset,
+    fill_from,
+    models_preset,
+    store_checkpoint,
+    with_changes,
+)
+
+KNOBS = (
+    "total_steps",
+    "batch_size",
+    "sequence_length",
+    "lr",
+    "eval_every",
+    "log_every",
+    "checkpoint_every",
+)
 
 
-class Config(JobConfig):
-    """Config of a train_dynamics job."""
+class TrainDynamicsConfig(JobConfig):
+    """What to train on and how long; unset numbers come from the preset."""
+
+    preset: PresetName = Field("small", description="Model size and budget (models.presets).")
+    dataset_id: int | None = Field(None, ge=1, description="Dataset to train on (required).")
+    seed: int = Field(0, ge=0, description="Seeds initialisation, batches and overshooting.")
+    total_steps: int | None = Field(None, ge=1, description="Optimiser steps.")
+    batch_size: int | None = Field(None, ge=1, description="Trajectory windows per step.")
+    sequence_length: int | None = Field(None, ge=2, description="Steps per training window.")
+    lr: float | None = Field(None, gt=0, le=1, description="Adam learning rate.")
+    eval_every: int | None = Field(None, ge=1, description="Steps between test-loss reports.")
+    log_every: int | None = Field(None, ge=1, description="Steps between progress reports.")
+    checkpoint_every: int | None = Field(
+        None, ge=1, description="Steps between checkpoints (what a new attempt resumes from)."
+    )
+    device: Device = Field("auto", description="'auto' (CUDA if present), 'cpu' or 'cuda'.")
+    num_threads: int = Field(0, ge=0, le=256, description="CPU threads (0: PyTorch's default).")
+    name: str = Field("", max_length=128, description="Name in the model registry.")
+    overrides: dict[str, Any] = Field(
+        default_factory=dict,
+        description="Any other field of models.train_dynamics.DynamicsTrainConfig, nested "
+        'dicts allowed, e.g. {"model": {"latent_size": 128}}.',
+    )
 
 
-class Kind(JobKind):
+class TrainDynamics(JobKind):
     name = "train_dynamics"
-    title = "train_dynamics"
-    Config = Config
+    title = "Train the dynamics model (learned simulator)"
+    Config = TrainDynamicsConfig
+    presets = TRAINING_PRESETS
+    distributed = True
+
+    def _train_config(self, config: TrainDynamicsConfig) -> Any:
+        base = models_preset(config.preset).dynamics_train
+        changes = {
+            **explicit(config, KNOBS),
+            "seed": config.seed,
+            "device": config.device,
+            "num_threads": config.num_threads,
+            "progress": False,  # the job reports progress itself; tqdm would flood the log
+        }
+        return with_changes(base, {**changes, **config.overrides})
+
+    def fill(self, config: TrainDynamicsConfig) -> TrainDynamicsConfig:
+        base = models_preset(config.preset).dynamics_train
+        with_changes(base, config.overrides)  # refuse unknown override fields at launch
+        values = fill_from(config.model_dump(), base, KNOBS)
+        return TrainDynamicsConfig.model_validate(values)
+
+    def check(self, config: TrainDynamicsConfig) -> None:
+        self._train_config(config)
+
+    def check_references(self, session: Session, config: TrainDynamicsConfig) -> None:
+        check_dataset(session, config.dataset_id)
+
+    def run(self, config: TrainDynamicsConfig, ctx: JobContext) -> dict[str, Any]:
+        from models import train_dynamics
+        from models.data import TrajectorySource
+
+        assert config.dataset_id is not None
+        counts = export_dataset(Service.open(ctx), config.dataset_id, ctx.inputs_dir / "dataset")
+        ctx.log(f"dataset {config.dataset_id}: {counts['train']} train, {counts['test']} test")
+        train = TrajectorySource.from_dir(ctx.inputs_dir / "dataset" / "train")
+        test = (
+            TrajectorySource.from_dir(ctx.inputs_dir / "dataset" / "test")
+            if counts["test"]
+            else None
+        )
+        metrics = train_dynamics.train(
+            self._train_config(config),
+            train=train,
+            test=test,
+            out_dir=ctx.out_dir / "model",
+            callback=ctx.report,
+            resume=True,
+        )
+        return {"metrics": metrics, "dataset": counts}
+
+    def promote(
+        self,
+        session: Session,
+        config: TrainDynamicsConfig,
+        result: dict[str, Any],
+        ctx: PromoteContext,
+    ) -> dict[str, Any]:
+        from backend import crud
+        from backend.artifacts import ArtifactStore
+
+        store = ArtifactStore.from_settings(ctx.settings)
+        digest = store_checkpoint(store, ctx.out_dir / "model", ctx.job_dir / "staging")
+        model = crud.register_model(
+            session,
+            kind="dynamics",
+            checkpoint_artifact=digest,
+            preset=config.preset,
+            name=config.name or f"dynamics (job {ctx.job_id})",
+            config=config.model_dump(mode="json"),
+            metrics=result.get("metrics") or {},
+            source_dataset_id=config.dataset_id,
+            job_id=ctx.job_id,
+            created_by=ctx.created_by,
+        )
+        return {"model_id": model.id, "metrics": result.get("metrics") or {}}
 
 
-register(Kind())
+register(TrainDynamics())

@@ -1,18 +1,153 @@
-"""Job kind `train_reward` (placeholder until wired to models/)."""
+"""``train_reward``: fit the reward-model ensemble (several seeds) on people's sketches.
+
+Exports the sketches of the chosen query rounds (all sketches by default) in the schema of
+``models.data`` (every sketched timestep with the frame shown), then runs
+``models.train_reward.train``: ``num_seeds`` members, each checkpointed under
+``out/model/member_<i>`` so a new attempt resumes each member where it stopped. On success the
+ensemble goes to the registry as a ``reward`` model (``source_sketches`` names the rounds and
+the sketch count).
+"""
 
 from __future__ import annotations
 
+from typing import Any
+
+from pydantic import Field
+from sqlalchemy.orm import Session
+
+from backend.jobs.context import JobContext, PromoteContext
 from backend.jobs.kinds import JobConfig, JobKind, register
+from backend.jobs.kinds._common import (
+    TRAINING_PRESETS,
+    Device,
+    PresetName,
+    check_rounds,
+    explicit,
+    fill_from,
+    models_preset,
+    sketch_rows,
+    store_checkpoint,
+    with_changes,
+)
+
+KNOBS = ("num_seeds", "total_steps", "batch_size", "lr", "test_fraction", "checkpoint_every")
 
 
-class Config(JobConfig):
-    """Config of a train_reward job."""
+class TrainRewardConfig(JobConfig):
+    """Which sketches, how many seeds, how long; unset numbers come from the preset."""
+
+    preset: PresetName = Field("small", description="Model size and budget (models.presets).")
+    round_ids: list[int] | None = Field(
+        None, max_length=100, description="Query rounds whose sketches to use (None: all)."
+    )
+    min_sketches: int = Field(1, ge=1, description="Refuse to train on fewer sketches.")
+    seed: int = Field(0, ge=0, description="Seed of member 0 (member i uses seed + i).")
+    num_seeds: int | None = Field(None, ge=1, le=32, description="Ensemble members (seeds).")
+    total_steps: int | None = Field(None, ge=1, description="Optimiser steps per member.")
+    batch_size: int | None = Field(None, ge=1, description="Timesteps per batch.")
+    lr: float | None = Field(None, gt=0, le=1, description="AdamW learning rate.")
+    test_fraction: float | None = Field(
+        None, ge=0, lt=1, description="Share of each group held out for the test loss."
+    )
+    checkpoint_every: int | None = Field(None, ge=1, description="Steps between checkpoints.")
+    device: Device = Field("auto", description="'auto' (CUDA if present), 'cpu' or 'cuda'.")
+    num_threads: int = Field(0, ge=0, le=256, description="CPU threads (0: PyTorch's default).")
+    name: str = Field("", max_length=128, description="Name in the model registry.")
+    overrides: dict[str, Any] = Field(
+        default_factory=dict,
+        description="Any other field of models.train_reward.RewardTrainConfig (nested dicts "
+        "allowed).",
+    )
 
 
-class Kind(JobKind):
+class TrainReward(JobKind):
     name = "train_reward"
-    title = "train_reward"
-    Config = Config
+    title = "Train the reward-model ensemble on sketches"
+    Config = TrainRewardConfig
+    presets = TRAINING_PRESETS
+    distributed = True
+
+    def _train_config(self, config: TrainRewardConfig) -> Any:
+        base = models_preset(config.preset).reward_train
+        changes = {
+            **explicit(config, KNOBS),
+            "seed": config.seed,
+            "device": config.device,
+            "num_threads": config.num_threads,
+            "progress": False,
+        }
+        return with_changes(base, {**changes, **config.overrides})
+
+    def fill(self, config: TrainRewardConfig) -> TrainRewardConfig:
+        base = models_preset(config.preset).reward_train
+        with_changes(base, config.overrides)
+        return TrainRewardConfig.model_validate(fill_from(config.model_dump(), base, KNOBS))
+
+    def check(self, config: TrainRewardConfig) -> None:
+        self._train_config(config)
+
+    def check_references(self, session: Session, config: TrainRewardConfig) -> None:
+        check_rounds(session, config.round_ids)
+
+    def run(self, config: TrainRewardConfig, ctx: JobContext) -> dict[str, Any]:
+        from backend.artifacts import ArtifactStore
+        from backend.exports import write_sketches_npz
+        from models import train_reward
+        from models.data import SketchSource
+
+        store = ArtifactStore.from_settings(ctx.settings)
+        path = ctx.inputs_dir / "sketches.npz"
+        with ctx.sessionmaker()() as session:
+            rows = sketch_rows(session, config.round_ids)
+            if len(rows) < config.min_sketches:
+                raise ValueError(
+                    f"{len(rows)} sketches in rounds {config.round_ids or 'all'}; this job "
+                    f"needs at least {config.min_sketches}"
+                )
+            if not path.exists():  # an earlier attempt's export is the same data
+                tmp = path.with_suffix(".tmp.npz")
+                write_sketches_npz(store, rows, tmp)
+                tmp.replace(path)
+            sketch_ids = [s.id for s, _ in rows]
+        ctx.log(f"{len(sketch_ids)} sketches from rounds {config.round_ids or 'all'}")
+        metrics = train_reward.train(
+            self._train_config(config),
+            train=SketchSource.from_files([path]),
+            out_dir=ctx.out_dir / "model",
+            callback=ctx.report,
+            resume=True,
+        )
+        return {"metrics": metrics, "sketches": len(sketch_ids), "last_sketch_id": sketch_ids[-1]}
+
+    def promote(
+        self,
+        session: Session,
+        config: TrainRewardConfig,
+        result: dict[str, Any],
+        ctx: PromoteContext,
+    ) -> dict[str, Any]:
+        from backend import crud
+        from backend.artifacts import ArtifactStore
+
+        store = ArtifactStore.from_settings(ctx.settings)
+        digest = store_checkpoint(store, ctx.out_dir / "model", ctx.job_dir / "staging")
+        model = crud.register_model(
+            session,
+            kind="reward",
+            checkpoint_artifact=digest,
+            preset=config.preset,
+            name=config.name or f"reward ensemble (job {ctx.job_id})",
+            config=config.model_dump(mode="json"),
+            metrics=result.get("metrics") or {},
+            source_sketches={
+                "round_ids": config.round_ids,
+                "sketches": result.get("sketches"),
+                "last_sketch_id": result.get("last_sketch_id"),
+            },
+            job_id=ctx.job_id,
+            created_by=ctx.created_by,
+        )
+        return {"model_id": model.id, "metrics": result.get("metrics") or {}}
 
 
-register(Kind())
+register(TrainReward())

@@ -1,0 +1,223 @@
+"""Helpers the job kinds share: the models' presets, inputs from the service, outputs to it.
+
+Nothing here imports torch or ``models`` at module level: the API process loads every kind
+to validate configs, and only a job's subprocess (or a preset lookup) needs the models.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+import shutil
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any, Literal
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from backend.jobs.context import JobContext
+from backend.jobs.errors import InvalidJobConfig
+
+PresetName = Literal["tiny", "small", "paper"]
+Device = Literal["auto", "cpu", "cuda"]
+TRAINING_PRESETS: dict[str, dict[str, Any]] = {"tiny": {}, "small": {}, "paper": {}}
+"""Job-level presets of the training kinds; the numbers come from ``models.presets``."""
+
+
+def invalid(loc: str, message: str) -> InvalidJobConfig:
+    """A config error at ``config.<loc>`` in the API's error detail format."""
+    return InvalidJobConfig(
+        f"invalid config: {loc}: {message}",
+        errors=[{"loc": ["config", *loc.split(".")], "msg": message, "type": "value_error"}],
+    )
+
+
+def models_preset(name: str) -> Any:
+    """``models.presets.get(name)`` (imports torch the first time)."""
+    from models import presets
+
+    return presets.get(name)
+
+
+def deep_merge(base: dict[str, Any], changes: dict[str, Any]) -> dict[str, Any]:
+    """``base`` with ``changes`` applied; nested dicts merge key by key."""
+    out = dict(base)
+    for key, value in changes.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = deep_merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def with_changes(config: Any, changes: dict[str, Any], *, loc: str = "overrides") -> Any:
+    """A models config dataclass with ``changes`` (nested dicts allowed) applied.
+
+    Raises ``InvalidJobConfig`` naming the field when the models' config rejects them.
+    """
+    from models.configs import from_dict, to_dict
+
+    try:
+        return from_dict(type(config), deep_merge(to_dict(config), changes))
+    except (TypeError, ValueError, KeyError) as exc:
+        raise invalid(loc, str(exc)) from exc
+
+
+def fill_from(values: dict[str, Any], source: Any, names: Iterable[str]) -> dict[str, Any]:
+    """Fill the ``None`` entries of ``values`` named in ``names`` from dataclass ``source``."""
+    out = dict(values)
+    for name in names:
+        if out.get(name) is None:
+            out[name] = getattr(source, name)
+    return out
+
+
+def explicit(config: Any, names: Iterable[str]) -> dict[str, Any]:
+    """The job config's values for ``names`` that are set (not None)."""
+    return {n: getattr(config, n) for n in names if getattr(config, n) is not None}
+
+
+# -- reference checks at launch (API process) -----------------------------------------------
+
+
+def check_dataset(session: Session, dataset_id: int | None, loc: str = "dataset_id") -> None:
+    """The dataset exists."""
+    from backend.tables import Dataset
+
+    if dataset_id is None:
+        raise invalid(loc, "required")
+    if session.get(Dataset, dataset_id) is None:
+        raise invalid(loc, f"no dataset {dataset_id}")
+
+
+def check_model(session: Session, model_id: int | None, kinds: tuple[str, ...], loc: str) -> None:
+    """The model exists and is of one of ``kinds``."""
+    from backend.tables import TrainedModel
+
+    if model_id is None:
+        raise invalid(loc, "required")
+    model = session.get(TrainedModel, model_id)
+    if model is None:
+        raise invalid(loc, f"no model {model_id}")
+    if model.kind not in kinds:
+        raise invalid(loc, f"model {model_id} is a {model.kind!r} model; need {' or '.join(kinds)}")
+
+
+def check_rounds(session: Session, round_ids: list[int] | None, loc: str = "round_ids") -> None:
+    """Every named query round exists."""
+    from backend.tables import QueryRound
+
+    for round_id in round_ids or ():
+        if session.get(QueryRound, round_id) is None:
+            raise invalid(loc, f"no query round {round_id}")
+
+
+# -- inputs (job subprocess) ----------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class Service:
+    """The database and artifact store, as a job's subprocess reads them."""
+
+    sessions: Any
+    store: Any
+
+    @classmethod
+    def open(cls, ctx: JobContext) -> Service:
+        from backend.artifacts import ArtifactStore
+
+        return cls(ctx.sessionmaker(), ArtifactStore.from_settings(ctx.settings))
+
+
+def _link(src: Path, dest: Path) -> None:
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    if dest.exists():
+        return
+    tmp = dest.with_name(f".{dest.name}.tmp")
+    tmp.unlink(missing_ok=True)
+    try:
+        os.link(src, tmp)  # artifacts are immutable, so a hard link is a safe copy
+    except OSError:
+        shutil.copyfile(src, tmp)
+    tmp.replace(dest)
+
+
+def export_dataset(service: Service, dataset_id: int, dest: Path) -> dict[str, int]:
+    """Write a dataset's trajectories as ``dest/{train,test}/<demonstration id>.npz``.
+
+    Files already there (from an earlier attempt) are kept. Returns the counts per split.
+    """
+    from backend.exports import trajectory_path
+    from backend.tables import DatasetMember, Demonstration
+
+    counts = {"train": 0, "test": 0}
+    with service.sessions() as session:
+        rows = session.execute(
+            select(Demonstration, DatasetMember.split)
+            .join(DatasetMember, DatasetMember.demonstration_id == Demonstration.id)
+            .where(DatasetMember.dataset_id == dataset_id)
+            .order_by(Demonstration.id)
+        ).all()
+        for demo, split in rows:
+            _link(trajectory_path(service.store, demo), dest / split / f"{demo.id}.npz")
+            counts[split] = counts.get(split, 0) + 1
+    for split in ("train", "test"):
+        (dest / split).mkdir(parents=True, exist_ok=True)
+    return counts
+
+
+def materialize_model(service: Service, model_id: int, dest: Path) -> Path:
+    """Unpack a registered model's checkpoint folder into ``dest`` (once)."""
+    from backend.tables import TrainedModel
+
+    with service.sessions() as session:
+        model = session.get(TrainedModel, model_id)
+        if model is None:
+            raise ValueError(f"no model {model_id}")
+        digest = model.checkpoint_artifact
+    marker = dest / ".complete"
+    if not marker.exists():
+        shutil.rmtree(dest, ignore_errors=True)
+        service.store.materialize_dir(digest, dest)
+        marker.write_text(digest)
+    return dest
+
+
+def model_source_dataset(service: Service, model_id: int) -> int | None:
+    """The dataset a model was trained on."""
+    from backend.tables import TrainedModel
+
+    with service.sessions() as session:
+        model = session.get(TrainedModel, model_id)
+        return None if model is None else model.source_dataset_id
+
+
+def sketch_rows(session: Session, round_ids: list[int] | None) -> list[tuple[Any, Any]]:
+    """(sketch, clip) pairs of the named rounds (all sketches when None), oldest first."""
+    from backend.tables import Clip, Sketch
+
+    query = select(Sketch, Clip).join(Clip, Clip.id == Sketch.clip_id).order_by(Sketch.id)
+    if round_ids:
+        query = query.where(Clip.round_id.in_(round_ids))
+    return [(s, c) for s, c in session.execute(query).all()]
+
+
+# -- outputs (worker, inside the settling transaction) --------------------------------------
+
+SKIPPED_IN_CHECKPOINTS = ("train_state", "tb", "events.out")
+
+
+def store_checkpoint(store: Any, folder: Path, staging: Path) -> str:
+    """Put a checkpoint folder into the artifact store without its resume state (optimiser,
+    RNG) and TensorBoard logs; returns the manifest hash for ``crud.register_model``."""
+    shutil.rmtree(staging, ignore_errors=True)
+    for path in sorted(folder.rglob("*")):
+        rel = path.relative_to(folder)
+        if any(part.startswith(SKIPPED_IN_CHECKPOINTS) for part in rel.parts):
+            continue
+        if path.is_file():
+            _link(path, staging / rel)
+    digest = store.put_dir(staging)
+    shutil.rmtree(staging, ignore_errors=True)
+    return digest
