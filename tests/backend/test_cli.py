@@ -52,8 +52,11 @@ def test_serve_answers_healthz_and_creates_one_admin(tmp_path: Path) -> None:
         assert body["status"] == "ok" and body["database"] == "sqlite"
         assert httpx.get(f"{server.url}/docs").status_code == 200
         assert httpx.get(f"{server.url}/openapi.json").json()["info"]["title"] == "request3d"
-        landing = httpx.get(server.url + "/")
-        assert landing.status_code == 200 and 'data-page="index"' in landing.text
+        # A browser that is not signed in is sent to the login page.
+        landing = httpx.get(server.url + "/", headers={"Accept": "text/html"})
+        assert landing.status_code == 303 and landing.headers["location"].startswith("/login")
+        login = httpx.get(server.url + "/login", headers={"Accept": "text/html"})
+        assert login.status_code == 200 and 'data-page="login"' in login.text
     finally:
         stop_server(server)
     log = server.log()
