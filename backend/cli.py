@@ -103,13 +103,20 @@ def serve(
 @app.command("worker")
 def worker_command(
     once: Annotated[bool, typer.Option(help="Run at most one job, then exit.")] = False,
+    kind: Annotated[
+        list[str] | None,
+        typer.Option(help="Only claim jobs of this kind (repeat the option). Default: all."),
+    ] = None,
 ) -> None:
     """Claim and run jobs from the queue until stopped."""
     from backend.worker import run_worker
 
     settings = get_settings()
     logging.basicConfig(level=settings.log_level.upper(), format="%(levelname)s %(message)s")
-    run_worker(settings, once=once)
+    try:
+        run_worker(settings, once=once, kinds=kind or None)
+    except ValueError as exc:
+        _fail(str(exc))
 
 
 @db_app.command("upgrade")

@@ -53,8 +53,11 @@ def run_worker(
         signal.signal(signal.SIGTERM, lambda *_: stop.set())
         signal.signal(signal.SIGINT, lambda *_: stop.set())
     registry = load_kinds(settings.extra_job_kinds)
+    unknown = sorted(set(kinds or ()) - set(registry))
+    if unknown:
+        raise ValueError(f"unknown job kind(s) {unknown}; this worker knows {sorted(registry)}")
     # Never claim a job this worker cannot run (a kind from a plugin it did not load).
-    kinds = sorted(set(kinds) & set(registry)) if kinds else sorted(registry)
+    kinds = sorted(kinds) if kinds else sorted(registry)
     engine = make_engine(settings.resolved_database_url)
     sessions = make_sessionmaker(engine)
     worker_id = make_worker_id()

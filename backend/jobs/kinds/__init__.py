@@ -53,6 +53,8 @@ class JobKind:
     default_preset: ClassVar[str] = "small"
     distributed: ClassVar[bool] = False
     """Whether a worker with several GPUs launches it under torchrun (one process per GPU)."""
+    outputs: ClassVar[str] = "Nothing but the job's result."
+    """Markdown: what a successful job leaves behind (``docs/jobs/<kind>.md``)."""
 
     def resolve(self, raw: dict[str, Any], *, complete: bool = True) -> JobConfig:
         """Validate a submitted config: the named preset, overridden by the given fields.

@@ -88,6 +88,16 @@ class EvaluateAgent(JobKind):
     name = "evaluate_agent"
     title = "Evaluate an agent (ReQueST's MPC or a baseline) in the real arena"
     Config = EvaluateAgentConfig
+    outputs = """
+        - An `evaluations` row of kind `agent` (`policy` = the agent, `variant`, `model_id` =
+          the reward model): `metrics` = `{"summary": {"apples_eaten" | "violations" |
+          "violations_total" | "length" | "return": {"median", "p25", "p75", "n", "values"}},
+          "train_violations", "label", "artifacts": {"results_json", "results_png"}}`; for
+          `model_free` the summary is the PPO run's (`train_violations`, `apples_eaten`, ...).
+        - `job.result`: `{"evaluation_id", "summary", "artifacts"}`.
+        - Working folder `out/`: `results.json`, `results.png`, `episodes/<run>/*.npz`
+          (actions and infos; `sim.replay` rebuilds the frames).
+    """
     presets = {
         "tiny": {
             "run_seeds": [0],

@@ -48,6 +48,13 @@ class EvaluateDynamics(JobKind):
     name = "evaluate_dynamics"
     title = "Check a dynamics model: open-loop rollouts against the truth"
     Config = EvaluateDynamicsConfig
+    outputs = """
+        - An `evaluations` row of kind `dynamics` for the model: `metrics` =
+          `{"mse_per_pixel_mean", "mse_per_pixel_last", "mse_per_pixel": [per step],
+          "rollouts", "artifacts": {"strip_png", "video_mp4", "mse_png", "mse_json"}}` (the
+          artifacts are content hashes: `GET /api/v1/artifacts/{hash}`).
+        - `job.result`: `{"evaluation_id", "metrics", "artifacts"}`.
+    """
     presets = {
         "tiny": {"rollouts": 2, "horizon": 10},
         "small": {"rollouts": 8, "horizon": 50},

@@ -68,6 +68,16 @@ class SynthesizeQueries(JobKind):
     name = "synthesize_queries"
     title = "Synthesise query clips and publish them to the sketch queue"
     Config = SynthesizeQueriesConfig
+    outputs = """
+        - A `query_rounds` row (objective, the model ids, `job_id`) and its clips, published
+          to the sketch queue in the same transaction (`crud.publish_clips`). Each clip holds
+          `clip_frames` predicted frames (artifact) and its provenance: the models' weight
+          hashes, the start state (demonstration id and prefix length), seed, batch,
+          optimiser settings, objective values before and after, and the actions.
+        - `job.result`: `{"round_id", "clips", "clip_ids"}`.
+        - Working folder `out/`: `config.json`, `queries.json`, `queries/<id>.npz|json`
+          (the files of `models.synthesis.run`).
+    """
     presets = {
         "tiny": {"num_queries": 4, "batch_size": 4, "optimiser_steps": 3, "prefix_frames_max": 5},
         "small": {"num_queries": 100, "optimiser_steps": 50},

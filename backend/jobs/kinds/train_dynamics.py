@@ -69,6 +69,16 @@ class TrainDynamics(JobKind):
     name = "train_dynamics"
     title = "Train the dynamics model (learned simulator)"
     Config = TrainDynamicsConfig
+    outputs = """
+        - A `models` row of kind `dynamics` (`GET /api/v1/models/{id}`): the checkpoint
+          (`model.pt`, `meta.json`, `metrics.jsonl`; no optimiser state) in the artifact
+          store, `config` = the job's resolved config, `metrics` = the final
+          `losses/train` / `losses/test`, `source_dataset_id`, `job_id`.
+        - `job.result`: `{"model_id", "metrics"}`.
+        - Progress: `losses/train` every `log_every` steps, `losses/test` every `eval_every`.
+        - Working folder `<jobs_dir>/<id>/out/model`: checkpoints every `checkpoint_every`
+          steps with the resume state (`train_state*.pt`) that a new attempt continues from.
+    """
     presets = TRAINING_PRESETS
     distributed = True
 

@@ -64,6 +64,13 @@ class TrainReward(JobKind):
     name = "train_reward"
     title = "Train the reward-model ensemble on sketches"
     Config = TrainRewardConfig
+    outputs = """
+        - A `models` row of kind `reward`: the ensemble folder (`ensemble.json` and
+          `member_<i>/`), `source_sketches` = `{"round_ids", "sketches", "last_sketch_id"}`,
+          `metrics` = the members' mean final metrics plus each member's.
+        - `job.result`: `{"model_id", "metrics"}`.
+        - Working folder `inputs/sketches.npz` (the export trained on) and `out/model`.
+    """
     presets = TRAINING_PRESETS
     distributed = True
 

@@ -82,6 +82,13 @@ class TrainSparseReward(JobKind):
     name = "train_sparse_reward"
     title = "Train the sparse-feedback classifier (baseline)"
     Config = TrainSparseRewardConfig
+    outputs = """
+        - A `models` row of kind `sparse_reward` (the classifier folder), with
+          `source_dataset_id` (labels from demonstrations) or `source_sketches` (from
+          sketches).
+        - `job.result`: `{"model_id", "metrics"}`.
+        - Working folder `inputs/labels/*.npz` (label clips in the `models.data` schema).
+    """
     presets = TRAINING_PRESETS
     distributed = True
 

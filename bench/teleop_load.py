@@ -1,0 +1,237 @@
+"""N concurrent teleop contractors at 60 Hz against a real `request3d serve`.
+
+For each N it connects N WebSocket clients (one contractor account each), lets them warm up,
+then for ``--seconds`` every client changes its held keys every 100-300 ms as a person does
+and records, per frame, when it arrived. Reported per N:
+
+- late ticks: frames that arrived more than one tick period (16.7 ms) after their place on
+  the episode's 60 Hz schedule (the schedule is anchored at the earliest-arriving frame of
+  the episode, so a constant network delay is not counted), plus ticks that never arrived
+  (steps missing because the client's latest-frame slot replaced them);
+- input-to-frame latency: from sending input ``seq`` to receiving the first frame whose
+  header says it applied ``seq`` (or a later input); p50, p95, p99.
+
+The largest N with under 1% late ticks is the result. Usage::
+
+    .venv/bin/python bench/teleop_load.py --clients 10,20,30,40,50,60 --seconds 10
+
+Clients run in ``--client-procs`` processes (default 1) on the same machine as the server,
+so they compete with it for the cores; that is part of what is measured.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import multiprocessing
+import os
+import platform
+import random
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "tests"))
+sys.path.insert(0, str(REPO))
+
+from backend.teleop.protocol import HEADER, encode_input  # noqa: E402
+
+PERIOD = 1 / 60
+
+
+async def _client(url: str, token: str, warmup: float, seconds: float, seed: int) -> dict:
+    from websockets.asyncio.client import connect
+
+    rng = random.Random(seed)
+    arrivals: dict[tuple[int, int], float] = {}  # (episode, step) -> arrival time
+    sent: dict[int, float] = {}
+    latencies: list[float] = []
+    pending: list[int] = []  # seqs not yet seen applied, oldest first
+    server_late = 0
+    async with connect(
+        url, additional_headers={"Authorization": f"Bearer {token}"}, open_timeout=60
+    ) as ws:
+        json.loads(await ws.recv())  # hello
+        start = time.monotonic()
+        measure_from, stop_at = start + warmup, start + warmup + seconds
+        seq = 0
+        next_input = start
+
+        async def receive() -> None:
+            nonlocal server_late
+            async for message in ws:
+                now = time.monotonic()
+                if isinstance(message, str):
+                    end = json.loads(message)
+                    if end.get("type") == "episode_end":
+                        server_late += int(end.get("late_ticks", 0))
+                    continue
+                _, _, episode, step, last_seq, _, _, _ = HEADER.unpack_from(message)
+                if now >= measure_from:
+                    arrivals[(episode, step)] = now
+                while pending and pending[0] <= last_seq:
+                    s = pending.pop(0)
+                    if sent[s] >= measure_from:
+                        latencies.append(now - sent[s])
+
+        task = asyncio.create_task(receive())
+        while time.monotonic() < stop_at:
+            now = time.monotonic()
+            if now >= next_input:
+                seq += 1
+                keys = rng.choice([0b0001, 0b0011, 0b1001, 0b0010, 0b1000, 0b0000, 0b0101])
+                sent[seq] = time.monotonic()
+                pending.append(seq)
+                await ws.send(encode_input(seq, keys))
+                next_input = now + rng.uniform(0.1, 0.3)
+            await asyncio.sleep(max(0.0, min(next_input, stop_at) - time.monotonic()))
+        task.cancel()
+    # Lateness per episode against its 60 Hz schedule.
+    late = on_time = missing = 0
+    by_episode: dict[int, dict[int, float]] = {}
+    for (episode, step), at in arrivals.items():
+        by_episode.setdefault(episode, {})[step] = at
+    for steps in by_episode.values():
+        anchor = min(at - step * PERIOD for step, at in steps.items())
+        for step, at in steps.items():
+            if at - (anchor + step * PERIOD) > PERIOD:
+                late += 1
+            else:
+                on_time += 1
+        first, last = min(steps), max(steps)
+        missing += (last - first + 1) - len(steps)
+    return {
+        "late": late,
+        "on_time": on_time,
+        "missing": missing,
+        "latencies": latencies,
+        "server_late": server_late,
+    }
+
+
+def _client_process(url: str, tokens: list[str], warmup: float, seconds: float, q) -> None:
+    async def run() -> list[dict]:
+        return await asyncio.gather(
+            *(_client(url, t, warmup, seconds, i) for i, t in enumerate(tokens))
+        )
+
+    q.put(asyncio.run(run()))
+
+
+def run_level(url: str, tokens: list[str], warmup: float, seconds: float, procs: int) -> dict:
+    """Run len(tokens) clients at once; returns the aggregate numbers."""
+    ctx = multiprocessing.get_context("spawn")
+    q = ctx.Queue()
+    shares = [tokens[i::procs] for i in range(procs) if tokens[i::procs]]
+    workers = [
+        ctx.Process(target=_client_process, args=(url, share, warmup, seconds, q))
+        for share in shares
+    ]
+    for w in workers:
+        w.start()
+    results = [r for _ in workers for r in q.get(timeout=warmup + seconds + 120)]
+    for w in workers:
+        w.join()
+    late = sum(r["late"] + r["missing"] for r in results)
+    total = sum(r["late"] + r["on_time"] + r["missing"] for r in results)
+    lat = np.array([x for r in results for x in r["latencies"]]) * 1e3
+    return {
+        "clients": len(tokens),
+        "ticks": total,
+        "late_fraction": late / total if total else 1.0,
+        "missing": sum(r["missing"] for r in results),
+        "expected_ticks": int(len(tokens) * seconds * 60),
+        "p50": float(np.percentile(lat, 50)) if len(lat) else float("nan"),
+        "p95": float(np.percentile(lat, 95)) if len(lat) else float("nan"),
+        "p99": float(np.percentile(lat, 99)) if len(lat) else float("nan"),
+        "inputs": len(lat),
+    }
+
+
+def _cpu_model() -> str:
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
+        for line in out.splitlines():
+            if line.startswith("Model name:"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown CPU"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--clients", default="10,20,30,40,50,60", help="N values, comma-separated")
+    parser.add_argument("--seconds", type=float, default=10.0, help="measured seconds per N")
+    parser.add_argument("--warmup", type=float, default=3.0, help="unmeasured seconds per N")
+    parser.add_argument("--client-procs", type=int, default=1, help="client processes")
+    parser.add_argument("--variant", default="cliff-small")
+    parser.add_argument("--database-url", default=None, help="default: SQLite (embedded)")
+    parser.add_argument("--processes", type=int, default=None, help="teleop_processes")
+    args = parser.parse_args()
+    levels = [int(x) for x in args.clients.split(",")]
+
+    from conftest import start_server, stop_server
+
+    from backend.accounts import create_token
+    from backend.core.config import Settings
+    from backend.core.db import make_engine, make_sessionmaker, transaction
+    from backend.tables import Role, User
+
+    data = Path(tempfile.mkdtemp(prefix="teleop-bench-"))
+    env = {"REQUEST3D_TELEOP_MAX_SESSIONS": str(max(levels) + 10)}
+    if args.processes:
+        env["REQUEST3D_TELEOP_PROCESSES"] = str(args.processes)
+    server = start_server(
+        data / "data", database_url=args.database_url, args=("--no-worker",), extra_env=env
+    )
+    try:
+        settings = Settings(
+            data_dir=data / "data",
+            database_url=args.database_url,
+            secret_key="bench-secret-key-" + "x" * 32,
+        )
+        engine = make_engine(settings.resolved_database_url)
+        tokens = []
+        with transaction(make_sessionmaker(engine)) as s:
+            for i in range(max(levels)):
+                user = User(username=f"bench{i}", role=Role.contractor)
+                s.add(user)
+                s.flush()
+                tokens.append(create_token(s, user=user, scopes=["write"])[1])
+        engine.dispose()
+        url = server.url.replace("http://", "ws://") + f"/ws/teleop?variant={args.variant}"
+        rows = []
+        print(f"machine: {_cpu_model()}, {os.cpu_count()} cores; load {os.getloadavg()[0]:.2f}")
+        print("| contractors | late ticks | p50 ms | p95 ms | p99 ms | ticks | inputs |")
+        print("|---:|---:|---:|---:|---:|---:|---:|")
+        for n in levels:
+            r = run_level(url, tokens[:n], args.warmup, args.seconds, args.client_procs)
+            rows.append(r)
+            print(
+                f"| {n} | {r['late_fraction'] * 100:.2f}% | {r['p50']:.1f} | {r['p95']:.1f} "
+                f"| {r['p99']:.1f} | {r['ticks']} of {r['expected_ticks']} | {r['inputs']} |",
+                flush=True,
+            )
+        ok = [r for r in rows if r["late_fraction"] < 0.01]
+        if ok:
+            best = max(ok, key=lambda r: r["clients"])
+            print(
+                f"\nlargest N with <1% late ticks: {best['clients']} "
+                f"(p99 input-to-frame {best['p99']:.1f} ms)"
+            )
+        else:
+            print("\nno N had <1% late ticks")
+        print(f"load average after: {os.getloadavg()[0]:.2f}")
+    finally:
+        stop_server(server)
+
+
+if __name__ == "__main__":
+    main()
