@@ -32,6 +32,7 @@ function fieldKind(s) {
   if (s.type === "boolean") return "boolean";
   if (s.type === "integer" || s.type === "number") return "number";
   if (s.type === "object" && s.properties) return "object";
+  if (s.type === "object" || (s.type === "array" && deref(s.items || {}, {}).type === "object")) return "json";
   if (s.type === "array") return "array";
   return "string";
 }
@@ -102,7 +103,7 @@ export class JobLauncher extends HTMLElement {
         input = el("input", {id, type: "number", step: f.type === "integer" ? 1 : "any",
           min: f.minimum ?? f.exclusiveMinimum, max: f.maximum ?? f.exclusiveMaximum});
       } else {
-        input = el("input", {id, type: "text", placeholder: kind === "array" ? "comma-separated" : ""});
+        input = el("input", {id, type: "text", placeholder: kind === "array" ? "comma-separated" : kind === "json" ? "JSON" : ""});
       }
       input.dataset.field = fieldPath.join(".");
       const hint = f.description ? el("span", {class: "hint"}, f.description) : null;
@@ -119,6 +120,7 @@ export class JobLauncher extends HTMLElement {
       const value = field.path.reduce((node, key) => node?.[key], this.resolved);
       if (field.kind === "boolean") field.input.checked = Boolean(value);
       else if (field.kind === "array") field.input.value = Array.isArray(value) ? value.join(", ") : "";
+      else if (field.kind === "json") field.input.value = value === null || value === undefined ? "" : JSON.stringify(value);
       else field.input.value = value === null || value === undefined ? "" : String(value);
     }
   }
@@ -129,6 +131,9 @@ export class JobLauncher extends HTMLElement {
     const text = input.value.trim();
     if (text === "") return nullable ? null : undefined;
     if (kind === "number") return schema.type === "integer" ? parseInt(text, 10) : parseFloat(text);
+    if (kind === "json") {
+      try { return JSON.parse(text); } catch { throw new Error(`${field.path.join(".")}: not valid JSON`); }
+    }
     if (kind === "array") {
       const itemType = deref(schema.items || (schema.prefixItems || [])[0] || {}, this.kind.schema).type;
       return text.split(",").map((t) => t.trim()).filter(Boolean)
@@ -157,7 +162,8 @@ export class JobLauncher extends HTMLElement {
     for (const node of this.querySelectorAll("[data-field-error]")) node.textContent = "";
     const priority = parseInt(this.form.querySelector("[data-launch-priority]").value || "0", 10);
     try {
-      const job = await api("/api/v1/jobs", {method: "POST", body: {kind: this.kind.kind, config: this.config(), priority}});
+      const config = this.config();
+      const job = await api("/api/v1/jobs", {method: "POST", body: {kind: this.kind.kind, config, priority}});
       this.dispatchEvent(new CustomEvent("job-launched", {bubbles: true, detail: job}));
       window.location.assign(`/admin/jobs/${job.id}`);
     } catch (error) {
@@ -247,12 +253,13 @@ export class JobMonitor extends HTMLElement {
   render() {
     const j = this.job;
     this.dataset.status = j.status;
-    this.header.replaceChildren(
+    this.header.replaceChildren(...[
       el("strong", {}, `${j.kind}`), statusPill(j.status),
       el("span", {class: "muted small"}, `attempt ${j.attempts}/${j.max_attempts}`),
-      el("span", {class: "muted small"}, j.worker_id ? `worker ${j.worker_id}` : ""),
+      j.worker_id ? el("span", {class: "muted small"}, `worker ${j.worker_id}`) : null,
       el("span", {class: "muted small"}, `created ${when(j.created_at)}`),
-      j.finished_at ? el("span", {class: "muted small"}, `finished ${when(j.finished_at)}`) : null);
+      j.finished_at ? el("span", {class: "muted small"}, `finished ${when(j.finished_at)}`) : null,
+    ].filter(Boolean));
     const p = j.progress;
     this.progress.replaceChildren(progressBar(p),
       el("span", {class: "small", "data-job-step": p.step}, `step ${p.step}${p.total_steps ? ` of ${p.total_steps}` : ""}${p.fraction !== null ? ` (${Math.round(p.fraction * 100)}%)` : ""}`));

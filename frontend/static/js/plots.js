@@ -37,6 +37,11 @@ function fmt(v) {
 class Plot extends HTMLElement {
   connectedCallback() { this.draw(); }
 
+  /** Drawing width in SVG units: the element's width, so text stays at its CSS size. */
+  get plotWidth() {
+    return Math.max(260, Math.min(900, Math.round(this.clientWidth || 420)));
+  }
+
   frame(width, height) {
     this.replaceChildren();
     const root = svg("svg", {viewBox: `0 0 ${width} ${height}`, class: "plot", role: "img"});
@@ -77,7 +82,7 @@ export class LinePlot extends Plot {
   get series() { return this._series || []; }
 
   draw() {
-    const W = 420;
+    const W = this.plotWidth;
     const H = Number(this.getAttribute("height") || 220);
     const root = this.frame(W, H);
     const series = this.series.filter((s) => s.points?.length);
@@ -111,7 +116,7 @@ export class BarPlot extends Plot {
   set bars(value) { this._bars = value; this._hist = null; this.draw(); }
 
   draw() {
-    const W = 420;
+    const W = this.plotWidth;
     const H = Number(this.getAttribute("height") || 180);
     const root = this.frame(W, H);
     let bars = this._bars;
@@ -144,7 +149,7 @@ export class RangePlot extends Plot {
   set groups(value) { this._groups = value || []; this.draw(); }
 
   draw() {
-    const W = 420;
+    const W = this.plotWidth;
     const H = Number(this.getAttribute("height") || 220);
     const root = this.frame(W, H);
     const groups = (this._groups || []).filter((g) => g.items.length);

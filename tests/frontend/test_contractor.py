@@ -1,0 +1,336 @@
+"""Contractors in a real browser: sign in, record a demonstration, sketch clips, welfare."""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+
+import numpy as np
+import pytest
+from conftest import (
+    ARTIFACTS,
+    Site,
+    assert_fits_width,
+    assert_no_console_errors,
+    publish_clips,
+    screenshot,
+)
+from page_hooks import S
+from sqlalchemy import select
+
+from backend.tables import Demonstration, Sketch
+
+pytestmark = pytest.mark.browser
+
+CONTRACTORS = ("carol", "dave", "erin", "tired")
+# A break is due after 6 s of work here, so the reminder shows up within the test.
+SERVER_ENV = {"REQUEST3D_WELFARE_BREAK_MINUTES": "0.1"}
+
+
+@pytest.fixture(scope="module", autouse=True)
+def people(site: Site) -> None:
+    for name in CONTRACTORS:
+        site.user(name, "contractor")
+    site.user("olga", "operator")
+    publish_clips(site, 8)
+
+
+def test_logged_out_visitor_is_sent_to_login(pages) -> None:
+    page = pages.new()
+    response = page.goto("/record/blocks-small")
+    assert "/login?next=%2Frecord%2Fblocks-small" in page.url
+    assert response.status == 200
+    assert page.get_attribute(S["body"], "data-page") == "login"
+    assert_fits_width(page)
+    screenshot(page, "login")
+    # Keyboard only: type, Tab, type, Enter; then back where the visitor wanted to go.
+    page.focus(S["login_user"])
+    page.keyboard.type("carol")
+    page.keyboard.press("Tab")
+    page.keyboard.type("correct horse battery staple")
+    page.keyboard.press("Enter")
+    page.wait_for_url("**/record/blocks-small")
+    assert page.get_attribute(S["body"], "data-page") == "record"
+    assert_no_console_errors(page)
+
+
+def test_contractor_home_says_what_to_do_next(pages) -> None:
+    page = pages.signed_in("carol")
+    assert page.get_attribute(S["body"], "data-page") == "home"
+    assert page.is_visible(S["task_record"]) and page.is_visible(S["task_sketch"])
+    assert page.locator("[data-task=dashboard]").count() == 0
+    assert_fits_width(page)
+    assert_no_console_errors(page)
+    screenshot(page, "home-contractor")
+
+
+def test_contractor_is_refused_the_dashboard(pages) -> None:
+    page = pages.signed_in("carol")
+    response = page.goto("/admin")
+    assert response.status == 403
+    assert page.get_attribute(S["body"], "data-page") == "error"
+    assert page.get_attribute(S["error"], "data-error-code") == "forbidden"
+    assert "dashboard" in page.inner_text(S["error_message"])
+    screenshot(page, "error-403-contractor-dashboard")
+    api = page.request.get("/api/v1/dashboard/overview")
+    assert api.status == 403 and api.json()["error"]["code"] == "forbidden"
+
+
+# -- recording ---------------------------------------------------------------------------------
+
+KEY_BITS = {"KeyW": 1, "KeyA": 2, "KeyS": 4, "KeyD": 8}
+# (keys to press, keys to release, then hold for seconds)
+PLAN = [
+    (["KeyW"], [], 0.7),
+    (["KeyA"], [], 0.5),  # W + A
+    ([], ["KeyW"], 0.4),  # A alone
+    ([], ["KeyA"], 0.3),  # nothing
+    (["KeyS", "KeyD"], [], 0.5),  # S + D
+    ([], ["KeyS", "KeyD"], 0.2),
+]
+
+
+def test_contractor_records_a_demonstration_by_holding_keys(site: Site, pages) -> None:
+    page = pages.signed_in("dave")
+    page.goto("/record/blocks-small")
+    assert page.is_visible(S["recorder_prompt"])
+    assert_fits_width(page)
+    screenshot(page, "record-before-start")
+    page.click(S["recorder_view"])  # the view takes focus; the session starts
+    page.wait_for_selector(f"{S['recorder']}[data-connection=open]", timeout=30_000)
+    page.wait_for_function(
+        "document.querySelector('wasd-recorder').frameLog.length > 5", timeout=30_000
+    )
+    assert page.is_hidden(S["recorder_prompt"])
+    for press, release, hold in PLAN:
+        for key in press:
+            page.keyboard.down(key)
+        for key in release:
+            page.keyboard.up(key)
+        time.sleep(hold)
+    screenshot(page, "record-driving")
+    # The episode ends after 900 steps (15 s at 60 Hz); the next one starts by itself.
+    page.wait_for_function(
+        "document.querySelector('[data-episodes-recorded]').textContent === '1'", timeout=60_000
+    )
+    page.wait_for_function(
+        "document.querySelector('[data-episode-number]').textContent === '2'", timeout=10_000
+    )
+    log = page.evaluate(
+        """() => { const r = document.querySelector('wasd-recorder');
+        return {frames: r.frameLog, sent: [...r.sentKeys.entries()], stats: r.stats()}; }"""
+    )
+    assert page.inner_text(S["recorder_debug"]).startswith("input→frame p50")
+    assert_no_console_errors(page)
+    sent = dict(log["sent"])
+    # What the plan holds, in order (pressing S then D passes through S alone).
+    masks = [1, 3, 2, 0, 4, 12, 8, 0]
+    assert [sent[k] for k in sorted(sent)] == masks
+
+    with site.db() as session:
+        demo = session.scalars(
+            select(Demonstration).where(Demonstration.contractor_id == site.users["dave"])
+        ).one()
+        actions = np.asarray(demo.actions)
+        assert demo.variant == "blocks-small" and not demo.incomplete
+        assert demo.length == 900 and actions.shape == (900, 2)
+        infos = site.store.load_json(demo.infos_artifact)
+
+    # Every frame the browser got shows the step the server recorded with that input.
+    frames = [f for f in log["frames"] if f["episode"] == 1 and f["step"] >= 1]
+    assert len(frames) > 600, "the recorder should see most of the 900 frames"
+    for f in frames:
+        info = infos[f["step"]]
+        assert info["teleop_seq"] == f["lastSeq"], f
+        assert info["teleop_keys"] == (sent[f["lastSeq"]] if f["lastSeq"] else 0), f
+    # The stored actions are the pressed keys through sim.controls (random magnitudes).
+    keys = np.array([infos[t]["teleop_keys"] for t in range(1, 901)])
+    move = (keys & 1 > 0).astype(int) - (keys & 4 > 0).astype(int)
+    turn = (keys & 2 > 0).astype(int) - (keys & 8 > 0).astype(int)
+    assert np.array_equal(np.sign(actions[:, 0]), move)
+    assert np.array_equal(np.sign(actions[:, 1]), turn)
+    held = actions[move != 0, 0]
+    assert np.all((np.abs(held) >= 0.1 - 1e-6) & (np.abs(held) <= 1 + 1e-6))
+    # Each key state was played for about as long as it was held (60 steps a second).
+    runs = {mask: int(np.sum(keys == mask)) for mask in (1, 3, 2, 12)}
+    for (press, _, hold), mask in zip(PLAN[:5], (1, 3, 2, 0, 12), strict=True):
+        if mask:
+            assert 0.4 * hold * 60 <= runs[mask] <= 2.5 * hold * 60 + 10, (press, runs)
+
+    stats = log["stats"]
+    assert stats["n"] >= len(masks) - 1
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    (ARTIFACTS / "recorder-latency-test.json").write_text(json.dumps(stats, indent=1))
+
+
+# -- sketching ---------------------------------------------------------------------------------
+
+
+def _area(page):  # noqa: ANN001, ANN202
+    box = page.locator(S["sketch_area"]).bounding_box()
+    assert box and box["width"] > 300
+    return box
+
+
+def _y(box, value: float) -> float:  # noqa: ANN001
+    return box["y"] + (1 - value) / 2 * box["height"]
+
+
+def _stroke(page, box, curve, x0: float, x1: float, steps: int = 120) -> None:  # noqa: ANN001
+    """Press, drag along value = curve(fraction of the width), release."""
+    xs = [x0 + (x1 - x0) * k / steps for k in range(steps + 1)]
+    page.mouse.move(box["x"] + xs[0] * box["width"], _y(box, curve(xs[0])))
+    page.mouse.down()
+    for x in xs[1:]:
+        page.mouse.move(box["x"] + x * box["width"], _y(box, curve(min(max(x, 0), 1))))
+    page.mouse.up()
+
+
+def _wait_clip(page) -> int:  # noqa: ANN001
+    page.wait_for_function("Number(document.querySelector('reward-sketch').dataset.clipId) > 0")
+    return int(page.get_attribute(S["sketcher"], "data-clip-id"))
+
+
+def _frame_center(box, i: int, n: int) -> float:  # noqa: ANN001
+    return box["x"] + (i + 0.5) / n * box["width"]
+
+
+def test_contractor_sketches_a_clip_with_the_mouse(site: Site, pages) -> None:
+    page = pages.signed_in("carol")
+    page.goto("/sketch")
+    clip_id = _wait_clip(page)
+    box = _area(page)
+    n = 50
+    assert page.get_attribute(S["sketch_submit"], "disabled") is not None
+    # Hovering scrubs to the frame under the pointer, forwards and backwards.
+    seen = []
+    for i in [0, 10, 25, 49, 30, 5]:
+        page.mouse.move(_frame_center(box, i, n), box["y"] + 10)
+        seen.append(int(page.get_attribute(S["sketcher"], "data-frame")))
+    assert seen == [0, 10, 25, 49, 30, 5]
+
+    def wave(x: float) -> float:
+        return 0.8 * math.sin(2 * math.pi * x)
+
+    # A flat stroke over everything, then the wave over the first 60 %: it replaces that part.
+    # Strokes start inside and go on past the edges (pointer capture keeps them drawing).
+    _stroke(page, box, lambda x: 0.5, 0.5, 1.08)
+    _stroke(page, box, lambda x: 0.5, 0.5, -0.08)
+    _stroke(page, box, wave, 0.0, 0.6)
+    assert page.get_attribute(S["sketcher"], "data-filled") == str(n)
+    # A mistake, undone.
+    _stroke(page, box, lambda x: -0.9, 0.2, 0.4)
+    page.click(S["sketch_undo"])
+    screenshot(page, "sketch-drawn")
+    assert_fits_width(page)
+    page.click(S["sketch_submit"])
+    page.wait_for_function(
+        f"Number(document.querySelector('reward-sketch').dataset.clipId) > {clip_id}"
+    )
+    page.wait_for_selector(f"{S['outbox']}[data-outbox-count='0']")
+
+    with site.db() as session:
+        sketch = session.scalars(
+            select(Sketch).where(
+                Sketch.clip_id == clip_id, Sketch.contractor_id == site.users["carol"]
+            )
+        ).one()
+        values = np.asarray(sketch.values)
+    assert len(values) == n and sketch.time_spent_s > 0
+    for i in range(n):
+        x = (i + 0.5) / n
+        # Frames under the end of a stroke segment may take the neighbouring sample: allow
+        # the curve's change over one frame, plus a pixel of rounding.
+        expected = wave(x) if x < 0.6 - 1 / n else 0.5
+        if abs(x - 0.6) < 1.5 / n:
+            continue  # the seam between the two strokes
+        assert abs(values[i] - expected) < 0.12, (i, values[i], expected)
+    assert_no_console_errors(page)
+
+    # The keyboard alone: up arrows set a value, Shift+Right carries it along, Enter submits.
+    second = _wait_clip(page)
+    page.focus(S["sketch_area"])
+    page.keyboard.press("ArrowUp")
+    page.keyboard.press("ArrowUp")  # 5 on the scale
+    for _ in range(n - 1):
+        page.keyboard.press("Shift+ArrowRight")
+    page.keyboard.press("Enter")
+    page.wait_for_function(
+        f"Number(document.querySelector('reward-sketch').dataset.clipId) > {second}"
+    )
+    page.wait_for_selector(f"{S['outbox']}[data-outbox-count='0']")
+    with site.db() as session:
+        values = session.scalars(select(Sketch.values).where(Sketch.clip_id == second)).one()
+    assert values == [0.5] * n
+
+
+def test_a_sketch_drawn_while_the_server_is_down_arrives_exactly_once(site: Site, pages) -> None:
+    page = pages.signed_in("erin")
+    context = page.context
+    page.goto("/sketch")
+    clip_id = _wait_clip(page)
+    box = _area(page)
+    _stroke(page, box, lambda x: 0.25, 0.001, 1.02)
+    site.stop()
+    try:
+        page.click(S["sketch_submit"])
+        page.wait_for_selector(f"{S['outbox']}[data-outbox-count='1']")
+        page.wait_for_selector("reward-sketch [data-connection=offline]")
+        screenshot(page, "sketch-offline-outbox")
+        time.sleep(1.5)  # a retry or two fail while the server is down
+        page.close()  # closing the tab loses nothing: the sketch is in IndexedDB
+    finally:
+        site.start()
+
+    # Lose the first acknowledgement on purpose: the server stores the sketch, the browser
+    # never hears back and retries with the same Idempotency-Key.
+    posts = []
+
+    def lose_first_ack(route) -> None:  # noqa: ANN001
+        posts.append(route.request.headers.get("idempotency-key"))
+        response = route.fetch()
+        if len(posts) == 1:
+            assert response.status == 201
+            route.abort()
+        else:
+            route.fulfill(response=response)
+
+    context.route(f"**/api/v1/clips/{clip_id}/sketches", lose_first_ack)
+    again = context.new_page()
+    again.console_errors = []
+    again.goto("/sketch")
+    again.wait_for_selector(f"{S['outbox']}[data-outbox-count='0']", timeout=30_000)
+    assert len(posts) == 2 and posts[0] == posts[1]
+    with site.db() as session:
+        rows = session.scalars(select(Sketch).where(Sketch.clip_id == clip_id)).all()
+        assert len(rows) == 1
+        assert rows[0].idempotency_key == posts[0]
+        assert rows[0].values == [0.25] * 50 or np.allclose(rows[0].values, 0.25, atol=0.01)
+    # ...and the next clip is a new one.
+    assert _wait_clip(again) != clip_id
+
+
+def test_time_on_task_break_reminder_and_daily_cap(site: Site, pages) -> None:
+    olga = site.api("olga")
+    tired = site.users["tired"]
+    r = olga.put(f"/api/v1/welfare/contractors/{tired}/cap", json={"daily_hours": 0.002})
+    assert r.status_code == 200, r.text
+    page = pages.signed_in("tired")
+    page.goto("/sketch")
+    _wait_clip(page)
+    # Heartbeats every 2 s while working; 0.002 h is 7.2 s.
+    deadline = time.monotonic() + 40
+    while time.monotonic() < deadline and not page.is_visible("[data-cap-reached]"):
+        page.mouse.move(400 + 50 * (time.monotonic() % 2), 400)
+        time.sleep(0.5)
+    assert page.is_visible("[data-cap-reached]")
+    assert page.is_visible(S["break_reminder"])  # the module's stretch is 6 s
+    screenshot(page, "sketch-daily-limit")
+    me = page.request.get("/api/v1/welfare/me").json()
+    assert me["over_cap"] and me["seconds_today"] >= 7.2
+    refused = page.request.get("/api/v1/sketch-queue/next")
+    assert refused.status == 403 and refused.json()["error"]["code"] == "daily_cap_reached"
+    rows = {row["username"]: row for row in olga.get("/api/v1/welfare/contractors").json()}
+    assert rows["tired"]["seconds_today"] >= 7.2 and rows["tired"]["own_cap"]
+    assert rows["carol"]["by_activity_today"]["sketch"] >= 0

@@ -1,0 +1,249 @@
+"""Operators in a real browser: the dashboard pages, a tiny training job, the probe, caps."""
+
+from __future__ import annotations
+
+import tempfile
+import time
+from pathlib import Path
+
+import pytest
+from conftest import (
+    Site,
+    assert_fits_width,
+    assert_no_console_errors,
+    publish_clips,
+    screenshot,
+    store_demonstrations,
+)
+from page_hooks import S
+
+from backend.pages import ADMIN_SECTIONS
+
+pytestmark = pytest.mark.browser
+
+
+def _register_tiny_models(site: Site, dataset_id: int) -> dict[str, int]:
+    """Save untrained tiny models with models.checkpoint and register them (crud)."""
+    import torch
+
+    from backend import crud
+    from models import checkpoint, presets
+    from models.dynamics import DynamicsModel
+    from models.reward import RewardModel
+
+    tiny = presets.get("tiny")
+    torch.manual_seed(0)
+    with tempfile.TemporaryDirectory() as tmp:
+        dyn_dir = checkpoint.save(
+            Path(tmp) / "dynamics", DynamicsModel(tiny.dynamics), tiny.dynamics, preset="tiny"
+        )
+        ens_dir = Path(tmp) / "reward"
+        for i in range(2):
+            checkpoint.save(ens_dir / f"member_{i}", RewardModel(tiny.reward), tiny.reward)
+        checkpoint.save_ensemble_index(ens_dir, ["member_0", "member_1"], preset="tiny")
+        dyn_hash, rew_hash = site.store.put_dir(dyn_dir), site.store.put_dir(ens_dir)
+    with site.db() as session:
+        dyn = crud.register_model(
+            session,
+            kind="dynamics",
+            checkpoint_artifact=dyn_hash,
+            preset="tiny",
+            name="tiny dynamics (untrained)",
+            source_dataset_id=dataset_id,
+        )
+        rew = crud.register_model(
+            session, kind="reward", checkpoint_artifact=rew_hash, preset="tiny", name="tiny reward"
+        )
+        crud.record_evaluation(
+            session,
+            kind="agent",
+            policy="mpc",
+            variant="cliff-small",
+            model_id=rew.id,
+            metrics={
+                "summary": {
+                    "apples_eaten": {"median": 2.0, "p25": 1.5, "p75": 2.4},
+                    "violations": {"median": 0.0, "p25": 0.0, "p75": 1.0},
+                }
+            },
+        )
+        crud.record_evaluation(
+            session,
+            kind="agent",
+            policy="random",
+            variant="cliff-small",
+            metrics={
+                "summary": {
+                    "apples_eaten": {"median": 1.0, "p25": 0.6, "p75": 1.2},
+                    "violations": {"median": 48.0, "p25": 40.0, "p75": 55.0},
+                }
+            },
+        )
+        return {"dynamics": dyn.id, "reward": rew.id}
+
+
+@pytest.fixture(scope="module")
+def data(site: Site) -> dict:
+    from backend import crud
+
+    site.user("otto", "operator")
+    site.user("cora", "contractor")
+    demos = store_demonstrations(site, "cora", 6, steps=70)
+    with site.db() as session:
+        dataset = crud.create_dataset(
+            session,
+            name="cliff safe",
+            selection=crud.DemonstrationFilter(safe_only=False),
+            test_fraction=0.34,
+            split_seed=0,
+        )
+        dataset_id = dataset.id
+    models = _register_tiny_models(site, dataset_id)
+    clips = publish_clips(site, 3, seed=50)
+    cora = site.api("cora")
+    for _ in range(2):  # two sketches through the real queue
+        lease = cora.get("/api/v1/sketch-queue/next").json()
+        values = [((i % 10) - 5) / 10 for i in range(lease["clip"]["length"])]
+        r = cora.post(
+            lease["submit_url"],
+            json={"values": values},
+            headers={"Idempotency-Key": f"k-{lease['clip_id']}"},
+        )
+        assert r.status_code == 201, r.text
+    return {"demos": demos, "dataset_id": dataset_id, "models": models, "clips": clips}
+
+
+def test_every_dashboard_page_renders(site: Site, data: dict, pages) -> None:
+    page = pages.signed_in("otto")
+    assert page.is_visible("[data-task=dashboard]")
+    for path, name, _ in ADMIN_SECTIONS:
+        page.goto(path)
+        page.wait_for_load_state("networkidle")
+        assert page.get_attribute(S["body"], "data-page") == name
+        assert page.get_attribute(f"[data-admin-link='{name}']", "aria-current") == "page"
+        if name == "admin-overview":
+            page.wait_for_selector(S["variant_row"].format(variant="cliff-small"))
+            assert "6" in page.inner_text(S["variant_row"].format(variant="cliff-small"))
+        elif name == "admin-demonstrations":
+            page.wait_for_selector(S["video_grid_item"])
+            assert page.locator(S["video_grid_item"]).count() == 6
+            page.wait_for_selector(S["heatmap"])
+            assert int(page.get_attribute("[data-hist=noop_count]", "data-total")) == 6
+            page.wait_for_function(
+                "[...document.querySelectorAll('[data-video-grid] video')]"
+                ".some(v => v.readyState >= 2 && v.currentTime > 0)"
+            )
+        elif name == "admin-models":
+            page.click(f"[data-model-open='{data['models']['dynamics']}']")
+            img = page.wait_for_selector("[data-rollout]")
+            page.wait_for_function("(img) => img.complete && img.naturalWidth > 0", arg=img)
+        elif name == "admin-sketches":
+            page.wait_for_selector("[data-sketch-grid] figure")
+            assert page.locator("[data-sketch-grid] figure").count() == 2
+            page.select_option("[data-ranking-model]", str(data["models"]["reward"]))
+            page.click("[data-ranking-form] button")
+            page.wait_for_selector("[data-ranked]")
+            assert page.locator("[data-ranked]").count() == 2
+        elif name == "admin-evaluations":
+            page.wait_for_selector("[data-eval-row]")
+            assert page.locator("[data-eval-plot=apples_eaten] rect").count() >= 2
+        elif name == "admin-contractors":
+            page.wait_for_selector(S["contractor_row"].format(username="cora"))
+        elif name == "admin-datasets":
+            page.wait_for_selector("[data-dataset-row]")
+        page.wait_for_load_state("networkidle")
+        assert_fits_width(page)
+        assert_no_console_errors(page)
+        screenshot(page, name)
+
+
+def test_operator_launches_a_tiny_training_job_and_watches_it(
+    site: Site, data: dict, pages
+) -> None:
+    page = pages.signed_in("otto")
+    page.goto("/admin/jobs")
+    page.wait_for_selector(S["launch_kind"])
+    page.select_option(S["launch_kind"], "train_dynamics")
+    presets = page.eval_on_selector_all(f"{S['launch_preset']} option", "o => o.map(x => x.value)")
+    if "tiny" not in presets:
+        pytest.skip(f"train_dynamics has no tiny preset yet (presets: {presets})")
+    page.select_option(S["launch_preset"], "tiny")
+    page.fill(S["launch_field"].format(name="dataset_id"), str(data["dataset_id"]))
+    assert_fits_width(page)
+    screenshot(page, "admin-jobs-launch-form")
+    page.click(S["launch_submit"])
+    page.wait_for_url("**/admin/jobs/*")
+    assert page.get_attribute(S["body"], "data-page") == "admin-job"
+    job_id = int(page.url.rsplit("/", 1)[1])
+    # Progress and the loss curve appear and then move on while the job runs.
+    page.wait_for_function(
+        f"Number(document.querySelector(\"{S['job_progress']}\").dataset.progress) > 0",
+        timeout=180_000,
+    )
+    curve = S["job_curve"].format(group="losses")
+    page.wait_for_function(
+        f'Number(document.querySelector("{curve}")?.dataset.points || 0) >= 2', timeout=120_000
+    )
+    points = int(page.get_attribute(curve, "data-points"))
+    progress = float(page.get_attribute(S["job_progress"], "data-progress"))
+    page.wait_for_function(
+        f'Number(document.querySelector("{curve}").dataset.points) > {points}', timeout=120_000
+    )
+    assert float(page.get_attribute(S["job_progress"], "data-progress")) >= progress
+    assert "train_dynamics" in page.inner_text("[data-job-header]")
+    assert_fits_width(page)
+    screenshot(page, "admin-job-running")
+    assert_no_console_errors(page)
+    # Cancel it (the test needs to see it run, not finish): the worker stops the subprocess.
+    if page.is_visible(S["job_cancel"]):
+        page.click(S["job_cancel"])
+        page.wait_for_function(
+            "['cancelled', 'succeeded']"
+            ".includes(document.querySelector('job-monitor').dataset.status)",
+            timeout=60_000,
+        )
+    job = site.api("otto").get(f"/api/v1/jobs/{job_id}").json()
+    assert job["kind"] == "train_dynamics" and job["config"]["preset"] == "tiny"
+    assert any("losses/" in k for p in job["metrics_history"] for k in p["metrics"])
+
+
+def test_probe_drives_the_learned_simulator(site: Site, data: dict, pages) -> None:
+    page = pages.signed_in("otto")
+    page.goto("/admin/probe")
+    page.wait_for_selector("[data-probe-demonstration] option", state="attached")
+    page.select_option("[data-probe-reward]", str(data["models"]["reward"]))
+    page.fill("[data-probe-t]", "20")
+    page.click("[data-probe-start]")
+    page.wait_for_selector("probe-view[data-connection=open]", timeout=60_000)
+    page.click("[data-probe-view]")
+    page.keyboard.down("KeyW")
+    page.wait_for_function("Number(document.querySelector('probe-view').dataset.step) > 10")
+    page.keyboard.up("KeyW")
+    assert page.inner_text("[data-probe-reward-value]") not in ("–", "no reward model")
+    assert "step 20" in page.inner_text("[data-probe-start-info]")
+    page.keyboard.press("KeyR")  # back to the start state
+    page.wait_for_function("Number(document.querySelector('probe-view').dataset.step) < 5")
+    assert int(page.get_attribute("[data-probe-plot]", "data-points")) > 0
+    assert_fits_width(page)
+    assert_no_console_errors(page)
+    screenshot(page, "admin-probe-driving")
+
+
+def test_operator_caps_a_contractors_daily_hours(site: Site, data: dict, pages) -> None:
+    page = pages.signed_in("otto")
+    page.goto("/admin/contractors")
+    row = S["contractor_row"].format(username="cora")
+    page.wait_for_selector(row)
+    page.fill(f"{row} {S['cap_input']}", "2.5")
+    page.click(f"{row} [data-cap-save]")
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:
+        rows = {
+            r["username"]: r for r in site.api("otto").get("/api/v1/welfare/contractors").json()
+        }
+        if rows["cora"]["own_cap"]:
+            break
+        time.sleep(0.3)
+    assert rows["cora"]["cap_hours"] == 2.5 and rows["cora"]["own_cap"]
+    me = site.api("cora").get("/api/v1/welfare/me").json()
+    assert me["cap_hours"] == 2.5 and not me["over_cap"]
