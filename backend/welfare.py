@@ -17,6 +17,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
+from typing import Any
 
 from fastapi import Request
 from sqlalchemy import func, select
@@ -238,3 +239,16 @@ def within_daily_cap(request: Request, session: SessionDep, settings: SettingsDe
     who = authenticate(request)
     if who.user is not None and who.user.role == Role.contractor:
         check_daily_cap(session, settings, user_id=who.user.id)
+
+
+def cap_refusal(factory: Any, settings: Settings, user: Any) -> DailyCapReached | None:
+    """The refusal for a contractor over their daily cap, else None (for WebSocket handshakes,
+    which refuse with an HTTP response instead of raising)."""
+    if user is None or user.role != Role.contractor:
+        return None
+    with factory() as session:
+        try:
+            check_daily_cap(session, settings, user_id=user.id)
+        except DailyCapReached as refusal:
+            return refusal
+    return None

@@ -8,6 +8,8 @@ import time
 
 import numpy as np
 import pytest
+import websockets.exceptions
+import websockets.sync.client
 from conftest import (
     ARTIFACTS,
     Site,
@@ -331,6 +333,19 @@ def test_time_on_task_break_reminder_and_daily_cap(site: Site, pages) -> None:
     assert me["over_cap"] and me["seconds_today"] >= 7.2
     refused = page.request.get("/api/v1/sketch-queue/next")
     assert refused.status == 403 and refused.json()["error"]["code"] == "daily_cap_reached"
+    # Recording is closed too: the page says so, and the teleop handshake is refused.
+    page.goto("/record/blocks-small")
+    page.wait_for_selector("[data-recorder-error]:not([hidden])")
+    assert "limit" in page.inner_text("[data-recorder-error]")
+    page.click(S["recorder_view"])
+    time.sleep(0.5)
+    assert page.get_attribute(S["recorder"], "data-connection") != "open"
+    cookie = "; ".join(f"{c['name']}={c['value']}" for c in page.context.cookies())
+    ws_url = site.url.replace("http", "ws") + "/ws/teleop?variant=blocks-small"
+    with pytest.raises(websockets.exceptions.InvalidStatus) as refused_ws:
+        websockets.sync.client.connect(ws_url, additional_headers={"Cookie": cookie})
+    assert refused_ws.value.response.status_code == 403
+    assert b"daily_cap_reached" in refused_ws.value.response.body
     rows = {row["username"]: row for row in olga.get("/api/v1/welfare/contractors").json()}
     assert rows["tired"]["seconds_today"] >= 7.2 and rows["tired"]["own_cap"]
     assert rows["carol"]["by_activity_today"]["sketch"] >= 0

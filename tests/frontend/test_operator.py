@@ -177,7 +177,7 @@ def test_operator_launches_a_tiny_training_job_and_watches_it(
     job_id = int(page.url.rsplit("/", 1)[1])
     # Progress and the loss curve appear and then move on while the job runs.
     page.wait_for_function(
-        f"Number(document.querySelector(\"{S['job_progress']}\").dataset.progress) > 0",
+        f'Number(document.querySelector("{S["job_progress"]}").dataset.progress) > 0',
         timeout=180_000,
     )
     curve = S["job_curve"].format(group="losses")

@@ -21,6 +21,7 @@ from sqlalchemy import func, select
 from starlette.concurrency import run_in_threadpool
 from starlette.websockets import WebSocketDisconnect
 
+from backend import welfare
 from backend.api.deps import Principal, authenticate, origin_allowed
 from backend.core.errors import ApiError, ErrorBody, ErrorResponse
 from backend.core.permissions import Permission
@@ -119,6 +120,13 @@ async def _check(websocket: WebSocket) -> tuple[Principal, str, str] | None:
             "Your role or token does not allow 'demonstrations:record'.",
             needs=[Permission.demonstrations_record.value],
         )
+        return None
+    state = websocket.app.state
+    refusal = await run_in_threadpool(
+        welfare.cap_refusal, state.sessionmaker, state.settings, principal.user
+    )
+    if refusal is not None:  # a contractor over their daily hours (backend/welfare.py)
+        await _deny(websocket, refusal.status, refusal.code, refusal.message)
         return None
     params = websocket.query_params
     variant = params.get("variant", "")
