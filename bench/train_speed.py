@@ -3,8 +3,8 @@
 For the ``tiny`` and ``small`` presets, one optimiser step of the dynamics model (latent
 overshooting loss, Adam) and of the reward model (MSE, AdamW), in float32 and in bfloat16
 autocast, each in a fresh subprocess (so peak RSS belongs to that configuration). Utilisation
-is achieved FLOP/s over the float32 and the bfloat16 peak of a 2048x2048 matmul measured in the
-same run with the same threads (before and after the workers; the higher is used).
+is achieved FLOP/s over the float32 and the bfloat16 peak of a 2048x2048 matmul measured with
+the same threads in the same process, just before and after the timed steps (the higher).
 
 FLOPs per step: convolutions and matmuls counted by ``torch.utils.flop_counter`` (forward and
 backward), plus the LSTMs analytically (PyTorch's CPU LSTM kernel is invisible to the
@@ -120,6 +120,9 @@ def worker(kind: str, preset: str, precision: str, threads: int, steps: int) -> 
         opt.step()
 
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    # Peaks measured in this process right around its timed steps: on a shared machine the
+    # load changes within minutes, so a denominator from another moment would mislead.
+    peaks = [{k: matmul_peak(threads, k, reps=3) for k in ("f32", "bf16")}]
     step(0)
     step(1)
     counter = FlopCounterMode(display=False)
@@ -137,8 +140,11 @@ def worker(kind: str, preset: str, precision: str, threads: int, steps: int) -> 
         window.append(w)
         model_frames.append(mf)
         flops.append(counter.get_total_flops() + extra_flops(i))  # counted once; draws vary
+    peaks.append({k: matmul_peak(threads, k, reps=3) for k in ("f32", "bf16")})
     med = statistics.median(times)
     return {
+        "peak_f32": max(p["f32"] for p in peaks),
+        "peak_bf16": max(p["bf16"] for p in peaks),
         "kind": kind,
         "preset": preset,
         "precision": precision,
@@ -166,19 +172,21 @@ def cpu_name() -> str:
     return platform.processor() or "unknown"
 
 
-def table(results: list[dict], peaks: dict[str, float]) -> str:
+def table(results: list[dict]) -> str:
     rows = [
         "| model | preset | precision | batch | step (s, median) | frames/s | model frames/s "
-        "| GFLOP/step | GFLOP/s | % of f32 peak | % of bf16 peak | peak RSS (MB) |",
-        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| GFLOP/step | GFLOP/s | matmul peak f32 / bf16 (GFLOP/s) | % of f32 peak "
+        "| % of bf16 peak | peak RSS (MB) |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in results:
         rows.append(
             f"| {r['kind']} | {r['preset']} | {r['precision']} | {r['batch']} "
             f"| {r['step_s']:.3f} | {r['frames_per_s']:.0f} | {r['model_frames_per_s']:.0f} "
             f"| {r['gflop_per_step']:.1f} "
-            f"| {r['gflop_s']:.1f} | {100 * r['gflop_s'] / peaks['f32']:.0f}% "
-            f"| {100 * r['gflop_s'] / peaks['bf16']:.0f}% | {r['peak_rss_mb']:.0f} |"
+            f"| {r['gflop_s']:.1f} | {r['peak_f32']:.0f} / {r['peak_bf16']:.0f} "
+            f"| {100 * r['gflop_s'] / r['peak_f32']:.0f}% "
+            f"| {100 * r['gflop_s'] / r['peak_bf16']:.0f}% | {r['peak_rss_mb']:.0f} |"
         )
     return "\n".join(rows)
 
@@ -230,20 +238,20 @@ def main() -> None:
                 results.append(r)
                 print(json.dumps(r), flush=True)
     after = {k: matmul_peak(args.threads, k) for k in ("f32", "bf16")}
-    used = {k: max(peaks[k], after[k]) for k in peaks}
     import torch
 
     cmd = "bench/train_speed.py " + " ".join(a for a in sys.argv[1:] if a != "--write-docs")
     block = "\n".join(
         [
-            table(results, used),
+            table(results),
             "",
             f"Machine: {cpu_name()}, {os.cpu_count()} cores, {args.threads} threads; "
             f"1-min load average at start {load0:.2f} (the machine is shared). "
             f"PyTorch {torch.__version__}, Python {platform.python_version()}.",
-            f"Matmul peak (2048x2048, best of 5) before / after the workers: float32 "
-            f"{peaks['f32']:.0f} / {after['f32']:.0f} GFLOP/s, bfloat16 {peaks['bf16']:.0f} / "
-            f"{after['bf16']:.0f} GFLOP/s; the higher of each is the denominator.",
+            f"Matmul peak (2048x2048): each row's denominator is the best of 3 matmuls measured "
+            f"in that row's process just before and just after its timed steps (the higher); "
+            f"in the parent before / after all rows: float32 {peaks['f32']:.0f} / "
+            f"{after['f32']:.0f}, bfloat16 {peaks['bf16']:.0f} / {after['bf16']:.0f} GFLOP/s.",
             f"Command: `.venv/bin/python {cmd.strip()} --write-docs`; {args.steps} timed steps "
             f"after 2 warm-up steps, median reported.",
         ]

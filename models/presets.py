@@ -100,21 +100,23 @@ def _small() -> Preset:
                 latent_size=256, decoder_first_channels=256, decoder_channels=(128, 64, 32, 16)
             ),
             loss=OvershootingConfig(
-                num_prediction_sequences=4, predictions_length=30, num_prediction_steps_sampled=6
+                num_prediction_sequences=4, predictions_length=24, num_prediction_steps_sampled=4
             ),
             preset="small",
-            total_steps=20_000,
-            batch_size=16,
-            sequence_length=64,
+            # ~100 GFLOP per step: ~2-3 s on this CPU, so 4000 steps is a few hours.
+            total_steps=4000,
+            batch_size=8,
+            sequence_length=48,
             lr=5e-4,
-            eval_every=500,
-            eval_windows=32,
-            log_every=50,
-            checkpoint_every=1000,
+            eval_every=250,
+            eval_windows=16,
+            log_every=25,
+            checkpoint_every=500,
         ),
-        reward_train=RewardTrainConfig(preset="small", total_steps=5000, checkpoint_every=1000),
+        # ~1 s per batch of 64 here: 3 members x 3000 batches is about 2.5 hours.
+        reward_train=RewardTrainConfig(preset="small", total_steps=3000, checkpoint_every=500),
         sparse_train=SparseRewardTrainConfig(
-            preset="small", total_steps=5000, checkpoint_every=1000
+            preset="small", total_steps=3000, checkpoint_every=500
         ),
     )
 
