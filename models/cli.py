@@ -45,6 +45,8 @@ def _print_metrics(metrics: dict) -> None:
 
     if not dist.is_initialized() or dist.get_rank() == 0:
         typer.echo(json.dumps(metrics, indent=2, default=float))
+    if dist.is_initialized():
+        dist.destroy_process_group()
 
 
 @app.command()
