@@ -15,7 +15,7 @@ from datetime import UTC, datetime, timedelta
 from typing import Any
 
 import numpy as np
-from sqlalchemy import Select, exists, func, or_, select
+from sqlalchemy import Select, and_, bindparam, exists, func, insert, or_, select, update
 from sqlalchemy.orm import Session
 
 from backend.artifacts import HASH_PATTERN, ArtifactStore
@@ -562,11 +562,152 @@ def check_sketch_values(values: Sequence[float], length: int) -> list[float]:
     return out
 
 
+# The sketch submission path runs hundreds of times a second: its statements are built once
+# (with bind parameters) instead of per request, which halves its SQLAlchemy overhead.
+_SKETCH_BY_KEY = select(Sketch).where(
+    Sketch.contractor_id == bindparam("contractor_id"),
+    Sketch.idempotency_key == bindparam("key"),
+)
+_CLIP_AND_ASSIGNMENT = (
+    select(
+        Clip.length,
+        SketchAssignment.id,
+        SketchAssignment.completed_at,
+        SketchAssignment.expires_at,
+    )
+    .outerjoin(
+        SketchAssignment,
+        and_(
+            SketchAssignment.clip_id == Clip.id,
+            SketchAssignment.contractor_id == bindparam("contractor_id"),
+        ),
+    )
+    .where(Clip.id == bindparam("clip_id"))
+)
+_ASSIGNMENTS = SketchAssignment.__table__
+_COMPLETE_LEASE = (
+    update(_ASSIGNMENTS)
+    .where(
+        _ASSIGNMENTS.c.id == bindparam("assignment_id"),
+        _ASSIGNMENTS.c.completed_at.is_(None),
+        _ASSIGNMENTS.c.expires_at > bindparam("now"),
+    )
+    .values(completed_at=bindparam("now"))
+)
+_INSERT_SKETCH = insert(Sketch.__table__).returning(Sketch.__table__.c.id)
+_INSERT_AUDIT = insert(AuditEntry.__table__)
+
+
 def find_sketch_by_key(session: Session, *, contractor_id: int, key: str) -> Sketch | None:
     """The sketch a contractor stored with this idempotency key, if any."""
-    return session.scalar(
-        select(Sketch).where(Sketch.contractor_id == contractor_id, Sketch.idempotency_key == key)
+    return session.scalar(_SKETCH_BY_KEY, {"contractor_id": contractor_id, "key": key})
+
+
+@dataclass(frozen=True)
+class SketchPlan:
+    """A checked sketch, ready to write: what :func:`prepare_sketch` found."""
+
+    contractor_id: int
+    clip_id: int
+    assignment_id: int
+    values: list[float]
+    time_spent_s: float | None
+    idempotency_key: str
+
+
+def prepare_sketch(
+    session: Session,
+    *,
+    contractor_id: int,
+    clip_id: int,
+    values: Sequence[float],
+    time_spent_s: float | None,
+    idempotency_key: str,
+) -> Sketch | SketchPlan:
+    """Check a sketch submission without writing: the stored sketch (a retry) or a plan.
+
+    A retry with the same idempotency key (same clip, same values) gets the stored sketch;
+    the same key for a different sketch is a conflict. Otherwise the values must fit the
+    clip and the caller must hold a live lease on it. Only reads, so it can run in a
+    read-only transaction before the short write one (:func:`write_sketch`).
+    """
+    stored = find_sketch_by_key(session, contractor_id=contractor_id, key=idempotency_key)
+    if stored is not None:
+        if stored.clip_id != clip_id or [float(v) for v in values] != stored.values:
+            raise Conflict(
+                "This Idempotency-Key was used for a different sketch; use a new key for a new "
+                "sketch.",
+                code="idempotency_key_reused",
+            )
+        return stored
+    # The clip and the caller's assignment on it in one query.
+    assignment = session.execute(
+        _CLIP_AND_ASSIGNMENT, {"contractor_id": contractor_id, "clip_id": clip_id}
+    ).first()
+    if assignment is None:
+        raise NotFound(f"No clip {clip_id}.")
+    clean = check_sketch_values(values, assignment.length)
+    if assignment.id is None:
+        raise Conflict(
+            f"You hold no lease on clip {clip_id}; take clips from GET /api/v1/sketch-queue/next.",
+            code="no_lease",
+        )
+    if assignment.completed_at is not None:
+        raise Conflict(f"You sketched clip {clip_id} already.", code="already_sketched")
+    if _aware(assignment.expires_at) <= _now():
+        raise _lease_expired(clip_id)
+    return SketchPlan(
+        contractor_id=contractor_id,
+        clip_id=clip_id,
+        assignment_id=assignment.id,
+        values=clean,
+        time_spent_s=time_spent_s,
+        idempotency_key=idempotency_key,
     )
+
+
+def _lease_expired(clip_id: int) -> Conflict:
+    return Conflict(
+        f"Your lease on clip {clip_id} expired; renew leases before they run out.",
+        code="lease_expired",
+    )
+
+
+def write_sketch(session: Session, *, plan: SketchPlan) -> Sketch:
+    """Write a prepared sketch: complete the lease (if still live), insert sketch and audit.
+
+    Three statements, so the write transaction (SQLite's one writer) stays short. The
+    lease update is conditional, so a lease that expired or was used since
+    :func:`prepare_sketch` is a conflict; a concurrent retry with the same key hits the
+    unique constraint (``IntegrityError``: prepare again to get the stored sketch).
+    """
+    now = _now()
+    completed = session.execute(_COMPLETE_LEASE, {"assignment_id": plan.assignment_id, "now": now})
+    if completed.rowcount != 1:
+        raise _lease_expired(plan.clip_id)
+    row = {
+        "clip_id": plan.clip_id,
+        "contractor_id": plan.contractor_id,
+        "assignment_id": plan.assignment_id,
+        "values": plan.values,
+        "time_spent_s": plan.time_spent_s,
+        "idempotency_key": plan.idempotency_key,
+        "created_at": now,
+    }
+    sketch_id = session.execute(_INSERT_SKETCH, row).scalar_one()
+    session.execute(
+        _INSERT_AUDIT,
+        {
+            "at": now,
+            "user_id": plan.contractor_id,
+            "action": "sketch.create",
+            "target": f"sketch:{sketch_id}",
+            "request_id": session.info.get("request_id"),
+            "details": {"clip_id": plan.clip_id, "assignment_id": plan.assignment_id},
+            "note": None,
+        },
+    )
+    return Sketch(id=sketch_id, **row)
 
 
 def submit_sketch(
@@ -578,63 +719,19 @@ def submit_sketch(
     time_spent_s: float | None,
     idempotency_key: str,
 ) -> tuple[Sketch, bool]:
-    """Store a sketch; returns it and True, or the one stored with this key and False.
-
-    A retry with the same idempotency key (same clip, same values) returns the stored
-    sketch; the same key for a different sketch is a conflict. Otherwise the caller must
-    hold a live lease on the clip. Nothing is written unless everything checks out.
-    """
-    stored = find_sketch_by_key(session, contractor_id=contractor_id, key=idempotency_key)
-    if stored is not None:
-        if stored.clip_id != clip_id or [float(v) for v in values] != stored.values:
-            raise Conflict(
-                "This Idempotency-Key was used for a different sketch; use a new key for a new "
-                "sketch.",
-                code="idempotency_key_reused",
-            )
-        return stored, False
-    clip = session.get(Clip, clip_id)
-    if clip is None:
-        raise NotFound(f"No clip {clip_id}.")
-    clean = check_sketch_values(values, clip.length)
-    assignment = session.scalar(
-        select(SketchAssignment).where(
-            SketchAssignment.clip_id == clip_id, SketchAssignment.contractor_id == contractor_id
-        )
-    )
-    now = _now()
-    if assignment is None:
-        raise Conflict(
-            f"You hold no lease on clip {clip_id}; take clips from GET /api/v1/sketch-queue/next.",
-            code="no_lease",
-        )
-    if assignment.completed_at is not None:
-        raise Conflict(f"You sketched clip {clip_id} already.", code="already_sketched")
-    if _aware(assignment.expires_at) <= now:
-        raise Conflict(
-            f"Your lease on clip {clip_id} expired; renew leases before they run out.",
-            code="lease_expired",
-        )
-    sketch = Sketch(
-        clip_id=clip_id,
+    """Store a sketch in the caller's transaction; returns it and True, or (retry) the one
+    stored with this key and False. See :func:`prepare_sketch` for the rules."""
+    found = prepare_sketch(
+        session,
         contractor_id=contractor_id,
-        assignment_id=assignment.id,
-        values=clean,
+        clip_id=clip_id,
+        values=values,
         time_spent_s=time_spent_s,
         idempotency_key=idempotency_key,
-        created_at=now,
     )
-    session.add(sketch)
-    assignment.completed_at = now
-    session.flush()
-    audit(
-        session,
-        actor_id=contractor_id,
-        action="sketch.create",
-        target=f"sketch:{sketch.id}",
-        details={"clip_id": clip_id, "assignment_id": assignment.id},
-    )
-    return sketch, True
+    if isinstance(found, Sketch):
+        return found, False
+    return write_sketch(session, plan=found), True
 
 
 def sketch_statistics(values_per_sketch: Iterable[Sequence[float]]) -> dict[str, Any]:

@@ -19,6 +19,7 @@ from backend.core.config import Settings, get_settings
 from backend.core.db import make_engine, make_sessionmaker
 from backend.core.errors import error_response, install_error_handlers
 from backend.core.security import LoginRateLimiter
+from backend.group_commit import SketchGroupCommit
 
 log = logging.getLogger("request3d")
 
@@ -142,6 +143,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.templates = Jinja2Templates(directory=FRONTEND_DIR / "templates")
     app.state.artifacts = ArtifactStore.from_settings(settings)
     app.state.signing_key = settings.signing_key()
+    app.state.sketch_writer = SketchGroupCommit(app.state.sessionmaker)
     app.state.login_limiter = LoginRateLimiter(
         per_user=settings.login_failures_per_user,
         per_ip=settings.login_failures_per_ip,

@@ -173,6 +173,12 @@ async def _load(port: int, accounts: list[tuple[str, list[int]]], per_client: in
     }
 
 
+def _cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process so far (Linux /proc)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
 def run_one(name: str, url: str, args: argparse.Namespace) -> dict:
     """Seed, start, warm up, measure, stop; returns the measurement."""
     data_dir = Path(tempfile.mkdtemp(prefix=f"r3d-bench-{name}-"))
@@ -185,7 +191,11 @@ def run_one(name: str, url: str, args: argparse.Namespace) -> dict:
         warm = [(t, c[: args.warmup]) for t, c in accounts]
         asyncio.run(_load(port, warm, args.warmup))
         timed = [(t, c[args.warmup :]) for t, c in accounts]
+        cpu_before = _cpu_seconds(proc.pid)
         result = asyncio.run(_load(port, timed, args.requests // args.concurrency))
+        result["server_cpu_ms"] = (
+            (_cpu_seconds(proc.pid) - cpu_before) * 1000 / max(result["submissions"], 1)
+        )
     finally:
         proc.terminate()
         proc.wait(timeout=30)
@@ -222,6 +232,7 @@ def main() -> None:
     parser.add_argument("--json", type=Path, help="also write the results here")
     args = parser.parse_args()
 
+    load_before = os.getloadavg()
     results = []
     sqlite_dir = Path(tempfile.mkdtemp(prefix="r3d-bench-sqlite-db-"))
     results.append(run_one("sqlite", f"sqlite:///{sqlite_dir / 'request3d.db'}", args))
@@ -240,14 +251,22 @@ def main() -> None:
     except OSError:
         pass
     print(f"machine: {cpu}, {os.cpu_count()} cores; concurrency {args.concurrency}")
-    print(
-        f"{'database':<12}{'sketches/s':>12}{'p50 ms':>10}{'p99 ms':>10}{'max ms':>10}{'errors':>8}"
-    )
+    load = os.getloadavg()
+    print(f"load average (1 min) before: {load_before[0]:.2f}, after: {load[0]:.2f}")
+    header = ["database", "sketches/s", "p50 ms", "p99 ms", "max ms", "server CPU ms", "errors"]
+    print("| " + " | ".join(header) + " |")
+    print("|" + "---|" * len(header))
     for r in results:
-        print(
-            f"{r['database']:<12}{r['per_second']:>12.0f}{r['p50_ms']:>10.1f}"
-            f"{r['p99_ms']:>10.1f}{r['max_ms']:>10.1f}{r['errors']:>8}"
-        )
+        cells = [
+            r["database"],
+            f"{r['per_second']:.0f}",
+            f"{r['p50_ms']:.1f}",
+            f"{r['p99_ms']:.1f}",
+            f"{r['max_ms']:.1f}",
+            f"{r['server_cpu_ms']:.2f}",
+            str(r["errors"]),
+        ]
+        print("| " + " | ".join(cells) + " |")
     if args.json:
         args.json.write_text(json.dumps({"machine": cpu, "results": results}, indent=1))
 

@@ -23,7 +23,7 @@ from typing import Annotated, Literal
 import anyio.to_thread
 from fastapi import Depends, Query, Request
 from pydantic import BaseModel
-from sqlalchemy import Select, func, select, update
+from sqlalchemy import Select, bindparam, func, select, update
 from sqlalchemy.orm import Session
 from starlette.requests import HTTPConnection
 
@@ -120,6 +120,14 @@ class _AuthFailure(Exception):
     pass
 
 
+# Built once: every token-authenticated request runs it.
+_TOKEN_AND_USER = (
+    select(ApiToken, User)
+    .join(User, User.id == ApiToken.user_id)
+    .where(ApiToken.token_hash == bindparam("token_hash"))
+)
+
+
 def _bearer(conn: HTTPConnection) -> str | None:
     header = conn.headers.get("authorization", "")
     scheme, _, value = header.partition(" ")
@@ -137,11 +145,7 @@ def _authenticate(conn: HTTPConnection) -> Principal:
     with factory() as db:
         db.connection(execution_options=READ_ONLY)
         if bearer is not None:
-            found = db.execute(
-                select(ApiToken, User)
-                .join(User, User.id == ApiToken.user_id)
-                .where(ApiToken.token_hash == secret_hash(bearer))
-            ).first()
+            found = db.execute(_TOKEN_AND_USER, {"token_hash": secret_hash(bearer)}).first()
             token, user = found if found is not None else (None, None)
             if token is None or not _token_live(token) or not user.is_active:
                 raise _AuthFailure("The bearer token is invalid, expired or revoked.")

@@ -31,7 +31,10 @@ api_router.include_router(health.router)
 
 # The research and people-facing API; every route documents the one error shape.
 v1 = APIRouter(prefix="/api/v1", responses=ERROR_RESPONSES)
+# The hot paths first: FastAPI matches routes in order.
 for module in (
+    clips,
+    sketch_queue,
     auth,
     me,
     users,
@@ -42,8 +45,6 @@ for module in (
     datasets,
     models,
     rounds,
-    clips,
-    sketch_queue,
     sketches,
     evaluations,
     jobs,

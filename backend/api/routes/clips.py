@@ -21,6 +21,7 @@ from backend.api.deps import Pagination, Principal, SessionDep, StoreDep, pagina
 from backend.api.files import binary_response, immutable_file
 from backend.api.schemas import Body, IdPath, IdQuery, Out, Page, UtcDatetime
 from backend.artifacts import ArtifactStore
+from backend.core.db import READ_ONLY
 from backend.core.errors import NotFound
 from backend.core.permissions import Permission
 from backend.tables import Clip, SketchAssignment
@@ -198,6 +199,7 @@ def clip_video(
 def submit_sketch(
     clip_id: IdPath,
     body: SketchCreate,
+    request: Request,
     session: SessionDep,
     who: Annotated[Principal, Depends(require(Permission.sketch))],
     idempotency_key: Annotated[
@@ -218,13 +220,22 @@ def submit_sketch(
         "time_spent_s": body.time_spent_s,
         "idempotency_key": idempotency_key,
     }
-    try:
-        sketch, created = crud.submit_sketch(session, **kwargs)
-        session.commit()
-    except IntegrityError:
-        # A concurrent retry with the same key committed first: answer with its sketch.
-        session.rollback()
-        sketch, created = crud.submit_sketch(session, **kwargs)
-        session.commit()
+    # Check in a read-only transaction, then hand the write to the group commit, which
+    # answers only once the sketch is committed (several sketches share one fsync).
+    session.connection(execution_options=READ_ONLY)
+    found = crud.prepare_sketch(session, **kwargs)
+    session.rollback()
+    created = isinstance(found, crud.SketchPlan)
+    sketch = found
+    if created:
+        try:
+            sketch = request.app.state.sketch_writer.write(
+                found, request_id=session.info.get("request_id")
+            )
+        except IntegrityError:
+            # A concurrent retry with the same key committed first: answer with its sketch.
+            session.rollback()
+            sketch, created = crud.submit_sketch(session, **kwargs)
+            session.commit()
     out = SketchOut.model_validate(sketch).model_dump(mode="json")
     return JSONResponse(out, status_code=201 if created else 200)
