@@ -7,9 +7,12 @@ rather than threads; the web process only relays bytes.
 
 The loop, at ``teleop_tick_hz`` (60):
 
-1. Wait for the next tick, reading input messages meanwhile (each only replaces the
-   session's held keys: the latest input wins).
-2. For every real-time session: turn its held keys into an action with its seeded
+1. Wait for the next session's tick, reading input messages meanwhile (each only replaces
+   the session's held keys: the latest input wins). Sessions tick at the same rate but at
+   staggered phases within the period, so the process steps one session at a time, evenly
+   spread, instead of all of them in a burst: a session's frame then never waits behind
+   everyone else's step, which keeps input-to-frame latency near half a period.
+2. For the due session: turn its held keys into an action with its seeded
    ``sim.controls.Controller``, step its arena once, record the step (action, keys, input
    seq, info, frame), encode the frame as JPEG and send it to the web process, which keeps
    only the newest unsent frame per client (a slow client never slows this loop).
@@ -20,7 +23,7 @@ The loop, at ``teleop_tick_hz`` (60):
 
 Lockstep sessions step once per input message instead, as soon as it arrives.
 
-A tick that starts more than one period after its time is late; if the loop falls more
+A tick that starts more than one period after its time is late; if a session falls more
 than a period behind it skips the missed ticks rather than bursting to catch up (steps stay
 one control step each; only wall-clock time stretches).
 """
@@ -88,6 +91,7 @@ class Session:
     last_seq: int = 0
     episodes: int = 0
     episode: Episode | None = None
+    next_tick: float = 0.0
 
 
 class Storage(threading.Thread):
@@ -191,6 +195,8 @@ class Arena:
         self.unpacker = ipc.Unpacker()
         self.stopping = False
         self.config: dict[str, Any] = {}
+        self.period = 1.0 / 60.0
+        self.opened = 0
 
     # -- plumbing -----------------------------------------------------------------------
 
@@ -221,6 +227,7 @@ class Arena:
     def _handle(self, kind: int, sid: int, payload: bytes) -> None:
         if kind == ipc.CONFIG:
             self.config = json.loads(payload)
+            self.period = 1.0 / float(self.config.get("tick_hz", 60.0))
             self.storage = Storage(self, self.config)
             self.storage.start()
         elif kind == ipc.OPEN:
@@ -262,6 +269,11 @@ class Arena:
             env=env,
             controller=Controller(0),
         )
+        # Spread the sessions' phases over the period (golden-ratio sequence: every new
+        # phase falls in the largest gap, about).
+        self.opened += 1
+        phase = (self.opened * 0.6180339887498949) % 1.0
+        session.next_tick = time.monotonic() + self.period * (1.0 + phase)
         self.sessions[sid] = session
         self._start_episode(session)
 
@@ -293,6 +305,16 @@ class Arena:
             frames=frames,
             infos=[info],
         )
+        if session.lockstep:
+            # Scripted clients (the pipeline's simulated contractors) plan their keys in a
+            # local copy of this arena: they need its seeds (docs/teleop.md, episode_start).
+            start = {
+                "type": "episode_start",
+                "episode": session.episodes,
+                "seed": seed,
+                "controller_seed": controller_seed,
+            }
+            self.send(ipc.TEXT, session.sid, json.dumps(start).encode())
         self._send_frame(session, observation, episode_start=True)
 
     def _step(self, session: Session, *, late: bool) -> None:
@@ -348,33 +370,33 @@ class Arena:
 
     # -- the loop -----------------------------------------------------------------------
 
-    def _tick(self, scheduled: float, period: float) -> None:
-        for session in list(self.sessions.values()):
-            if session.lockstep:
-                continue
-            late = time.monotonic() - scheduled > period
-            if session.episode is None:
-                self._start_episode(session)
-            else:
-                self._step(session, late=late)
+    def _tick(self, session: Session) -> None:
+        """One real-time tick of one session (the loop calls it when it is due)."""
+        late = time.monotonic() - session.next_tick > self.period
+        if session.episode is None:
+            self._start_episode(session)
+        else:
+            self._step(session, late=late)
+        session.next_tick += self.period
+        if time.monotonic() - session.next_tick > self.period:
+            session.next_tick = time.monotonic() + self.period  # skip what we missed; no burst
 
     def run(self) -> None:
         """Run until the web process closes the socket or SIGTERM arrives."""
         while not self.config:  # the CONFIG message comes first
             if not self._read(1.0):
                 return
-        period = 1.0 / float(self.config.get("tick_hz", 60.0))
-        next_tick = time.monotonic() + period
         while not self.stopping:
-            if not self._read(next_tick - time.monotonic()):
-                break
+            realtime = [s for s in self.sessions.values() if not s.lockstep]
             now = time.monotonic()
-            if now < next_tick:
-                continue
-            self._tick(next_tick, period)
-            next_tick += period
-            if time.monotonic() - next_tick > period:
-                next_tick = time.monotonic() + period  # skip what we missed; no burst
+            due = sorted((s for s in realtime if s.next_tick <= now), key=lambda s: s.next_tick)
+            for session in due:
+                if session.sid in self.sessions:  # not closed meanwhile
+                    self._tick(session)
+            realtime = [s for s in self.sessions.values() if not s.lockstep]
+            wake = min((s.next_tick for s in realtime), default=time.monotonic() + 0.5)
+            if not self._read(wake - time.monotonic()):
+                break
         self.shutdown()
 
     def shutdown(self) -> None:

@@ -1,11 +1,12 @@
 """The web process's side of teleop: arena processes, and one channel per client.
 
 A channel holds what the arena sent for one client until the WebSocket sender takes it. For
-real-time sessions its frame buffer is a *latest-frame slot* (``deque(maxlen=1)``): a frame
-that arrives before the previous one was sent replaces it, so a slow client gets fewer,
-fresh frames and never holds up the arena. Text messages (``episode_end``) are never
-dropped. Lockstep sessions keep every frame; they send one input per frame, which bounds
-the queue.
+real-time sessions its frame buffer is a *latest-frame slot*: a frame that arrives before
+the previous one was sent replaces it, so a slow client gets fewer, fresh frames and never
+holds up the arena. The first and last frame of an episode are never replaced (clients
+mark episode boundaries by them), so the buffer holds at most those plus one. Text
+messages (``episode_end``) are never dropped. Lockstep sessions keep every frame; they
+send one input per frame, which bounds the queue.
 """
 
 from __future__ import annotations
@@ -22,8 +23,11 @@ from typing import Any
 
 from backend.core.config import Settings
 from backend.teleop import ipc
+from backend.teleop.protocol import FLAG_EPISODE_END, FLAG_EPISODE_START
 
 log = logging.getLogger("request3d.teleop")
+
+_BOUNDARY = FLAG_EPISODE_START | FLAG_EPISODE_END  # header byte 1: never dropped
 
 
 class Channel:
@@ -32,7 +36,7 @@ class Channel:
     def __init__(self, sid: int, *, lockstep: bool) -> None:
         self.sid = sid
         self.lockstep = lockstep
-        self.frames: deque[bytes] = deque(maxlen=None if lockstep else 1)
+        self.frames: deque[bytes] = deque()
         self.texts: deque[str] = deque()
         self.dropped = 0
         self.ended: tuple[int, str] | None = None
@@ -41,9 +45,11 @@ class Channel:
         self.sent_seq = 0
 
     def put_frame(self, data: bytes) -> None:
-        if self.frames.maxlen == 1 and self.frames:
-            self.dropped += 1  # stale: replaced before it could be sent
-        self.frames.append(data)
+        frames = self.frames
+        if not self.lockstep and frames and not frames[-1][1] & _BOUNDARY:
+            frames.pop()  # stale: replaced before it could be sent
+            self.dropped += 1
+        frames.append(data)
         self.wakeup.set()
 
     def put_text(self, text: str) -> None:

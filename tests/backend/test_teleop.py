@@ -188,53 +188,52 @@ def test_realtime_stream_records_exactly_the_steps_it_played(fresh: Teleop) -> N
     _check_recording(fresh, demo, seen)
 
 
+def _frame(ws: ClientConnection, texts: list[dict]) -> tuple:
+    """The next frame; text messages on the way go to ``texts``."""
+    while True:
+        message = _recv(ws)
+        if not isinstance(message, dict):
+            return message
+        texts.append(message)
+
+
 def test_lockstep_steps_once_per_input_and_episodes_follow_each_other(fresh: Teleop) -> None:
     seen: dict[int, dict[int, tuple]] = {1: {}, 2: {}}
-    ends = []
+    texts: list[dict] = []
     with fresh.connect("service", f"variant={VARIANT}&mode=lockstep") as ws:
         hello = _recv(ws, 30)
         assert hello["mode"] == "lockstep" and hello["tick_hz"] is None
-        header, jpeg = _recv(ws, 30)
-        assert (header.episode, header.step) == (1, 0)
+        header, jpeg = _frame(ws, texts)
+        assert (header.episode, header.step, header.episode_start) == (1, 0, True)
         seen[1][0] = (header, jpeg)
         seq = 0
         # Stand still (no keys) so that episode 1 runs its full 900 steps.
         while True:
             seq += 1
             ws.send(encode_input(seq, 0))
-            message = _recv(ws)
-            while isinstance(message, dict):
-                ends.append(message)
-                message = _recv(ws)
-            header, jpeg = message
+            header, jpeg = _frame(ws, texts)
             assert (header.episode, header.step, header.last_seq) == (1, seq, seq)
             seen[1][seq] = (header, jpeg)
             if header.episode_end:
                 break
         assert seq == 900
         # The next episode starts by itself, with a new seed.
-        message = _recv(ws)
-        while isinstance(message, dict):
-            ends.append(message)
-            message = _recv(ws)
-        header, jpeg = message
+        header, jpeg = _frame(ws, texts)
         assert (header.episode, header.step, header.episode_start) == (2, 0, True)
         seen[2][0] = (header, jpeg)
         for i in range(1, 11):
             seq += 1
             ws.send(encode_input(seq, 0b0011))
-            message = _recv(ws)
-            while isinstance(message, dict):
-                ends.append(message)
-                message = _recv(ws)
-            header, jpeg = message
+            header, jpeg = _frame(ws, texts)
             assert (header.episode, header.step, header.last_seq) == (2, i, seq)
             seen[2][i] = (header, jpeg)
-        while not ends:
-            ends.append(_recv(ws))
+        while not any(t["type"] == "episode_end" for t in texts):
+            texts.append(_recv(ws))
     first, second = fresh.wait_demonstrations(2)
-    (end,) = ends
-    assert end["type"] == "episode_end" and end["episode"] == 1 and end["reason"] == "truncated"
+    starts = [t for t in texts if t["type"] == "episode_start"]
+    (end,) = [t for t in texts if t["type"] == "episode_end"]
+    assert [(s["episode"], s["seed"]) for s in starts] == [(1, first.seed), (2, second.seed)]
+    assert end["episode"] == 1 and end["reason"] == "truncated"
     assert end["demonstration_id"] == first.id and end["episodes_recorded"] == 1
     assert end["steps"] == 900 and end["stored"] is True and end["incomplete"] is False
     assert (first.length, first.incomplete) == (900, False)
