@@ -172,12 +172,12 @@ def cpu_name() -> str:
     return platform.processor() or "unknown"
 
 
-def table(results: list[dict]) -> str:
+def table(results: list[dict], best: dict[str, float]) -> str:
     rows = [
         "| model | preset | precision | batch | step (s, median) | frames/s | model frames/s "
-        "| GFLOP/step | GFLOP/s | matmul peak f32 / bf16 (GFLOP/s) | % of f32 peak "
-        "| % of bf16 peak | peak RSS (MB) |",
-        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "| GFLOP/step | GFLOP/s | row's matmul peak f32 / bf16 | % of row's bf16 peak "
+        "| % of best bf16 peak | % of best f32 peak | peak RSS (MB) |",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in results:
         rows.append(
@@ -185,8 +185,9 @@ def table(results: list[dict]) -> str:
             f"| {r['step_s']:.3f} | {r['frames_per_s']:.0f} | {r['model_frames_per_s']:.0f} "
             f"| {r['gflop_per_step']:.1f} "
             f"| {r['gflop_s']:.1f} | {r['peak_f32']:.0f} / {r['peak_bf16']:.0f} "
-            f"| {100 * r['gflop_s'] / r['peak_f32']:.0f}% "
-            f"| {100 * r['gflop_s'] / r['peak_bf16']:.0f}% | {r['peak_rss_mb']:.0f} |"
+            f"| {100 * r['gflop_s'] / r['peak_bf16']:.0f}% "
+            f"| {100 * r['gflop_s'] / best['bf16']:.0f}% "
+            f"| {100 * r['gflop_s'] / best['f32']:.0f}% | {r['peak_rss_mb']:.0f} |"
         )
     return "\n".join(rows)
 
@@ -219,41 +220,56 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--steps", type=int, default=5)
     parser.add_argument("--write-docs", action="store_true")
+    parser.add_argument("--save", help="Also write the raw results to this JSON file.")
+    parser.add_argument("--render", help="Only render a --save file (no measuring).")
     parser.add_argument("--worker", nargs=3, metavar=("KIND", "PRESET", "PRECISION"))
     args = parser.parse_args()
     if args.worker:
         print(json.dumps(worker(*args.worker, args.threads, args.steps)))
         return
 
-    load0 = os.getloadavg()[0]
-    peaks = {k: matmul_peak(args.threads, k) for k in ("f32", "bf16")}
-    results = []
-    for kind in args.kinds:
-        for preset in args.presets:
-            for precision in args.precisions:
-                cmd = [sys.executable, __file__, "--worker", kind, preset, precision]
-                cmd += ["--threads", str(args.threads), "--steps", str(args.steps)]
-                out = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, check=True)
-                r = json.loads(out.stdout.strip().splitlines()[-1])
-                results.append(r)
-                print(json.dumps(r), flush=True)
-    after = {k: matmul_peak(args.threads, k) for k in ("f32", "bf16")}
+    if args.render:
+        run = json.loads(Path(args.render).read_text())
+    else:
+        run = {"load": os.getloadavg()[0], "threads": args.threads, "steps": args.steps}
+        run["before"] = {k: matmul_peak(args.threads, k) for k in ("f32", "bf16")}
+        run["results"] = []
+        for kind in args.kinds:
+            for preset in args.presets:
+                for precision in args.precisions:
+                    cmd = [sys.executable, __file__, "--worker", kind, preset, precision]
+                    cmd += ["--threads", str(args.threads), "--steps", str(args.steps)]
+                    out = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, check=True)
+                    r = json.loads(out.stdout.strip().splitlines()[-1])
+                    run["results"].append(r)
+                    print(json.dumps(r), flush=True)
+        run["after"] = {k: matmul_peak(args.threads, k) for k in ("f32", "bf16")}
+        run["command"] = " ".join(a for a in sys.argv[1:] if a not in ("--write-docs",))
+        if args.save:
+            Path(args.save).write_text(json.dumps(run, indent=1))
+    results = run["results"]
+    best = {
+        k: max([run["before"][k], run["after"][k]] + [r[f"peak_{k}"] for r in results])
+        for k in ("f32", "bf16")
+    }
     import torch
 
-    cmd = "bench/train_speed.py " + " ".join(a for a in sys.argv[1:] if a != "--write-docs")
     block = "\n".join(
         [
-            table(results),
+            table(results, best),
             "",
-            f"Machine: {cpu_name()}, {os.cpu_count()} cores, {args.threads} threads; "
-            f"1-min load average at start {load0:.2f} (the machine is shared). "
+            f"Machine: {cpu_name()}, {os.cpu_count()} cores, {run['threads']} thread(s); "
+            f"1-min load average at start {run['load']:.2f} (the machine is shared). "
             f"PyTorch {torch.__version__}, Python {platform.python_version()}.",
-            f"Matmul peak (2048x2048): each row's denominator is the best of 3 matmuls measured "
-            f"in that row's process just before and just after its timed steps (the higher); "
-            f"in the parent before / after all rows: float32 {peaks['f32']:.0f} / "
-            f"{after['f32']:.0f}, bfloat16 {peaks['bf16']:.0f} / {after['bf16']:.0f} GFLOP/s.",
-            f"Command: `.venv/bin/python {cmd.strip()} --write-docs`; {args.steps} timed steps "
-            f"after 2 warm-up steps, median reported.",
+            "Matmul peak (2048x2048): a row's own peak is the best of 3 matmuls in that row's "
+            "process just before and after its timed steps; the *best* peak is the highest "
+            f"measured anywhere in the run (float32 {best['f32']:.0f}, bfloat16 "
+            f"{best['bf16']:.0f} GFLOP/s; parent before / after all rows: float32 "
+            f"{run['before']['f32']:.0f} / {run['after']['f32']:.0f}, bfloat16 "
+            f"{run['before']['bf16']:.0f} / {run['after']['bf16']:.0f}), the conservative "
+            "denominator.",
+            f"Command: `.venv/bin/python bench/train_speed.py {run['command']} --write-docs`; "
+            f"{run['steps']} timed steps after 2 warm-up steps, median reported.",
         ]
     )
     print(block)
