@@ -5,7 +5,7 @@ from __future__ import annotations
 import shutil
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Depends, Query, status
+from fastapi import APIRouter, Depends, Path, Query, status
 from pydantic import Field
 from sqlalchemy import select
 
@@ -26,6 +26,8 @@ router = APIRouter(prefix="/jobs", tags=["jobs"])
 ReadJobs = Annotated[Principal, Depends(require(Permission.jobs_read))]
 LaunchJobs = Annotated[Principal, Depends(require(Permission.jobs_launch))]
 
+MAX_ID = 2**31 - 1  # ids are 32-bit integers in the database
+JobId = Annotated[int, Path(ge=1, le=MAX_ID, description="The job's id.")]
 MAX_LOG_LINES = 5000
 MAX_METRIC_POINTS = 10_000
 
@@ -273,7 +275,9 @@ def list_jobs(
         list[JobStatus] | None, Query(alias="status", max_length=6, description="Statuses.")
     ] = None,
     kind: Annotated[list[str] | None, Query(max_length=20, description="Kinds.")] = None,
-    created_by: Annotated[int | None, Query(ge=1, description="Launched by this user.")] = None,
+    created_by: Annotated[
+        int | None, Query(ge=1, le=MAX_ID, description="Launched by this user.")
+    ] = None,
 ) -> Page[JobOut]:
     """List jobs, newest first, filtered by status, kind and who launched them."""
     query = select(Job)
@@ -288,7 +292,7 @@ def list_jobs(
 
 @router.get("/{job_id}", response_model=JobDetail)
 def get_job(
-    job_id: int,
+    job_id: JobId,
     session: SessionDep,
     who: ReadJobs,
     log_lines: LogLines = 200,
@@ -300,10 +304,10 @@ def get_job(
 
 @router.get("/{job_id}/logs", response_model=list[LogChunk])
 def get_job_logs(
-    job_id: int,
+    job_id: JobId,
     session: SessionDep,
     who: ReadJobs,
-    after: Annotated[int, Query(ge=0, description="Only chunks with a larger id.")] = 0,
+    after: Annotated[int, Query(ge=0, le=MAX_ID, description="Only chunks with a larger id.")] = 0,
     limit: Annotated[int, Query(ge=1, le=500, description="Chunks per call.")] = 100,
 ) -> list[LogChunk]:
     """Read a job's output incrementally: pass the last chunk id you have as ``after``."""
@@ -318,7 +322,7 @@ def get_job_logs(
 
 
 @router.post("/{job_id}/cancel", response_model=JobDetail)
-def cancel_job(job_id: int, session: SessionDep, who: LaunchJobs) -> JobDetail:
+def cancel_job(job_id: JobId, session: SessionDep, who: LaunchJobs) -> JobDetail:
     """Cancel a job: a queued one at once; a running one is stopped by its worker."""
     _may_change(who, _get(session, job_id))
     try:
@@ -340,7 +344,7 @@ def cancel_job(job_id: int, session: SessionDep, who: LaunchJobs) -> JobDetail:
 
 @router.post("/{job_id}/retry", response_model=JobDetail)
 def retry_job(
-    job_id: int,
+    job_id: JobId,
     session: SessionDep,
     settings: SettingsDep,
     who: LaunchJobs,
