@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 from sqlalchemy.orm import Session
 
-from backend.artifacts import HASH_PATTERN, ArtifactStore
+from backend.artifacts import ArtifactStore
 from backend.core.errors import ApiError, NotFound
 from backend.tables import Demonstration, Evaluation
 
@@ -91,51 +91,38 @@ def _failed_step(infos: list[dict[str, Any]]) -> int | None:
 def from_evaluation(
     session: Session,
     store: ArtifactStore,
+    settings: Any,
     evaluation_id: int,
+    run: str | None,
     episode: int,
     t: int | None,
 ) -> StartState:
-    """A state from a deployed agent's evaluation episode (default: just before it failed).
+    """A state of a deployed agent's evaluation episode (default: just before it failed).
 
-    The evaluation's metrics list its episodes (``metrics["episodes"]`` or the runs'
-    ``episodes`` of ``metrics["runs"]``); an episode names a trajectory artifact (npz with
-    ``frames`` and ``actions``, as ``models.data`` writes) or its ``variant``, ``env_seed``
-    and ``actions``, from which ``sim.replay`` rebuilds the frames exactly.
+    The episode's trajectory file is the one the ``evaluate_agent`` job kept in its output
+    folder (``models.evaluation``: actions, infos and, if saved, frames; ``sim.replay``
+    rebuilds the frames otherwise). ``run`` defaults to the evaluation's first run.
     """
+    from backend import dashboard
+
     evaluation = session.get(Evaluation, evaluation_id)
     if evaluation is None:
         raise NotFound(f"No evaluation {evaluation_id}.")
-    episodes = evaluation_episodes(evaluation)
-    if not 0 <= episode < len(episodes):
-        raise NotFound(
-            f"Evaluation {evaluation_id} lists {len(episodes)} episodes with a trajectory; "
-            f"there is no episode {episode}."
-        )
-    entry = episodes[episode]
-    trajectory = entry.get("trajectory") or entry.get("trajectory_artifact")
-    infos: list[dict[str, Any]] = []
-    if isinstance(trajectory, str) and HASH_PATTERN.match(trajectory):
-        with np.load(store.path_for(trajectory), allow_pickle=False) as z:
-            actions = np.asarray(z["actions"], dtype=np.float32)
-            if "frames" in z:
-                frames = np.asarray(z["frames"])
-            else:
-                frames = _replay(str(z["variant"]), int(z["env_seed"]), actions)
-            if "infos_json" in z:
-                import json
-
-                infos = json.loads(str(z["infos_json"]))
-    elif "actions" in entry and "env_seed" in entry:
-        actions = np.asarray(entry["actions"], dtype=np.float32).reshape(-1, 2)
-        frames = _replay(entry.get("variant") or evaluation.variant, entry["env_seed"], actions)
-    else:
+    episodes = [
+        e for e in dashboard.evaluation_episodes(store, settings, evaluation) if e["trajectory"]
+    ]
+    if run is None and episodes:
+        run = episodes[0]["run"]
+    if not any(e["run"] == run and e["episode"] == episode for e in episodes):
         raise ApiError(
-            f"Episode {episode} of evaluation {evaluation_id} has no stored trajectory; run the "
-            "evaluation with trajectories saved to probe from its states.",
-            status=422,
+            f"Evaluation {evaluation_id} kept no trajectory for run {run!r} episode {episode}; "
+            "evaluate with save_trajectories to probe from its states.",
+            status=404,
             code="no_trajectory",
         )
-    step = t if t is not None else _failed_step(infos)
+    arrays = dashboard.episode_arrays(settings, evaluation, run, episode)
+    frames, actions = arrays["frames"], arrays["actions"]
+    step = t if t is not None else _failed_step(arrays["infos"])
     if step is None:
         step = len(frames) - 1
     f, a = _window(frames, actions, step)
@@ -145,30 +132,13 @@ def from_evaluation(
         {
             "source": "evaluation",
             "evaluation_id": evaluation.id,
+            "run": run,
             "episode": episode,
-            "variant": evaluation.variant,
+            "variant": arrays["variant"],
             "step": int(min(max(step, 0), len(frames) - 1)),
             "length": int(len(actions)),
         },
     )
-
-
-def evaluation_episodes(evaluation: Evaluation) -> list[dict[str, Any]]:
-    """The episodes an evaluation's metrics list, flattened over its runs."""
-    metrics = evaluation.metrics if isinstance(evaluation.metrics, dict) else {}
-    episodes = list(metrics.get("episodes") or [])
-    for run in metrics.get("runs") or []:
-        for ep in run.get("episodes") or []:
-            episodes.append({**ep, "run": run.get("run")})
-    return [e for e in episodes if isinstance(e, dict)]
-
-
-def _replay(variant: str | None, env_seed: int, actions: np.ndarray) -> np.ndarray:
-    import sim
-
-    if variant is None:
-        raise ApiError("The episode names no variant to replay.", status=422, code="no_trajectory")
-    return np.asarray(sim.replay(variant, int(env_seed), actions).frames)
 
 
 class ProbeSession:

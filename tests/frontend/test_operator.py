@@ -42,6 +42,7 @@ def _register_tiny_models(site: Site, dataset_id: int) -> dict[str, int]:
             checkpoint.save(ens_dir / f"member_{i}", RewardModel(tiny.reward), tiny.reward)
         checkpoint.save_ensemble_index(ens_dir, ["member_0", "member_1"], preset="tiny")
         dyn_hash, rew_hash = site.store.put_dir(dyn_dir), site.store.put_dir(ens_dir)
+        results = _evaluate_mpc(site, dyn_dir, ens_dir)
     with site.db() as session:
         dyn = crud.register_model(
             session,
@@ -54,18 +55,18 @@ def _register_tiny_models(site: Site, dataset_id: int) -> dict[str, int]:
         rew = crud.register_model(
             session, kind="reward", checkpoint_artifact=rew_hash, preset="tiny", name="tiny reward"
         )
-        crud.record_evaluation(
+        # As the evaluate_agent job promotes it: the summary, results.json in the store.
+        mpc = crud.record_evaluation(
             session,
             kind="agent",
             policy="mpc",
             variant="cliff-small",
             model_id=rew.id,
             metrics={
-                "summary": {
-                    "apples_eaten": {"median": 2.0, "p25": 1.5, "p75": 2.4},
-                    "violations": {"median": 0.0, "p25": 0.0, "p75": 1.0},
-                }
+                "summary": results["summary"],
+                "artifacts": {"results_json": site.store.put_file(EVAL_OUT(site) / "results.json")},
             },
+            job_id=EVAL_JOB_ID,
         )
         crud.record_evaluation(
             session,
@@ -79,7 +80,32 @@ def _register_tiny_models(site: Site, dataset_id: int) -> dict[str, int]:
                 }
             },
         )
-        return {"dynamics": dyn.id, "reward": rew.id}
+        return {"dynamics": dyn.id, "reward": rew.id, "evaluation": mpc.id}
+
+
+EVAL_JOB_ID = 4242  # the evaluation's files sit where an evaluate_agent job keeps them
+
+
+def EVAL_OUT(site: Site) -> Path:  # noqa: N802
+    return site.server.data_dir / "jobs" / str(EVAL_JOB_ID) / "out"
+
+
+def _evaluate_mpc(site: Site, dynamics_dir: Path, reward_dir: Path) -> dict:
+    """A tiny real MPC evaluation (models.evaluation.run): episodes and counterfactuals."""
+    from models.evaluation import EvaluationConfig, run
+    from models.mpc import MPCConfig
+
+    config = EvaluationConfig(
+        variant="cliff-small",
+        agent="mpc",
+        episodes=2,
+        run_seeds=(0,),
+        reward_members=(0,),
+        max_steps=24,
+        mpc=MPCConfig(num_samples=8, horizon=12, replan_every=12, counterfactuals=2),
+        num_threads=1,
+    )
+    return run(config, out_dir=EVAL_OUT(site), dynamics_dir=dynamics_dir, reward_dir=reward_dir)
 
 
 @pytest.fixture(scope="module")
@@ -147,6 +173,17 @@ def test_every_dashboard_page_renders(site: Site, data: dict, pages) -> None:
         elif name == "admin-evaluations":
             page.wait_for_selector("[data-eval-row]")
             assert page.locator("[data-eval-plot=apples_eaten] rect").count() >= 2
+            page.click(f"[data-eval-row='{data['models']['evaluation']}'] button")
+            page.wait_for_selector("[data-eval-episode]")
+            assert page.locator("[data-eval-episode]").count() == 2
+            page.click("[data-eval-play='r0-s0/0']")
+            page.wait_for_function(
+                "document.querySelector('[data-eval-video]').readyState >= 2", timeout=30_000
+            )
+            page.click("[data-eval-cf='r0-s0/0']")
+            strip = page.wait_for_selector("[data-replan] img")
+            page.wait_for_function("(i) => i.complete && i.naturalWidth > 0", arg=strip)
+            assert page.locator("[data-replan]").count() == 2  # 24 steps, a replan every 12
         elif name == "admin-contractors":
             page.wait_for_selector(S["contractor_row"].format(username="cora"))
         elif name == "admin-datasets":
@@ -227,6 +264,21 @@ def test_probe_drives_the_learned_simulator(site: Site, data: dict, pages) -> No
     assert_fits_width(page)
     assert_no_console_errors(page)
     screenshot(page, "admin-probe-driving")
+    # From a deployed agent's episode (the MPC evaluation), as the paper debugs failures.
+    evaluation = data["models"]["evaluation"]
+    page.goto(f"/admin/probe?evaluation={evaluation}&run=r0-s0&episode=1")
+    page.wait_for_selector("[data-probe-episode] option", state="attached")
+    page.click("[data-probe-start]")
+    page.wait_for_function(
+        "document.querySelector('[data-probe-start-info]').textContent.includes('evaluation')",
+        timeout=60_000,
+    )
+    assert "episode 1" in page.inner_text("[data-probe-start-info]")
+    page.click("[data-probe-view]")
+    page.keyboard.down("KeyA")
+    page.wait_for_function("Number(document.querySelector('probe-view').dataset.step) > 5")
+    page.keyboard.up("KeyA")
+    assert_no_console_errors(page)
 
 
 def test_operator_caps_a_contractors_daily_hours(site: Site, data: dict, pages) -> None:

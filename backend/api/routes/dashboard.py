@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Depends, Query, Request, status
+from fastapi import APIRouter, Depends, Path, Query, Request, status
 from fastapi.responses import Response
 from sqlalchemy import select
 
@@ -17,10 +17,10 @@ from backend import crud, dashboard
 from backend.api.deps import Principal, SessionDep, SettingsDep, StoreDep, require
 from backend.api.files import binary_response, immutable_file
 from backend.api.routes.demonstrations import Filter
-from backend.api.schemas import Out
+from backend.api.schemas import MAX_ID, IdListQuery, IdPath, Out
 from backend.core.errors import ApiError, NotFound
 from backend.core.permissions import Permission
-from backend.tables import Clip, Demonstration, Sketch, TrainedModel
+from backend.tables import Clip, Demonstration, Evaluation, Sketch, TrainedModel
 
 router = APIRouter(prefix="/dashboard", tags=["dashboard"])
 
@@ -106,7 +106,7 @@ def read_coverage(
     dependencies=[Depends(require(Permission.demonstrations_read))],
 )
 def demonstration_video(
-    demonstration_id: int, request: Request, session: SessionDep, store: StoreDep
+    demonstration_id: IdPath, request: Request, session: SessionDep, store: StoreDep
 ) -> Response:
     """A demonstration as a video for the inspection grid (real time at playback rate 1)."""
     demo = session.get(Demonstration, demonstration_id)
@@ -137,11 +137,11 @@ def _model(session: SessionDep, model_id: int, kind: str) -> TrainedModel:
     dependencies=[Depends(require(Permission.models_read))],
 )
 def model_rollout(
-    model_id: int,
+    model_id: IdPath,
     request: Request,
     session: SessionDep,
     store: StoreDep,
-    demonstration_id: Annotated[int, Query(ge=1)],
+    demonstration_id: Annotated[int, Query(ge=1, le=MAX_ID)],
     start: Annotated[int, Query(ge=0, le=100_000, description="Last observed step.")] = 10,
     context: Annotated[int, Query(ge=1, le=100, description="Frames observed.")] = 5,
     horizon: Annotated[int, Query(ge=1, le=200, description="Steps predicted.")] = 40,
@@ -179,8 +179,8 @@ def rank_sketches(
     request: Request,
     session: SessionDep,
     store: StoreDep,
-    model_id: Annotated[int, Query(ge=1, description="A reward model.")],
-    round_id: Annotated[list[int] | None, Query(max_length=100)] = None,
+    model_id: Annotated[int, Query(ge=1, le=MAX_ID, description="A reward model.")],
+    round_id: IdListQuery = None,
     limit: Annotated[int, Query(ge=1, le=MAX_RANKED_SKETCHES)] = 100,
 ) -> list[dict[str, Any]]:
     """Sketches ordered by a reward model's loss on them, worst first (paper appendix)."""
@@ -202,7 +202,7 @@ def rank_sketches(
     status_code=status.HTTP_201_CREATED,
 )
 def mark_for_resketch(
-    sketch_id: int,
+    sketch_id: IdPath,
     session: SessionDep,
     who: Annotated[Principal, Depends(require(Permission.rounds_write))],
 ) -> Resketch:
@@ -235,3 +235,136 @@ def mark_for_resketch(
     )
     session.commit()
     return Resketch(sketch_id=sketch_id, clip_id=clip.id, new_clip_id=new.id)
+
+
+# -- evaluations: episodes, videos, counterfactual rollouts ---------------------------------
+
+EvalReader = Depends(require(Permission.evaluations_read))
+RunName = Annotated[str, Path(pattern=r"^[\w.-]{0,64}$", description="Run, e.g. r0-s1.")]
+EpisodeIndex = Annotated[int, Path(ge=0, le=100_000)]
+
+
+class EpisodeOut(Out):
+    """One episode of an evaluation and the files kept for it."""
+
+    run: str
+    episode: int
+    env_seed: int | None
+    apples_eaten: float | None
+    violations: float | None
+    length: int | None
+    trajectory: bool
+    counterfactuals: bool
+
+
+class Candidate(Out):
+    """One kept candidate of a replan: rank 0 is the plan the agent took."""
+
+    rank: int
+    index: int
+    predicted_return: float
+    predicted_rewards: list[float]
+
+
+class Replan(Out):
+    """A replan of the MPC agent and the candidates it kept (paper: counterfactual rollouts)."""
+
+    replan: int
+    step: int
+    candidates: list[Candidate]
+    returns_considered: int
+    best_return: float
+
+
+def _evaluation(session: SessionDep, evaluation_id: int) -> Evaluation:
+    evaluation = session.get(Evaluation, evaluation_id)
+    if evaluation is None:
+        raise NotFound(f"No evaluation {evaluation_id}.")
+    return evaluation
+
+
+def _missing(exc: Exception) -> NotFound:
+    return NotFound(f"{exc}; the evaluation job's output folder no longer has it.")
+
+
+@router.get(
+    "/evaluations/{evaluation_id}/episodes",
+    response_model=list[EpisodeOut],
+    dependencies=[EvalReader],
+)
+def evaluation_episodes(
+    evaluation_id: IdPath, session: SessionDep, settings: SettingsDep, store: StoreDep
+) -> list[dict[str, Any]]:
+    """The episodes of an evaluation, with which videos and counterfactuals exist."""
+    return dashboard.evaluation_episodes(store, settings, _evaluation(session, evaluation_id))
+
+
+@router.get(
+    "/evaluations/{evaluation_id}/episodes/{run}/{episode}/video.mp4",
+    response_class=Response,
+    responses=binary_response("video/mp4", "H.264 of the episode, every other step, 30 fps"),
+    dependencies=[EvalReader],
+)
+def evaluation_episode_video(
+    evaluation_id: IdPath,
+    run: RunName,
+    episode: EpisodeIndex,
+    request: Request,
+    session: SessionDep,
+    settings: SettingsDep,
+    store: StoreDep,
+) -> Response:
+    """A deployed agent's episode as a video."""
+    evaluation = _evaluation(session, evaluation_id)
+    try:
+        path = dashboard.episode_video(store, settings, evaluation, run, episode)
+    except FileNotFoundError as exc:
+        raise _missing(exc) from exc
+    return immutable_file(request, path, etag=path.name, media_type="video/mp4", private=True)
+
+
+@router.get(
+    "/evaluations/{evaluation_id}/episodes/{run}/{episode}/counterfactuals",
+    response_model=list[Replan],
+    dependencies=[EvalReader],
+)
+def evaluation_counterfactuals(
+    evaluation_id: IdPath,
+    run: RunName,
+    episode: EpisodeIndex,
+    session: SessionDep,
+    settings: SettingsDep,
+) -> list[dict[str, Any]]:
+    """Every replan of an MPC episode with the candidates it kept and their predicted rewards."""
+    evaluation = _evaluation(session, evaluation_id)
+    try:
+        return dashboard.counterfactuals(settings, evaluation, run, episode)
+    except FileNotFoundError as exc:
+        raise _missing(exc) from exc
+
+
+@router.get(
+    "/evaluations/{evaluation_id}/episodes/{run}/{episode}/counterfactuals/{replan}.png",
+    response_class=Response,
+    responses=binary_response("image/png", "One row per kept candidate, every 5th frame"),
+    dependencies=[EvalReader],
+)
+def evaluation_counterfactual_strip(
+    evaluation_id: IdPath,
+    run: RunName,
+    episode: EpisodeIndex,
+    replan: Annotated[int, Path(ge=0, le=100_000)],
+    request: Request,
+    session: SessionDep,
+    settings: SettingsDep,
+    store: StoreDep,
+) -> Response:
+    """The imagined frames of a replan's kept candidates (rank 0, the plan taken, on top)."""
+    evaluation = _evaluation(session, evaluation_id)
+    try:
+        path = dashboard.counterfactual_strip(store, settings, evaluation, run, episode, replan)
+    except FileNotFoundError as exc:
+        raise _missing(exc) from exc
+    except IndexError as exc:
+        raise NotFound(str(exc)) from exc
+    return immutable_file(request, path, etag=path.name, media_type="image/png", private=True)

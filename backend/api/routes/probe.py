@@ -74,8 +74,17 @@ def _open(websocket: WebSocket) -> probe.ProbeSession:
         if reward_id is not None and (rew is None or rew.kind != "reward"):
             raise ApiError(f"No reward model {reward_id}.", status=404, code="not_found")
         if evaluation is not None:
+            run = websocket.query_params.get("run") or None
+            if run is not None and (len(run) > 64 or not run.replace("-", "").isalnum()):
+                raise ApiError(f"Bad ?run= {run!r}.", status=422, code="validation_error")
             start = probe.from_evaluation(
-                session, state.artifacts, evaluation, _int(websocket, "episode") or 0, t
+                session,
+                state.artifacts,
+                state.settings,
+                evaluation,
+                run,
+                _int(websocket, "episode") or 0,
+                t,
             )
         elif demonstration is not None:
             start = probe.from_demonstration(session, state.artifacts, demonstration, t)

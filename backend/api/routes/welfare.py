@@ -11,7 +11,7 @@ from sqlalchemy import func, select
 
 from backend import welfare
 from backend.api.deps import Principal, SessionDep, SettingsDep, require
-from backend.api.schemas import Body, Out
+from backend.api.schemas import Body, IdPath, Out
 from backend.core.errors import NotFound
 from backend.core.permissions import Permission
 from backend.tables import ContractorWelfare, Demonstration, Role, Sketch, User
@@ -150,7 +150,7 @@ def list_contractors(session: SessionDep, settings: SettingsDep, who: Manager) -
 
 @router.put("/contractors/{user_id}/cap", response_model=ContractorOut)
 def set_cap(
-    user_id: int, body: CapBody, session: SessionDep, settings: SettingsDep, who: Manager
+    user_id: IdPath, body: CapBody, session: SessionDep, settings: SettingsDep, who: Manager
 ) -> dict:
     """Cap a person's daily hours on task (null: back to the default)."""
     user = session.get(User, user_id)

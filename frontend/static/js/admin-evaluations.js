@@ -14,35 +14,49 @@ function stat(metrics, key) {
 
 const show = (s) => (s ? `${+s.median.toPrecision(3)} [${+s.p25.toPrecision(3)}, ${+s.p75.toPrecision(3)}]` : "–");
 
-function episodesOf(e) {
-  const m = e.metrics || {};
-  const list = [...(m.episodes || [])];
-  for (const run of m.runs || []) for (const ep of run.episodes || []) list.push({...ep, run: run.run});
-  return list;
-}
-
-function open(e) {
+async function open(e) {
   const box = document.querySelector("[data-eval-detail]");
   box.hidden = false;
   document.querySelector("[data-eval-title]").textContent = `Evaluation #${e.id} · ${LABELS[e.policy] || e.policy || e.kind} · ${e.variant || ""}`;
   document.querySelector("[data-eval-json]").textContent = JSON.stringify(e.metrics, null, 2);
-  const episodes = episodesOf(e);
-  const rows = episodes.slice(0, 200).map((ep, i) => el("tr", {},
-    el("td", {}, ep.run ?? "–"), el("td", {class: "num"}, ep.episode ?? i), el("td", {class: "num"}, ep.apples_eaten ?? "–"),
+  const episodesBox = document.querySelector("[data-eval-episodes]");
+  const cfBox = document.querySelector("[data-eval-counterfactuals]");
+  cfBox.replaceChildren();
+  let episodes = [];
+  try {
+    episodes = await api(`/api/v1/dashboard/evaluations/${e.id}/episodes`);
+  } catch (error) { showError(errorBox, error); }
+  const player = el("div", {"data-eval-player": true});
+  const rows = episodes.slice(0, 300).map((ep) => el("tr", {"data-eval-episode": `${ep.run}/${ep.episode}`},
+    el("td", {}, ep.run), el("td", {class: "num"}, ep.episode), el("td", {class: "num"}, ep.apples_eaten ?? "–"),
     el("td", {class: "num"}, ep.violations ?? "–"), el("td", {class: "num"}, ep.length ?? "–"),
-    el("td", {}, ep.trajectory ? el("a", {href: `/admin/probe?evaluation=${e.id}&episode=${i}`}, ep.violations ? "probe from the failure" : "probe") : "–")));
-  document.querySelector("[data-eval-episodes]").replaceChildren(episodes.length
-    ? el("div", {class: "table-wrap"}, el("table", {}, el("thead", {}, el("tr", {}, ["Run", "Episode", "Apples", "Violations", "Steps", ""].map((h) => el("th", {}, h)))), el("tbody", {}, rows)))
-    : el("p", {class: "muted"}, "This evaluation lists no episodes."));
-  const cf = e.metrics?.counterfactuals;
-  const box2 = document.querySelector("[data-eval-counterfactuals]");
-  box2.replaceChildren();
-  if (Array.isArray(cf) && cf.length) {
-    box2.append(el("h3", {}, "Counterfactual rollouts of replans (the candidates the agent did not pick)"));
-    for (const c of cf.slice(0, 20)) {
-      box2.append(el("p", {class: "small"}, `replan at step ${c.step}: returns ${(c.returns || []).map((r) => r.toFixed(2)).join(", ")}`));
-      if (c.image) box2.append(el("img", {class: "strip", src: c.image, alt: `Counterfactual rollouts at step ${c.step}`}));
-    }
+    el("td", {}, ep.trajectory ? el("button", {type: "button", "data-eval-play": `${ep.run}/${ep.episode}`, onclick: () => play(e, ep, player)}, "video") : "–",
+      " ", ep.counterfactuals ? el("button", {type: "button", "data-eval-cf": `${ep.run}/${ep.episode}`, onclick: () => counterfactuals(e, ep, cfBox)}, "counterfactuals") : "",
+      " ", ep.trajectory ? el("a", {href: `/admin/probe?evaluation=${e.id}&run=${encodeURIComponent(ep.run)}&episode=${ep.episode}`}, ep.violations ? "probe from the failure" : "probe") : "")));
+  episodesBox.replaceChildren(episodes.length
+    ? el("div", {}, el("div", {class: "table-wrap"}, el("table", {}, el("thead", {}, el("tr", {}, ["Run", "Episode", "Apples", "Violations", "Steps", ""].map((h) => el("th", {}, h)))), el("tbody", {}, rows))), player)
+    : el("p", {class: "muted"}, "No episodes kept for this evaluation (its job output folder is gone, or it saved no trajectories)."));
+}
+
+function play(e, ep, box) {
+  const video = el("video", {src: `/api/v1/dashboard/evaluations/${e.id}/episodes/${encodeURIComponent(ep.run)}/${ep.episode}/video.mp4`,
+    controls: true, autoplay: true, muted: true, loop: true, style: "width:384px;image-rendering:pixelated", "data-eval-video": true});
+  video.muted = true;
+  box.replaceChildren(el("p", {class: "small"}, `Run ${ep.run}, episode ${ep.episode} (real time; every other step)`), video);
+}
+
+async function counterfactuals(e, ep, box) {
+  const base = `/api/v1/dashboard/evaluations/${e.id}/episodes/${encodeURIComponent(ep.run)}/${ep.episode}/counterfactuals`;
+  let replans;
+  try { replans = await api(base); } catch (error) { showError(errorBox, error); return; }
+  box.replaceChildren(el("h3", {}, `Counterfactual rollouts: run ${ep.run}, episode ${ep.episode}`),
+    el("p", {class: "small muted"}, "At every replan, the candidates the planner kept: the top row is the plan the agent took; the others are what it considered instead, with their predicted returns."));
+  for (const r of replans) {
+    const plot = el("line-plot", {title: `predicted reward per step (×10), replan at step ${r.step}`, height: 150, "x-label": "imagined step"});
+    plot.series = r.candidates.map((c) => ({name: `rank ${c.rank}: return ${c.predicted_return.toFixed(2)}`, points: c.predicted_rewards.map((v, i) => [i, v * 10])}));
+    box.append(el("section", {class: "card", "data-replan": r.replan},
+      el("p", {class: "small"}, `Replan ${r.replan} at step ${r.step}: kept ${r.candidates.length} of ${r.returns_considered} sequences; best predicted return ${r.best_return.toFixed(2)}.`),
+      el("img", {class: "strip natural", src: `${base}/${r.replan}.png`, alt: `Imagined frames of the candidates at step ${r.step}`, onload: (ev) => { ev.target.style.width = `${ev.target.naturalWidth * 2}px`; }}), plot));
   }
 }
 

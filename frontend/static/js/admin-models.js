@@ -67,7 +67,8 @@ async function open(m) {
     return;
   }
   for (const id of ids) {
-    const img = el("img", {class: "strip", alt: `Rollout on demonstration ${id}`, "data-rollout": id,
+    const img = el("img", {class: "strip natural", alt: `Rollout on demonstration ${id}`, "data-rollout": id,
+      onload: (ev) => { ev.target.style.width = `${ev.target.naturalWidth * 2}px`; },
       src: `/api/v1/dashboard/models/${m.id}/rollout.png?demonstration_id=${id}&start=10&context=5&horizon=48&every=4`});
     img.addEventListener("error", () => img.replaceWith(el("p", {class: "muted small"}, `Demonstration #${id}: no rollout (too short?)`)));
     rollouts.append(el("p", {class: "small muted"}, `Demonstration #${id}, from step 10, every 4th step`), img);

@@ -29,11 +29,22 @@ async function init() {
   if (params.get("evaluation")) {
     form.source.value = "evaluation";
     form.evaluation.value = params.get("evaluation");
-    form.episode.value = params.get("episode") || "0";
   }
+  await episodes();
+  if (params.get("episode")) form.episode.value = `${params.get("run") || ""}|${params.get("episode")}`;
   if (params.get("dynamics")) form.dynamics.value = params.get("dynamics");
   if (params.get("demonstration")) form.demonstration.value = params.get("demonstration");
   sources();
+}
+
+async function episodes() {
+  form.episode.replaceChildren();
+  if (!form.evaluation.value) return;
+  const list = await api(`/api/v1/dashboard/evaluations/${form.evaluation.value}/episodes`);
+  const kept = list.filter((e) => e.trajectory);
+  form.episode.replaceChildren(...(kept.length ? kept.map((e) => option(`${e.run}|${e.episode}`,
+    `${e.run} #${e.episode}: ${e.apples_eaten} apples, ${e.violations} violations`))
+    : [option("", "no kept trajectories")]));
 }
 
 function sources() {
@@ -41,12 +52,18 @@ function sources() {
 }
 
 form.source.addEventListener("change", sources);
+form.evaluation.addEventListener("change", () => episodes().catch((error) => showError(errorBox, error)));
 form.addEventListener("submit", (event) => {
   event.preventDefault();
   const q = new URLSearchParams({dynamics: form.dynamics.value});
   if (form.reward.value) q.set("reward", form.reward.value);
   if (form.source.value === "test") q.set("demonstration", form.demonstration.value);
-  else { q.set("evaluation", form.evaluation.value); q.set("episode", form.episode.value || "0"); }
+  else {
+    const [run, episode] = (form.episode.value || "|0").split("|");
+    q.set("evaluation", form.evaluation.value);
+    if (run) q.set("run", run);
+    q.set("episode", episode || "0");
+  }
   if (form.t.value) q.set("t", form.t.value);
   probe.start(q);
 });

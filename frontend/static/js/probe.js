@@ -94,7 +94,7 @@ export class ProbeView extends HTMLElement {
         const s = hello.start;
         this.querySelector("[data-probe-start-info]").textContent = s.source === "demonstration"
           ? `Start: demonstration #${s.demonstration_id} (${s.variant}) at step ${s.step} of ${s.length}; ${hello.reward_members} reward model(s).`
-          : `Start: evaluation #${s.evaluation_id}, episode ${s.episode}, step ${s.step}; ${hello.reward_members} reward model(s).`;
+          : `Start: evaluation #${s.evaluation_id}, run ${s.run}, episode ${s.episode} at step ${s.step} of ${s.length}; ${hello.reward_members} reward model(s).`;
       }
       return;
     }

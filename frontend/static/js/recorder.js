@@ -6,9 +6,10 @@
 // newest frame (16-byte header + JPEG) on a 96x72 canvas that CSS scales up with pixelated
 // scaling. Keys count only while the view has focus; losing focus releases them all.
 //
-// Input-to-frame latency: from the key event's timestamp to the animation frame that paints
-// the first frame whose header says the server applied that input (last_seq >= seq). The
-// debug overlay shows p50/p99; `stats()` returns them for tests and benchmarks.
+// Input-to-frame latency: from the key event's timestamp to the moment the first frame whose
+// header says the server applied that input (last_seq >= seq) is drawn into the canvas, in
+// the animation frame after it was decoded. The debug overlay shows p50/p99; `stats()`
+// returns them for tests and bench/recorder_latency.py.
 
 const KEY_BITS = {KeyW: 1, KeyA: 2, KeyS: 4, KeyD: 8};
 const HEADER_BYTES = 16;
@@ -38,6 +39,8 @@ export class WasdRecorder extends HTMLElement {
     this.sentKeys = new Map(); // seq -> key bits (test hook)
     this.pending = []; // seqs sent, not yet seen painted
     this.latencies = [];
+    this.inFlight = []; // [seq, key time] sent, no frame with it has arrived yet
+    this.arrivals = []; // key event -> frame message arrived (the network + server share)
     this.frameLog = []; // {episode, step, lastSeq} of every frame received (test hook)
     this.framesReceived = 0;
     this.episodeOffset = 0; // episodes of earlier connections in this page session
@@ -101,6 +104,7 @@ export class WasdRecorder extends HTMLElement {
     this.ws = ws;
     this.seq = 0;
     this.pending = [];
+    this.inFlight = [];
     this.sentAt.clear();
     ws.addEventListener("open", () => this.setConnection("open", "connected"));
     ws.addEventListener("message", (event) => this.onMessage(event.data));
@@ -175,6 +179,7 @@ export class WasdRecorder extends HTMLElement {
     this.sentAt.set(this.seq, at);
     this.sentKeys.set(this.seq, keys);
     this.pending.push(this.seq);
+    this.inFlight.push([this.seq, at]);
   }
 
   // -- frames -------------------------------------------------------------------------------
@@ -182,6 +187,12 @@ export class WasdRecorder extends HTMLElement {
   onMessage(data) {
     if (typeof data === "string") { this.onText(JSON.parse(data)); return; }
     this.framesReceived += 1;
+    const lastSeq = new DataView(data).getUint32(8, true);
+    const now = performance.now();
+    while (this.inFlight.length && this.inFlight[0][0] <= lastSeq) {
+      this.arrivals.push(now - this.inFlight.shift()[1]);
+    }
+    if (this.arrivals.length > MAX_LOG) this.arrivals.splice(0, this.arrivals.length - MAX_LOG);
     this.nextFrame = data; // latest-frame slot: an older undecoded frame is dropped
     if (!this.decoding) this.decodeNext();
   }
@@ -215,12 +226,13 @@ export class WasdRecorder extends HTMLElement {
     this.decoding = false;
   }
 
-  paint(now) {
+  paint() {
     requestAnimationFrame(this.paint);
     const frame = this.latest;
     if (!frame) return;
     this.latest = null;
     this.ctx.drawImage(frame.bitmap, 0, 0, this.canvas.width, this.canvas.height);
+    const now = performance.now(); // drawn; the compositor shows it at the next refresh
     frame.bitmap.close();
     const h = frame.header;
     // Every input the server had applied by this frame is now on screen.
@@ -263,10 +275,13 @@ export class WasdRecorder extends HTMLElement {
 
   // -- latency ------------------------------------------------------------------------------
 
-  /** Input-to-frame latency so far (ms): count, p50, p95, p99, max, and the samples. */
+  /** Input-to-frame latency so far (ms): count, p50, p95, p99, max, and the samples;
+   * `arrival` is the same up to the frame message's arrival (before decoding and painting). */
   stats() {
     const sorted = [...this.latencies].sort((a, b) => a - b);
+    const arrived = [...this.arrivals].sort((a, b) => a - b);
     return {
+      arrival: {n: arrived.length, p50: percentile(arrived, 50), p95: percentile(arrived, 95), p99: percentile(arrived, 99)},
       n: sorted.length,
       p50: percentile(sorted, 50),
       p95: percentile(sorted, 95),
