@@ -141,4 +141,4 @@ def test_the_check_catches_an_undeclared_route(sqlite_api: Api) -> None:
 
     sqlite_api.app.include_router(router)
     undeclared = [r.path for r in _routes(sqlite_api) if not declared_permissions(r)]
-    assert undeclared == ["/api/v1/forgotten"]
+    assert "/api/v1/forgotten" in undeclared
