@@ -63,7 +63,7 @@ def test_seeded_training_is_reproducible(tmp_path, trajectories):
     train, test = trajectories.split(0.25, seed=0)
     runs = {}
     for name, seed in [("a", 0), ("b", 0), ("c", 1)]:
-        cfg = tiny_config(total_steps=4, log_every=1, eval_every=2, seed=seed)
+        cfg = tiny_config(total_steps=4, log_every=1, eval_every=2, eval_windows=4, seed=seed)
         train_dynamics.train(cfg, train=train, test=test, out_dir=tmp_path / name)
         runs[name] = losses(tmp_path / name)
     assert runs["a"] == runs["b"]
@@ -82,11 +82,11 @@ CHILD = textwrap.dedent(
     from models.configs import replace
     from models.data import TrajectorySource
     cfg = replace(presets.get("tiny").dynamics_train, progress=False, tensorboard=True,
-                  total_steps=12, log_every=1, eval_every=3, checkpoint_every=5)
+                  total_steps=10, log_every=1, eval_every=3, eval_windows=4, checkpoint_every=4)
     train, test = TrajectorySource.from_dir(sys.argv[1]).split(0.25, seed=0)
 
     def die(progress):
-        if progress["step"] == 8:  # three steps after the checkpoint at 5
+        if progress["step"] == 6:  # two steps after the checkpoint at 4
             os.kill(os.getpid(), signal.SIGKILL)
 
     train_dynamics.train(cfg, train=train, test=test, out_dir=sys.argv[2], callback=die)
@@ -96,7 +96,7 @@ CHILD = textwrap.dedent(
 
 @pytest.mark.slow
 def test_killed_run_resumes_on_the_same_curve(tmp_path, traj_dir):
-    cfg = tiny_config(total_steps=12, log_every=1, eval_every=3, checkpoint_every=5)
+    cfg = tiny_config(total_steps=10, log_every=1, eval_every=3, eval_windows=4, checkpoint_every=4)
     train, test = TrajectorySource.from_dir(traj_dir).split(0.25, seed=0)
     train_dynamics.train(cfg, train=train, test=test, out_dir=tmp_path / "straight")
 
@@ -104,12 +104,12 @@ def test_killed_run_resumes_on_the_same_curve(tmp_path, traj_dir):
     env = {**os.environ, "PYTHONPATH": os.getcwd()}
     proc = subprocess.run([sys.executable, "-c", CHILD, str(traj_dir), str(killed)], env=env)
     assert proc.returncode == -signal.SIGKILL
-    assert torch.load(killed / "train_state.pt", weights_only=False)["step"] == 5
-    assert losses(killed)[-1][0] == 8  # it got past the checkpoint before dying
+    assert torch.load(killed / "train_state.pt", weights_only=False)["step"] == 4
+    assert losses(killed)[-1][0] == 6  # it got past the checkpoint before dying
 
     resumed = []
     train_dynamics.train(cfg, train=train, test=test, out_dir=killed, callback=resumed.append)
-    assert resumed[0]["step"] == 6  # continued after the checkpoint, not from scratch
+    assert resumed[0]["step"] == 5  # continued after the checkpoint, not from scratch
     assert losses(killed) == losses(tmp_path / "straight")  # the same curve, step by step
     a = checkpoint.load_dynamics(killed).state_dict()
     b = checkpoint.load_dynamics(tmp_path / "straight").state_dict()
