@@ -31,6 +31,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -120,13 +121,16 @@ class TrajectorySource:
         paths: Sequence[str | Path] = (),
         *,
         trajectories: Sequence[Trajectory] | None = None,
-        cache: bool = True,
+        cache: bool | int = True,
     ) -> None:
+        """``cache``: keep loaded files in memory (True: all of them; an int: at most that
+        many, least recently used dropped first; False: read a file on every access)."""
         self._paths = [Path(p) for p in paths]
         self._memory = list(trajectories) if trajectories is not None else None
         if self._memory is not None and self._paths:
             raise ValueError("give either paths or trajectories, not both")
-        self._cache: dict[int, Trajectory] | None = {} if cache else None
+        self._cache: OrderedDict[int, Trajectory] | None = OrderedDict() if cache else None
+        self._cache_size = None if cache is True else int(cache)
         self._steps: list[int] | None = None
 
     @classmethod
@@ -149,10 +153,13 @@ class TrajectorySource:
         if self._memory is not None:
             return self._memory[i]
         if self._cache is not None and i in self._cache:
+            self._cache.move_to_end(i)
             return self._cache[i]
         traj = load_trajectory(self._paths[i])
         if self._cache is not None:
             self._cache[i] = traj
+            if self._cache_size is not None and len(self._cache) > self._cache_size:
+                self._cache.popitem(last=False)
         return traj
 
     @property
@@ -178,10 +185,15 @@ class TrajectorySource:
         """The trajectories at ``indices``."""
         if self._memory is not None:
             return TrajectorySource(trajectories=[self._memory[i] for i in indices])
-        sub = TrajectorySource([self._paths[i] for i in indices], cache=self._cache is not None)
-        if self._cache is not None:
+        cache: bool | int = self._cache is not None
+        if self._cache is not None and self._cache_size is not None:
+            cache = self._cache_size
+        sub = TrajectorySource([self._paths[i] for i in indices], cache=cache)
+        if self._cache is not None and sub._cache is not None:
             # Share the loaded trajectories rather than reading the files again.
-            sub._cache = {j: self._cache[i] for j, i in enumerate(indices) if i in self._cache}
+            for j, i in enumerate(indices):
+                if i in self._cache:
+                    sub._cache[j] = self._cache[i]
         return sub
 
     def split(self, test_fraction: float, seed: int) -> tuple[TrajectorySource, TrajectorySource]:

@@ -113,3 +113,12 @@ def test_labels_stacks_and_split(tmp_path):
     train, test = src.split(0.34, seed=0)
     assert set(test.labels.tolist()) == {0, 1, 2}
     assert len(train) + len(test) == len(src)
+
+
+def test_bounded_cache_keeps_the_most_recent(traj_dir):
+    src = TrajectorySource.from_dir(traj_dir)
+    small = TrajectorySource(src._paths, cache=2)
+    for i in (0, 1, 0, 2):
+        small[i]
+    assert list(small._cache) == [0, 2]
+    np.testing.assert_array_equal(small[1].frames, src[1].frames)
