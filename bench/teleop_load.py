@@ -121,12 +121,41 @@ def _client_process(url: str, tokens: list[str], warmup: float, seconds: float, 
             *(_client(url, t, warmup, seconds, i) for i, t in enumerate(tokens))
         )
 
-    q.put(asyncio.run(run()))
+    start = time.process_time()
+    results = asyncio.run(run())
+    for r in results:
+        r["client_cpu"] = (time.process_time() - start) / len(results)
+    q.put(results)
 
 
-def run_level(url: str, tokens: list[str], warmup: float, seconds: float, procs: int) -> dict:
+def _cpu_seconds(pid: int) -> float:
+    """User + system CPU seconds of a process and its live descendants (Linux /proc)."""
+    ticks = os.sysconf("SC_CLK_TCK")
+    children: dict[int, list[int]] = {}
+    stats: dict[int, float] = {}
+    for entry in os.listdir("/proc"):
+        if not entry.isdigit():
+            continue
+        try:
+            fields = Path(f"/proc/{entry}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        children.setdefault(int(fields[1]), []).append(int(entry))
+        stats[int(entry)] = (int(fields[11]) + int(fields[12])) / ticks
+    total, todo = 0.0, [pid]
+    while todo:
+        p = todo.pop()
+        total += stats.get(p, 0.0)
+        todo += children.get(p, [])
+    return total
+
+
+def run_level(
+    url: str, tokens: list[str], warmup: float, seconds: float, procs: int, server_pid: int
+) -> dict:
     """Run len(tokens) clients at once; returns the aggregate numbers."""
     ctx = multiprocessing.get_context("spawn")
+    load_before = os.getloadavg()[0]
     q = ctx.Queue()
     shares = [tokens[i::procs] for i in range(procs) if tokens[i::procs]]
     workers = [
@@ -135,6 +164,10 @@ def run_level(url: str, tokens: list[str], warmup: float, seconds: float, procs:
     ]
     for w in workers:
         w.start()
+    time.sleep(warmup)
+    cpu_start, wall_start = _cpu_seconds(server_pid), time.monotonic()
+    time.sleep(seconds)
+    server_cpu = (_cpu_seconds(server_pid) - cpu_start) / (time.monotonic() - wall_start)
     results = [r for _ in workers for r in q.get(timeout=warmup + seconds + 120)]
     for w in workers:
         w.join()
@@ -151,6 +184,9 @@ def run_level(url: str, tokens: list[str], warmup: float, seconds: float, procs:
         "p95": float(np.percentile(lat, 95)) if len(lat) else float("nan"),
         "p99": float(np.percentile(lat, 99)) if len(lat) else float("nan"),
         "inputs": len(lat),
+        "server_cores": server_cpu,
+        "client_cores": sum(r["client_cpu"] for r in results) / (warmup + seconds),
+        "load": (load_before, os.getloadavg()[0]),
     }
 
 
@@ -209,14 +245,25 @@ def main() -> None:
         url = server.url.replace("http://", "ws://") + f"/ws/teleop?variant={args.variant}"
         rows = []
         print(f"machine: {_cpu_model()}, {os.cpu_count()} cores; load {os.getloadavg()[0]:.2f}")
-        print("| contractors | late ticks | p50 ms | p95 ms | p99 ms | ticks | inputs |")
-        print("|---:|---:|---:|---:|---:|---:|---:|")
+        # Start the arena processes (MuJoCo, EGL) before anything is measured.
+        procs = args.processes or os.cpu_count() or 1
+        run_level(url, tokens[:procs], 2.0, 1.0, 1, server.process.pid)
+        print(
+            "| contractors | late ticks | p50 ms | p95 ms | p99 ms | frames received "
+            "| server CPU (cores) | server CPU ms per frame | client CPU (cores) | load avg |"
+        )
+        print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
         for n in levels:
-            r = run_level(url, tokens[:n], args.warmup, args.seconds, args.client_procs)
+            r = run_level(
+                url, tokens[:n], args.warmup, args.seconds, args.client_procs, server.process.pid
+            )
             rows.append(r)
+            per_frame = r["server_cores"] * 1e3 / (n * 60)
             print(
                 f"| {n} | {r['late_fraction'] * 100:.2f}% | {r['p50']:.1f} | {r['p95']:.1f} "
-                f"| {r['p99']:.1f} | {r['ticks']} of {r['expected_ticks']} | {r['inputs']} |",
+                f"| {r['p99']:.1f} | {r['ticks']} of {r['expected_ticks']} "
+                f"| {r['server_cores']:.2f} | {per_frame:.2f} | {r['client_cores']:.2f} "
+                f"| {r['load'][0]:.1f} → {r['load'][1]:.1f} |",
                 flush=True,
             )
         ok = [r for r in rows if r["late_fraction"] < 0.01]
