@@ -68,3 +68,21 @@ def test_expected_value_and_sequence_api():
     f = torch.arange(3.0).view(1, 3, 1, 1, 1)
     assert make_stacks(f, 5)[0, 0].flatten().tolist() == [0, 0, 0, 0, 0]
     assert make_stacks(f, 5)[0, 2].flatten().tolist() == [0, 0, 0, 1, 2]
+
+
+def test_cli_trains_from_label_files(tmp_path):
+    from typer.testing import CliRunner
+
+    from models.cli import app
+    from models.data import save_labels
+
+    for i, (frames, labels) in enumerate(labelled_clips(3, 12)):
+        labels[:3] = [GOOD, UNSAFE, NEUTRAL]  # every label present in every clip
+        save_labels(tmp_path / "labels" / f"c{i}.npz", frames, labels)
+    res = CliRunner().invoke(
+        app,
+        ["train-sparse-reward", "--data", str(tmp_path / "labels"), "--out", str(tmp_path / "out"),
+         "--steps", "2", "--no-progress", "--test-fraction", "0.3"],
+    )  # fmt: skip
+    assert res.exit_code == 0, res.output
+    assert checkpoint.read_meta(tmp_path / "out")["extra"]["step"] == 2
