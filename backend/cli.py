@@ -90,6 +90,9 @@ def serve(
             port=settings.port,
             log_level=settings.log_level.lower(),
             ws_max_size=64 * 1024,
+            # Teleop frames are JPEGs: deflating them again costs CPU per frame on both ends
+            # and saves nothing.
+            ws_per_message_deflate=False,
         )
     finally:
         if worker_process is not None:
