@@ -248,3 +248,28 @@ def test_operators_see_clips_with_provenance(api: Api) -> None:
     listed = olga.get("/api/v1/clips").json()
     assert listed["total"] == 1 and listed["items"][0]["provenance"] == {"kind": "test", "index": 0}
     assert olga.get(f"/api/v1/clips/{clip_id}/sprite").status_code == 200
+
+
+def test_racing_contractors_never_overfill_a_clip(api: Api) -> None:
+    """Ten contractors ask for the one slot of one clip at once: exactly one gets it."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from backend import crud
+    from backend.tables import User
+
+    (clip_id,) = api.clips(1, wanted=1)
+    ids = [api.user(f"c{i}", "contractor").id for i in range(10)]
+
+    def take(user_id: int) -> int | None:
+        with api.db() as session:
+            assignment = crud.next_assignment(
+                session, contractor_id=user_id, lease_minutes=10, default_wanted=1
+            )
+            return assignment.clip_id if assignment else None
+
+    with ThreadPoolExecutor(max_workers=10) as pool:
+        got = list(pool.map(take, ids))
+    assert got.count(clip_id) == 1 and got.count(None) == 9, got
+    with api.db() as session:
+        assert session.scalar(select(func.count()).select_from(SketchAssignment)) == 1
+        assert session.scalar(select(func.count()).select_from(User)) == 10
