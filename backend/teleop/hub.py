@@ -130,6 +130,12 @@ class ArenaProcess:
         if self.writer is not None:
             self.writer.close()
 
+    def reap(self) -> None:
+        """Collect the exit status of a dead arena process (no zombie left behind)."""
+        if self.process is not None and self.process.poll() is None:
+            self.process.kill()
+            self.process.wait()
+
 
 class TeleopHub:
     """The arena processes of this server and the sessions on them."""
@@ -154,6 +160,8 @@ class TeleopHub:
     ) -> Channel:
         """Start a session on the least busy arena process (starting processes lazily)."""
         async with self.lock:
+            for dead in [p for p in self.processes if not p.alive]:
+                dead.reap()
             self.processes = [p for p in self.processes if p.alive]
             if len(self.processes) < self.size:
                 process = ArenaProcess(self.settings)
