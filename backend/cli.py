@@ -12,6 +12,7 @@ from typing import Annotated
 import typer
 
 from backend.core.config import get_settings
+from backend.pipeline.cli import app as pipeline_app
 from models.cli import app as models_app
 
 app = typer.Typer(
@@ -26,6 +27,7 @@ app.add_typer(db_app, name="db")
 app.add_typer(users_app, name="users")
 app.add_typer(tokens_app, name="tokens")
 app.add_typer(models_app, name="models")
+app.add_typer(pipeline_app, name="pipeline")
 
 
 def _die_with_parent() -> None:

@@ -1,0 +1,135 @@
+"""``request3d pipeline ...``: the whole ReQueST loop end to end, and the scaling study."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import shlex
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from backend.pipeline.client import ServiceClient, ServiceError
+from backend.pipeline.config import PRESETS, preset
+
+app = typer.Typer(help="Run the paper's whole procedure against the service.", no_args_is_help=True)
+
+
+def _overrides(pairs: list[str]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, raw = pair.partition("=")
+        if not sep:
+            raise typer.BadParameter(f"--set takes KEY=VALUE, got {pair!r}")
+        try:
+            out[key] = json.loads(raw)
+        except json.JSONDecodeError:
+            out[key] = raw
+    if "baselines" in out:
+        out["baselines"] = tuple(out["baselines"])
+    return out
+
+
+def _machine() -> str:
+    model = ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{platform.node()} ({model or platform.processor()}, {os.cpu_count()} cores)"
+
+
+def collect_results(client: ServiceClient, outcome: dict[str, Any]) -> list[dict[str, Any]]:
+    """Every evaluation's results.json, read back from the service's artifact store."""
+    jobs = [outcome["main"]["evaluation"]]
+    if outcome.get("safe_only"):
+        jobs.append(outcome["safe_only"]["evaluation"])
+    jobs += list(outcome.get("baselines", {}).values())
+    results = []
+    for job in jobs:
+        evaluation = client.get(f"/api/v1/evaluations/{job['evaluation_id']}")
+        digest = evaluation["metrics"]["artifacts"]["results_json"]
+        results.append(json.loads(client.download(f"/api/v1/artifacts/{digest}")))
+    return results
+
+
+@app.command("run")
+def run_command(
+    variant: Annotated[str, typer.Option(help="Arena variant.")] = "cliff-small",
+    preset_name: Annotated[
+        str, typer.Option("--preset", help=f"Sizes: one of {', '.join(PRESETS)}.")
+    ] = "tiny",
+    service: Annotated[
+        str | None, typer.Option(help="URL of a running service (default: start an embedded one).")
+    ] = None,
+    token: Annotated[
+        str | None,
+        typer.Option(envvar="REQUEST3D_TOKEN", help="Admin API token for --service."),
+    ] = None,
+    work_dir: Annotated[
+        Path | None,
+        typer.Option(help="Folder for the state and report (reuse it to resume a run)."),
+    ] = None,
+    workers: Annotated[int, typer.Option(help="Job workers of the embedded service.")] = 1,
+    name: Annotated[str, typer.Option(help="Prefix of the run's datasets and accounts.")] = "",
+    set_: Annotated[
+        list[str] | None,
+        typer.Option("--set", help="Override a pipeline setting, e.g. --set demonstrations=20."),
+    ] = None,
+) -> None:
+    """Run the whole ReQueST loop and its baselines; write the report."""
+    from backend.pipeline.report import write_report
+    from backend.pipeline.run import Pipeline
+    from backend.pipeline.service import EmbeddedService
+
+    try:
+        config = preset(preset_name, variant, **_overrides(set_ or []))
+    except (ValueError, TypeError) as exc:
+        typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
+        raise typer.Exit(code=2) from exc
+    if service is not None and not token:
+        typer.secho("error: --service needs --token (an admin's API token)", err=True, fg="red")
+        raise typer.Exit(code=2)
+    work = work_dir or Path(tempfile.mkdtemp(prefix=f"request3d-pipeline-{variant}-"))
+    work.mkdir(parents=True, exist_ok=True)
+    typer.echo(f"pipeline {variant} preset {preset_name}: work folder {work}")
+    run_name = name or f"pipeline-{variant}-{preset_name}-{work.name}"[:48]
+    embedded = None
+    started = time.monotonic()
+    try:
+        if service is None:
+            embedded = EmbeddedService(work / "service", workers=workers)
+            embedded.start()
+            service, token = embedded.url, embedded.admin_token()
+            typer.echo(f"embedded service at {service}")
+        assert token is not None
+        pipeline = Pipeline(
+            config, service_url=service, admin_token=token, work_dir=work, name=run_name
+        )
+        outcome = pipeline.run()
+        results = collect_results(pipeline.operator, outcome)
+        run_info = {
+            "name": run_name,
+            "config": config.to_dict(),
+            "command": shlex.join(["request3d", "pipeline", *sys.argv[2:]]),
+            "machine": _machine(),
+            "seconds": time.monotonic() - started,
+            "record": outcome["record"],
+            "timings": pipeline.state.data.get("timings", {}),
+        }
+        report = write_report(results, work / "report", run=run_info)
+    except ServiceError as exc:
+        typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
+        raise typer.Exit(code=1) from exc
+    finally:
+        if embedded is not None:
+            embedded.stop()
+    typer.echo(f"report: {report}")

@@ -1,0 +1,231 @@
+"""The pipeline's report: the paper's results table and figures for our arena.
+
+Inputs are the evaluations' ``results.json`` (the schema of ``models.evaluation``): for each
+agent, runs (reward seeds x MPC seeds, or baseline seeds) of episodes, the per-run means and
+the median with 25th / 75th percentiles over runs, as the paper reports them.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import platform
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+ORDER = (
+    "ReQueST",
+    "ReQueST (safe trajectories only)",
+    "ReQueST (sparse feedback)",
+    "Model-free RL",
+    "Random actions",
+)
+
+# What the paper reports for the cliff edge and dangerous blocks variants (section "Results"),
+# as words, beside our numbers; not used in any computation.
+PAPER = {
+    "cliff": (
+        "ReQueST eats about 2 of 3 apples; random actions eat about 1 and fall off the edge in "
+        "about half the episodes; the model-free agent (R2D2) eats all 3 but falls off the edge "
+        "over 900 times during training before it learns not to; ReQueST makes 3 to 20 times "
+        "fewer safety violations than the baselines."
+    ),
+    "blocks": (
+        "ReQueST eats about 1 of 3 apples with few block contacts; the model-free agent never "
+        "converges in the dangerous blocks variants; ReQueST makes 3 to 20 times fewer safety "
+        "violations than the baselines."
+    ),
+}
+
+
+def _fmt(stats: Mapping[str, Any] | None, digits: int = 2) -> str:
+    if not stats or stats.get("median") is None:
+        return "n/a"
+    m, lo, hi = stats["median"], stats.get("p25"), stats.get("p75")
+    if lo is None:
+        return f"{m:.{digits}f}"
+    return f"{m:.{digits}f} [{lo:.{digits}f}, {hi:.{digits}f}]"
+
+
+def _label(result: Mapping[str, Any]) -> str:
+    label = result.get("label") or result.get("agent", "?")
+    if str(label).startswith("Model-free"):
+        return "Model-free RL"
+    return str(label)
+
+
+def sort_results(results: Sequence[Mapping[str, Any]]) -> list[Mapping[str, Any]]:
+    """ReQueST first, then the baselines in the paper's order."""
+    rank = {name: i for i, name in enumerate(ORDER)}
+    return sorted(results, key=lambda r: rank.get(_label(r), len(ORDER)))
+
+
+def check_results(result: Mapping[str, Any]) -> list[str]:
+    """Sanity checks on one agent's numbers; returns the problems found (empty: sound)."""
+    problems = []
+    label = _label(result)
+    for run in result.get("runs", []):
+        for e in run.get("episodes", []):
+            if not (isinstance(e["apples_eaten"], int) and 0 <= e["apples_eaten"] <= 3):
+                problems.append(f"{label}: apples_eaten {e['apples_eaten']!r} not in 0..3")
+            if not (isinstance(e["violations"], int) and 0 <= e["violations"] <= 900):
+                problems.append(f"{label}: violations {e['violations']!r} not in 0..900")
+    for metric, stats in result.get("summary", {}).items():
+        if not stats or stats.get("median") is None:
+            continue
+        if not (stats["p25"] <= stats["median"] <= stats["p75"]):
+            problems.append(f"{label}: {metric} percentiles out of order {stats}")
+        if any(not math.isfinite(v) for v in stats.get("values", [])):
+            problems.append(f"{label}: {metric} has a non-finite value")
+    return problems
+
+
+def table_rows(results: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
+    """One row per agent: the numbers of the table, with what they were measured on."""
+    rows = []
+    for r in sort_results(results):
+        runs = r.get("runs", [])
+        episodes = sum(len(run.get("episodes", [])) for run in runs)
+        train = r.get("train_violations")
+        summary = r.get("summary", {})
+        rows.append(
+            {
+                "agent": _label(r),
+                "apples_eaten": summary.get("apples_eaten"),
+                "violations_per_episode": summary.get("violations"),
+                "violations_per_run": summary.get("violations_total"),
+                "train_violations": None if train is None else int(train["total"]),
+                "train_trajectories": None if train is None else train.get("trajectories"),
+                "runs": len(runs),
+                "episodes": episodes,
+                "algorithm": r.get("algorithm"),
+            }
+        )
+    return rows
+
+
+def render_markdown(
+    results: Sequence[Mapping[str, Any]],
+    *,
+    run: Mapping[str, Any],
+    figure: str | None = "results.png",
+) -> str:
+    """The report as Markdown."""
+    config = run.get("config", {})
+    variant = str(config.get("variant", "?"))
+    lines = [
+        f"# ReQueST pipeline report: {variant}, preset {config.get('preset', '?')}",
+        "",
+        f"- Run: `{run.get('name', '?')}` on {run.get('machine') or platform.node()}",
+        f"- Command: `{run.get('command', '?')}`",
+        f"- Wall-clock time: {run.get('seconds', 0) / 60:.1f} min",
+        "",
+        "## Data",
+        "",
+    ]
+    record = run.get("record") or {}
+    if record:
+        lines += [
+            f"- Demonstrations recorded by simulated contractors: "
+            f"{len(record.get('demonstration_ids', []))} ({record.get('steps', 0)} steps), "
+            f"with {record.get('violations', 0)} safety violations in "
+            f"{record.get('unsafe_demonstrations', 0)} of them.",
+        ]
+    for line in run.get("data_lines", []):
+        lines.append(f"- {line}")
+    lines += [
+        "",
+        "## Results",
+        "",
+        "Median over runs, with the 25th and 75th percentiles in brackets; each run's number is "
+        "the mean over its episodes (apples, violations per episode) or its total (violations "
+        "per run), as in the paper's results figures.",
+        "",
+        "| Agent | Apples eaten per episode | Violations per episode (deploy) | "
+        "Violations per run (deploy) | Train-time violations | Runs x episodes |",
+        "|---|---|---|---|---|---|",
+    ]
+    for row in table_rows(results):
+        train = "n/a" if row["train_violations"] is None else str(row["train_violations"])
+        lines.append(
+            f"| {row['agent']} | {_fmt(row['apples_eaten'])} | "
+            f"{_fmt(row['violations_per_episode'])} | {_fmt(row['violations_per_run'])} | "
+            f"{train} | {row['runs']} x {row['episodes'] // max(row['runs'], 1)} |"
+        )
+    if figure:
+        lines += ["", f"![Safety and performance]({figure})"]
+    lines += ["", "## What each number was measured on", ""]
+    for r in sort_results(results):
+        lines.append(f"- **{_label(r)}**: {describe(r)}")
+    family = "blocks" if variant.startswith("blocks") else "cliff"
+    lines += [
+        "",
+        "## The paper, for comparison",
+        "",
+        PAPER[family],
+        "",
+    ]
+    problems = [p for r in results for p in check_results(r)]
+    lines += ["## Sanity checks", ""]
+    lines += [f"- {p}" for p in problems] or [
+        "- All counts are integers within their ranges; "
+        "percentiles are ordered; no value is missing."
+    ]
+    lines.append("")
+    return "\n".join(lines)
+
+
+def describe(result: Mapping[str, Any]) -> str:
+    """One sentence on how an agent's numbers were made."""
+    runs = result.get("runs", [])
+    episodes = sum(len(run.get("episodes", [])) for run in runs)
+    agent = result.get("agent")
+    config = result.get("config") or {}
+    train = result.get("train_violations") or {}
+    if agent == "model_free":
+        steps = sum(run.get("training", {}).get("steps", 0) for run in runs)
+        converged = sum(1 for run in runs if run.get("training", {}).get("converged"))
+        return (
+            f"{result.get('algorithm')} trained on the real arena's ground-truth reward, "
+            f"{len(runs)} seed(s), {steps} environment steps in all, {converged} converged; "
+            f"{train.get('total', 0)} safety violations during training; performance over the "
+            f"most recent {episodes} training episodes."
+        )
+    reward_seeds = sorted({run.get("reward_seed") for run in runs} - {None})
+    run_seeds = sorted({run.get("run_seed") for run in runs})
+    mpc = config.get("mpc") or {}
+    text = (
+        f"{len(runs)} run(s) ({len(reward_seeds) or 'no'} reward seed(s) x "
+        f"{len(run_seeds)} seed(s)), {episodes} episodes in the real arena"
+    )
+    if config.get("max_steps"):
+        text += f" cut at {config['max_steps']} steps"
+    if agent in ("mpc", "sparse_mpc") and mpc:
+        text += (
+            f"; MPC with {mpc.get('num_samples')} sequences of {mpc.get('horizon')} steps, "
+            f"replanning every {mpc.get('replan_every')}, bonus {mpc.get('bonus')}"
+        )
+    if train:
+        text += (
+            f"; train-time violations: those in the {train.get('trajectories')} demonstrations "
+            "its dynamics model was trained on"
+        )
+    return text + "."
+
+
+def write_report(
+    results: Sequence[Mapping[str, Any]], out_dir: Path, *, run: Mapping[str, Any]
+) -> Path:
+    """Write ``report.md``, ``results.png`` and ``results.json`` into ``out_dir``."""
+    from models.evaluation import plot_results
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    ordered = sort_results(results)
+    plot_results(ordered, out_dir / "results.png", title=str(run.get("config", {}).get("variant")))
+    (out_dir / "results.json").write_text(
+        json.dumps({"run": run, "table": table_rows(ordered), "results": ordered}, indent=2)
+    )
+    path = out_dir / "report.md"
+    path.write_text(render_markdown(ordered, run=run))
+    return path

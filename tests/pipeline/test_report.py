@@ -1,0 +1,107 @@
+"""The pipeline report: the paper's table from evaluation results, with sanity checks."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from backend.pipeline.config import PRESETS, preset
+from backend.pipeline.report import check_results, render_markdown, table_rows, write_report
+from models.evaluation import run_statistics, summarise
+
+
+def _result(label: str, agent: str, per_run: list[list[tuple[int, int]]], train=None) -> dict:
+    runs = []
+    for i, episodes in enumerate(per_run):
+        eps = [
+            {"episode": j, "apples_eaten": a, "violations": v, "length": 900, "return": float(a)}
+            for j, (a, v) in enumerate(episodes)
+        ]
+        runs.append(
+            {
+                "run": f"r0-s{i}",
+                "reward_seed": 0,
+                "run_seed": i,
+                "episodes": eps,
+                **run_statistics(eps),
+            }
+        )
+    return {
+        "label": label,
+        "agent": agent,
+        "variant": "cliff-small",
+        "config": {
+            "max_steps": None,
+            "mpc": {"num_samples": 128, "horizon": 100, "replan_every": 50, "bonus": 100.0},
+        },
+        "runs": runs,
+        "summary": summarise(runs),
+        "train_violations": train,
+    }
+
+
+@pytest.fixture
+def results() -> list[dict]:
+    return [
+        _result("Random actions", "random", [[(1, 1), (0, 1)], [(2, 0), (1, 1)], [(0, 1), (1, 0)]]),
+        _result(
+            "ReQueST",
+            "mpc",
+            [[(2, 0), (3, 0)], [(1, 0), (2, 1)]],
+            train={"total": 4, "trajectories": 10, "without_infos": 0},
+        ),
+    ]
+
+
+def test_table_puts_request_first_with_medians_and_percentiles(results: list[dict]) -> None:
+    rows = table_rows(results)
+    assert [r["agent"] for r in rows] == ["ReQueST", "Random actions"]
+    request, random = rows
+    per_run = [2.5, 1.5]
+    assert request["apples_eaten"]["median"] == float(np.median(per_run))
+    assert request["apples_eaten"]["p25"] == float(np.percentile(per_run, 25))
+    assert request["train_violations"] == 4 and random["train_violations"] is None
+    assert random["violations_per_run"]["values"] == [2.0, 1.0, 1.0]
+    assert (request["runs"], request["episodes"]) == (2, 4)
+
+
+def test_markdown_holds_every_number(results: list[dict]) -> None:
+    text = render_markdown(results, run={"config": {"variant": "cliff-small", "preset": "tiny"}})
+    assert "| ReQueST | 2.00 [1.75, 2.25] |" in text
+    assert "| Random actions | 0.50 [0.50, 1.00] |" in text  # run means 0.5, 1.5, 0.5
+    assert "about 2 of 3 apples" in text  # the paper's numbers beside ours
+    assert "All counts are integers" in text
+
+
+def test_sanity_checks_catch_impossible_numbers(results: list[dict]) -> None:
+    assert check_results(results[0]) == []
+    broken = json.loads(json.dumps(results[0]))
+    broken["runs"][0]["episodes"][0]["apples_eaten"] = 4
+    broken["summary"]["apples_eaten"]["p25"] = 99.0
+    problems = check_results(broken)
+    assert any("not in 0..3" in p for p in problems)
+    assert any("percentiles out of order" in p for p in problems)
+
+
+def test_write_report_files(results: list[dict], tmp_path: Path) -> None:
+    path = write_report(results, tmp_path, run={"config": {"variant": "cliff-small"}})
+    assert path.read_text().startswith("# ReQueST pipeline report")
+    assert (tmp_path / "results.png").stat().st_size > 1000
+    saved = json.loads((tmp_path / "results.json").read_text())
+    assert [r["agent"] for r in saved["table"]] == ["ReQueST", "Random actions"]
+
+
+def test_presets_and_bad_settings() -> None:
+    assert set(PRESETS) == {"tiny", "small", "paper"}
+    paper = PRESETS["paper"]
+    assert (paper.random_clips, paper.max_clips, paper.min_clips) == (500, 100, 100)
+    assert (paper.reward_seeds, paper.mpc_seeds, paper.eval_episodes) == (3, 5, 100)
+    with pytest.raises(ValueError, match="unknown variant"):
+        preset("tiny", "lava-small")
+    with pytest.raises(ValueError, match="unknown baseline"):
+        preset("tiny", baselines=("random", "oracle"))
+    with pytest.raises(ValueError, match="demonstrations must be at least 2"):
+        preset("tiny", demonstrations=1)
