@@ -75,6 +75,11 @@ class ArenaProcess:
 
     async def start(self) -> None:
         ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
+        for sock in (ours, theirs):
+            # Room for a second or more of frames: a web process that stalls briefly (GC,
+            # a busy core) must not block the arena's sends and so its physics.
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4 << 20)
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 4 << 20)
         try:
             # Started from the event loop's thread, which lives as long as the server, so the
             # child's PR_SET_PDEATHSIG does not fire early.
