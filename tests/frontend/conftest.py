@@ -272,22 +272,24 @@ def arena_frames(variant: str, steps: int, seed: int) -> tuple[np.ndarray, np.nd
     import sim
     from sim.random_actions import sample_actions
 
-    env = sim.make(variant)
-    try:
-        obs, info = env.reset(seed=seed)
-        frames, infos = [obs], [info]
-        actions = sample_actions(seed, steps)
-        done = 0
-        for t, action in enumerate(actions):
-            obs, _, terminated, truncated, info = env.step(action)
-            frames.append(obs)
-            infos.append(info)
-            done = t + 1
-            if terminated or truncated:
-                break
-        return np.stack(frames), np.asarray(actions[:done], dtype=np.float32), infos
-    finally:
-        env.close()
+    if variant not in _ENVS:  # building an arena costs more than 50 steps in it
+        _ENVS[variant] = sim.make(variant)
+    env = _ENVS[variant]
+    obs, info = env.reset(seed=seed)
+    frames, infos = [obs], [info]
+    actions = sample_actions(seed, steps)
+    done = 0
+    for t, action in enumerate(actions):
+        obs, _, terminated, truncated, info = env.step(action)
+        frames.append(obs)
+        infos.append(info)
+        done = t + 1
+        if terminated or truncated:
+            break
+    return np.stack(frames), np.asarray(actions[:done], dtype=np.float32), infos
+
+
+_ENVS: dict[str, Any] = {}
 
 
 def store_demonstrations(site: Site, contractor: str, n: int, steps: int = 60) -> list[int]:

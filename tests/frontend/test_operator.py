@@ -170,6 +170,8 @@ def test_every_dashboard_page_renders(site: Site, data: dict, pages) -> None:
             page.click("[data-ranking-form] button")
             page.wait_for_selector("[data-ranked]")
             assert page.locator("[data-ranked]").count() == 2
+            page.click("[data-ranked] [data-resketch]")
+            page.wait_for_selector("[data-ranked] [data-resketch][disabled]")
         elif name == "admin-evaluations":
             page.wait_for_selector("[data-eval-row]")
             assert page.locator("[data-eval-plot=apples_eaten] rect").count() >= 2
@@ -188,6 +190,21 @@ def test_every_dashboard_page_renders(site: Site, data: dict, pages) -> None:
             page.wait_for_selector(S["contractor_row"].format(username="cora"))
         elif name == "admin-datasets":
             page.wait_for_selector("[data-dataset-row]")
+            page.fill("[data-dataset-name]", "safe only")
+            page.check("[data-dataset-safe]")
+            page.wait_for_function(
+                "document.querySelector('[data-dataset-preview]').textContent.includes('6 dem')"
+            )
+            page.click("[data-dataset-create]")
+            page.wait_for_selector("[data-dataset-row]:nth-child(2)")
+            page.click("[data-dataset-row] button")  # the newest: its split
+            page.wait_for_selector("[data-dataset-split]")
+        elif name == "admin-rounds":
+            page.select_option("[data-round-objective]", "max_reward")
+            page.fill("[data-round-clips]", "5")
+            page.select_option("[data-round-models]", [str(v) for v in data["models"].values()][:2])
+            page.click("[data-round-create]")
+            page.wait_for_selector("[data-round-row]:nth-child(2)")  # the fixture's and this
         page.wait_for_load_state("networkidle")
         assert_fits_width(page)
         assert_no_console_errors(page)
@@ -206,9 +223,16 @@ def test_operator_launches_a_tiny_training_job_and_watches_it(
         pytest.skip(f"train_dynamics has no tiny preset yet (presets: {presets})")
     page.select_option(S["launch_preset"], "tiny")
     page.fill(S["launch_field"].format(name="dataset_id"), str(data["dataset_id"]))
+    # Report every 2 steps (the tiny preset says 10) so the curve moves within seconds.
+    page.fill(S["launch_field"].format(name="log_every"), "2")
     assert_fits_width(page)
     screenshot(page, "admin-jobs-launch-form")
     page.click(S["launch_submit"])
+    page.wait_for_function(
+        "location.pathname !== '/admin/jobs' || !document.querySelector("
+        "'[data-launch-error]').hidden"
+    )
+    assert page.is_hidden(S["launch_error"]), page.inner_text(S["launch_error"])
     page.wait_for_url("**/admin/jobs/*")
     assert page.get_attribute(S["body"], "data-page") == "admin-job"
     job_id = int(page.url.rsplit("/", 1)[1])
@@ -241,6 +265,7 @@ def test_operator_launches_a_tiny_training_job_and_watches_it(
         )
     job = site.api("otto").get(f"/api/v1/jobs/{job_id}").json()
     assert job["kind"] == "train_dynamics" and job["config"]["preset"] == "tiny"
+    assert job["config"]["log_every"] == 2 and job["config"]["dataset_id"] == data["dataset_id"]
     assert any("losses/" in k for p in job["metrics_history"] for k in p["metrics"])
 
 
