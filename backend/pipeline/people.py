@@ -32,6 +32,7 @@ class RecordedEpisode:
 
     demonstration_id: int
     seed: int
+    controller_seed: int
     steps: int
     apples: int
     violations: int
@@ -134,6 +135,7 @@ def _check_stored(event: dict[str, Any], plan: Any) -> RecordedEpisode:
     return RecordedEpisode(
         demonstration_id=int(event["demonstration_id"]),
         seed=int(event["seed"]),
+        controller_seed=int(plan.controller_seed),
         steps=int(event["steps"]),
         apples=int(event["apples"]),
         violations=int(event["violations"]),
