@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import logging
 import os
 import signal
@@ -12,6 +13,7 @@ from typing import Annotated
 import typer
 
 from backend.core.config import get_settings
+from backend.jobs.run import die_with_parent
 from backend.pipeline.cli import app as pipeline_app
 from models.cli import app as models_app
 
@@ -28,16 +30,6 @@ app.add_typer(users_app, name="users")
 app.add_typer(tokens_app, name="tokens")
 app.add_typer(models_app, name="models")
 app.add_typer(pipeline_app, name="pipeline")
-
-
-def _die_with_parent() -> None:
-    # The embedded worker must not outlive a server killed with SIGKILL (Linux only).
-    try:
-        import ctypes
-
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except OSError:
-        pass
 
 
 def _fail(message: str) -> None:
@@ -80,7 +72,9 @@ def serve(
     worker_process: subprocess.Popen[bytes] | None = None
     if run_worker:
         worker_process = subprocess.Popen(
-            [sys.executable, "-m", "backend.cli", "worker"], preexec_fn=_die_with_parent
+            [sys.executable, "-m", "backend.cli", "worker"],
+            # The embedded worker must not outlive a server killed with SIGKILL.
+            preexec_fn=functools.partial(die_with_parent, signal.SIGTERM),
         )
 
     typer.secho(f"request3d is serving at {settings.resolved_public_url}", fg=typer.colors.GREEN)

@@ -6,6 +6,7 @@ import json
 import os
 import platform
 import shlex
+import signal
 import sys
 import tempfile
 import time
@@ -104,6 +105,8 @@ def run_command(
     run_name = name or f"pipeline-{variant}-{preset_name}-{work.name}"[:48]
     embedded = None
     started = time.monotonic()
+    # Stop cleanly on SIGTERM too (the embedded service and its workers with us).
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     try:
         if service is None:
             embedded = EmbeddedService(work / "service", workers=workers)

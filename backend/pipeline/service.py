@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import functools
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -12,6 +14,7 @@ from pathlib import Path
 
 import httpx
 
+from backend.jobs.run import die_with_parent
 from backend.pipeline.client import ServiceClient, ServiceError
 
 ADMIN_NAME = "pipeline-admin"
@@ -33,6 +36,9 @@ class EmbeddedService:
         self.port = port or _free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.processes: list[subprocess.Popen[bytes]] = []
+
+    # The service must not outlive a pipeline that was killed.
+    _die_with_us = staticmethod(functools.partial(die_with_parent, signal.SIGTERM))
 
     def _env(self) -> dict[str, str]:
         env = dict(os.environ)
@@ -93,6 +99,7 @@ class EmbeddedService:
                 stdout=log,
                 stderr=subprocess.STDOUT,
                 cwd=self.data_dir,
+                preexec_fn=self._die_with_us,
             )
         )
         for _ in range(self.workers - 1):
@@ -103,6 +110,7 @@ class EmbeddedService:
                     stdout=log,
                     stderr=subprocess.STDOUT,
                     cwd=self.data_dir,
+                    preexec_fn=self._die_with_us,
                 )
             )
         deadline = time.monotonic() + timeout
