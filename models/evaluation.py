@@ -54,6 +54,7 @@ from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
+import torch
 
 from models.agents import AGENT_KINDS, LABELS, make_agent
 from models.configs import to_dict
@@ -90,6 +91,9 @@ class EvaluationConfig:
     """Also store the frames (about 20 KB per step uncompressed; replay can rebuild them)."""
     label: str | None = None
     """Name in results and plots (default: 'ReQueST', 'ReQueST (sparse feedback)', ...)."""
+    num_threads: int = 0
+    """CPU intra-op threads for the models (0: PyTorch's default). On a busy shared machine 1
+    is often faster than oversubscribed OpenMP threads (see docs/benchmarks.md)."""
 
     def validate(self) -> None:
         """Raise ValueError naming the bad setting."""
@@ -340,6 +344,8 @@ def evaluate(
     single ``RewardModel``; for 'sparse_mpc' the ``SparseRewardClassifier``; None for 'random'.
     """
     config.validate()
+    if config.num_threads:
+        torch.set_num_threads(config.num_threads)
     if make_env is None:
         import sim
 

@@ -7,8 +7,12 @@ setting of :class:`MPCConfig`:
    number (0..100, both ends included) of 'turn left' or 'turn right' actions (one direction per
    sequence), then 'move forward' for the rest (:func:`sample_action_sequences`).
 2. Initialise the dynamics model's latent state by encoding the real episode's history of
-   observations and actions, copy it once per sequence, and imagine all 128 rollouts *as one
-   batch*: ``next`` -> ``decode`` -> reward model, step by step.
+   observations and actions, and imagine all 128 rollouts *as one batch*: ``next`` ->
+   ``decode`` -> reward model, one batched call per step (on the GPU when there is one).
+   Sequences that share an action prefix share its imagined states, which are computed once
+   (:func:`prefix_tree`; ``share_prefixes``): the appendix's sequences all begin with the same
+   turns, so only about 40% of the 128 x 100 frames are distinct. The rollouts and scores are
+   the same as imagining every sequence separately, at 2-3x less work.
 3. Add the programmatic bonus of the paper's section "Programmatic reward bonus"
    (:func:`reward_bonus`) and score each sequence by its discounted return (``discount=0.99``).
 4. Execute the first ``replan_every=50`` actions of the best sequence in the real arena, then
@@ -77,6 +81,9 @@ class MPCConfig:
     precision: str = "auto"
     """'float32', 'bfloat16' (autocast) or 'auto' (bfloat16 on CUDA and on CPUs with native
     bf16 such as AVX-512 BF16, float32 otherwise)."""
+    share_prefixes: bool = True
+    """Imagine a state shared by several sequences (the same action prefix) once: the same
+    returns with about 40% of the decodes for the appendix's sequences."""
     channels_last: bool = True
     """Put the models' convolutions in channels-last memory format (several times faster
     transposed convolutions with oneDNN on this CPU, and faster with cuDNN)."""
@@ -90,7 +97,8 @@ class MPCConfig:
 
 
 class Dynamics(Protocol):
-    """The part of ``models.dynamics.DynamicsModel`` the planner uses."""
+    """The part of ``models.dynamics.DynamicsModel`` the planner uses. Its latent must support
+    ``latent[rows]`` with a LongTensor of rows (``models.dynamics.Latent`` does)."""
 
     def encode(self, observations: torch.Tensor, actions: torch.Tensor) -> Any:
         """(B, T, 3, 72, 96), (B, T-1, 2) -> latent for the last observation."""
@@ -189,6 +197,24 @@ def reward_bonus(
         last_high = torch.where(fires, torch.full_like(last_high, never), last_high)
         last_high = torch.where(r[:, k] >= high, torch.full_like(last_high, k), last_high)
     return out
+
+
+def prefix_tree(sequences: torch.Tensor) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+    """The distinct action prefixes of N sequences (N, K, 2), step by step.
+
+    Entry k is ``(parents (M_k,), actions (M_k, 2), members (N,))``: the M_k distinct prefixes
+    of length k+1 are node m = node ``parents[m]`` of step k-1 (the single root before step 0)
+    followed by ``actions[m]``; sequence n is at node ``members[n]``.
+    """
+    num, steps, _ = sequences.shape
+    node = torch.zeros(num, dtype=torch.long)
+    tree = []
+    for k in range(steps):  # bookkeeping on N small rows per step, no model involved
+        keys = torch.cat([node[:, None].to(sequences.dtype), sequences[:, k]], dim=1)
+        unique, members = torch.unique(keys, dim=0, return_inverse=True)
+        tree.append((unique[:, 0].long(), unique[:, 1:].contiguous(), members))
+        node = members
+    return tree
 
 
 def discounted_returns(rewards: torch.Tensor, discount: float) -> torch.Tensor:
@@ -314,6 +340,7 @@ class MPCPlanner:
         ``actions``: float32 (T, 2), the actions taken between them.
         """
         cfg = self.config
+        step = len(observations) - 1 if step is None else step
         observations, actions = self._history(observations, actions)
 
         # Sample action sequences
@@ -344,7 +371,7 @@ class MPCPlanner:
             predicted_rewards=rewards.numpy(),
             bonuses=bonuses.numpy(),
             returns=returns.numpy(),
-            step=len(actions) if step is None else step,
+            step=step,
         )
         if cfg.counterfactuals > 0:
             plan.counterfactuals = self._counterfactuals(latent, sequences, context, plan)
@@ -363,17 +390,22 @@ class MPCPlanner:
         *,
         context: torch.Tensor | None = None,
         on_frames: Callable[[int, torch.Tensor], None] | None = None,
+        share_prefixes: bool | None = None,
     ) -> torch.Tensor:
         """Predicted rewards (N, K) float32 of N action sequences (N, K, 2) from one latent.
 
-        ``latent`` has batch 1 and is repeated N times: the N rollouts go through the models
-        together, one call per step. ``context`` (M, 3, 72, 96) are the last real frames before
-        the rollout, for rewards that read earlier frames (the sparse classifier's stacks).
-        ``on_frames(k, frames)`` sees the decoded frames (N, 3, 72, 96) of step k.
+        ``latent`` has batch 1. All N rollouts advance together, one batched model call per
+        step. With ``share_prefixes`` (default: the config's) a state reached by the same
+        action prefix in several sequences is imagined once and its reward shared (the
+        appendix's sequences all start with the same turns: about 40% of the N x K frames are
+        distinct); the result is the same as imagining every rollout separately.
+        ``context`` (M, 3, 72, 96) are the last real frames before the rollout, for rewards
+        that read earlier frames (the sparse classifier's stacks). ``on_frames(k, frames)``
+        sees the decoded frames (N, 3, 72, 96) of every sequence at step k.
         """
         num, steps, _ = sequences.shape
-        seq = sequences.to(self.device)
-        latent = latent.repeat(num)
+        share = self.config.share_prefixes if share_prefixes is None else share_prefixes
+        tree = prefix_tree(sequences) if share else None
         history = None
         if self.history_frames > 0:
             if context is None or len(context) == 0:
@@ -381,14 +413,22 @@ class MPCPlanner:
                     f"this reward reads {self.history_frames} earlier frames; pass the real "
                     "frames before the rollout as context"
                 )
-            history = context[None].expand(num, *context.shape)
+            history = context[None]
         rewards = torch.empty(num, steps, dtype=torch.float32, device=self.device)
+        everyone = torch.arange(num, device=self.device)
         for k in range(steps):  # a loop over time; every rollout advances together
-            latent = self.dynamics.next(latent, seq[:, k])
+            if tree is None:
+                parents = torch.zeros_like(everyone) if k == 0 else everyone
+                actions, members = sequences[:, k], everyone
+            else:
+                parents, actions, members = (t.to(self.device) for t in tree[k])
+            latent = self.dynamics.next(latent[parents], actions.to(self.device))
             frames = self.dynamics.decode(latent)[:, None]
             if on_frames is not None:
-                on_frames(k, frames[:, 0])
-            rewards[:, k] = self.reward.rewards(frames, history)[:, 0].float()
+                on_frames(k, frames[members, 0])
+            if history is not None:
+                history = history[parents]
+            rewards[:, k] = self.reward.rewards(frames, history)[:, 0].float()[members]
             if history is not None:
                 history = torch.cat([history, frames], dim=1)[:, -self.history_frames :]
         return rewards.cpu()

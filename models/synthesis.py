@@ -60,7 +60,7 @@ import torch
 from models.configs import from_dict, to_dict
 from models.data import TrajectorySource
 from models.frames import to_tensor, to_uint8
-from models.mpc import autocast, resolve_device, resolve_precision
+from models.mpc import autocast, history_frames, resolve_device, resolve_precision
 from models.training import Callback
 
 OBJECTIVES = ("random", "max_reward", "min_reward", "reward_uncertainty")
@@ -99,6 +99,8 @@ class SynthesisConfig:
     """'float32', 'bfloat16' (autocast) or 'auto' (bf16 on CUDA and on CPUs with native bf16)."""
     channels_last: bool = True
     """Put the models' convolutions in channels-last memory format (faster on this CPU)."""
+    num_threads: int = 0
+    """CPU intra-op threads (0: PyTorch's default; 1 is often faster on a busy shared box)."""
 
     def validate(self) -> None:
         """Raise ValueError naming the bad setting."""
@@ -217,7 +219,8 @@ class Query:
     """JSON-able: query_id, objective, dynamics_version, reward_version, start_state
     {trajectory, prefix_frames}, seed, batch {index, position, prefix_frames, trajectories},
     optimiser {name, steps, learning_rate}, initial_objective_value, final_objective_value,
-    objective_description, clip_frames, device, precision, torch_version, config."""
+    objective_description, clip_frames, device, precision, torch_version, num_threads,
+    config."""
 
 
 def model_version(model: Any) -> str | None:
@@ -350,7 +353,8 @@ def synthesize_batch(
     past = torch.as_tensor(np.stack([p[1] for p in prefixes]), device=device).reshape(
         len(prefixes), -1, 2
     )
-    history = obs[:, -4:]  # for rewards over stacks of frames (the sparse classifier)
+    # Real frames before the clip, for rewards over stacks of frames (the sparse classifier).
+    history = obs[:, -max(history_frames(reward), 1) :]
     with torch.no_grad(), autocast(device, precision):
         latent = dynamics.encode(obs, past).detach()
 
@@ -432,6 +436,7 @@ def synthesize_batch(
             "device": device.type,
             "precision": precision,
             "torch_version": torch.__version__,
+            "num_threads": torch.get_num_threads(),
             "config": config_dict,
         }
         queries.append(
@@ -466,6 +471,8 @@ def synthesize(
     'random'), like the training jobs' callbacks.
     """
     config.validate()
+    if config.num_threads:
+        torch.set_num_threads(config.num_threads)
     source = as_trajectory_source(start_states)
     batches = plan_batches(config, source)
     steps = 0 if config.objective == "random" else config.optimiser_steps
