@@ -121,8 +121,10 @@ def _nav(who: Principal) -> list[dict[str, str]]:
         items.append({"href": "/sketch", "label": "Sketch", "page": "sketch"})
     if who.can(P.dashboard):
         items.append({"href": "/admin", "label": "Dashboard", "page": "admin"})
+    if who.can(P.users_manage):
+        items.append({"href": "/admin/users", "label": "Users", "page": "admin-users"})
     if who.can(P.account):
-        items.append({"href": "/tokens", "label": "API tokens", "page": "tokens"})
+        items.append({"href": "/tokens", "label": "Account", "page": "tokens"})
     return items
 
 
@@ -155,6 +157,7 @@ def render(
             "csrf_token": csrf,
             "page_data": {"user": user, **(data or {})},
             "admin_sections": ADMIN_SECTIONS,
+            "can_manage_users": who is not None and who.can(P.users_manage),
             **context,
         },
     )
@@ -230,6 +233,7 @@ def home(
             )
             or 0
         )
+    data["has_password"] = who.user.password_hash is not None
     return render(
         request,
         who,
@@ -256,9 +260,13 @@ def tokens_page(
         who,
         "tokens.html",
         "tokens",
-        title="API tokens",
-        data={"scopes": scopes_for_role(who.user.role)},
+        title="Account and API tokens",
+        data={
+            "scopes": scopes_for_role(who.user.role),
+            "has_password": who.user.password_hash is not None,
+        },
         can={p.name: who.can(p) for p in P},
+        has_password=who.user.password_hash is not None,
     )
 
 
@@ -455,4 +463,22 @@ def admin_contractors(request: Request, settings: SettingsDep, who: Operator) ->
             "default_cap_hours": settings.welfare_daily_hours_cap or None,
             "break_minutes": settings.welfare_break_minutes,
         },
+    )
+
+
+@router.get("/admin/users", response_class=HTMLResponse)
+def admin_users(
+    request: Request, who: Annotated[Principal, Depends(require(P.users_manage))]
+) -> HTMLResponse:
+    """Admins: create accounts, change roles, deactivate, hand out one-time login links."""
+    from backend.tables import Role
+
+    return render(
+        request,
+        who,
+        "admin/users.html",
+        "admin-users",
+        title="Users",
+        data={"roles": [r.value for r in Role]},
+        section="/admin/users",
     )

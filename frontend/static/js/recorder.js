@@ -54,7 +54,10 @@ export class WasdRecorder extends HTMLElement {
 
     this.view.addEventListener("focus", () => this.onFocus());
     this.view.addEventListener("blur", () => this.onBlur());
-    this.view.addEventListener("pointerdown", () => this.view.focus());
+    this.view.addEventListener("pointerdown", () => {
+      this.view.focus();
+      if (!this.ws) this.connect(); // reconnect after a drop, focus or not
+    });
     this.view.addEventListener("keydown", (e) => this.onKey(e, true));
     this.view.addEventListener("keyup", (e) => this.onKey(e, false));
     window.addEventListener("blur", () => this.releaseAll());

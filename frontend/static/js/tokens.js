@@ -36,3 +36,17 @@ form.addEventListener("submit", async (event) => {
   } catch (error) { showError(errorBox, error); }
 });
 list().catch((error) => showError(errorBox, error));
+
+const passwordForm = document.querySelector("[data-password-form]");
+passwordForm?.addEventListener("submit", async (event) => {
+  event.preventDefault();
+  const errorNode = document.querySelector("[data-password-error]");
+  showError(errorNode, null);
+  const body = {new_password: passwordForm.new_password.value};
+  if (passwordForm.current_password) body.current_password = passwordForm.current_password.value;
+  try {
+    await api("/api/v1/me/password", {method: "POST", body});
+    passwordForm.reset();
+    document.querySelector("[data-password-done]").hidden = false;
+  } catch (error) { showError(errorNode, error); }
+});
