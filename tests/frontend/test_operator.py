@@ -200,11 +200,21 @@ def test_every_dashboard_page_renders(site: Site, data: dict, pages) -> None:
             page.click("[data-dataset-row] button")  # the newest: its split
             page.wait_for_selector("[data-dataset-split]")
         elif name == "admin-rounds":
+            page.wait_for_selector("[data-round-row]")  # the fixture's round of clips
             page.select_option("[data-round-objective]", "max_reward")
-            page.fill("[data-round-clips]", "5")
-            page.select_option("[data-round-models]", [str(v) for v in data["models"].values()][:2])
+            page.fill("[data-round-clips]", "2")
+            page.select_option("[data-round-preset]", "tiny")
             page.click("[data-round-create]")
-            page.wait_for_selector("[data-round-row]:nth-child(2)")  # the fixture's and this
+            page.wait_for_selector("[data-round-job]")
+            job_id = page.get_attribute("[data-round-job]", "data-round-job")
+            job = site.api("otto").get(f"/api/v1/jobs/{job_id}").json()
+            assert (
+                job["kind"] == "synthesize_queries" and job["config"]["objective"] == "max_reward"
+            )
+            assert job["config"]["reward_model_id"] == data["models"]["reward"]
+            site.api("otto").post(
+                f"/api/v1/jobs/{job_id}/cancel"
+            )  # the job itself is not tested here
         page.wait_for_load_state("networkidle")
         assert_fits_width(page)
         assert_no_console_errors(page)

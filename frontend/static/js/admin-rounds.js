@@ -1,13 +1,17 @@
-// Query rounds: create, watch them fill the sketch queue, see how many are sketched.
+// Query rounds: launch the synthesis of a round, watch it, see its clips get sketched.
 import {api, el, every, showError} from "./api.js";
 
 const form = document.querySelector("[data-round-form]");
 const errorBox = document.querySelector("[data-round-error]");
 
-async function models() {
-  const page = await api("/api/v1/models?limit=200");
-  form.querySelector("[data-round-models]").replaceChildren(...page.items.map((m) =>
-    el("option", {value: m.id}, `#${m.id} ${m.kind} ${m.name || m.preset || ""}`)));
+async function choices() {
+  const [dyn, rew, datasets] = await Promise.all([
+    api("/api/v1/models?kind=dynamics&limit=200"), api("/api/v1/models?kind=reward&limit=200"),
+    api("/api/v1/datasets?limit=200")]);
+  form.dynamics_model_id.replaceChildren(...dyn.items.map((m) => el("option", {value: m.id}, `#${m.id} ${m.name || m.preset}`)));
+  form.reward_model_id.append(...rew.items.map((m) => el("option", {value: m.id}, `#${m.id} ${m.name || m.preset}`)));
+  form.dataset_id.append(...datasets.items.map((d) => el("option", {value: d.id}, `#${d.id} ${d.name}`)));
+  if (rew.items.length) form.reward_model_id.value = rew.items[0].id;
 }
 
 function bar(done, total) {
@@ -17,23 +21,40 @@ function bar(done, total) {
 }
 
 async function list() {
-  const page = await api("/api/v1/rounds?limit=100");
-  document.querySelector("[data-round-rows]").replaceChildren(...page.items.map((r) => el("tr", {"data-round-row": r.id},
+  const [rounds, jobs] = await Promise.all([
+    api("/api/v1/rounds?limit=100"),
+    api("/api/v1/jobs?kind=synthesize_queries&status=queued&status=running&status=cancelling&limit=50")]);
+  document.querySelector("[data-round-rows]").replaceChildren(...rounds.items.map((r) => el("tr", {"data-round-row": r.id},
     el("td", {}, `#${r.id}`), el("td", {}, r.objective), el("td", {class: "small"}, r.model_ids.map((i) => `#${i}`).join(" ") || "–"),
     el("td", {}, bar(r.clips_published, r.n_clips)), el("td", {}, bar(r.sketches, r.clips_published)),
-    el("td", {}, r.job_id ? el("a", {href: `/admin/jobs/${r.job_id}`}, `#${r.job_id}`) : "–"))));
+    el("td", {}, r.job_id ? el("a", {href: `/admin/jobs/${r.job_id}`}, `#${r.job_id}`) : "–"),
+    el("td", {class: "small"}, r.notes || ""))));
+  const rows = await Promise.all(jobs.items.map((j) => api(`/api/v1/jobs/${j.id}?log_lines=0&metric_points=0`)));
+  document.querySelector("[data-synthesis-rows]").replaceChildren(...(rows.length ? rows.map((j) => el("tr", {"data-synthesis-row": j.id},
+    el("td", {}, el("a", {href: `/admin/jobs/${j.id}`}, `#${j.id}`)), el("td", {}, j.config.objective),
+    el("td", {class: "num"}, j.config.num_queries), el("td", {}, el("span", {class: `pill ${j.status}`}, j.status)),
+    el("td", {}, bar(j.progress.step, j.progress.total_steps || 0))))
+    : [el("tr", {}, el("td", {colspan: 5, class: "muted"}, "Nothing being synthesised."))]));
 }
 
 form.addEventListener("submit", async (event) => {
   event.preventDefault();
   showError(errorBox, null);
+  const config = {
+    preset: form.preset.value, objective: form.objective.value,
+    num_queries: Number(form.num_queries.value), dynamics_model_id: Number(form.dynamics_model_id.value),
+    notes: form.notes.value,
+  };
+  if (form.reward_model_id.value) config.reward_model_id = Number(form.reward_model_id.value);
+  if (form.dataset_id.value) config.dataset_id = Number(form.dataset_id.value);
   try {
-    await api("/api/v1/rounds", {method: "POST", body: {
-      objective: form.objective.value, n_clips: Number(form.n_clips.value), notes: form.notes.value,
-      model_ids: [...form.model_ids.selectedOptions].map((o) => Number(o.value)),
-    }});
+    const job = await api("/api/v1/jobs", {method: "POST", body: {kind: "synthesize_queries", config}});
+    const note = document.querySelector("[data-round-launched]");
+    note.replaceChildren("Synthesis job ", el("a", {href: `/admin/jobs/${job.id}`, "data-round-job": job.id}, `#${job.id}`),
+      " launched; the round appears below when its clips are published.");
+    note.hidden = false;
     await list();
   } catch (error) { showError(errorBox, error); }
 });
-models().catch((error) => showError(errorBox, error));
-every(5000, list);
+choices().catch((error) => showError(errorBox, error));
+every(3000, list);
