@@ -65,6 +65,14 @@ def test_contractor_home_says_what_to_do_next(pages) -> None:
     assert_fits_width(page)
     assert_no_console_errors(page)
     screenshot(page, "home-contractor")
+    page.click(S["task_record"])
+    assert page.get_attribute(S["body"], "data-page") == "record-choose"
+    assert page.locator("[data-variant-link]").count() == 6
+    assert_fits_width(page)
+    assert_no_console_errors(page)
+    screenshot(page, "record-choose")
+    page.click("[data-variant-link=cliff-small]")
+    assert page.get_attribute(S["body"], "data-page") == "record"
 
 
 def test_contractor_is_refused_the_dashboard(pages) -> None:
