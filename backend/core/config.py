@@ -135,6 +135,13 @@ class Settings(BaseSettings):
         description="After SIGTERM, how long a cancelled job's subprocess may take to exit "
         "before it gets SIGKILL.",
     )
+    job_nice: int = Field(
+        10,
+        ge=0,
+        le=19,
+        description="Niceness of job subprocesses: on a machine that also serves teleop (the "
+        "embedded mode) training must not take CPU from the 60 Hz arena.",
+    )
     worker_gpus: int | None = Field(
         None,
         ge=0,

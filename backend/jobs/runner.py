@@ -20,6 +20,7 @@ promote its outputs (model rows, clips) and marks the job succeeded: all of it o
 
 from __future__ import annotations
 
+import functools
 import json
 import logging
 import os
@@ -191,7 +192,7 @@ class JobRunner:
                 stderr=subprocess.STDOUT,
                 env=subprocess_env(self.settings, direct=direct),
                 start_new_session=True,  # own process group: cancel reaches torchrun's children
-                preexec_fn=_child_setup,
+                preexec_fn=functools.partial(_child_setup, self.settings.job_nice),
             )
         finally:
             out.close()
@@ -392,7 +393,9 @@ class JobRunner:
         return Outcome(JobStatus.queued)
 
 
-def _child_setup() -> None:
+def _child_setup(nice: int) -> None:
     # Runs in the child between fork and exec. torchrun gets SIGTERM (it then stops its own
     # workers); a direct job gets it too and backend.jobs.run upgrades it to SIGKILL.
     die_with_parent(signal.SIGTERM)
+    if nice:
+        os.nice(nice)

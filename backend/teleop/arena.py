@@ -7,11 +7,12 @@ rather than threads; the web process only relays bytes.
 
 The loop, at ``teleop_tick_hz`` (60):
 
-1. Wait for the next session's tick, reading input messages meanwhile (each only replaces
-   the session's held keys: the latest input wins). Sessions tick at the same rate but at
-   staggered phases within the period, so the process steps one session at a time, evenly
-   spread, instead of all of them in a burst: a session's frame then never waits behind
-   everyone else's step, which keeps input-to-frame latency near half a period.
+1. Wait for the next slot, reading input messages meanwhile (each only replaces the
+   session's held keys: the latest input wins). Sessions tick at the same rate but in
+   ``SLOTS`` phases spread over the period (each new session joins the emptiest), so a
+   session's frame waits behind a quarter of the others' steps rather than all of them
+   (input-to-frame latency stays near half a period), while the process still wakes only
+   ``SLOTS`` times per period (each wake-up costs a context switch).
 2. For the due session: turn its held keys into an action with its seeded
    ``sim.controls.Controller``, step its arena once, record the step (action, keys, input
    seq, info, frame), encode the frame as JPEG and send it to the web process, which keeps
@@ -32,6 +33,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import queue as queue_module
 import secrets
@@ -52,6 +54,7 @@ from backend.teleop.protocol import INPUT, FrameHeader, encode_frame
 log = logging.getLogger("request3d.teleop")
 
 MAX_STORE_TRIES = 5
+SLOTS = 4  # tick phases per period
 
 
 def _seed() -> int:
@@ -92,6 +95,7 @@ class Session:
     episodes: int = 0
     episode: Episode | None = None
     next_tick: float = 0.0
+    slot: int = 0
 
 
 class Storage(threading.Thread):
@@ -196,7 +200,7 @@ class Arena:
         self.stopping = False
         self.config: dict[str, Any] = {}
         self.period = 1.0 / 60.0
-        self.opened = 0
+        self.origin = time.monotonic()
 
     # -- plumbing -----------------------------------------------------------------------
 
@@ -269,11 +273,11 @@ class Arena:
             env=env,
             controller=Controller(0),
         )
-        # Spread the sessions' phases over the period (golden-ratio sequence: every new
-        # phase falls in the largest gap, about).
-        self.opened += 1
-        phase = (self.opened * 0.6180339887498949) % 1.0
-        session.next_tick = time.monotonic() + self.period * (1.0 + phase)
+        taken = [0] * SLOTS
+        for other in self.sessions.values():
+            taken[other.slot] += 1
+        session.slot = taken.index(min(taken))
+        session.next_tick = self._on_grid(session, time.monotonic() + self.period / 2)
         self.sessions[sid] = session
         self._start_episode(session)
 
@@ -378,8 +382,14 @@ class Arena:
         else:
             self._step(session, late=late)
         session.next_tick += self.period
-        if time.monotonic() - session.next_tick > self.period:
-            session.next_tick = time.monotonic() + self.period  # skip what we missed; no burst
+        if time.monotonic() - session.next_tick > self.period:  # skip what we missed; no burst
+            session.next_tick = self._on_grid(session, time.monotonic())
+
+    def _on_grid(self, session: Session, after: float) -> float:
+        """The session's first tick time after ``after`` (its slot on the common grid)."""
+        offset = session.slot * self.period / SLOTS
+        n = math.floor((after - self.origin - offset) / self.period) + 1
+        return self.origin + offset + n * self.period
 
     def run(self) -> None:
         """Run until the web process closes the socket or SIGTERM arrives."""
