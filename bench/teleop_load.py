@@ -5,9 +5,10 @@ then for ``--seconds`` every client changes its held keys every 100-300 ms as a 
 and records, per frame, when it arrived. Reported per N:
 
 - late ticks: frames that arrived more than one tick period (16.7 ms) after their place on
-  the episode's 60 Hz schedule (the schedule is anchored at the earliest-arriving frame of
-  the episode, so a constant network delay is not counted), plus ticks that never arrived
-  (steps missing because the client's latest-frame slot replaced them);
+  the 60 Hz schedule (anchored at the earliest-arriving frame of the previous second, so a
+  constant delay is not counted and one stall is counted once), plus steps the client
+  never got (replaced in its latest-frame slot), plus ticks that never ran on time (fewer
+  frames than N x seconds x 60 because the arena fell behind and skipped);
 - input-to-frame latency: from sending input ``seq`` to receiving the first frame whose
   header says it applied ``seq`` (or a later input); p50, p95, p99.
 
@@ -92,19 +93,23 @@ async def _client(url: str, token: str, warmup: float, seconds: float, seed: int
                 next_input = now + rng.uniform(0.1, 0.3)
             await asyncio.sleep(max(0.0, min(next_input, stop_at) - time.monotonic()))
         task.cancel()
-    # Lateness per episode against its 60 Hz schedule.
+    # Lateness per episode against its 60 Hz schedule, anchored at the best (earliest)
+    # arrival among the previous second's frames, so that one stall counts the frames it
+    # delayed, not every frame after it.
     late = on_time = missing = 0
     by_episode: dict[int, dict[int, float]] = {}
     for (episode, step), at in arrivals.items():
         by_episode.setdefault(episode, {})[step] = at
     for steps in by_episode.values():
-        anchor = min(at - step * PERIOD for step, at in steps.items())
-        for step, at in steps.items():
-            if at - (anchor + step * PERIOD) > PERIOD:
+        ordered = sorted(steps.items())
+        offsets = [at - step * PERIOD for step, at in ordered]
+        for i in range(len(ordered)):
+            window = offsets[max(0, i - 60) : i + 1]
+            if offsets[i] - min(window) > PERIOD:
                 late += 1
             else:
                 on_time += 1
-        first, last = min(steps), max(steps)
+        first, last = ordered[0][0], ordered[-1][0]
         missing += (last - first + 1) - len(steps)
     return {
         "late": late,
@@ -128,8 +133,9 @@ def _client_process(url: str, tokens: list[str], warmup: float, seconds: float, 
     q.put(results)
 
 
-def _cpu_seconds(pid: int) -> float:
-    """User + system CPU seconds of a process and its live descendants (Linux /proc)."""
+def _cpu_seconds(pid: int, *, own: bool = False) -> float:
+    """User + system CPU seconds of a process and its live descendants (Linux /proc);
+    with ``own``, of the process alone."""
     ticks = os.sysconf("SC_CLK_TCK")
     children: dict[int, list[int]] = {}
     stats: dict[int, float] = {}
@@ -142,6 +148,8 @@ def _cpu_seconds(pid: int) -> float:
             continue
         children.setdefault(int(fields[1]), []).append(int(entry))
         stats[int(entry)] = (int(fields[11]) + int(fields[12])) / ticks
+    if own:
+        return stats.get(pid, 0.0)
     total, todo = 0.0, [pid]
     while todo:
         p = todo.pop()
@@ -166,25 +174,33 @@ def run_level(
         w.start()
     time.sleep(warmup)
     cpu_start, wall_start = _cpu_seconds(server_pid), time.monotonic()
+    web_start = _cpu_seconds(server_pid, own=True)
     time.sleep(seconds)
-    server_cpu = (_cpu_seconds(server_pid) - cpu_start) / (time.monotonic() - wall_start)
+    elapsed = time.monotonic() - wall_start
+    server_cpu = (_cpu_seconds(server_pid) - cpu_start) / elapsed
+    web_cpu = (_cpu_seconds(server_pid, own=True) - web_start) / elapsed
     results = [r for _ in workers for r in q.get(timeout=warmup + seconds + 120)]
     for w in workers:
         w.join()
-    late = sum(r["late"] + r["missing"] for r in results)
-    total = sum(r["late"] + r["on_time"] + r["missing"] for r in results)
+    # Ticks that did not happen on time: frames late or dropped, and ticks that never ran
+    # because the arena fell behind (fewer frames than n x seconds x 60).
+    expected = int(len(tokens) * seconds * 60)
+    received = sum(r["late"] + r["on_time"] + r["missing"] for r in results)
+    late = sum(r["late"] + r["missing"] for r in results) + max(0, expected - received)
+    total = max(expected, received)
     lat = np.array([x for r in results for x in r["latencies"]]) * 1e3
     return {
         "clients": len(tokens),
-        "ticks": total,
+        "ticks": received,
         "late_fraction": late / total if total else 1.0,
         "missing": sum(r["missing"] for r in results),
-        "expected_ticks": int(len(tokens) * seconds * 60),
+        "expected_ticks": expected,
         "p50": float(np.percentile(lat, 50)) if len(lat) else float("nan"),
         "p95": float(np.percentile(lat, 95)) if len(lat) else float("nan"),
         "p99": float(np.percentile(lat, 99)) if len(lat) else float("nan"),
         "inputs": len(lat),
         "server_cores": server_cpu,
+        "web_cores": web_cpu,
         "client_cores": sum(r["client_cpu"] for r in results) / (warmup + seconds),
         "load": (load_before, os.getloadavg()[0]),
     }
@@ -250,7 +266,8 @@ def main() -> None:
         run_level(url, tokens[:procs], 2.0, 1.0, 1, server.process.pid)
         print(
             "| contractors | late ticks | p50 ms | p95 ms | p99 ms | frames received "
-            "| server CPU (cores) | server CPU ms per frame | client CPU (cores) | load avg |"
+            "| server CPU (cores): web + arenas | server CPU ms per frame | client CPU (cores) "
+            "| load avg |"
         )
         print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
         for n in levels:
@@ -262,7 +279,9 @@ def main() -> None:
             print(
                 f"| {n} | {r['late_fraction'] * 100:.2f}% | {r['p50']:.1f} | {r['p95']:.1f} "
                 f"| {r['p99']:.1f} | {r['ticks']} of {r['expected_ticks']} "
-                f"| {r['server_cores']:.2f} | {per_frame:.2f} | {r['client_cores']:.2f} "
+                f"| {r['server_cores']:.2f}: {r['web_cores']:.2f} + "
+                f"{r['server_cores'] - r['web_cores']:.2f} | {per_frame:.2f} "
+                f"| {r['client_cores']:.2f} "
                 f"| {r['load'][0]:.1f} → {r['load'][1]:.1f} |",
                 flush=True,
             )
