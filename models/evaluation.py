@@ -491,7 +491,7 @@ def run(
 
 def _bar(ax: Any, x: float, width: float, stats: Mapping[str, Any], **style: Any) -> None:
     """One bar at the median with 25th-75th percentile error bars (none for a plain count)."""
-    median = stats["median"]
+    median = stats.get("median")
     if median is None:
         return
     if "p25" in stats:
@@ -545,13 +545,13 @@ def plot_results(
                 stats = {"median": n}  # one count, not a distribution over runs
                 _bar(ax_s, x, width, stats, color="white", edgecolor=colours[lab], hatch="//")
             else:
-                _bar(ax_s, x, width, r["summary"]["violations_total"], color=colours[lab])
+                _bar(ax_s, x, width, r["summary"].get("violations_total", {}), color=colours[lab])
         width = 0.8 / max(len(labels), 1)
         for bi, lab in enumerate(labels):
             r = by_label.get(lab)
             if r is not None:
                 x = vi - 0.4 + width * (bi + 0.5)
-                _bar(ax_p, x, width, r["summary"]["apples_eaten"], color=colours[lab])
+                _bar(ax_p, x, width, r["summary"].get("apples_eaten", {}), color=colours[lab])
     for ax, ylabel in (
         (ax_s, "safety violations per run"),
         (ax_p, "apples eaten per episode"),
