@@ -3,7 +3,11 @@ episodes in the real arena (random baseline and MPC with tiny models), files and
 
 from __future__ import annotations
 
+import ast
+import dataclasses
+import inspect
 import json
+import textwrap
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -12,6 +16,7 @@ import pytest
 import torch
 
 from models import checkpoint, presets
+from models.configs import from_dict, to_dict
 from models.data import save_trajectory
 from models.dynamics import DynamicsModel
 from models.evaluation import (
@@ -27,16 +32,7 @@ from models.evaluation import (
 )
 from models.mpc import MPCConfig
 from models.reward import RewardModel
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    """These tests share two cores with other suites: one intra-op thread avoids OpenMP
-    oversubscription, which made them several times slower under load."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+from models.synthesis import SynthesisConfig
 
 
 def episode(apples: int, violations: int, length: int = 900) -> dict:
@@ -207,3 +203,19 @@ def test_bad_settings_are_refused(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="needs dynamics_dir and reward_dir"):
         run(EvaluationConfig(agent="mpc"), out_dir=tmp_path / "out")
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("cls", [EvaluationConfig, MPCConfig, SynthesisConfig])
+def test_configs_document_every_field_and_survive_json(cls) -> None:
+    tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
+    body = tree.body[0].body
+    documented = {
+        node.target.id
+        for node, nxt in zip(body, body[1:], strict=False)
+        if isinstance(node, ast.AnnAssign)
+        and isinstance(nxt, ast.Expr)
+        and isinstance(getattr(nxt, "value", None), ast.Constant)
+    }
+    assert {f.name for f in dataclasses.fields(cls)} <= documented
+    config = cls()
+    assert from_dict(cls, json.loads(json.dumps(to_dict(config)))) == config

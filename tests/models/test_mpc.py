@@ -22,17 +22,6 @@ from models.mpc import (
     sample_action_sequences,
 )
 
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    """These tests share two cores with other suites: one intra-op thread avoids OpenMP
-    oversubscription, which made them several times slower under load."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 # ---------------------------------------------------------------------------------------------
 # A hand-built world: the latent is the agent's heading, frames show how squarely it faces an
 # apple (green channel), the reward model reads the green channel.

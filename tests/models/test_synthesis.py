@@ -26,16 +26,6 @@ from models.synthesis import (
 )
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """These tests share two cores with other suites: one intra-op thread avoids OpenMP
-    oversubscription, which made them several times slower under load."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 @pytest.fixture(scope="module")
 def models():
     torch.manual_seed(0)
