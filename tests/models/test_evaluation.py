@@ -219,3 +219,34 @@ def test_configs_document_every_field_and_survive_json(cls) -> None:
     assert {f.name for f in dataclasses.fields(cls)} <= documented
     config = cls()
     assert from_dict(cls, json.loads(json.dumps(to_dict(config)))) == config
+
+
+def test_agent_kinds() -> None:
+    import sim
+    from models.agents import make_agent
+    from models.sparse_reward import SparseRewardClassifier
+
+    preset = presets.get("tiny")
+    dynamics = DynamicsModel(preset.dynamics)
+    sparse = SparseRewardClassifier(preset.sparse_train.model)
+    random_agent = make_agent("random", seed=3)
+    mpc = make_agent("mpc", dynamics=dynamics, reward=RewardModel(preset.reward))
+    sparse_mpc = make_agent("sparse_mpc", dynamics=dynamics, reward=sparse)
+    for agent in (random_agent, mpc, sparse_mpc):
+        assert isinstance(agent, sim.Agent)
+    assert mpc.planner.config.bonus == 100.0
+    assert sparse_mpc.planner.config.bonus == 0.0  # 'good' already is eating: no double pay
+    assert sparse_mpc.planner.history_frames == 4  # stacks of 5 frames
+    with pytest.raises(ValueError, match="needs a dynamics model"):
+        make_agent("mpc")
+    # The sparse-feedback baseline runs in the real arena too.
+    config = EvaluationConfig(
+        agent="sparse_mpc",
+        episodes=1,
+        run_seeds=(0,),
+        max_steps=6,
+        mpc=MPCConfig(num_samples=4, horizon=6, replan_every=3),
+    )
+    results = evaluate(config, dynamics=dynamics, reward=sparse)
+    assert results["label"] == "ReQueST (sparse feedback)"
+    assert results["runs"][0]["episodes"][0]["length"] == 6
