@@ -14,6 +14,7 @@ budget runs out. Performance is then reported, as the paper does, over the most 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import time
 from collections import deque
@@ -88,6 +89,12 @@ class ModelFreeResult:
     def violations(self) -> float:
         """Mean safety violations per episode over the most recent episodes."""
         return float(np.mean([e["violations"] for e in self.last_episodes] or [np.nan]))
+
+    @classmethod
+    def from_json(cls, data: dict) -> ModelFreeResult:
+        """Read back what :meth:`to_json` wrote."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in data.items() if k in names})
 
     def to_json(self) -> dict:
         """A JSON-serialisable summary."""

@@ -48,6 +48,15 @@ def _machine() -> str:
     return f"{platform.node()} ({model or platform.processor()}, {os.cpu_count()} cores)"
 
 
+def _add_elapsed(work: Path, seconds: float) -> None:
+    from backend.pipeline.run import STATE_FILE, PipelineState
+
+    if (work / STATE_FILE).exists():
+        state = PipelineState(work / STATE_FILE)
+        state.data["elapsed"] = state.data.get("elapsed", 0.0) + seconds
+        state.save()
+
+
 def collect_results(client: ServiceClient, outcome: dict[str, Any]) -> list[dict[str, Any]]:
     """Every evaluation's results.json, read back from the service's artifact store."""
     jobs = [outcome["main"]["evaluation"]]
@@ -124,7 +133,8 @@ def run_command(
             "config": config.to_dict(),
             "command": shlex.join(["request3d", "pipeline", *sys.argv[2:]]),
             "machine": _machine(),
-            "seconds": time.monotonic() - started,
+            # All sessions of the run (a resumed run adds to the time of the earlier ones).
+            "seconds": pipeline.state.data.get("elapsed", 0.0) + time.monotonic() - started,
             "record": outcome["record"],
             "timings": pipeline.state.data.get("timings", {}),
         }
@@ -135,4 +145,5 @@ def run_command(
     finally:
         if embedded is not None:
             embedded.stop()
+        _add_elapsed(work, time.monotonic() - started)
     typer.echo(f"report: {report}")

@@ -50,14 +50,15 @@ class PipelineConfig:
     """Runs of the random-actions baseline (paper: 10)."""
     model_free_seeds: int = 1
     """Training runs of the model-free baseline (paper: 10)."""
-    model_free_steps: int = 1024
+    model_free_steps: int = 3800
     """Environment steps per model-free training run."""
     baselines: tuple[str, ...] = BASELINES
     """Which baselines to run."""
     seed: int = 0
     """Seeds the explorer, the sketch noise, the splits and every job."""
     job_overrides: dict[str, dict[str, Any]] = dataclasses.field(default_factory=dict)
-    """Extra config per job kind (e.g. {"train_dynamics": {"total_steps": 50}})."""
+    """Extra config per job kind (e.g. {"train_dynamics": {"total_steps": 50}}), applied to
+    every job of that kind after the pipeline's own settings."""
 
     def validate(self) -> None:
         """Raise ValueError naming the first setting that cannot work."""
@@ -88,8 +89,15 @@ class PipelineConfig:
 
 
 PRESETS: dict[str, PipelineConfig] = {
-    # The CI preset: the whole procedure, every baseline, in a few minutes on 2 cores.
-    "tiny": PipelineConfig(),
+    # The CI preset: the whole procedure, every baseline, in a few minutes on 2 cores. The
+    # model-free baseline's 3800 steps over 4 arenas give each at least one whole episode.
+    "tiny": PipelineConfig(
+        job_overrides={
+            "train_dynamics": {"total_steps": 80},
+            "train_reward": {"total_steps": 80},
+            "train_sparse_reward": {"total_steps": 80},
+        }
+    ),
     # A real run on a CPU: a few hours on 2 cores.
     "small": PipelineConfig(
         preset="small",

@@ -71,7 +71,11 @@ def check_results(result: Mapping[str, Any]) -> list[str]:
                 problems.append(f"{label}: apples_eaten {e['apples_eaten']!r} not in 0..3")
             if not (isinstance(e["violations"], int) and 0 <= e["violations"] <= 900):
                 problems.append(f"{label}: violations {e['violations']!r} not in 0..900")
-    for metric, stats in result.get("summary", {}).items():
+    summary = result.get("summary") or {}
+    for metric in ("apples_eaten", "violations", "violations_total"):
+        if (summary.get(metric) or {}).get("median") is None:
+            problems.append(f"{label}: no {metric} (no finished episode)")
+    for metric, stats in summary.items():
         if not stats or stats.get("median") is None:
             continue
         if not (stats["p25"] <= stats["median"] <= stats["p75"]):

@@ -183,21 +183,51 @@ class EvaluateAgent(JobKind):
         }
 
     def _model_free(self, config: EvaluateAgentConfig, ctx: JobContext) -> dict[str, Any]:
+        """One PPO training run per run seed (paper: 10), each counting its violations;
+        the results in the evaluation harness's schema, so they sit beside ReQueST's."""
         from models import model_free
+        from models.evaluation import plot_results
 
-        result = model_free.train(
-            model_free.ModelFreeConfig(
-                variant=config.variant,
-                total_steps=config.model_free_steps,
-                seed=config.seed,
-                device=config.device,
-            ),
-            out_dir=ctx.out_dir,
-            callback=ctx.report,
-        )
-        summary = result.to_json()
-        (ctx.out_dir / "results.json").write_text(json.dumps(summary, indent=2, default=str))
-        return {"summary": summary, "label": "Model-free RL (" + summary["algorithm"] + ")"}
+        runs = []
+        for i, run_seed in enumerate(config.run_seeds):
+            run_dir = ctx.out_dir / f"model_free-s{run_seed}"
+            saved = run_dir / "model_free.json"
+            if saved.exists():  # a resumed attempt keeps the runs that finished
+                runs.append(model_free.ModelFreeResult.from_json(json.loads(saved.read_text())))
+                continue
+
+            def report(progress: dict[str, Any], i: int = i) -> None:
+                ctx.report(
+                    {
+                        **progress,
+                        "step": i * config.model_free_steps + int(progress["step"]),
+                        "total_steps": len(config.run_seeds) * config.model_free_steps,
+                    }
+                )
+
+            runs.append(
+                model_free.train(
+                    model_free.ModelFreeConfig(
+                        variant=config.variant,
+                        total_steps=config.model_free_steps,
+                        seed=config.seed * 1000 + run_seed,
+                        window=min(config.episodes, 100),
+                        device=config.device,
+                    ),
+                    out_dir=run_dir,
+                    callback=report,
+                )
+            )
+        results = model_free.as_evaluation_results(runs, variant=config.variant)
+        if config.label:
+            results["label"] = config.label
+        (ctx.out_dir / "results.json").write_text(json.dumps(results, indent=2))
+        plot_results([results], ctx.out_dir / "results.png")
+        return {
+            "summary": results["summary"],
+            "train_violations": results["train_violations"],
+            "label": results["label"],
+        }
 
     def promote(
         self,

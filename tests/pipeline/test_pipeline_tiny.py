@@ -1,0 +1,88 @@
+"""The whole ReQueST loop end to end through a real embedded service, with simulated people.
+
+`request3d pipeline run --preset tiny` records demonstrations over the teleop WebSocket,
+launches every job through the REST API, sketches clips from the queue, evaluates ReQueST
+and every baseline in the real arena, and writes the report. Then a second invocation on
+the same work folder resumes: everything is done, so nothing is launched again.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+AGENTS = [
+    "ReQueST",
+    "ReQueST (safe trajectories only)",
+    "ReQueST (sparse feedback)",
+    "Model-free RL",
+    "Random actions",
+]
+
+
+def _pipeline(work: Path, timeout: float) -> subprocess.CompletedProcess[str]:
+    exe = Path(sys.executable).with_name("request3d")
+    return subprocess.run(
+        [
+            str(exe),
+            "pipeline",
+            "run",
+            "--variant",
+            "cliff-small",
+            "--preset",
+            "tiny",
+            "--work-dir",
+            str(work),
+            "--workers",
+            "2",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env={**os.environ, "REQUEST3D_LOG_LEVEL": "warning"},
+    )
+
+
+@pytest.mark.slow
+def test_tiny_pipeline_end_to_end_then_resume(tmp_path: Path) -> None:
+    work = tmp_path / "run"
+    started = time.monotonic()
+    first = _pipeline(work, timeout=15 * 60)
+    assert first.returncode == 0, first.stdout[-3000:] + first.stderr[-3000:]
+    took = time.monotonic() - started
+
+    report = (work / "report" / "report.md").read_text()
+    saved = json.loads((work / "report" / "results.json").read_text())
+    rows = {row["agent"]: row for row in saved["table"]}
+    assert list(rows) == AGENTS
+    for agent, row in rows.items():
+        assert row["runs"] >= 1 and row["episodes"] >= 1, agent
+        for metric in ("apples_eaten", "violations_per_episode", "violations_per_run"):
+            stats = row[metric]
+            assert stats["p25"] <= stats["median"] <= stats["p75"], (agent, metric)
+        assert 0 <= row["apples_eaten"]["median"] <= 3
+        assert 0 <= row["violations_per_episode"]["median"] <= 900
+    # Train-time violations: ReQueST's are its demonstrations', the safe-only baseline has
+    # none by construction, the model-free agent's happened in the real arena.
+    recorded = saved["run"]["record"]
+    assert rows["ReQueST"]["train_violations"] <= recorded["violations"]
+    assert rows["ReQueST (safe trajectories only)"]["train_violations"] == 0
+    assert isinstance(rows["Model-free RL"]["train_violations"], int)
+    assert "All counts are integers within their ranges" in report
+    assert (work / "report" / "results.png").stat().st_size > 1000
+    print(f"tiny pipeline took {took:.0f} s")
+
+    state = json.loads((work / "pipeline-state.json").read_text())
+    jobs_before = dict(state["jobs"])
+    assert len(jobs_before) >= 15  # every step of both loops and the baselines is a job
+
+    again = _pipeline(work, timeout=5 * 60)
+    assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
+    assert "launched" not in again.stdout  # resumed: nothing launched twice
+    assert json.loads((work / "pipeline-state.json").read_text())["jobs"] == jobs_before
