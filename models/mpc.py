@@ -473,7 +473,8 @@ class MPCPlanner:
         self, latent: Any, sequences: torch.Tensor, context: Any, plan: Plan
     ) -> list[Counterfactual]:
         # Re-imagine only the best few (a second, small batch) rather than keeping every frame
-        # of every rollout: 128 x 100 frames would be about 1 GB of float32.
+        # of every rollout: 128 x 100 frames would be about 1 GB of float32. Same model, same
+        # actions: the same frames, up to bf16 rounding in a differently sized batch.
         order = np.argsort(-plan.returns, kind="stable")[: self.config.counterfactuals]
         frames: list[torch.Tensor] = []
         with torch.inference_mode(), autocast(self.device, self.precision):
