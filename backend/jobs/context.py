@@ -92,14 +92,15 @@ class JobContext:
         if self._events is None:
             self.attempt_dir.mkdir(parents=True, exist_ok=True)
             self._events = (self.attempt_dir / EVENTS_FILE).open("a", buffering=1)
+        total = event.get("total_steps")
         record = {
             "type": "progress",
             "at": time.time(),
             "step": int(event.get("step", 0)),
-            "total_steps": event.get("total_steps"),
-            "metrics": _finite(event.get("metrics") or {}),
+            "total_steps": None if total is None else int(total),
+            "metrics": jsonable(dict(event.get("metrics") or {})),
         }
-        self._events.write(json.dumps(record) + "\n")
+        self._events.write(json.dumps(record, default=str) + "\n")
 
     def log(self, message: str) -> None:
         """A line for the job's log (stdout is captured into it)."""
@@ -133,22 +134,6 @@ def jsonable(value: Any) -> Any:
         except (TypeError, ValueError):
             return str(value)
     return value
-
-
-def _finite(metrics: dict[str, Any]) -> dict[str, Any]:
-    # JSON has no NaN or infinity; a diverging loss must not break the progress stream.
-    out: dict[str, Any] = {}
-    for key, value in metrics.items():
-        if isinstance(value, bool) or value is None or isinstance(value, str):
-            out[str(key)] = value
-            continue
-        try:
-            number = float(value)
-        except (TypeError, ValueError):
-            out[str(key)] = str(value)
-            continue
-        out[str(key)] = number if number == number and abs(number) != float("inf") else None
-    return out
 
 
 @dataclass

@@ -32,6 +32,7 @@ BUILTIN_KIND_MODULES = (
     "backend.jobs.kinds.train_reward",
     "backend.jobs.kinds.train_sparse_reward",
     "backend.jobs.kinds.evaluate_agent",
+    "backend.jobs.kinds.pipeline_report",
 )
 
 

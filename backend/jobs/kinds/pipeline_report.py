@@ -1,0 +1,118 @@
+"""``pipeline_report``: the paper's results table and figures from finished evaluations.
+
+Reads each evaluation's ``results.json`` from the artifact store, writes the report
+(Markdown, a paper-style figure, and the table as JSON; ``backend.pipeline.report``) and keeps
+all three as artifacts in one ``evaluations`` row of kind ``report``, which the dashboard's
+evaluations page lists beside the agents' evaluations. ``request3d pipeline run`` ends with
+this job; it can also be run on any set of agent evaluations.
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+from pydantic import Field
+from sqlalchemy.orm import Session
+
+from backend.jobs.context import JobContext, PromoteContext
+from backend.jobs.kinds import JobConfig, JobKind, register
+from backend.jobs.kinds._common import Service
+
+FILES = (
+    ("report_md", "report.md"),
+    ("results_png", "results.png"),
+    ("results_json", "results.json"),
+)
+
+
+class PipelineReportConfig(JobConfig):
+    """Which evaluations go in the table, and what the run was."""
+
+    preset: str = Field("small", description="Unused; every kind names a preset.")
+    evaluation_ids: list[int] = Field(
+        default_factory=list, max_length=100, description="Agent evaluations, one row each."
+    )
+    title: str = Field("", max_length=200, description="Name of the run in the report.")
+    run: dict[str, Any] = Field(
+        default_factory=dict,
+        description="What the run was: config, command, machine, seconds, record, timings.",
+    )
+
+
+class PipelineReport(JobKind):
+    name = "pipeline_report"
+    title = "Report: the results table and figures of a pipeline run"
+    Config = PipelineReportConfig
+    presets = {"tiny": {}, "small": {}, "paper": {}}
+    outputs = """
+        - An `evaluations` row of kind `report` (`variant` from the run's config):
+          `metrics` = `{"table": [one row per agent], "problems": [sanity-check findings],
+          "artifacts": {"report_md", "results_png", "results_json"}}`.
+        - `job.result`: `{"evaluation_id", "artifacts"}`.
+        - Working folder `out/`: `report.md`, `results.png`, `results.json`.
+    """
+
+    def check(self, config: PipelineReportConfig) -> None:
+        from backend.jobs.kinds._common import invalid
+
+        if not config.evaluation_ids:
+            raise invalid("evaluation_ids", "name at least one agent evaluation")
+
+    def check_references(self, session: Session, config: PipelineReportConfig) -> None:
+        from backend.jobs.kinds._common import invalid
+        from backend.tables import Evaluation
+
+        for evaluation_id in config.evaluation_ids:
+            row = session.get(Evaluation, evaluation_id)
+            if row is None or "results_json" not in (row.metrics.get("artifacts") or {}):
+                raise invalid("evaluation_ids", f"no agent evaluation {evaluation_id}")
+
+    def run(self, config: PipelineReportConfig, ctx: JobContext) -> dict[str, Any]:
+        from backend.pipeline.report import check_results, table_rows, write_report
+        from backend.tables import Evaluation
+
+        service = Service.open(ctx)
+        results = []
+        with service.sessions() as session:
+            for evaluation_id in config.evaluation_ids:
+                digest = session.get(Evaluation, evaluation_id).metrics["artifacts"]["results_json"]
+                results.append(json.loads(service.store.path_for(digest).read_text()))
+        run = {"name": config.title, **config.run}
+        write_report(results, ctx.out_dir, run=run)
+        return {
+            "table": table_rows(results),
+            "problems": [p for r in results for p in check_results(r)],
+            "variant": (config.run.get("config") or {}).get("variant"),
+        }
+
+    def promote(
+        self,
+        session: Session,
+        config: PipelineReportConfig,
+        result: dict[str, Any],
+        ctx: PromoteContext,
+    ) -> dict[str, Any]:
+        from backend import crud
+        from backend.artifacts import ArtifactStore
+
+        store = ArtifactStore.from_settings(ctx.settings)
+        artifacts = {name: store.put_file(ctx.out_dir / file) for name, file in FILES}
+        evaluation = crud.record_evaluation(
+            session,
+            kind="report",
+            metrics={
+                "table": result["table"],
+                "problems": result["problems"],
+                "artifacts": artifacts,
+            },
+            policy="pipeline",
+            variant=result.get("variant"),
+            config=config.model_dump(mode="json"),
+            job_id=ctx.job_id,
+            created_by=ctx.created_by,
+        )
+        return {"evaluation_id": evaluation.id, "artifacts": artifacts}
+
+
+register(PipelineReport())
