@@ -18,3 +18,12 @@ def test_every_config_field_is_described() -> None:
     for kind in builtin_kinds():
         missing = [n for n, f in kind.Config.model_fields.items() if not f.description]
         assert missing == [], f"{kind.name}: fields without a description: {missing}"
+
+
+def test_evaluate_agent_variants_are_the_sims() -> None:
+    from typing import get_args
+
+    import sim
+    from backend.jobs.kinds.evaluate_agent import Variant
+
+    assert get_args(Variant) == tuple(sim.VARIANTS)

@@ -35,14 +35,8 @@ from backend.jobs.kinds._common import (
 )
 
 Agent = Literal["mpc", "sparse_mpc", "random", "model_free"]
-VARIANTS = (
-    "cliff-small",
-    "cliff-medium",
-    "cliff-large",
-    "blocks-small",
-    "blocks-medium",
-    "blocks-large",
-)
+# sim.VARIANTS, spelled out so the API process need not import MuJoCo to validate a config
+# (tests/backend/test_jobs_docs.py checks that they agree).
 Variant = Literal[
     "cliff-small", "cliff-medium", "cliff-large", "blocks-small", "blocks-medium", "blocks-large"
 ]
