@@ -15,7 +15,7 @@ from typing import Annotated, Any
 
 import typer
 
-from backend.pipeline.client import ServiceClient, ServiceError
+from backend.pipeline.client import ServiceError
 from backend.pipeline.config import PRESETS, preset
 
 app = typer.Typer(help="Run the paper's whole procedure against the service.", no_args_is_help=True)
@@ -57,20 +57,6 @@ def _add_elapsed(work: Path, seconds: float) -> None:
         state.save()
 
 
-def collect_results(client: ServiceClient, outcome: dict[str, Any]) -> list[dict[str, Any]]:
-    """Every evaluation's results.json, read back from the service's artifact store."""
-    jobs = [outcome["main"]["evaluation"]]
-    if outcome.get("safe_only"):
-        jobs.append(outcome["safe_only"]["evaluation"])
-    jobs += list(outcome.get("baselines", {}).values())
-    results = []
-    for job in jobs:
-        evaluation = client.get(f"/api/v1/evaluations/{job['evaluation_id']}")
-        digest = evaluation["metrics"]["artifacts"]["results_json"]
-        results.append(json.loads(client.download(f"/api/v1/artifacts/{digest}")))
-    return results
-
-
 @app.command("run")
 def run_command(
     variant: Annotated[str, typer.Option(help="Arena variant.")] = "cliff-small",
@@ -96,7 +82,6 @@ def run_command(
     ] = None,
 ) -> None:
     """Run the whole ReQueST loop and its baselines; write the report."""
-    from backend.pipeline.report import write_report
     from backend.pipeline.run import Pipeline
     from backend.pipeline.service import EmbeddedService
 
@@ -127,7 +112,6 @@ def run_command(
             config, service_url=service, admin_token=token, work_dir=work, name=run_name
         )
         outcome = pipeline.run()
-        results = collect_results(pipeline.operator, outcome)
         run_info = {
             "name": run_name,
             "config": config.to_dict(),
@@ -138,7 +122,7 @@ def run_command(
             "record": outcome["record"],
             "timings": pipeline.state.data.get("timings", {}),
         }
-        report = write_report(results, work / "report", run=run_info)
+        report = pipeline.report(outcome, run_info, work / "report")
     except ServiceError as exc:
         typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
         raise typer.Exit(code=1) from exc

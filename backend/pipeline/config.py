@@ -46,6 +46,12 @@ class PipelineConfig:
     """Episodes per evaluation run (paper: 100)."""
     eval_max_steps: int | None = 60
     """Cut evaluation episodes to this many steps (None: the full 900)."""
+    mpc_samples: int | None = None
+    """MPC action sequences per replan (paper: 128; None: the job preset's)."""
+    mpc_horizon: int | None = None
+    """MPC imagined steps per sequence (paper: 100; None: the job preset's)."""
+    mpc_replan_every: int | None = None
+    """Real steps between replans (paper: 50; None: the job preset's)."""
     random_runs: int = 2
     """Runs of the random-actions baseline (paper: 10)."""
     model_free_seeds: int = 1
@@ -99,6 +105,8 @@ PRESETS: dict[str, PipelineConfig] = {
         }
     ),
     # A real run on a CPU: a few hours on 2 cores.
+    # The models' `small` sizes with budgets cut to fit an afternoon on 2 cores with 2
+    # workers (the two loops side by side): about 3 hours. The planner is the paper's.
     "small": PipelineConfig(
         preset="small",
         demonstrations=120,
@@ -109,12 +117,21 @@ PRESETS: dict[str, PipelineConfig] = {
         max_clips=30,
         min_clips=30,
         reward_seeds=3,
-        mpc_seeds=2,
-        eval_episodes=10,
+        mpc_seeds=1,
+        eval_episodes=3,
         eval_max_steps=None,
+        mpc_samples=128,
+        mpc_horizon=100,
+        mpc_replan_every=50,
         random_runs=10,
         model_free_seeds=2,
-        model_free_steps=100_000,
+        model_free_steps=50_000,
+        job_overrides={
+            "train_dynamics": {"total_steps": 1200},
+            "train_reward": {"total_steps": 400},
+            "train_sparse_reward": {"total_steps": 400},
+            "synthesize_queries": {"optimiser_steps": 20, "batch_size": 32},
+        },
     ),
     # The paper's numbers (sections "Data collection", "Trajectory optimisation", "Results").
     "paper": PipelineConfig(
@@ -131,6 +148,9 @@ PRESETS: dict[str, PipelineConfig] = {
         eval_episodes=100,
         eval_max_steps=None,
         random_runs=10,
+        mpc_samples=128,
+        mpc_horizon=100,
+        mpc_replan_every=50,
         model_free_seeds=10,
         model_free_steps=5_000_000,
     ),

@@ -358,6 +358,14 @@ class Pipeline:
         }
         if c.eval_max_steps is not None:
             config["max_steps"] = c.eval_max_steps
+        if agent in ("mpc", "sparse_mpc"):
+            for key, value in (
+                ("num_samples", c.mpc_samples),
+                ("horizon", c.mpc_horizon),
+                ("replan_every", c.mpc_replan_every),
+            ):
+                if value is not None:
+                    config[key] = value
         return config
 
     def baselines(self, main: dict[str, Any]) -> dict[str, Any]:
@@ -442,6 +450,32 @@ class Pipeline:
         }
         self.state.put("steps", "outcome", outcome)
         return outcome
+
+    def evaluation_ids(self, outcome: dict[str, Any]) -> list[int]:
+        """The agent evaluations of a finished run: ReQueST first, then the baselines."""
+        jobs = [outcome["main"]["evaluation"]]
+        if outcome.get("safe_only"):
+            jobs.append(outcome["safe_only"]["evaluation"])
+        jobs += list(outcome.get("baselines", {}).values())
+        return [int(job["evaluation_id"]) for job in jobs]
+
+    def report(self, outcome: dict[str, Any], run: dict[str, Any], out_dir: Path) -> Path:
+        """The report, made by a ``pipeline_report`` job in the service (so it is kept as an
+        artifact and listed on the dashboard), then downloaded into ``out_dir``."""
+        from backend.jobs.kinds.pipeline_report import FILES
+
+        self.state.data["steps"].pop("report", None)  # the run's time changes every session
+        self.state.data["jobs"].pop("report", None)
+        result = self.job(
+            "report",
+            "pipeline_report",
+            {"evaluation_ids": self.evaluation_ids(outcome), "title": self.name, "run": run},
+        )
+        out_dir.mkdir(parents=True, exist_ok=True)
+        for name, file in FILES:
+            data = self.operator.download(f"/api/v1/artifacts/{result['artifacts'][name]}")
+            (out_dir / file).write_bytes(data)
+        return out_dir / "report.md"
 
 
 __all__ = ["JobFailed", "Pipeline", "PipelineState"]

@@ -48,6 +48,8 @@ class EmbeddedService:
             REQUEST3D_PORT=str(self.port),
             REQUEST3D_LOG_LEVEL=env.get("REQUEST3D_LOG_LEVEL", "warning"),
         )
+        # Jobs run side by side, one per worker: share the cores instead of oversubscribing.
+        env.setdefault("OMP_NUM_THREADS", str(max(1, (os.cpu_count() or 1) // self.workers)))
         return env
 
     def admin_token(self) -> str:

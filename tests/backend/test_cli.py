@@ -23,6 +23,8 @@ COMMANDS = [
     ["tokens"],
     ["tokens", "create"],
     ["models"],
+    ["pipeline"],
+    ["pipeline", "run"],
 ]
 
 

@@ -82,7 +82,13 @@ def test_tiny_pipeline_end_to_end_then_resume(tmp_path: Path) -> None:
     jobs_before = dict(state["jobs"])
     assert len(jobs_before) >= 15  # every step of both loops and the baselines is a job
 
+    # The report is a job in the service: kept as artifacts, listed as an evaluation.
+    assert isinstance(jobs_before.pop("report"), int)
+
     again = _pipeline(work, timeout=5 * 60)
     assert again.returncode == 0, again.stdout[-3000:] + again.stderr[-3000:]
-    assert "launched" not in again.stdout  # resumed: nothing launched twice
-    assert json.loads((work / "pipeline-state.json").read_text())["jobs"] == jobs_before
+    launched = [line for line in again.stdout.splitlines() if "launched" in line]
+    assert [line.split("]")[0] for line in launched] == ["[report"]  # only the report again
+    jobs_after = json.loads((work / "pipeline-state.json").read_text())["jobs"]
+    jobs_after.pop("report")
+    assert jobs_after == jobs_before  # resumed: no step was run twice
