@@ -21,7 +21,9 @@ from typing import Any
 
 import numpy as np
 
+import sim
 from backend.pipeline.client import ServiceClient, ServiceError
+from backend.teleop.protocol import decode_frame, encode_input
 
 log = logging.getLogger("request3d.pipeline")
 
@@ -54,12 +56,9 @@ async def _record(
 ) -> list[RecordedEpisode]:
     import websockets
 
-    from backend.teleop.protocol import decode_frame, encode_input
-    from sim import explorer
-
     url = f"{ws_url}/ws/teleop?variant={variant}&mode=lockstep"
     done: list[RecordedEpisode] = []
-    plans: dict[int, explorer.ExplorerEpisode] = {}
+    plans: dict[int, sim.explorer.ExplorerEpisode] = {}
     current: int | None = None  # the episode being played
     start_seen: int | None = None  # the last episode whose reset frame has arrived
     position = 0  # inputs sent in the current episode
@@ -94,7 +93,7 @@ async def _record(
                     # controller, seeded the same, turns the keys into the same actions.
                     number = int(event["episode"])
                     plans[number] = await asyncio.to_thread(
-                        explorer.run_episode,
+                        sim.explorer.run_episode,
                         variant,
                         int(event["seed"]),
                         mistake_rate=mistake_rate,
@@ -197,8 +196,6 @@ class ClipOracle:
 
     def infos(self, clip: dict[str, Any]) -> list[dict[str, Any]]:
         """The real arena's infos, one per clip frame."""
-        import sim
-
         provenance = clip["provenance"]
         start = provenance["start_state"]
         demo_id = int(str(start["trajectory"]).split("/")[-1].removesuffix(".npz"))
@@ -240,8 +237,6 @@ class Sketcher:
 
     def sketch_next(self) -> int | None:
         """Sketch one clip from the queue; returns its id, or None when the queue is empty."""
-        import sim
-
         assignment = self.contractor.get("/api/v1/sketch-queue/next")
         if assignment is None:
             return None

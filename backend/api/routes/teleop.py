@@ -223,7 +223,9 @@ async def _send_outputs(websocket: WebSocket, channel: Channel) -> tuple[int, st
         while channel.frames:
             data = channel.frames.popleft()
             await websocket.send_bytes(data)  # may wait on a slow client; frames queue up as 1
-            channel.sent_seq = int.from_bytes(data[8:12], "little")
+            # An episode's first frame carries last_seq 0: never let the count go back, or a
+            # lockstep input acknowledged by the frame before it would wait forever.
+            channel.sent_seq = max(channel.sent_seq, int.from_bytes(data[8:12], "little"))
             channel.sent.set()
         if channel.ended is not None:
             return channel.ended
