@@ -71,6 +71,38 @@ def test_lockstep_recording_stores_exactly_the_explorers_episode(service) -> Non
             np.testing.assert_array_equal(z["frames"], replayed.frames)
 
 
+def test_recorders_side_by_side_never_stall(service) -> None:
+    # Episode boundaries used to lose a lockstep acknowledgement (the next episode's first
+    # frame reset it), which stalled a stream for 30 s; several recorders made it likely.
+    import threading
+
+    server, tokens = service
+    results: dict[int, list] = {}
+    errors: list[BaseException] = []
+
+    def record(i: int) -> None:
+        try:
+            results[i] = record_demonstrations(
+                server.url,
+                tokens["recorder"],
+                "cliff-small",
+                3,
+                mistake_rate=0.0,
+                explorer_seed=100 * i,
+            )
+        except BaseException as exc:  # noqa: BLE001 - reported below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=record, args=(i,)) for i in range(3)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(timeout=300)
+    assert errors == []
+    ids = [e.demonstration_id for r in results.values() for e in r]
+    assert len(ids) == len(set(ids)) == 9
+
+
 def test_clip_oracle_lines_clip_frames_up_with_the_real_arena(service) -> None:
     server, tokens = service
     [episode] = record_demonstrations(
