@@ -15,14 +15,14 @@ import json
 import time
 from typing import Any
 
-from fastapi import APIRouter, WebSocket
+from fastapi import APIRouter, Depends, WebSocket
 from fastapi.responses import JSONResponse
 from sqlalchemy import func, select
 from starlette.concurrency import run_in_threadpool
 from starlette.websockets import WebSocketDisconnect
 
 from backend import welfare
-from backend.api.deps import Principal, authenticate, origin_allowed
+from backend.api.deps import Principal, authenticate, declares, origin_allowed
 from backend.core.errors import ApiError, ErrorBody, ErrorResponse
 from backend.core.permissions import Permission
 from backend.tables import Demonstration
@@ -231,7 +231,9 @@ async def _send_outputs(websocket: WebSocket, channel: Channel) -> tuple[int, st
             return channel.ended
 
 
-@router.websocket("/ws/teleop")
+# The handshake checks access itself (to answer refusals in the error shape before the
+# upgrade); the declaration is what the role x route matrix reads.
+@router.websocket("/ws/teleop", dependencies=[Depends(declares(Permission.demonstrations_record))])
 async def teleop(websocket: WebSocket) -> None:
     """Drive the arena (WASD key states in, frames out) and record every step."""
     checked = await _check(websocket)
