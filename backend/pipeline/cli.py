@@ -131,3 +131,77 @@ def run_command(
             embedded.stop()
         _add_elapsed(work, time.monotonic() - started)
     typer.echo(f"report: {report}")
+
+
+@app.command("scaling")
+def scaling_command(
+    work_dir: Annotated[Path, typer.Option(help="Work folder of a finished `pipeline run`.")],
+    service: Annotated[
+        str | None,
+        typer.Option(help="URL of the run's service (default: restart the embedded one)."),
+    ] = None,
+    token: Annotated[
+        str | None, typer.Option(envvar="REQUEST3D_TOKEN", help="Admin API token for --service.")
+    ] = None,
+    workers: Annotated[int, typer.Option(help="Job workers of the embedded service.")] = 1,
+    dynamics_fractions: Annotated[
+        str | None, typer.Option(help="Comma-separated dataset fractions (default: per preset).")
+    ] = None,
+    sketch_fractions: Annotated[
+        str | None, typer.Option(help="Comma-separated sketch fractions (default: per preset).")
+    ] = None,
+) -> None:
+    """Dynamics test loss vs dataset size, agent performance vs fraction of sketches."""
+    from backend.pipeline.config import PipelineConfig
+    from backend.pipeline.run import STATE_FILE, Pipeline, PipelineState
+    from backend.pipeline.scaling import DEFAULT_FRACTIONS, run_scaling
+    from backend.pipeline.service import EmbeddedService
+
+    state_path = work_dir / STATE_FILE
+    if not state_path.exists():
+        typer.secho(f"error: no pipeline run in {work_dir}", fg=typer.colors.RED, err=True)
+        raise typer.Exit(code=2)
+    saved = PipelineState(state_path).data
+    raw = dict(saved["config"])
+    raw["baselines"] = tuple(raw["baselines"])
+    config = PipelineConfig(**raw)
+    defaults = DEFAULT_FRACTIONS[config.preset]
+
+    def fractions(text: str | None, default: tuple[float, ...]) -> tuple[float, ...]:
+        if text is None:
+            return tuple(default)
+        values = tuple(float(x) for x in text.split(","))
+        if not all(0 < v <= 1 for v in values):
+            raise typer.BadParameter(f"fractions must be in (0, 1], got {text!r}")
+        return values
+
+    dyn = fractions(dynamics_fractions, defaults["dynamics"])
+    sk = fractions(sketch_fractions, defaults["sketches"])
+    embedded = None
+    started = time.monotonic()
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
+    try:
+        if service is None:
+            embedded = EmbeddedService(work_dir / "service", workers=workers)
+            embedded.start()
+            service, token = embedded.url, embedded.admin_token()
+        if not token:
+            typer.secho("error: --service needs --token", fg=typer.colors.RED, err=True)
+            raise typer.Exit(code=2)
+        name = saved["accounts"]["operator"]["username"].removesuffix("-operator")
+        pipeline = Pipeline(
+            config, service_url=service, admin_token=token, work_dir=work_dir, name=name
+        )
+        pipeline.accounts()
+        run_scaling(
+            pipeline, dynamics_fractions=dyn, sketch_fractions=sk, out_dir=work_dir / "scaling"
+        )
+    except (ServiceError, ValueError) as exc:
+        typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
+        raise typer.Exit(code=1) from exc
+    finally:
+        if embedded is not None:
+            embedded.stop()
+    typer.echo(
+        f"scaling: {work_dir / 'scaling' / 'scaling.md'} ({time.monotonic() - started:.0f} s)"
+    )

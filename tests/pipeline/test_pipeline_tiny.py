@@ -92,3 +92,40 @@ def test_tiny_pipeline_end_to_end_then_resume(tmp_path: Path) -> None:
     jobs_after = json.loads((work / "pipeline-state.json").read_text())["jobs"]
     jobs_after.pop("report")
     assert jobs_after == jobs_before  # resumed: no step was run twice
+
+    # The paper's "Scaling": dynamics vs dataset size, agent vs fraction of sketches. The
+    # whole-data points are the run's own models; the halves are new jobs.
+    exe = Path(sys.executable).with_name("request3d")
+    scaling = subprocess.run(
+        [
+            str(exe),
+            "pipeline",
+            "scaling",
+            "--work-dir",
+            str(work),
+            "--workers",
+            "2",
+            "--dynamics-fractions",
+            "0.5,1",
+            "--sketch-fractions",
+            "0.5,1",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=10 * 60,
+    )
+    assert scaling.returncode == 0, scaling.stdout[-3000:] + scaling.stderr[-3000:]
+    curves = json.loads((work / "scaling" / "scaling.json").read_text())
+    dynamics = curves["dynamics"]
+    assert [p["fraction"] for p in dynamics] == [0.5, 1.0]
+    assert dynamics[0]["trajectories"] < dynamics[1]["trajectories"]
+    for point in dynamics:
+        assert point["test_loss"] > 0 and point["open_loop_mse"] > 0
+    assert dynamics[1]["model_id"] == state["steps"]["outcome"]["main"]["dynamics"]["model_id"]
+    agents = curves["agent"]
+    assert [p["fraction"] for p in agents] == [0.5, 1.0]
+    assert agents[0]["sketches"] < agents[1]["sketches"]
+    for point in agents:
+        assert 0 <= point["apples_eaten"]["median"] <= 3
+    assert "## Dynamics model vs dataset size" in (work / "scaling" / "scaling.md").read_text()
+    assert (work / "scaling" / "scaling.png").stat().st_size > 1000

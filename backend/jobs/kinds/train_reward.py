@@ -41,6 +41,13 @@ class TrainRewardConfig(JobConfig):
         None, max_length=100, description="Query rounds whose sketches to use (None: all)."
     )
     min_sketches: int = Field(1, ge=1, description="Refuse to train on fewer sketches.")
+    sketch_fraction: float = Field(
+        1.0,
+        gt=0,
+        le=1,
+        description="Share of the rounds' sketches to train on: a random subset drawn with "
+        "`seed` (for scaling studies; 1 = all).",
+    )
     seed: int = Field(0, ge=0, description="Seed of member 0 (member i uses seed + i).")
     num_seeds: int | None = Field(None, ge=1, le=32, description="Ensemble members (seeds).")
     total_steps: int | None = Field(None, ge=1, description="Optimiser steps per member.")
@@ -60,6 +67,15 @@ class TrainRewardConfig(JobConfig):
     )
 
 
+def _subset(rows: list[Any], fraction: float, seed: int) -> list[Any]:
+    """A seeded random share of the (sketch, clip) rows, at least one, in their order."""
+    import numpy as np
+
+    keep = max(1, round(fraction * len(rows)))
+    chosen = np.random.default_rng(seed).choice(len(rows), size=min(keep, len(rows)), replace=False)
+    return [rows[i] for i in sorted(chosen)]
+
+
 class TrainReward(JobKind):
     name = "train_reward"
     title = "Train the reward-model ensemble on sketches"
@@ -68,7 +84,7 @@ class TrainReward(JobKind):
         - A `models` row of kind `reward`: the ensemble folder (`ensemble.json` and
           `member_<i>/`), `source_sketches` = `{"round_ids", "sketches", "last_sketch_id"}`,
           `metrics` = the members' mean final metrics plus each member's.
-        - `job.result`: `{"model_id", "metrics"}`.
+        - `job.result`: `{"model_id", "metrics", "sketches"}`.
         - Working folder `inputs/sketches.npz` (the export trained on) and `out/model`.
     """
     presets = TRAINING_PRESETS
@@ -106,6 +122,8 @@ class TrainReward(JobKind):
         path = ctx.inputs_dir / "sketches.npz"
         with ctx.sessionmaker()() as session:
             rows = sketch_rows(session, config.round_ids)
+            if config.sketch_fraction < 1:
+                rows = _subset(rows, config.sketch_fraction, config.seed)
             if len(rows) < config.min_sketches:
                 raise ValueError(
                     f"{len(rows)} sketches in rounds {config.round_ids or 'all'}; this job "
@@ -154,7 +172,11 @@ class TrainReward(JobKind):
             job_id=ctx.job_id,
             created_by=ctx.created_by,
         )
-        return {"model_id": model.id, "metrics": result.get("metrics") or {}}
+        return {
+            "model_id": model.id,
+            "metrics": result.get("metrics") or {},
+            "sketches": result.get("sketches"),
+        }
 
 
 register(TrainReward())
