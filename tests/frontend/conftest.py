@@ -36,7 +36,7 @@ start_server = _root.start_server
 stop_server = _root.stop_server
 REPO_ROOT = _root.REPO_ROOT
 
-sync_api = pytest.importorskip("playwright.sync_api")
+from playwright import sync_api  # noqa: E402 - a dev dependency: `./run test` installs it
 
 CHROMIUM = os.environ.get("REQUEST3D_CHROMIUM", "/usr/bin/chromium")
 CHROMIUM_ARGS = [
@@ -180,8 +180,11 @@ def site(
 @pytest.fixture(scope="module")
 def browser() -> Iterator[Any]:
     """Debian's Chromium, headless, for the whole test module."""
-    if not Path(CHROMIUM).exists():
-        pytest.skip(f"no Chromium at {CHROMIUM} (apt install chromium, or set REQUEST3D_CHROMIUM)")
+    # `./run test` installs Debian's Chromium; a missing browser is a broken setup, not a skip.
+    assert Path(CHROMIUM).exists(), (
+        f"no Chromium at {CHROMIUM}: run `./run test` (it installs Debian's chromium) or set "
+        "REQUEST3D_CHROMIUM"
+    )
     with sync_api.sync_playwright() as p:
         chromium = p.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
         try:

@@ -229,8 +229,7 @@ def test_operator_launches_a_tiny_training_job_and_watches_it(
     page.wait_for_selector(S["launch_kind"])
     page.select_option(S["launch_kind"], "train_dynamics")
     presets = page.eval_on_selector_all(f"{S['launch_preset']} option", "o => o.map(x => x.value)")
-    if "tiny" not in presets:
-        pytest.skip(f"train_dynamics has no tiny preset yet (presets: {presets})")
+    assert "tiny" in presets, presets
     page.select_option(S["launch_preset"], "tiny")
     page.fill(S["launch_field"].format(name="dataset_id"), str(data["dataset_id"]))
     # Report every 2 steps (the tiny preset says 10) so the curve moves within seconds.

@@ -5,11 +5,10 @@ import math
 import numpy as np
 import pytest
 
+import sim
 from models import presets, train_dynamics, train_reward
 from models.configs import replace
 from models.data import SketchSource, TrajectorySource, save_sketches, save_trajectory
-
-sim = pytest.importorskip("sim")
 
 
 @pytest.fixture(scope="module")
