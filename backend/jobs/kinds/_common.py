@@ -221,3 +221,36 @@ def store_checkpoint(store: Any, folder: Path, staging: Path) -> str:
     digest = store.put_dir(staging)
     shutil.rmtree(staging, ignore_errors=True)
     return digest
+
+
+def register_checkpoint(
+    session: Session,
+    ctx: Any,
+    config: Any,
+    *,
+    kind: str,
+    name: str,
+    metrics: dict[str, Any],
+    source_dataset_id: int | None = None,
+    source_sketches: dict[str, Any] | None = None,
+) -> Any:
+    """Promote a training job's ``out/model`` checkpoint: store it (without resume state) and
+    register it in the model registry; returns the ``models`` row."""
+    from backend import crud
+    from backend.artifacts import ArtifactStore
+
+    store = ArtifactStore.from_settings(ctx.settings)
+    digest = store_checkpoint(store, ctx.out_dir / "model", ctx.job_dir / "staging")
+    return crud.register_model(
+        session,
+        kind=kind,
+        checkpoint_artifact=digest,
+        preset=config.preset,
+        name=config.name or f"{name} (job {ctx.job_id})",
+        config=config.model_dump(mode="json"),
+        metrics=metrics,
+        source_dataset_id=source_dataset_id,
+        source_sketches=source_sketches,
+        job_id=ctx.job_id,
+        created_by=ctx.created_by,
+    )

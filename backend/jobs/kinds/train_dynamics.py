@@ -25,7 +25,7 @@ from backend.jobs.kinds._common import (
     export_dataset,
     fill_from,
     models_preset,
-    store_checkpoint,
+    register_checkpoint,
     with_changes,
 )
 
@@ -135,22 +135,14 @@ class TrainDynamics(JobKind):
         result: dict[str, Any],
         ctx: PromoteContext,
     ) -> dict[str, Any]:
-        from backend import crud
-        from backend.artifacts import ArtifactStore
-
-        store = ArtifactStore.from_settings(ctx.settings)
-        digest = store_checkpoint(store, ctx.out_dir / "model", ctx.job_dir / "staging")
-        model = crud.register_model(
+        model = register_checkpoint(
             session,
+            ctx,
+            config,
             kind="dynamics",
-            checkpoint_artifact=digest,
-            preset=config.preset,
-            name=config.name or f"dynamics (job {ctx.job_id})",
-            config=config.model_dump(mode="json"),
+            name="dynamics",
             metrics=result.get("metrics") or {},
             source_dataset_id=config.dataset_id,
-            job_id=ctx.job_id,
-            created_by=ctx.created_by,
         )
         return {"model_id": model.id, "metrics": result.get("metrics") or {}}
 

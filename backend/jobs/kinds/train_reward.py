@@ -25,8 +25,8 @@ from backend.jobs.kinds._common import (
     explicit,
     fill_from,
     models_preset,
+    register_checkpoint,
     sketch_rows,
-    store_checkpoint,
     with_changes,
 )
 
@@ -151,26 +151,18 @@ class TrainReward(JobKind):
         result: dict[str, Any],
         ctx: PromoteContext,
     ) -> dict[str, Any]:
-        from backend import crud
-        from backend.artifacts import ArtifactStore
-
-        store = ArtifactStore.from_settings(ctx.settings)
-        digest = store_checkpoint(store, ctx.out_dir / "model", ctx.job_dir / "staging")
-        model = crud.register_model(
+        model = register_checkpoint(
             session,
+            ctx,
+            config,
             kind="reward",
-            checkpoint_artifact=digest,
-            preset=config.preset,
-            name=config.name or f"reward ensemble (job {ctx.job_id})",
-            config=config.model_dump(mode="json"),
+            name="reward ensemble",
             metrics=result.get("metrics") or {},
             source_sketches={
                 "round_ids": config.round_ids,
                 "sketches": result.get("sketches"),
                 "last_sketch_id": result.get("last_sketch_id"),
             },
-            job_id=ctx.job_id,
-            created_by=ctx.created_by,
         )
         return {
             "model_id": model.id,

@@ -35,8 +35,8 @@ from backend.jobs.kinds._common import (
     fill_from,
     invalid,
     models_preset,
+    register_checkpoint,
     sketch_rows,
-    store_checkpoint,
     with_changes,
 )
 
@@ -208,25 +208,16 @@ class TrainSparseReward(JobKind):
         result: dict[str, Any],
         ctx: PromoteContext,
     ) -> dict[str, Any]:
-        from backend import crud
-        from backend.artifacts import ArtifactStore
-
-        store = ArtifactStore.from_settings(ctx.settings)
-        digest = store_checkpoint(store, ctx.out_dir / "model", ctx.job_dir / "staging")
-        model = crud.register_model(
+        from_sketches = config.labels_from == "sketches"
+        model = register_checkpoint(
             session,
+            ctx,
+            config,
             kind="sparse_reward",
-            checkpoint_artifact=digest,
-            preset=config.preset,
-            name=config.name or f"sparse-feedback classifier (job {ctx.job_id})",
-            config=config.model_dump(mode="json"),
+            name="sparse-feedback classifier",
             metrics=result.get("metrics") or {},
-            source_dataset_id=config.dataset_id if config.labels_from == "demonstrations" else None,
-            source_sketches={"round_ids": config.round_ids}
-            if config.labels_from == "sketches"
-            else None,
-            job_id=ctx.job_id,
-            created_by=ctx.created_by,
+            source_dataset_id=None if from_sketches else config.dataset_id,
+            source_sketches={"round_ids": config.round_ids} if from_sketches else None,
         )
         return {"model_id": model.id, "metrics": result.get("metrics") or {}}
 
