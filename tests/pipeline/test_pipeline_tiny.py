@@ -50,6 +50,7 @@ def _pipeline(work: Path, timeout: float) -> subprocess.CompletedProcess[str]:
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(1800)  # the run (at most 15 min), its resume and the scaling study
 def test_tiny_pipeline_end_to_end_then_resume(tmp_path: Path) -> None:
     work = tmp_path / "run"
     started = time.monotonic()
