@@ -113,6 +113,11 @@ def test_contractor_records_a_demonstration_by_holding_keys(site: Site, pages) -
         "document.querySelector('wasd-recorder').frameLog.length > 5", timeout=30_000
     )
     assert page.is_hidden(S["recorder_prompt"])
+    # The 96x72 view is upscaled crisply: whole pixels, no smoothing.
+    rendering = page.eval_on_selector(
+        "[data-recorder-canvas]", "c => getComputedStyle(c).imageRendering"
+    )
+    assert rendering == "pixelated", rendering
     for press, release, hold in PLAN:
         for key in press:
             page.keyboard.down(key)
