@@ -105,3 +105,13 @@ def test_presets_and_bad_settings() -> None:
         preset("tiny", baselines=("random", "oracle"))
     with pytest.raises(ValueError, match="demonstrations must be at least 2"):
         preset("tiny", demonstrations=1)
+
+
+def test_every_pipeline_setting_is_documented() -> None:
+    import dataclasses
+
+    from backend.pipeline.config import PipelineConfig
+
+    doc = (Path(__file__).resolve().parents[2] / "docs" / "pipeline.md").read_text()
+    missing = [f.name for f in dataclasses.fields(PipelineConfig) if f"| `{f.name}` |" not in doc]
+    assert missing == [], f"docs/pipeline.md does not list: {missing}"
