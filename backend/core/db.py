@@ -70,12 +70,18 @@ class _SqliteWriterGate:
             self._lock.release()
 
 
-def make_engine(url: str, **kwargs) -> Engine:  # noqa: ANN003
-    """Create an engine; SQLite gets WAL, synchronous=FULL, foreign keys and busy_timeout."""
+def make_engine(url: str, *, read_only: bool = False, **kwargs) -> Engine:  # noqa: ANN003
+    """Create an engine; SQLite gets WAL, synchronous=FULL, foreign keys and busy_timeout.
+
+    ``read_only=True`` is for code that only reads (a job's subprocess reading its inputs):
+    its SQLite transactions begin DEFERRED, so a long read never holds the one write lock.
+    """
     if is_sqlite(url):
         database = make_url(url).database
         if database and database != ":memory:":
             Path(database).parent.mkdir(parents=True, exist_ok=True)
+        if read_only:
+            kwargs["execution_options"] = {**kwargs.get("execution_options", {}), **READ_ONLY}
         engine = create_engine(
             url, connect_args={"check_same_thread": False, "isolation_level": None}, **kwargs
         )

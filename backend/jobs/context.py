@@ -111,7 +111,9 @@ class JobContext:
         results are written by the worker, under the lease, in ``promote``)."""
         from backend.core.db import make_engine, make_sessionmaker
 
-        return make_sessionmaker(make_engine(self.settings.resolved_database_url))
+        # Read-only: on SQLite a long read (exporting a dataset) must not hold the write
+        # lock that the worker's heartbeats and the web server need.
+        return make_sessionmaker(make_engine(self.settings.resolved_database_url, read_only=True))
 
     def close(self) -> None:
         """Flush and close the progress file."""

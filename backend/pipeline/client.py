@@ -63,7 +63,11 @@ class ServiceClient:
                     ) from exc
                 time.sleep(min(0.5 * 2**attempt, 8.0))
                 continue
-            if response.status_code in RETRY_STATUSES and attempt < retries:
+            # A 500 is worth another try where repeating is safe: a read, or a write with an
+            # idempotency key (a long-running pipeline should outlive a passing fault).
+            safe = method == "GET" or "Idempotency-Key" in (kwargs.get("headers") or {})
+            retry = response.status_code in RETRY_STATUSES or (safe and response.status_code == 500)
+            if retry and attempt < retries:
                 time.sleep(min(0.5 * 2**attempt, 8.0))
                 continue
             break

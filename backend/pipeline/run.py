@@ -425,6 +425,8 @@ class Pipeline:
                 try:
                     branches[tag] = self.request_loop(tag, safe_only=safe_only)
                 except BaseException as exc:  # noqa: BLE001 - re-raised below
+                    # Said at once; the other loop goes on (its jobs are useful on resume).
+                    self.echo(f"[{tag}] failed: {exc}")
                     errors.append(exc)
 
             # The safe-only baseline redoes the whole loop on its own dataset; it runs beside
