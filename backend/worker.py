@@ -35,6 +35,25 @@ def make_worker_id() -> str:
     return f"{socket.gethostname()}:{os.getpid()}:{secrets.token_hex(2)}"
 
 
+def _stop_once(stop: threading.Event):  # noqa: ANN202
+    """A signal handler that sets ``stop`` once.
+
+    A handler runs in the main thread between bytecodes, so a second signal can arrive while
+    the first handler is inside ``Event.set`` holding its lock; a second ``set`` would then
+    wait on that lock forever (seen: a worker that got SIGTERM twice never exited). The plain
+    flag, set before the lock is taken, makes every later signal a no-op.
+    """
+    state = {"stopping": False}
+
+    def handler(signum: int, frame: object) -> None:
+        if state["stopping"]:
+            return
+        state["stopping"] = True
+        stop.set()
+
+    return handler
+
+
 def run_worker(
     settings: Settings,
     *,
@@ -50,8 +69,9 @@ def run_worker(
     """
     stop = stop or threading.Event()
     if install_signal_handlers:
-        signal.signal(signal.SIGTERM, lambda *_: stop.set())
-        signal.signal(signal.SIGINT, lambda *_: stop.set())
+        handler = _stop_once(stop)
+        signal.signal(signal.SIGTERM, handler)
+        signal.signal(signal.SIGINT, handler)
     registry = load_kinds(settings.extra_job_kinds)
     unknown = sorted(set(kinds or ()) - set(registry))
     if unknown:

@@ -268,3 +268,29 @@ def test_multi_gpu_worker_launches_training_under_torchrun() -> None:
     ]
     assert build_command(lease, gpus=1, distributed=True, python="py") == ["py", *job]
     assert build_command(lease, gpus=8, distributed=False, python="py") == ["py", *job]
+
+
+def test_a_second_stop_signal_during_the_first_never_deadlocks() -> None:
+    # A signal handler runs between bytecodes of the main thread, so a second SIGTERM can
+    # arrive while the first handler is inside Event.set, holding its lock. Simulate exactly
+    # that: the event's set() runs the handler again while it holds the lock.
+    import signal
+    import threading
+
+    from backend.worker import _stop_once
+
+    class SignalledTwice(threading.Event):
+        def set(self) -> None:
+            with self._cond:
+                handler(signal.SIGTERM, None)  # the second signal, inside the first set()
+                self._flag = True
+                self._cond.notify_all()
+
+    stop = SignalledTwice()
+    handler = _stop_once(stop)
+    done = threading.Event()
+    thread = threading.Thread(target=lambda: (handler(signal.SIGTERM, None), done.set()))
+    thread.daemon = True
+    thread.start()
+    assert done.wait(5), "the second signal deadlocked the handler"
+    assert stop.is_set()
