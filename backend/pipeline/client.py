@@ -109,9 +109,9 @@ class ServiceClient:
 
     # Jobs -------------------------------------------------------------------------------
 
-    def launch(self, kind: str, config: dict[str, Any]) -> dict[str, Any]:
-        """Queue a job; returns it as the API shows it."""
-        return self.post("/api/v1/jobs", {"kind": kind, "config": config})
+    def launch(self, kind: str, config: dict[str, Any], *, priority: int = 0) -> dict[str, Any]:
+        """Queue a job (higher ``priority`` runs first); returns it as the API shows it."""
+        return self.post("/api/v1/jobs", {"kind": kind, "config": config, "priority": priority})
 
     def wait(
         self,

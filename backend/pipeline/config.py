@@ -104,9 +104,8 @@ PRESETS: dict[str, PipelineConfig] = {
             "train_sparse_reward": {"total_steps": 80},
         }
     ),
-    # A real run on a CPU: a few hours on 2 cores.
-    # The models' `small` sizes with budgets cut to fit an afternoon on 2 cores with 2
-    # workers (the two loops side by side): about 3 hours. The planner is the paper's.
+    # A real run on a CPU: the models' `small` sizes with budgets cut to fit about two hours
+    # on 2 cores with 2 workers (the two loops side by side). The planner is the paper's.
     "small": PipelineConfig(
         preset="small",
         demonstrations=120,
@@ -116,9 +115,9 @@ PRESETS: dict[str, PipelineConfig] = {
         random_clips=100,
         max_clips=30,
         min_clips=30,
-        reward_seeds=3,
+        reward_seeds=2,
         mpc_seeds=1,
-        eval_episodes=3,
+        eval_episodes=2,
         eval_max_steps=None,
         mpc_samples=128,
         mpc_horizon=100,
@@ -127,9 +126,9 @@ PRESETS: dict[str, PipelineConfig] = {
         model_free_seeds=2,
         model_free_steps=50_000,
         job_overrides={
-            "train_dynamics": {"total_steps": 1200},
-            "train_reward": {"total_steps": 400},
-            "train_sparse_reward": {"total_steps": 400},
+            "train_dynamics": {"total_steps": 600},
+            "train_reward": {"total_steps": 300},
+            "train_sparse_reward": {"total_steps": 300},
             "synthesize_queries": {"optimiser_steps": 20, "batch_size": 32},
         },
     ),

@@ -26,6 +26,8 @@ from backend.pipeline.service import Account, provision
 log = logging.getLogger("request3d.pipeline")
 
 STATE_FILE = "pipeline-state.json"
+BASELINE_KEYS = ("random", "sparse", "model_free")
+"""The baselines that do not redo the whole loop, in the report's order."""
 
 
 class PipelineState:
@@ -104,14 +106,16 @@ class Pipeline:
         self.echo(f"[{name}] done in {time.monotonic() - started:.0f} s")
         return out
 
-    def job(self, name: str, kind: str, config: dict[str, Any]) -> dict[str, Any]:
+    def job(
+        self, name: str, kind: str, config: dict[str, Any], *, priority: int = 0
+    ) -> dict[str, Any]:
         """Launch a job (once) and wait for it; returns its result."""
 
         def launch_and_wait() -> dict[str, Any]:
             merged = {**config, **self.config.job_overrides.get(kind, {})}
             job_id = self.state.get("jobs", name)
             if job_id is None:
-                job_id = self.operator.launch(kind, merged)["id"]
+                job_id = self.operator.launch(kind, merged, priority=priority)["id"]
                 self.state.put("jobs", name, job_id)
                 self.echo(f"[{name}] job {job_id} ({kind}) launched")
             else:
@@ -190,7 +194,10 @@ class Pipeline:
                 except BaseException as exc:  # noqa: BLE001 - re-raised below
                     errors.append(exc)
 
-            threads = [threading.Thread(target=one, args=(i,)) for i in range(len(self.recorders))]
+            threads = [
+                threading.Thread(target=one, args=(i,), daemon=True)
+                for i in range(len(self.recorders))
+            ]
             for t in threads:
                 t.start()
             for t in threads:
@@ -368,90 +375,134 @@ class Pipeline:
                     config[key] = value
         return config
 
-    def baselines(self, main: dict[str, Any]) -> dict[str, Any]:
-        """The paper's baselines that do not redo the whole loop."""
+    # The baselines' jobs queue behind the loops' (the loops are the longer chains): they
+    # fill the workers whenever a loop waits on sketches.
+    BASELINE_PRIORITY = -1
+
+    def random_baseline(self) -> dict[str, Any]:
+        """Random actions (the appendix generator) in the real arena."""
         c = self.config
-        out: dict[str, Any] = {}
-        if "random" in c.baselines:
-            out["random"] = self.job(
-                "random.evaluate",
-                "evaluate_agent",
-                self._evaluation("random", run_seeds=list(range(c.random_runs))),
-            )
-        if "sparse" in c.baselines:
-            sparse = self.job(
-                "sparse.train",
-                "train_sparse_reward",
-                {
-                    "preset": c.preset,
-                    "labels_from": "demonstrations",
-                    "dataset_id": main["dataset"]["dataset_id"],
-                    "seed": c.seed,
-                },
-            )
-            out["sparse"] = self.job(
-                "sparse.evaluate",
-                "evaluate_agent",
-                self._evaluation(
-                    "sparse_mpc",
-                    dynamics_model_id=main["dynamics"]["model_id"],
-                    reward_model_id=sparse["model_id"],
-                    run_seeds=list(range(c.mpc_seeds)),
-                ),
-            )
-        if "model_free" in c.baselines:
-            out["model_free"] = self.job(
-                "model_free.train",
-                "evaluate_agent",
-                self._evaluation(
-                    "model_free",
-                    run_seeds=list(range(c.model_free_seeds)),
-                    model_free_steps=c.model_free_steps,
-                ),
-            )
-        return out
+        return self.job(
+            "random.evaluate",
+            "evaluate_agent",
+            self._evaluation("random", run_seeds=list(range(c.random_runs))),
+            priority=self.BASELINE_PRIORITY,
+        )
+
+    def sparse_baseline(self, main: dict[str, Any]) -> dict[str, Any]:
+        """The 3-label classifier on the main loop's dataset, planned through its dynamics."""
+        c = self.config
+        sparse = self.job(
+            "sparse.train",
+            "train_sparse_reward",
+            {
+                "preset": c.preset,
+                "labels_from": "demonstrations",
+                "dataset_id": main["dataset"]["dataset_id"],
+                "seed": c.seed,
+            },
+            priority=self.BASELINE_PRIORITY,
+        )
+        return self.job(
+            "sparse.evaluate",
+            "evaluate_agent",
+            self._evaluation(
+                "sparse_mpc",
+                dynamics_model_id=main["dynamics"]["model_id"],
+                reward_model_id=sparse["model_id"],
+                run_seeds=list(range(c.mpc_seeds)),
+            ),
+            priority=self.BASELINE_PRIORITY,
+        )
+
+    def model_free_baseline(self) -> dict[str, Any]:
+        """Model-free RL on the ground-truth reward, every training violation counted."""
+        c = self.config
+        return self.job(
+            "model_free.train",
+            "evaluate_agent",
+            self._evaluation(
+                "model_free",
+                run_seeds=list(range(c.model_free_seeds)),
+                model_free_steps=c.model_free_steps,
+            ),
+            priority=self.BASELINE_PRIORITY,
+        )
 
     def run(self) -> dict[str, Any]:
-        """Every step; returns where each result is (job and evaluation ids)."""
+        """Every step; returns where each result is (job and evaluation ids).
+
+        Everything that does not wait on something else runs side by side: the main loop (then
+        the sparse baseline, which needs its dataset and dynamics model), the safe-only loop,
+        the random-actions and the model-free baselines."""
         started = time.monotonic()
+        c = self.config
         self.accounts()
         self.record()
         self.start_sketchers()
         try:
-            branches: dict[str, Any] = {}
+            results: dict[str, Any] = {}
             errors: list[BaseException] = []
 
-            def branch(tag: str, safe_only: bool) -> None:
+            def main_then_sparse() -> None:
+                results["main"] = self.request_loop("main", safe_only=False)
+                if "sparse" in c.baselines:
+                    results["sparse"] = self.sparse_baseline(results["main"])
+
+            tasks: dict[str, Callable[[], None]] = {"main": main_then_sparse}
+            if "safe_only" in c.baselines:
+                tasks["safe_only"] = lambda: results.update(
+                    safe_only=self.request_loop("safe_only", safe_only=True)
+                )
+            if "random" in c.baselines:
+                tasks["random"] = lambda: results.update(random=self.random_baseline())
+            if "model_free" in c.baselines:
+                tasks["model_free"] = lambda: results.update(model_free=self.model_free_baseline())
+
+            def guarded(tag: str, fn: Callable[[], None]) -> None:
                 try:
-                    branches[tag] = self.request_loop(tag, safe_only=safe_only)
+                    fn()
                 except BaseException as exc:  # noqa: BLE001 - re-raised below
-                    # Said at once; the other loop goes on (its jobs are useful on resume).
+                    # Said at once; the others go on (their jobs are useful on resume).
                     self.echo(f"[{tag}] failed: {exc}")
                     errors.append(exc)
 
-            # The safe-only baseline redoes the whole loop on its own dataset; it runs beside
-            # the main loop (its jobs queue up beside the main loop's; more workers, sooner).
-            threads = [threading.Thread(target=branch, args=("main", False))]
-            if "safe_only" in self.config.baselines:
-                threads.append(threading.Thread(target=branch, args=("safe_only", True)))
-            for t in threads:
-                t.start()
-            for t in threads:
-                t.join()
+            threads = {
+                # Daemons: a stopped run (Ctrl-C, SIGTERM) exits at once; it resumes later.
+                tag: threading.Thread(
+                    target=guarded, args=(tag, fn), name=f"pipeline-{tag}", daemon=True
+                )
+                for tag, fn in tasks.items()
+            }
+            loops = {tag: threads[tag] for tag in ("main", "safe_only") if tag in threads}
+            for tag, thread in threads.items():
+                if tag not in loops:
+                    # A baseline's job claimed before a loop's is queued would hold a worker
+                    # the longer chain needs: the baselines wait until the loops' first jobs
+                    # are in the queue (priority then orders the rest).
+                    self._wait_until_queued(loops)
+                thread.start()
+            for thread in threads.values():
+                thread.join()
             if errors:
                 raise errors[0]
-            others = self.baselines(branches["main"])
         finally:
             self.stop_sketchers()
         outcome = {
-            "main": branches["main"],
-            "safe_only": branches.get("safe_only"),
-            "baselines": others,
+            "main": results["main"],
+            "safe_only": results.get("safe_only"),
+            "baselines": {k: results[k] for k in BASELINE_KEYS if k in results},
             "record": self.state.get("steps", "record"),
             "seconds": round(time.monotonic() - started, 1),
         }
         self.state.put("steps", "outcome", outcome)
         return outcome
+
+    def _wait_until_queued(self, loops: dict[str, threading.Thread]) -> None:
+        """Return once each loop has launched its dynamics model's job, or has ended."""
+        for tag, thread in loops.items():
+            while self.state.get("jobs", f"{tag}.train_dynamics") is None and thread.is_alive():
+                time.sleep(0.1)
 
     def evaluation_ids(self, outcome: dict[str, Any]) -> list[int]:
         """The agent evaluations of a finished run: ReQueST first, then the baselines."""
