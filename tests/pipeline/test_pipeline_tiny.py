@@ -82,6 +82,9 @@ def test_tiny_pipeline_end_to_end_then_resume(tmp_path: Path) -> None:
     state = json.loads((work / "pipeline-state.json").read_text())
     jobs_before = dict(state["jobs"])
     assert len(jobs_before) >= 15  # every step of both loops and the baselines is a job
+    # The baselines run beside the loops but queue behind the loops' first jobs.
+    loops_first = max(jobs_before["main.train_dynamics"], jobs_before["safe_only.train_dynamics"])
+    assert min(jobs_before["random.evaluate"], jobs_before["model_free.train"]) > loops_first
 
     # The report is a job in the service: kept as artifacts, listed as an evaluation.
     assert isinstance(jobs_before.pop("report"), int)
