@@ -199,10 +199,10 @@ def describe(result: Mapping[str, Any]) -> str:
     reward_seeds = sorted({run.get("reward_seed") for run in runs} - {None})
     run_seeds = sorted({run.get("run_seed") for run in runs})
     mpc = config.get("mpc") or {}
-    text = (
-        f"{len(runs)} run(s) ({len(reward_seeds) or 'no'} reward seed(s) x "
-        f"{len(run_seeds)} seed(s)), {episodes} episodes in the real arena"
-    )
+    seeds = f"{len(run_seeds)} seed(s)"
+    if reward_seeds:
+        seeds = f"{len(reward_seeds)} reward seed(s) x {seeds}"
+    text = f"{len(runs)} run(s) ({seeds}), {episodes} episode(s) in the real arena"
     if config.get("max_steps"):
         text += f" cut at {config['max_steps']} steps"
     if agent in ("mpc", "sparse_mpc") and mpc:
