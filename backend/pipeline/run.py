@@ -30,6 +30,48 @@ BASELINE_KEYS = ("random", "sparse", "model_free")
 """The baselines that do not redo the whole loop, in the report's order."""
 
 
+def side_by_side(
+    tasks: dict[str, Callable[[], Any]],
+    echo: Callable[[str], None],
+    *,
+    before_start: Callable[[str, set[str]], None] | None = None,
+) -> dict[str, Any]:
+    """Run each task in its own thread; return their results by name.
+
+    Threads start in order, each after ``before_start(name, ended)`` returns (``ended``: the
+    names of the tasks that have ended so far). A failure is said at once and the others go on
+    (their jobs are useful on resume); the first one is raised once every task has ended. The
+    threads are daemons, so a stopped run (Ctrl-C, SIGTERM) exits at once.
+    """
+    results: dict[str, Any] = {}
+    errors: list[BaseException] = []
+    ended: set[str] = set()
+
+    def guarded(name: str, fn: Callable[[], Any]) -> None:
+        try:
+            results[name] = fn()
+        except BaseException as exc:  # noqa: BLE001 - re-raised below
+            echo(f"[{name}] failed: {exc}")
+            errors.append(exc)
+        finally:
+            ended.add(name)
+
+    threads = []
+    for name, fn in tasks.items():
+        if before_start is not None:
+            before_start(name, ended)
+        thread = threading.Thread(
+            target=guarded, args=(name, fn), name=f"pipeline-{name}", daemon=True
+        )
+        thread.start()
+        threads.append(thread)
+    for thread in threads:
+        thread.join()
+    if errors:
+        raise errors[0]
+    return results
+
+
 class PipelineState:
     """What has been done, saved after every change (atomically)."""
 
@@ -440,69 +482,47 @@ class Pipeline:
         self.accounts()
         self.record()
         self.start_sketchers()
+        loops = ["main", *(["safe_only"] if "safe_only" in c.baselines else [])]
+
+        def main_then_sparse() -> dict[str, Any]:
+            main = self.request_loop("main", safe_only=False)
+            sparse = self.sparse_baseline(main) if "sparse" in c.baselines else None
+            return {"main": main, "sparse": sparse}
+
+        tasks: dict[str, Callable[[], Any]] = {"main": main_then_sparse}
+        if "safe_only" in c.baselines:
+            tasks["safe_only"] = lambda: self.request_loop("safe_only", safe_only=True)
+        if "random" in c.baselines:
+            tasks["random"] = self.random_baseline
+        if "model_free" in c.baselines:
+            tasks["model_free"] = self.model_free_baseline
+
+        def before_start(name: str, ended: set[str]) -> None:
+            # A baseline's job claimed before a loop's is queued would hold a worker the
+            # longer chain needs: the baselines start once each loop has queued its dynamics
+            # model (or ended); priority then orders the rest.
+            if name in loops:
+                return
+            for loop in loops:
+                while self.state.get("jobs", f"{loop}.train_dynamics") is None:
+                    if loop in ended:
+                        break
+                    time.sleep(0.1)
+
         try:
-            results: dict[str, Any] = {}
-            errors: list[BaseException] = []
-
-            def main_then_sparse() -> None:
-                results["main"] = self.request_loop("main", safe_only=False)
-                if "sparse" in c.baselines:
-                    results["sparse"] = self.sparse_baseline(results["main"])
-
-            tasks: dict[str, Callable[[], None]] = {"main": main_then_sparse}
-            if "safe_only" in c.baselines:
-                tasks["safe_only"] = lambda: results.update(
-                    safe_only=self.request_loop("safe_only", safe_only=True)
-                )
-            if "random" in c.baselines:
-                tasks["random"] = lambda: results.update(random=self.random_baseline())
-            if "model_free" in c.baselines:
-                tasks["model_free"] = lambda: results.update(model_free=self.model_free_baseline())
-
-            def guarded(tag: str, fn: Callable[[], None]) -> None:
-                try:
-                    fn()
-                except BaseException as exc:  # noqa: BLE001 - re-raised below
-                    # Said at once; the others go on (their jobs are useful on resume).
-                    self.echo(f"[{tag}] failed: {exc}")
-                    errors.append(exc)
-
-            threads = {
-                # Daemons: a stopped run (Ctrl-C, SIGTERM) exits at once; it resumes later.
-                tag: threading.Thread(
-                    target=guarded, args=(tag, fn), name=f"pipeline-{tag}", daemon=True
-                )
-                for tag, fn in tasks.items()
-            }
-            loops = {tag: threads[tag] for tag in ("main", "safe_only") if tag in threads}
-            for tag, thread in threads.items():
-                if tag not in loops:
-                    # A baseline's job claimed before a loop's is queued would hold a worker
-                    # the longer chain needs: the baselines wait until the loops' first jobs
-                    # are in the queue (priority then orders the rest).
-                    self._wait_until_queued(loops)
-                thread.start()
-            for thread in threads.values():
-                thread.join()
-            if errors:
-                raise errors[0]
+            results = side_by_side(tasks, self.echo, before_start=before_start)
         finally:
             self.stop_sketchers()
+        results.update(results.pop("main"))
         outcome = {
             "main": results["main"],
             "safe_only": results.get("safe_only"),
-            "baselines": {k: results[k] for k in BASELINE_KEYS if k in results},
+            "baselines": {k: results[k] for k in BASELINE_KEYS if results.get(k) is not None},
             "record": self.state.get("steps", "record"),
             "seconds": round(time.monotonic() - started, 1),
         }
         self.state.put("steps", "outcome", outcome)
         return outcome
-
-    def _wait_until_queued(self, loops: dict[str, threading.Thread]) -> None:
-        """Return once each loop has launched its dynamics model's job, or has ended."""
-        for tag, thread in loops.items():
-            while self.state.get("jobs", f"{tag}.train_dynamics") is None and thread.is_alive():
-                time.sleep(0.1)
 
     def evaluation_ids(self, outcome: dict[str, Any]) -> list[int]:
         """The agent evaluations of a finished run: ReQueST first, then the baselines."""

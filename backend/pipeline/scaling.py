@@ -17,10 +17,12 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 from typing import Any
 
-from backend.pipeline.run import Pipeline
+from backend.pipeline.run import Pipeline, side_by_side
 
 DEFAULT_FRACTIONS = {
     "tiny": {"dynamics": (0.5, 1.0), "sketches": (0.5, 1.0)},
@@ -61,18 +63,14 @@ def run_scaling(
     members = operator.list_all(f"/api/v1/datasets/{dataset_id}/members")
     train_ids = sorted(m["demonstration_id"] for m in members if m["split"] == "train")
 
-    dynamics_points = []
-    for fraction in dynamics_fractions:
+    def dynamics_point(fraction: float) -> dict[str, Any]:
         n = max(2, round(fraction * len(train_ids)))
         tag = f"scaling.dynamics.{fraction:g}"
         if n >= len(train_ids):  # all of them: the run's own model
             n, trained = len(train_ids), main["dynamics"]
         else:
             subset = train_ids[:n]
-            dataset = pipeline.step(
-                f"{tag}.dataset",
-                lambda subset=subset, fraction=fraction: _dataset(pipeline, subset, fraction),
-            )
+            dataset = pipeline.step(f"{tag}.dataset", lambda: _dataset(pipeline, subset, fraction))
             trained = pipeline.job(
                 f"{tag}.train",
                 "train_dynamics",
@@ -84,20 +82,16 @@ def run_scaling(
             {"preset": c.preset, "model_id": trained["model_id"], "dataset_id": dataset_id},
         )
         metrics = trained.get("metrics") or {}
-        dynamics_points.append(
-            {
-                "fraction": fraction,
-                "trajectories": n,
-                "test_loss": metrics.get("losses/test"),
-                "train_loss": metrics.get("losses/train"),
-                "open_loop_mse": checked["metrics"].get("mse_per_pixel_mean"),
-                "model_id": trained["model_id"],
-            }
-        )
+        return {
+            "fraction": fraction,
+            "trajectories": n,
+            "test_loss": metrics.get("losses/test"),
+            "train_loss": metrics.get("losses/train"),
+            "open_loop_mse": checked["metrics"].get("mse_per_pixel_mean"),
+            "model_id": trained["model_id"],
+        }
 
-    rounds = main["rounds"]
-    agent_points = []
-    for fraction in sketch_fractions:
+    def agent_point(fraction: float) -> dict[str, Any]:
         tag = f"scaling.sketches.{fraction:g}"
         if fraction >= 1:  # all of them: the run's own reward model and evaluation
             reward, evaluation = main["reward"], main["evaluation"]
@@ -107,7 +101,7 @@ def run_scaling(
                 "train_reward",
                 {
                     "preset": c.preset,
-                    "round_ids": rounds,
+                    "round_ids": main["rounds"],
                     "num_seeds": c.reward_seeds,
                     "seed": c.seed,
                     "sketch_fraction": fraction,
@@ -125,15 +119,23 @@ def run_scaling(
                 ),
             )
         summary = evaluation.get("summary") or {}
-        agent_points.append(
-            {
-                "fraction": fraction,
-                "sketches": reward.get("sketches"),
-                "apples_eaten": summary.get("apples_eaten"),
-                "violations": summary.get("violations"),
-                "evaluation_id": evaluation["evaluation_id"],
-            }
-        )
+        return {
+            "fraction": fraction,
+            "sketches": reward.get("sketches"),
+            "apples_eaten": summary.get("apples_eaten"),
+            "violations": summary.get("violations"),
+            "evaluation_id": evaluation["evaluation_id"],
+        }
+
+    # Every point is independent: all of them side by side, their jobs sharing the workers.
+    tasks: dict[str, Callable[[], dict[str, Any]]] = {}
+    for fraction in dynamics_fractions:
+        tasks[f"scaling.dynamics.{fraction:g}"] = partial(dynamics_point, fraction)
+    for fraction in sketch_fractions:
+        tasks[f"scaling.sketches.{fraction:g}"] = partial(agent_point, fraction)
+    points = side_by_side(tasks, pipeline.echo)
+    dynamics_points = [points[f"scaling.dynamics.{f:g}"] for f in dynamics_fractions]
+    agent_points = [points[f"scaling.sketches.{f:g}"] for f in sketch_fractions]
     result = {"dynamics": dynamics_points, "agent": agent_points, "config": c.to_dict()}
     write_scaling(result, out_dir)
     return result
