@@ -568,12 +568,21 @@ def plot_results(
             plt.Rectangle((0, 0), 1, 1, facecolor="white", edgecolor=colours[lab], hatch="//")
         )
         names.append(f"{lab}: train-time")
-    fig.legend(handles, names, loc="lower center", ncol=min(len(names), 4), fontsize=8)
     if title:
         fig.suptitle(title)
-    fig.tight_layout(rect=(0, 0.12, 1, 1))
+    fig.tight_layout()
+    # Below the axes, two columns (the names are long); the saved image grows to hold it.
+    fig.legend(
+        handles,
+        names,
+        loc="upper center",
+        bbox_to_anchor=(0.5, 0.0),
+        ncol=min(len(names), 2),
+        fontsize=8,
+        frameon=False,
+    )
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
+    fig.savefig(path, dpi=120, bbox_inches="tight")
     plt.close(fig)
     return path
