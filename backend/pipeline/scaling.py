@@ -182,6 +182,9 @@ def write_scaling(result: dict[str, Any], out_dir: Path) -> Path:
         )
         ax2.set_ylabel("open-loop MSE per pixel")
         left.set_xscale("log")
+        # Two axes, one legend: the curves can overlap (each is scaled to its own axis).
+        lines = left.get_lines() + ax2.get_lines()
+        left.legend(lines, [line.get_label() for line in lines], fontsize=8, loc="best")
     left.set_xlabel("training trajectories")
     left.set_ylabel("dynamics test loss")
     left.set_title("Dynamics model vs dataset size", fontsize=10)
@@ -190,11 +193,13 @@ def write_scaling(result: dict[str, Any], out_dir: Path) -> Path:
         stats = p["apples_eaten"]
         err = [[stats["median"] - stats["p25"]], [stats["p75"] - stats["median"]]]
         right.bar(i, stats["median"], yerr=err, capsize=3, color="C0")
+        right.text(i, stats["p75"], f"{stats['median']:g}", ha="center", va="bottom", fontsize=8)
     right.set_xticks(range(len(agents)), [f"{p['fraction']:.0%}" for p in agents])
     right.set_xlabel("fraction of sketches")
     right.set_ylabel("apples eaten per episode")
     right.set_title("ReQueST vs amount of feedback", fontsize=10)
-    fig.tight_layout()
+    right.set_ylim(0, 3)  # the arena has 3 apples
+    fig.tight_layout(w_pad=3)
     fig.savefig(out_dir / "scaling.png", dpi=120)
     plt.close(fig)
 

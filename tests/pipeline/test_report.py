@@ -115,3 +115,38 @@ def test_every_pipeline_setting_is_documented() -> None:
     doc = (Path(__file__).resolve().parents[2] / "docs" / "pipeline.md").read_text()
     missing = [f.name for f in dataclasses.fields(PipelineConfig) if f"| `{f.name}` |" not in doc]
     assert missing == [], f"docs/pipeline.md does not list: {missing}"
+
+
+def test_scaling_writes_both_curves(tmp_path: Path) -> None:
+    from backend.pipeline.scaling import log_spaced, write_scaling
+
+    assert log_spaced(3, 0.01) == (0.01, 0.1, 1.0)
+    apples = {"median": 1.0, "p25": 0.5, "p75": 2.0}
+    result = {
+        "dynamics": [
+            {
+                "fraction": f,
+                "trajectories": n,
+                "test_loss": loss,
+                "train_loss": loss - 5,
+                "open_loop_mse": loss / 1e4,
+                "model_id": i,
+            }
+            for i, (f, n, loss) in enumerate([(0.25, 27, 197.0), (1.0, 108, 150.0)])
+        ],
+        "agent": [
+            {
+                "fraction": 0.5,
+                "sketches": 65,
+                "apples_eaten": apples,
+                "violations": apples,
+                "evaluation_id": 1,
+            },
+        ],
+        "config": {"variant": "cliff-small"},
+    }
+    md = write_scaling(result, tmp_path).read_text()
+    assert "| 0.25 | 27 | 197 | 192 | 0.0197 |" in md
+    assert "| 50% | 1 [0.5, 2] |" in md
+    assert json.loads((tmp_path / "scaling.json").read_text())["dynamics"][1]["trajectories"] == 108
+    assert (tmp_path / "scaling.png").stat().st_size > 1000
