@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import platform
@@ -10,6 +11,7 @@ import signal
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -57,6 +59,34 @@ def _add_elapsed(work: Path, seconds: float) -> None:
         state.save()
 
 
+@contextlib.contextmanager
+def _service(
+    service: str | None, token: str | None, service_dir: Path, workers: int, *, echo: bool = False
+) -> Iterator[tuple[str, str | None]]:
+    """The service to talk to, as ``(url, admin token)``: ``service`` if given, else an
+    embedded one in ``service_dir`` (stopped on exit, SIGTERM included). A ServiceError or
+    ValueError inside becomes a readable error and exit code 1."""
+    from backend.pipeline.service import EmbeddedService
+
+    # Stop cleanly on SIGTERM too (the embedded service and its workers with us).
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
+    embedded = None
+    try:
+        if service is None:
+            embedded = EmbeddedService(service_dir, workers=workers)
+            embedded.start()
+            service, token = embedded.url, embedded.admin_token()
+            if echo:
+                typer.echo(f"embedded service at {service}")
+        yield service, token
+    except (ServiceError, ValueError) as exc:
+        typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
+        raise typer.Exit(code=1) from exc
+    finally:
+        if embedded is not None:
+            embedded.stop()
+
+
 @app.command("run")
 def run_command(
     variant: Annotated[str, typer.Option(help="Arena variant.")] = "cliff-small",
@@ -83,7 +113,6 @@ def run_command(
 ) -> None:
     """Run the whole ReQueST loop and its baselines; write the report."""
     from backend.pipeline.run import Pipeline
-    from backend.pipeline.service import EmbeddedService
 
     try:
         config = preset(preset_name, variant, **_overrides(set_ or []))
@@ -97,38 +126,26 @@ def run_command(
     work.mkdir(parents=True, exist_ok=True)
     typer.echo(f"pipeline {variant} preset {preset_name}: work folder {work}")
     run_name = name or f"pipeline-{variant}-{preset_name}-{work.name}"[:48]
-    embedded = None
     started = time.monotonic()
-    # Stop cleanly on SIGTERM too (the embedded service and its workers with us).
-    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
     try:
-        if service is None:
-            embedded = EmbeddedService(work / "service", workers=workers)
-            embedded.start()
-            service, token = embedded.url, embedded.admin_token()
-            typer.echo(f"embedded service at {service}")
-        assert token is not None
-        pipeline = Pipeline(
-            config, service_url=service, admin_token=token, work_dir=work, name=run_name
-        )
-        outcome = pipeline.run()
-        run_info = {
-            "name": run_name,
-            "config": config.to_dict(),
-            "command": shlex.join(["request3d", "pipeline", *sys.argv[2:]]),
-            "machine": _machine(),
-            # All sessions of the run (a resumed run adds to the time of the earlier ones).
-            "seconds": pipeline.state.data.get("elapsed", 0.0) + time.monotonic() - started,
-            "record": outcome["record"],
-            "timings": pipeline.state.data.get("timings", {}),
-        }
-        report = pipeline.report(outcome, run_info, work / "report")
-    except ServiceError as exc:
-        typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
-        raise typer.Exit(code=1) from exc
+        with _service(service, token, work / "service", workers, echo=True) as (url, key):
+            assert key is not None
+            pipeline = Pipeline(
+                config, service_url=url, admin_token=key, work_dir=work, name=run_name
+            )
+            outcome = pipeline.run()
+            run_info = {
+                "name": run_name,
+                "config": config.to_dict(),
+                "command": shlex.join(["request3d", "pipeline", *sys.argv[2:]]),
+                "machine": _machine(),
+                # All sessions of the run (a resumed run adds to the time of the earlier ones).
+                "seconds": pipeline.state.data.get("elapsed", 0.0) + time.monotonic() - started,
+                "record": outcome["record"],
+                "timings": pipeline.state.data.get("timings", {}),
+            }
+            report = pipeline.report(outcome, run_info, work / "report")
     finally:
-        if embedded is not None:
-            embedded.stop()
         _add_elapsed(work, time.monotonic() - started)
     typer.echo(f"report: {report}")
 
@@ -155,7 +172,6 @@ def scaling_command(
     from backend.pipeline.config import PipelineConfig
     from backend.pipeline.run import STATE_FILE, Pipeline, PipelineState
     from backend.pipeline.scaling import DEFAULT_FRACTIONS, run_scaling
-    from backend.pipeline.service import EmbeddedService
 
     state_path = work_dir / STATE_FILE
     if not state_path.exists():
@@ -177,31 +193,18 @@ def scaling_command(
 
     dyn = fractions(dynamics_fractions, defaults["dynamics"])
     sk = fractions(sketch_fractions, defaults["sketches"])
-    embedded = None
+    if service is not None and not token:
+        typer.secho("error: --service needs --token", fg=typer.colors.RED, err=True)
+        raise typer.Exit(code=2)
     started = time.monotonic()
-    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))
-    try:
-        if service is None:
-            embedded = EmbeddedService(work_dir / "service", workers=workers)
-            embedded.start()
-            service, token = embedded.url, embedded.admin_token()
-        if not token:
-            typer.secho("error: --service needs --token", fg=typer.colors.RED, err=True)
-            raise typer.Exit(code=2)
+    with _service(service, token, work_dir / "service", workers) as (url, key):
+        assert key is not None
         name = saved["accounts"]["operator"]["username"].removesuffix("-operator")
-        pipeline = Pipeline(
-            config, service_url=service, admin_token=token, work_dir=work_dir, name=name
-        )
+        pipeline = Pipeline(config, service_url=url, admin_token=key, work_dir=work_dir, name=name)
         pipeline.accounts()
         run_scaling(
             pipeline, dynamics_fractions=dyn, sketch_fractions=sk, out_dir=work_dir / "scaling"
         )
-    except (ServiceError, ValueError) as exc:
-        typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
-        raise typer.Exit(code=1) from exc
-    finally:
-        if embedded is not None:
-            embedded.stop()
     typer.echo(
         f"scaling: {work_dir / 'scaling' / 'scaling.md'} ({time.monotonic() - started:.0f} s)"
     )

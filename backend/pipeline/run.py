@@ -379,7 +379,7 @@ class Pipeline:
         evaluation = self.job(
             f"{tag}.evaluate_mpc",
             "evaluate_agent",
-            self._evaluation(
+            self.evaluation_config(
                 "mpc",
                 dynamics_model_id=dynamics["model_id"],
                 reward_model_id=reward2["model_id"],
@@ -395,7 +395,8 @@ class Pipeline:
             "evaluation": evaluation,
         }
 
-    def _evaluation(self, agent: str, **fields: Any) -> dict[str, Any]:
+    def evaluation_config(self, agent: str, **fields: Any) -> dict[str, Any]:
+        """An ``evaluate_agent`` job's config for ``agent`` with this run's sizes and planner."""
         c = self.config
         config = {
             "preset": c.preset,
@@ -427,7 +428,7 @@ class Pipeline:
         return self.job(
             "random.evaluate",
             "evaluate_agent",
-            self._evaluation("random", run_seeds=list(range(c.random_runs))),
+            self.evaluation_config("random", run_seeds=list(range(c.random_runs))),
             priority=self.BASELINE_PRIORITY,
         )
 
@@ -448,7 +449,7 @@ class Pipeline:
         return self.job(
             "sparse.evaluate",
             "evaluate_agent",
-            self._evaluation(
+            self.evaluation_config(
                 "sparse_mpc",
                 dynamics_model_id=main["dynamics"]["model_id"],
                 reward_model_id=sparse["model_id"],
@@ -463,7 +464,7 @@ class Pipeline:
         return self.job(
             "model_free.train",
             "evaluate_agent",
-            self._evaluation(
+            self.evaluation_config(
                 "model_free",
                 run_seeds=list(range(c.model_free_seeds)),
                 model_free_steps=c.model_free_steps,

@@ -110,7 +110,7 @@ def run_scaling(
             evaluation = pipeline.job(
                 f"{tag}.evaluate",
                 "evaluate_agent",
-                pipeline._evaluation(
+                pipeline.evaluation_config(
                     "mpc",
                     dynamics_model_id=main["dynamics"]["model_id"],
                     reward_model_id=reward["model_id"],

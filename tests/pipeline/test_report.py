@@ -150,3 +150,18 @@ def test_scaling_writes_both_curves(tmp_path: Path) -> None:
     assert "| 50% | 1 [0.5, 2] |" in md
     assert json.loads((tmp_path / "scaling.json").read_text())["dynamics"][1]["trajectories"] == 108
     assert (tmp_path / "scaling.png").stat().st_size > 1000
+
+
+def test_pipeline_cli_gives_readable_errors(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from backend.cli import app
+
+    runner = CliRunner()
+    bad = runner.invoke(app, ["pipeline", "run", "--preset", "huge", "--work-dir", str(tmp_path)])
+    assert bad.exit_code == 2 and "unknown preset 'huge'" in bad.output
+    no_token = runner.invoke(app, ["pipeline", "run", "--service", "http://127.0.0.1:9"])
+    assert no_token.exit_code == 2 and "--service needs --token" in no_token.output
+    no_run = runner.invoke(app, ["pipeline", "scaling", "--work-dir", str(tmp_path)])
+    assert no_run.exit_code == 2 and f"no pipeline run in {tmp_path}" in no_run.output
+    assert list(tmp_path.iterdir()) == []  # nothing half-written
