@@ -8,7 +8,10 @@ by side::
 For each database it seeds contractors with API tokens, publishes clips and leases every clip
 to every contractor directly in the database (so only submissions are timed), starts the real
 server through the CLI on a free port, and has ``--concurrency`` clients submit sketches over
-keep-alive HTTP/1.1 connections as fast as the server answers. Each submission is a full
+keep-alive HTTP/1.1 connections, either as fast as the server answers (closed loop: the
+throughput) or, with ``--rate R``, at R submissions per second evenly spaced (open loop: the
+latency at that load, measured from each submission's scheduled time so that queueing in
+the client counts too; the issue's "300/s with p99 under 20 ms" is this). Each submission is a full
 ``POST /api/v1/clips/{id}/sketches`` with an ``Idempotency-Key``: bearer-token check, lease
 check, insert, audit entry, commit (``synchronous=FULL`` on SQLite, ``synchronous_commit=on``
 on PostgreSQL), then the 201. The client is a minimal asyncio HTTP client so that it takes
@@ -46,6 +49,7 @@ from backend.artifacts import ArtifactStore  # noqa: E402
 from backend.core.db import make_engine, make_sessionmaker, transaction  # noqa: E402
 from backend.migrate import upgrade  # noqa: E402
 from backend.tables import Role, SketchAssignment  # noqa: E402
+from noise import WakeupProbe  # noqa: E402  (bench/noise.py)
 
 SECRET = "bench-secret-key-" + "y" * 32
 
@@ -123,54 +127,110 @@ def start_server(data_dir: Path, url: str) -> tuple[subprocess.Popen, str]:
     raise RuntimeError("server did not start")
 
 
+def _request(port: int, token: str, clip_id: int, body: bytes) -> bytes:
+    return (
+        f"POST /api/v1/clips/{clip_id}/sketches HTTP/1.1\r\n"
+        f"Host: 127.0.0.1:{port}\r\nAuthorization: Bearer {token}\r\n"
+        f"Idempotency-Key: {uuid.uuid4().hex}\r\nContent-Type: application/json\r\n"
+        f"Content-Length: {len(body)}\r\n\r\n"
+    ).encode() + body
+
+
+async def _exchange(reader: asyncio.StreamReader, writer: asyncio.StreamWriter, data: bytes) -> bool:
+    """Send one request, read the whole response; True for a 201."""
+    writer.write(data)
+    status_line = await reader.readline()
+    length = 0
+    while (line := await reader.readline()) not in (b"\r\n", b""):
+        name, _, value = line.decode().partition(":")
+        if name.lower() == "content-length":
+            length = int(value)
+    await reader.readexactly(length)
+    return b" 201 " in status_line
+
+
+BODY = json.dumps({"values": [0.5] * 50, "time_spent_s": 30.0}).encode()
+
+
 async def _client(
     port: int, token: str, clip_ids: list[int], count: int, latencies: list[float]
 ) -> int:
+    """Closed loop: the next submission as soon as the previous one is answered."""
     reader, writer = await asyncio.open_connection("127.0.0.1", port)
     errors = 0
-    values = json.dumps({"values": [0.5] * 50, "time_spent_s": 30.0}).encode()
     try:
         for clip_id in clip_ids[:count]:
-            head = (
-                f"POST /api/v1/clips/{clip_id}/sketches HTTP/1.1\r\n"
-                f"Host: 127.0.0.1:{port}\r\nAuthorization: Bearer {token}\r\n"
-                f"Idempotency-Key: {uuid.uuid4().hex}\r\nContent-Type: application/json\r\n"
-                f"Content-Length: {len(values)}\r\n\r\n"
-            ).encode()
+            data = _request(port, token, clip_id, BODY)
             start = time.perf_counter()
-            writer.write(head + values)
-            status_line = await reader.readline()
-            length = 0
-            while (line := await reader.readline()) not in (b"\r\n", b""):
-                name, _, value = line.decode().partition(":")
-                if name.lower() == "content-length":
-                    length = int(value)
-            await reader.readexactly(length)
+            ok = await _exchange(reader, writer, data)
             latencies.append(time.perf_counter() - start)
-            if b" 201 " not in status_line:
-                errors += 1
+            errors += not ok
     finally:
         writer.close()
     return errors
 
 
-async def _load(port: int, accounts: list[tuple[str, list[int]]], per_client: int) -> dict:
-    latencies: list[float] = []
-    start = time.perf_counter()
-    errors = await asyncio.gather(
-        *(_client(port, token, clips, per_client, latencies) for token, clips in accounts)
-    )
-    elapsed = time.perf_counter() - start
+def _summary(latencies: list[float], errors: int, elapsed: float) -> dict:
     ms = sorted(x * 1000 for x in latencies)
     return {
         "submissions": len(ms),
-        "errors": sum(errors),
+        "errors": errors,
         "seconds": elapsed,
         "per_second": len(ms) / elapsed,
         "p50_ms": statistics.median(ms),
         "p99_ms": ms[min(len(ms) - 1, int(len(ms) * 0.99))],
         "max_ms": ms[-1],
     }
+
+
+async def _load(port: int, accounts: list[tuple[str, list[int]]], per_client: int) -> dict:
+    """Closed loop: every account submits ``per_client`` sketches back to back."""
+    latencies: list[float] = []
+    start = time.perf_counter()
+    errors = await asyncio.gather(
+        *(_client(port, token, clips, per_client, latencies) for token, clips in accounts)
+    )
+    return _summary(latencies, sum(errors), time.perf_counter() - start)
+
+
+async def _load_at_rate(
+    port: int, accounts: list[tuple[str, list[int]]], total: int, rate: float
+) -> dict:
+    """Open loop: ``total`` submissions offered at ``rate`` per second, evenly spaced.
+
+    Each submission's latency runs from its scheduled time, not from when a connection was
+    free to send it, so a slow server cannot hide its queue by slowing the load down
+    (no coordinated omission). One keep-alive connection per account; a submission whose
+    account connections are all busy waits for the first free one, and that wait counts.
+    """
+    schedule: asyncio.Queue[float | None] = asyncio.Queue()
+    latencies: list[float] = []
+    errors = 0
+
+    async def connection(token: str, clips: list[int]) -> None:
+        nonlocal errors
+        reader, writer = await asyncio.open_connection("127.0.0.1", port)
+        clip_iter = iter(clips)
+        try:
+            while (due := await schedule.get()) is not None:
+                ok = await _exchange(reader, writer, _request(port, token, next(clip_iter), BODY))
+                latencies.append(time.perf_counter() - due)
+                errors += not ok
+        finally:
+            writer.close()
+
+    workers = [asyncio.create_task(connection(t, c)) for t, c in accounts]
+    start = time.perf_counter()
+    for i in range(total):
+        due = start + i / rate
+        delay = due - time.perf_counter()
+        if delay > 0:
+            await asyncio.sleep(delay)
+        schedule.put_nowait(due)
+    for _ in workers:
+        schedule.put_nowait(None)
+    await asyncio.gather(*workers)
+    return _summary(latencies, errors, time.perf_counter() - start)
 
 
 def _cpu_seconds(pid: int) -> float:
@@ -183,7 +243,9 @@ def run_one(name: str, url: str, args: argparse.Namespace) -> dict:
     """Seed, start, warm up, measure, stop; returns the measurement."""
     data_dir = Path(tempfile.mkdtemp(prefix=f"r3d-bench-{name}-"))
     upgrade(url)
-    clips = args.warmup + args.requests // args.concurrency + 1
+    # Open loop hands submissions to whichever connection is free, so any account may need
+    # a clip for every one of them.
+    clips = args.warmup + (args.requests if args.rate else args.requests // args.concurrency) + 1
     accounts = seed(url, data_dir, contractors=args.concurrency, clips=clips)
     proc, base = start_server(data_dir, url)
     port = int(base.rsplit(":", 1)[1])
@@ -192,7 +254,14 @@ def run_one(name: str, url: str, args: argparse.Namespace) -> dict:
         asyncio.run(_load(port, warm, args.warmup))
         timed = [(t, c[args.warmup :]) for t, c in accounts]
         cpu_before = _cpu_seconds(proc.pid)
-        result = asyncio.run(_load(port, timed, args.requests // args.concurrency))
+        with WakeupProbe() as probe:
+            if args.rate:
+                result = asyncio.run(_load_at_rate(port, timed, args.requests, args.rate))
+            else:
+                result = asyncio.run(_load(port, timed, args.requests // args.concurrency))
+        assert probe.result is not None
+        result["probe"] = probe.result.as_dict()
+        result["probe_summary"] = probe.result.summary()
         result["server_cpu_ms"] = (
             (_cpu_seconds(proc.pid) - cpu_before) * 1000 / max(result["submissions"], 1)
         )
@@ -225,6 +294,13 @@ def main() -> None:
     parser.add_argument("--concurrency", type=int, default=8, help="concurrent clients")
     parser.add_argument("--warmup", type=int, default=25, help="untimed submissions per client")
     parser.add_argument(
+        "--rate",
+        type=float,
+        default=None,
+        help="open loop: offer this many submissions per second (latency from the scheduled "
+        "time) over --concurrency connections; default: closed loop, as fast as answered",
+    )
+    parser.add_argument(
         "--postgres",
         default=os.environ.get("REQUEST3D_TEST_DATABASE_URL"),
         help="PostgreSQL server URL (a fresh database is created and dropped)",
@@ -250,7 +326,8 @@ def main() -> None:
                 cpu = line.split(":", 1)[1].strip()
     except OSError:
         pass
-    print(f"machine: {cpu}, {os.cpu_count()} cores; concurrency {args.concurrency}")
+    mode = f"open loop at {args.rate:g}/s offered" if args.rate else "closed loop"
+    print(f"machine: {cpu}, {os.cpu_count()} cores; concurrency {args.concurrency}; {mode}")
     load = os.getloadavg()
     print(f"load average (1 min) before: {load_before[0]:.2f}, after: {load[0]:.2f}")
     header = ["database", "sketches/s", "p50 ms", "p99 ms", "max ms", "server CPU ms", "errors"]
@@ -267,6 +344,8 @@ def main() -> None:
             str(r["errors"]),
         ]
         print("| " + " | ".join(cells) + " |")
+    for r in results:
+        print(f"{r['database']}: {r['probe_summary']}")
     if args.json:
         args.json.write_text(json.dumps({"machine": cpu, "results": results}, indent=1))
 

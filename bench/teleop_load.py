@@ -5,9 +5,9 @@ then for ``--seconds`` every client changes its held keys every 100-300 ms as a 
 and records, per frame, when it arrived. Reported per N:
 
 - late ticks: frames that arrived more than one tick period (16.7 ms) after their place on
-  the 60 Hz schedule (anchored at the earliest-arriving frame of the previous second, so a
-  constant delay is not counted and one stall is counted once), plus steps the client
-  never got (replaced in its latest-frame slot), plus ticks that never ran on time (fewer
+  the 60 Hz schedule (read from the frames right after them, see :func:`count_late`: a
+  constant delay is not counted, a stall counts the frames it held up), plus steps the
+  client never got (replaced in its latest-frame slot), plus ticks that never ran (fewer
   frames than N x seconds x 60 because the arena fell behind and skipped);
 - input-to-frame latency: from sending input ``seq`` to receiving the first frame whose
   header says it applied ``seq`` (or a later input); p50, p95, p99.
@@ -17,7 +17,10 @@ The largest N with under 1% late ticks is the result. Usage::
     .venv/bin/python bench/teleop_load.py --clients 10,20,30,40,50,60 --seconds 10
 
 Clients run in ``--client-procs`` processes (default 1) on the same machine as the server,
-so they compete with it for the cores; that is part of what is measured.
+so they compete with it for the cores; that is part of what is measured. Beside each N a
+probe process (``bench/noise.py``) measures how late the machine wakes a process that only
+sleeps: where that alone is more than 20 ms late about once a second, a 60 Hz loop cannot
+stay under 1% late ticks on it whatever the server does, and the table says so.
 """
 
 from __future__ import annotations
@@ -42,8 +45,38 @@ sys.path.insert(0, str(REPO / "tests"))
 sys.path.insert(0, str(REPO))
 
 from backend.teleop.protocol import HEADER, encode_input  # noqa: E402
+from noise import LATE_MS, WakeupProbe  # noqa: E402  (bench/noise.py)
 
 PERIOD = 1 / 60
+
+
+ANCHOR_FRAMES = 30  # how far ahead (frames) a late frame's schedule is looked for
+
+
+def count_late(arrivals: dict[int, float], period: float = PERIOD) -> tuple[int, int, int]:
+    """(late, on time, missing) for one episode's frames, given step -> arrival time.
+
+    A frame is late when it arrived more than one ``period`` after its place on the 60 Hz
+    schedule, and its place is read from the frames right after it: the earliest of
+    ``arrival - step * period`` over this frame and the next ``ANCHOR_FRAMES``. So a stall
+    counts the frames it delayed (a frame held 25 ms is late; the one sent right after it,
+    back on schedule, is not), a constant delay counts nothing, and when the arena skips
+    ticks after falling behind (it then resumes on its grid, so every later frame sits a
+    whole number of periods further along) the frames after the skip are not counted late;
+    the skipped ticks themselves are counted by the caller, as frames that never came.
+    Missing: steps inside the episode's range that never arrived (dropped from the
+    latest-frame slot because a newer frame replaced them).
+    """
+    if not arrivals:
+        return 0, 0, 0
+    ordered = sorted(arrivals.items())
+    offsets = [at - step * period for step, at in ordered]
+    late = 0
+    for i, offset in enumerate(offsets):
+        if offset - min(offsets[i : i + ANCHOR_FRAMES + 1]) > period:
+            late += 1
+    first, last = ordered[0][0], ordered[-1][0]
+    return late, len(ordered) - late, (last - first + 1) - len(ordered)
 
 
 async def _client(url: str, token: str, warmup: float, seconds: float, seed: int) -> dict:
@@ -93,24 +126,13 @@ async def _client(url: str, token: str, warmup: float, seconds: float, seed: int
                 next_input = now + rng.uniform(0.1, 0.3)
             await asyncio.sleep(max(0.0, min(next_input, stop_at) - time.monotonic()))
         task.cancel()
-    # Lateness per episode against its 60 Hz schedule, anchored at the best (earliest)
-    # arrival among the previous second's frames, so that one stall counts the frames it
-    # delayed, not every frame after it.
     late = on_time = missing = 0
     by_episode: dict[int, dict[int, float]] = {}
     for (episode, step), at in arrivals.items():
         by_episode.setdefault(episode, {})[step] = at
     for steps in by_episode.values():
-        ordered = sorted(steps.items())
-        offsets = [at - step * PERIOD for step, at in ordered]
-        for i in range(len(ordered)):
-            window = offsets[max(0, i - 60) : i + 1]
-            if offsets[i] - min(window) > PERIOD:
-                late += 1
-            else:
-                on_time += 1
-        first, last = ordered[0][0], ordered[-1][0]
-        missing += (last - first + 1) - len(steps)
+        counts = count_late(steps)
+        late, on_time, missing = late + counts[0], on_time + counts[1], missing + counts[2]
     return {
         "late": late,
         "on_time": on_time,
@@ -175,7 +197,9 @@ def run_level(
     time.sleep(warmup)
     cpu_start, wall_start = _cpu_seconds(server_pid), time.monotonic()
     web_start = _cpu_seconds(server_pid, own=True)
-    time.sleep(seconds)
+    with WakeupProbe() as probe:
+        time.sleep(seconds)
+    assert probe.result is not None
     elapsed = time.monotonic() - wall_start
     server_cpu = (_cpu_seconds(server_pid) - cpu_start) / elapsed
     web_cpu = (_cpu_seconds(server_pid, own=True) - web_start) / elapsed
@@ -203,6 +227,8 @@ def run_level(
         "web_cores": web_cpu,
         "client_cores": sum(r["client_cpu"] for r in results) / (warmup + seconds),
         "load": (load_before, os.getloadavg()[0]),
+        "server_late": sum(r["server_late"] for r in results),
+        "probe": probe.result.as_dict(),
     }
 
 
@@ -267,9 +293,9 @@ def main() -> None:
         print(
             "| contractors | late ticks | p50 ms | p95 ms | p99 ms | frames received "
             "| server CPU (cores): web + arenas | server CPU ms per frame | client CPU (cores) "
-            "| load avg |"
+            f"| load avg | probe wake-ups > {LATE_MS:g} ms late (per s) |"
         )
-        print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+        print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
         for n in levels:
             r = run_level(
                 url, tokens[:n], args.warmup, args.seconds, args.client_procs, server.process.pid
@@ -282,7 +308,8 @@ def main() -> None:
                 f"| {r['server_cores']:.2f}: {r['web_cores']:.2f} + "
                 f"{r['server_cores'] - r['web_cores']:.2f} | {per_frame:.2f} "
                 f"| {r['client_cores']:.2f} "
-                f"| {r['load'][0]:.1f} → {r['load'][1]:.1f} |",
+                f"| {r['load'][0]:.1f} → {r['load'][1]:.1f} "
+                f"| {r['probe']['late']} ({r['probe']['late_per_second']:.1f}) |",
                 flush=True,
             )
         ok = [r for r in rows if r["late_fraction"] < 0.01]
