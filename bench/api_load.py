@@ -43,13 +43,14 @@ from sqlalchemy.engine import make_url
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from noise import WakeupProbe  # noqa: E402  (bench/noise.py)
+
 from backend import crud  # noqa: E402
 from backend.accounts import create_token, create_user  # noqa: E402
 from backend.artifacts import ArtifactStore  # noqa: E402
 from backend.core.db import make_engine, make_sessionmaker, transaction  # noqa: E402
 from backend.migrate import upgrade  # noqa: E402
 from backend.tables import Role, SketchAssignment  # noqa: E402
-from noise import WakeupProbe  # noqa: E402  (bench/noise.py)
 
 SECRET = "bench-secret-key-" + "y" * 32
 
@@ -136,7 +137,9 @@ def _request(port: int, token: str, clip_id: int, body: bytes) -> bytes:
     ).encode() + body
 
 
-async def _exchange(reader: asyncio.StreamReader, writer: asyncio.StreamWriter, data: bytes) -> bool:
+async def _exchange(
+    reader: asyncio.StreamReader, writer: asyncio.StreamWriter, data: bytes
+) -> bool:
     """Send one request, read the whole response; True for a 201."""
     writer.write(data)
     status_line = await reader.readline()

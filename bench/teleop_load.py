@@ -44,8 +44,9 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests"))
 sys.path.insert(0, str(REPO))
 
-from backend.teleop.protocol import HEADER, encode_input  # noqa: E402
 from noise import LATE_MS, WakeupProbe  # noqa: E402  (bench/noise.py)
+
+from backend.teleop.protocol import HEADER, encode_input  # noqa: E402
 
 PERIOD = 1 / 60
 
