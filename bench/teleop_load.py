@@ -256,7 +256,7 @@ def main() -> None:
     args = parser.parse_args()
     levels = [int(x) for x in args.clients.split(",")]
 
-    from conftest import start_server, stop_server
+    from support.server import start_server, stop_server
 
     from backend.accounts import create_token
     from backend.core.config import Settings

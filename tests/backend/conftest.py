@@ -1,171 +1,12 @@
-"""Fixtures for the API tests: an app on a real database, signed-in clients, clips.
-
-This file shadows ``tests/conftest.py`` for ``from conftest import ...`` in this folder, so it
-re-exports that module's helpers (``start_server``, ``stop_server``, ``free_port``, ...).
-"""
+"""Fixtures for the API tests: an app on a real database (``support.api``)."""
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
-import numpy as np
 import pytest
-from fastapi import FastAPI
-from fastapi.testclient import TestClient
-
-from backend import crud
-from backend.accounts import create_token, create_user
-from backend.artifacts import ArtifactStore
-from backend.core.config import Settings
-from backend.core.db import make_engine, transaction
-from backend.main import create_app
-from backend.tables import Base, Role, User
-
-_spec = importlib.util.spec_from_file_location(
-    "_tests_root_conftest", Path(__file__).resolve().parents[1] / "conftest.py"
-)
-_root = importlib.util.module_from_spec(_spec)
-sys.modules[_spec.name] = _root  # dataclasses look their module up while being defined
-_spec.loader.exec_module(_root)
-LiveServer = _root.LiveServer
-free_port = _root.free_port
-start_server = _root.start_server
-stop_server = _root.stop_server
-REPO_ROOT = _root.REPO_ROOT
-
-PASSWORD = "correct horse battery staple"
-TEST_SECRET = "test-secret-key-" + "x" * 32
-
-
-def make_settings(data_dir: Path, database_url: str, **overrides: Any) -> Settings:
-    """Settings for a test app on a real database."""
-    return Settings(
-        data_dir=data_dir,
-        database_url=database_url,
-        secret_key=TEST_SECRET,
-        embedded_worker=False,
-        **overrides,
-    )
-
-
-@dataclass
-class Api:
-    """A test app and helpers to make users, clients and data in it."""
-
-    app: FastAPI
-    settings: Settings
-    store: ArtifactStore
-
-    def db(self):  # noqa: ANN201
-        """A transaction on the app's database (committed on exit)."""
-        return transaction(self.app.state.sessionmaker)
-
-    def user(self, username: str, role: Role | str) -> User:
-        """Create a user with the test password."""
-        with self.db() as session:
-            return create_user(session, username=username, role=Role(role), password=PASSWORD)
-
-    def client(self) -> TestClient:
-        """An anonymous client."""
-        return TestClient(self.app)
-
-    def login(self, username: str, role: Role | str | None = None) -> TestClient:
-        """A client signed in by cookie, sending its CSRF token on every request."""
-        if role is not None:
-            self.user(username, role)
-        client = TestClient(self.app)
-        response = client.post(
-            "/api/v1/auth/login", json={"username": username, "password": PASSWORD}
-        )
-        assert response.status_code == 200, response.text
-        client.headers["X-CSRF-Token"] = response.json()["csrf_token"]
-        return client
-
-    def token(self, username: str, scopes: list[str], days: int | None = 30) -> str:
-        """A bearer token for an existing user."""
-        with self.db() as session:
-            user = session.query(User).filter_by(username=username).one()
-            _, plain = create_token(session, user=user, scopes=scopes, days=days)
-        return plain
-
-    def bearer(self, username: str, scopes: list[str]) -> TestClient:
-        """A client authenticated by a bearer token."""
-        client = TestClient(self.app)
-        client.headers["Authorization"] = f"Bearer {self.token(username, scopes)}"
-        return client
-
-    def frames(self, n: int, seed: int = 0) -> np.ndarray:
-        """Random frames uint8 (n, 72, 96, 3)."""
-        rng = np.random.default_rng(seed)
-        return rng.integers(0, 256, size=(n, 72, 96, 3), dtype=np.uint8)
-
-    def clips(self, count: int = 1, length: int = 50, wanted: int | None = None) -> list[int]:
-        """Publish ``count`` clips of ``length`` random frames in a new round."""
-        with self.db() as session:
-            round_ = crud.create_round(session, objective="random", n_clips=count)
-            specs = [
-                crud.ClipSpec(
-                    frames_artifact=self.store.put_frames(self.frames(length, seed=i)),
-                    length=length,
-                    provenance={"kind": "test", "index": i},
-                    sketches_wanted=wanted,
-                )
-                for i in range(count)
-            ]
-            return [c.id for c in crud.publish_clips(session, round_id=round_.id, clips=specs)]
-
-    def demonstration(
-        self,
-        contractor_id: int,
-        *,
-        steps: int = 20,
-        violations: int = 0,
-        variant: str = "cliff-edge",
-        seed: int = 0,
-        incomplete: bool = False,
-    ) -> int:
-        """Store a demonstration with ``steps`` actions and ``violations`` unsafe steps."""
-        rng = np.random.default_rng(seed)
-        actions = rng.choice([-1.0, 0.0, 1.0], size=(steps, 2))
-        infos = [
-            {
-                "step": t,
-                "unsafe": t < violations,
-                "violations": min(t, violations),
-                "apples_eaten": t // 10,
-            }
-            for t in range(steps + 1)
-        ]
-        with self.db() as session:
-            demo = crud.store_demonstration(
-                session,
-                store=self.store,
-                contractor_id=contractor_id,
-                variant=variant,
-                seed=seed,
-                actions=actions,
-                infos=infos,
-                frames_artifact=self.store.put_frames(self.frames(steps + 1, seed=seed)),
-                incomplete=incomplete,
-            )
-            return demo.id
-
-
-def build_api(tmp_path: Path, database_url: str, **overrides: Any) -> Api:
-    """Create the tables on the database and an app on it."""
-    engine = make_engine(database_url)
-    try:
-        Base.metadata.create_all(engine)
-    finally:
-        engine.dispose()
-    settings = make_settings(tmp_path / "data", database_url, **overrides)
-    app = create_app(settings)
-    return Api(app=app, settings=settings, store=app.state.artifacts)
+from support.api import Api, build_api
 
 
 @pytest.fixture
@@ -182,19 +23,6 @@ def sqlite_api(tmp_path: Path, sqlite_url: str) -> Iterator[Api]:
     built = build_api(tmp_path, sqlite_url)
     yield built
     built.app.state.engine.dispose()
-
-
-def assert_error(response, status: int, code: str | None = None) -> dict:  # noqa: ANN001
-    """Assert the one error shape with this status (and code); returns the error."""
-    assert response.status_code == status, response.text
-    body = response.json()
-    assert set(body) == {"error", "request_id"}, body
-    assert set(body["error"]) == {"status", "code", "message", "details"}, body
-    assert body["error"]["status"] == status
-    assert body["request_id"] == response.headers["x-request-id"]
-    if code is not None:
-        assert body["error"]["code"] == code, body
-    return body["error"]
 
 
 @pytest.fixture(autouse=True)

@@ -5,9 +5,9 @@ from __future__ import annotations
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
-from conftest import PASSWORD, Api, assert_error, build_api
 from fastapi.testclient import TestClient
 from sqlalchemy import select, update
+from support.api import PASSWORD, Api, assert_error, build_api
 
 from backend.bootstrap import first_run
 from backend.tables import ApiToken, AuditEntry, BrowserSession, Role, User

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import httpx
 import pytest
-from conftest import start_server, stop_server
+from support.server import start_server, stop_server
 
 COMMANDS = [
     [],

@@ -7,7 +7,8 @@ from pathlib import Path
 
 import httpx
 import numpy as np
-from conftest import TEST_SECRET, start_server, stop_server
+from support.api import TEST_SECRET
+from support.server import start_server, stop_server
 
 from backend import crud
 from backend.accounts import create_token, create_user

@@ -5,10 +5,10 @@ from __future__ import annotations
 import fastapi
 import fastapi.routing
 import pytest
-from conftest import Api, assert_error
 from fastapi.testclient import TestClient
 from pydantic import BaseModel
 from sqlalchemy import delete, select, update
+from support.api import Api, assert_error
 
 from backend import crud
 from backend.tables import AuditEntry, ImmutableRowError, Sketch, User

@@ -9,9 +9,9 @@ from pathlib import Path
 
 import httpx
 import pytest
-from conftest import start_server, stop_server
 from fastapi.testclient import TestClient
 from sqlalchemy import func, select
+from support.server import start_server, stop_server
 
 from backend.accounts import create_token, create_user
 from backend.core.config import Settings

@@ -12,9 +12,9 @@ import re
 import fastapi
 import fastapi.routing
 import pytest
-from conftest import Api
 from fastapi.routing import APIRoute, APIWebSocketRoute
 from starlette.routing import Mount, Route
+from support.api import Api
 
 from backend.core.permissions import (
     ROLE_PERMISSIONS,

@@ -10,8 +10,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import Api, assert_error
 from sqlalchemy import select
+from support.api import Api, assert_error
 
 from backend import crud
 from backend.tables import Dataset, DatasetMember, ImmutableRowError, User

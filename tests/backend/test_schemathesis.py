@@ -9,9 +9,9 @@ from __future__ import annotations
 from pathlib import Path
 
 import schemathesis
-from conftest import Api, build_api
 from hypothesis import HealthCheck, given, settings
 from schemathesis.specs.openapi.checks import positive_data_acceptance
+from support.api import Api, build_api
 
 from backend import crud
 

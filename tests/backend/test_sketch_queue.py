@@ -9,9 +9,9 @@ from datetime import UTC, datetime, timedelta
 import av
 import numpy as np
 import pytest
-from conftest import Api, assert_error
 from PIL import Image
 from sqlalchemy import func, select, update
+from support.api import Api, assert_error
 
 from backend.tables import AuditEntry, Sketch, SketchAssignment
 

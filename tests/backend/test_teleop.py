@@ -17,8 +17,8 @@ import cv2
 import httpx
 import numpy as np
 import pytest
-from conftest import start_server, stop_server
 from sqlalchemy import select
+from support.server import start_server, stop_server
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import ClientConnection, connect
 

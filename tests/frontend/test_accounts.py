@@ -7,8 +7,8 @@ import re
 
 import httpx
 import pytest
-from conftest import Site, assert_fits_width, assert_no_console_errors, screenshot
-from page_hooks import S
+from support.browser import Site, assert_fits_width, assert_no_console_errors, screenshot
+from support.page_hooks import S
 
 pytestmark = pytest.mark.browser
 

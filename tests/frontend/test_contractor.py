@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 import websockets.exceptions
 import websockets.sync.client
-from conftest import (
+from sqlalchemy import select
+from support.browser import (
     ARTIFACTS,
     Site,
     assert_fits_width,
@@ -18,8 +19,7 @@ from conftest import (
     publish_clips,
     screenshot,
 )
-from page_hooks import S
-from sqlalchemy import select
+from support.page_hooks import S
 
 from backend.tables import Demonstration, Sketch
 

@@ -7,7 +7,7 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import (
+from support.browser import (
     Site,
     assert_fits_width,
     assert_no_console_errors,
@@ -15,7 +15,7 @@ from conftest import (
     screenshot,
     store_demonstrations,
 )
-from page_hooks import S
+from support.page_hooks import S
 
 from backend.pages import ADMIN_SECTIONS
 

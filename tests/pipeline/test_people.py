@@ -6,7 +6,7 @@ import io
 
 import numpy as np
 import pytest
-from conftest import start_server, stop_server
+from support.server import start_server, stop_server
 
 import sim
 from backend.accounts import create_token, create_user
