@@ -28,6 +28,7 @@ import time
 from pathlib import Path
 
 import httpx
+from noise import WakeupProbe  # bench/noise.py
 
 REPO = Path(__file__).resolve().parents[1]
 CHROMIUM_ARGS = [
@@ -128,22 +129,25 @@ def measure(url: str, variant: str, changes: int, chromium: str, seed: int) -> d
             "document.querySelector('wasd-recorder').frameLog.length > 60", timeout=60_000
         )
         held: set[str] = set()
-        for i in range(changes):
-            wanted = set(KEY_STATES[i % len(KEY_STATES)])
-            if wanted == held:
-                wanted = {"KeyW"} if held != {"KeyW"} else set()
-            for key in sorted(held - wanted):
+        with WakeupProbe() as probe:
+            for i in range(changes):
+                wanted = set(KEY_STATES[i % len(KEY_STATES)])
+                if wanted == held:
+                    wanted = {"KeyW"} if held != {"KeyW"} else set()
+                for key in sorted(held - wanted):
+                    page.keyboard.up(key)
+                for key in sorted(wanted - held):
+                    page.keyboard.down(key)
+                held = wanted
+                time.sleep(rng.uniform(0.06, 0.2))
+            for key in sorted(held):
                 page.keyboard.up(key)
-            for key in sorted(wanted - held):
-                page.keyboard.down(key)
-            held = wanted
-            time.sleep(rng.uniform(0.06, 0.2))
-        for key in sorted(held):
-            page.keyboard.up(key)
-        time.sleep(0.5)
+            time.sleep(0.5)
         stats = page.evaluate("document.querySelector('wasd-recorder').stats()")
         browser.close()
     stats["chromium"] = version
+    assert probe.result is not None
+    stats["probe"] = probe.result
     return stats
 
 
@@ -202,7 +206,9 @@ def main() -> int:
         "cores": os.cpu_count(),
         "load_1min_at_start": round(load, 2),
         "variant": args.variant,
+        "probe": stats["probe"].as_dict(),
     }
+    probe_line = stats["probe"].summary()
     print(json.dumps(result, indent=1))
     if args.write_docs:
         goal = "met" if result["p99_ms"] < 50 else "NOT met"
@@ -216,6 +222,7 @@ def main() -> int:
             f"{result['load_1min_at_start']} (shared); Chromium {result['chromium']} headless "
             f"(Debian, `--disable-gpu`), server and browser on the same machine over loopback, "
             f"variant `{result['variant']}`, 60 Hz teleop. Goal p99 < 50 ms: **{goal}**.\n"
+            f"During the timed inputs, the {probe_line}.\n"
         )
         write_docs(block)
     return 0

@@ -135,6 +135,13 @@ class Settings(BaseSettings):
         description="After SIGTERM, how long a cancelled job's subprocess may take to exit "
         "before it gets SIGKILL.",
     )
+    job_log_max_chars: int = Field(
+        4_000_000,
+        ge=0,
+        description="Characters of a job attempt's output kept in the database (the "
+        "dashboard's log view); beyond them one line says the log was cut and where the "
+        "whole output is: output.log in the attempt's folder, which keeps everything.",
+    )
     job_nice: int = Field(
         10,
         ge=0,

@@ -166,6 +166,7 @@ class JobRunner:
         self.total_steps: int | None = None
         self.metrics: dict[str, Any] | None = None
         self.log_tail: list[str] = []
+        self.log_chars = 0  # characters of this attempt's output written to the database
         self.process: subprocess.Popen[bytes] | None = None
 
     # -- the subprocess ---------------------------------------------------------------
@@ -248,7 +249,23 @@ class JobRunner:
             half = MAX_LOG_FLUSH // 2
             skipped = len(text) - 2 * half
             text = f"{text[:half]}\n[... {skipped} characters skipped ...]\n{text[-half:]}"
-        return rows, text
+        return rows, self._within_log_cap(text)
+
+    def _within_log_cap(self, text: str) -> str:
+        """The part of ``text`` the database may still take (``job_log_max_chars``)."""
+        cap = self.settings.job_log_max_chars
+        if not text or self.log_chars > cap:
+            return ""
+        if self.log_chars + len(text) <= cap:
+            self.log_chars += len(text)
+            return text
+        kept = text[: cap - self.log_chars]
+        self.log_chars = cap + 1  # from now on nothing more goes to the database
+        path = self.attempt_folder / OUTPUT_FILE
+        return (
+            f"{kept}\n[log cut: this attempt's log in the database reached {cap} characters "
+            f"(job_log_max_chars); the whole output is in {path}]"
+        )
 
     def _heartbeat(self, *, final: bool = False) -> JobStatus:
         rows, text = self._collect(final=final)

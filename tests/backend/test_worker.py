@@ -150,6 +150,25 @@ def test_worker_runs_a_job_streams_progress_and_promotes(
     assert [p.target for p in promoted] == [f"job:{job_id}"]
 
 
+def test_a_chatty_job_log_is_cut_in_the_database_and_kept_whole_on_disk(
+    sessions: sessionmaker[Session], workers, tmp_path: Path
+) -> None:
+    job_id = _enqueue(sessions, steps=300, noisy=True)
+    workers(job_log_max_chars="500")
+    job = _wait_status(sessions, job_id, "succeeded", "failed")
+    assert job.status == JobStatus.succeeded, job.error
+    with sessions() as s:
+        rows = s.scalars(select(JobLog.text).where(JobLog.job_id == job_id)).all()
+    logs = "\n".join(rows)
+    cut = logs.index("[log cut:")
+    assert logs.count("[log cut:") == 1
+    assert "job_log_max_chars" in logs[cut:] and "output.log" in logs[cut:]
+    assert len("".join(rows).split("\n[log cut:")[0]) <= 500  # the kept part fits the cap
+    assert "counted 300" not in logs  # the end of the output never reached the database
+    whole = (tmp_path / "data" / "jobs" / str(job_id) / "attempts" / "1" / "output.log").read_text()
+    assert all(f"counted {n}\n" in whole for n in (1, 150, 300))
+
+
 def test_two_workers_racing_never_run_a_job_twice(
     sessions: sessionmaker[Session], workers, tmp_path: Path
 ) -> None:
