@@ -145,6 +145,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.signing_key = settings.signing_key()
     app.state.sketch_writer = SketchGroupCommit(app.state.sessionmaker)
     app.state.login_limiter = LoginRateLimiter(
+        app.state.sessionmaker,
         per_user=settings.login_failures_per_user,
         per_ip=settings.login_failures_per_ip,
         window_s=settings.login_window_s,

@@ -18,6 +18,7 @@ from sqlalchemy import (
     Enum,
     Float,
     ForeignKey,
+    Index,
     Integer,
     MetaData,
     String,
@@ -213,6 +214,22 @@ class LoginLink(Base):
     created_at: Mapped[datetime] = mapped_column(default=utcnow)
     expires_at: Mapped[datetime] = mapped_column()
     used_at: Mapped[datetime | None] = mapped_column()
+
+
+class LoginAttempt(Base):
+    """A sign-in attempt counted by the login rate limiter (``backend.core.security``).
+
+    One row per attempt and key (``u:<username>`` or ``ip:<address>``); rows older than the
+    window are deleted as new ones come, a success deletes its username's rows. In the
+    database, so every server process of a deployment counts the same attempts.
+    """
+
+    __tablename__ = "login_attempts"
+    __table_args__ = (Index("ix_login_attempts_key_at", "key", "at"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    key: Mapped[str] = mapped_column(String(200))
+    at: Mapped[datetime] = mapped_column(index=True)
 
 
 # -- data: demonstrations, datasets, models, rounds, clips, sketches, evaluations ---------------

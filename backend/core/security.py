@@ -8,8 +8,8 @@
   not attach them by themselves).
 - Failed logins are counted per username and per client address in a sliding window; over
   the limit, login answers 429 with ``Retry-After`` before checking the password. The counts
-  live in the server process (a restart forgets them; each server of a scaled deployment
-  counts its own), which bounds guessing without a write per attempt.
+  are rows in the database (``login_attempts``), so a restart forgets nothing and every
+  server of a scaled deployment counts the same attempts (:class:`LoginRateLimiter`).
 """
 
 from __future__ import annotations
@@ -18,16 +18,14 @@ import base64
 import hashlib
 import hmac
 import secrets
-import threading
-import time
-from collections import defaultdict, deque
 from collections.abc import Callable
+from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 
-from sqlalchemy import select, update
-from sqlalchemy.orm import Session
+from sqlalchemy import delete, select, update
+from sqlalchemy.orm import Session, sessionmaker
 
-from backend.tables import AuditEntry, BrowserSession, LoginLink, User
+from backend.tables import AuditEntry, BrowserSession, LoginAttempt, LoginLink, User
 
 SESSION_COOKIE = "request3d_session"
 CSRF_HEADER = "X-CSRF-Token"
@@ -156,51 +154,80 @@ def consume_login_link(session: Session, plain: str) -> User | None:
     return user
 
 
+@dataclass(frozen=True)
+class LoginAttemptRecord:
+    """An attempt the limiter let through: forget it with :meth:`LoginRateLimiter.succeeded`."""
+
+    username_key: str
+    row_ids: tuple[int, ...]
+
+
 class LoginRateLimiter:
-    """Failed logins per username and per client address in a sliding window."""
+    """Sign-in attempts per username and per client address in a sliding window.
+
+    The attempts are rows of ``login_attempts``, so every server process of a deployment
+    (and a restarted one) counts the same attempts. :meth:`attempt` counts an attempt
+    before the password is checked, in one write transaction with the check of the limits,
+    so that concurrent guesses count against each other; a success forgets the username's
+    attempts and this attempt's address row, so only failures stay counted. On SQLite write
+    transactions run one at a time and the limits are exact; on PostgreSQL concurrent
+    attempts can each pass the check before they see each other, at most one per
+    concurrent request over a limit.
+    """
 
     def __init__(
         self,
+        sessions: sessionmaker[Session],
         *,
         per_user: int,
         per_ip: int,
         window_s: float,
-        clock: Callable[[], float] = time.monotonic,
+        clock: Callable[[], datetime] = lambda: datetime.now(UTC),
     ) -> None:
+        self.sessions = sessions
         self.per_user = per_user
         self.per_ip = per_ip
-        self.window_s = window_s
+        self.window = timedelta(seconds=window_s)
         self.clock = clock
-        self._lock = threading.Lock()
-        self._failures: dict[str, deque[float]] = defaultdict(deque)
 
-    def _prune(self, key: str, now: float) -> deque[float]:
-        q = self._failures[key]
-        while q and q[0] <= now - self.window_s:
-            q.popleft()
-        if not q:
-            self._failures.pop(key, None)
-        return q
-
-    def retry_after(self, username: str, ip: str) -> float | None:
-        """Seconds until another attempt is allowed, or None if it is allowed now."""
+    def attempt(self, username: str, ip: str) -> LoginAttemptRecord:
+        """Count one attempt, or raise :class:`LoginThrottled` (counting nothing) when the
+        username or the address used up its attempts within the window."""
         now = self.clock()
-        waits = []
-        with self._lock:
-            for key, limit in ((f"u:{username.lower()}", self.per_user), (f"ip:{ip}", self.per_ip)):
-                q = self._prune(key, now)
-                if len(q) >= limit:
-                    waits.append(q[len(q) - limit] + self.window_s - now)
-        return max(waits) if waits else None
+        since = now - self.window
+        keys = ((f"u:{username.lower()}", self.per_user), (f"ip:{ip}", self.per_ip))
+        with self.sessions() as session, session.begin():
+            session.execute(delete(LoginAttempt).where(LoginAttempt.at <= since))
+            waits = []
+            for key, limit in keys:
+                times = session.scalars(
+                    select(LoginAttempt.at)
+                    .where(LoginAttempt.key == key, LoginAttempt.at > since)
+                    .order_by(LoginAttempt.at)
+                ).all()
+                if len(times) >= limit:
+                    oldest_that_counts = _aware(times[len(times) - limit])
+                    waits.append((oldest_that_counts + self.window - now).total_seconds())
+            if waits:
+                raise LoginThrottled(max(max(waits), 0.0))
+            rows = [LoginAttempt(key=key, at=now) for key, _ in keys]
+            session.add_all(rows)
+            session.flush()
+            return LoginAttemptRecord(keys[0][0], tuple(row.id for row in rows))
 
-    def record_failure(self, username: str, ip: str) -> None:
-        """Count one failed attempt against the username and the address."""
-        now = self.clock()
-        with self._lock:
-            self._failures[f"u:{username.lower()}"].append(now)
-            self._failures[f"ip:{ip}"].append(now)
+    def succeeded(self, record: LoginAttemptRecord) -> None:
+        """Forget the username's attempts and this attempt's own address row."""
+        with self.sessions() as session, session.begin():
+            session.execute(
+                delete(LoginAttempt).where(
+                    (LoginAttempt.key == record.username_key) | LoginAttempt.id.in_(record.row_ids)
+                )
+            )
 
-    def record_success(self, username: str) -> None:
-        """Forget the username's failures (the address keeps its count)."""
-        with self._lock:
-            self._failures.pop(f"u:{username.lower()}", None)
+
+class LoginThrottled(Exception):
+    """Too many sign-in attempts: ``retry_after`` seconds until the next may go ahead."""
+
+    def __init__(self, retry_after: float) -> None:
+        super().__init__(f"too many sign-in attempts; retry after {retry_after:.0f} s")
+        self.retry_after = retry_after

@@ -5,6 +5,7 @@ from __future__ import annotations
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
+import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import select, update
 from support.api import PASSWORD, Api, assert_error, build_api
@@ -113,17 +114,53 @@ def test_login_is_rate_limited_per_address(tmp_path: Path, sqlite_url: str) -> N
     assert_error(blocked, 429, "too_many_requests")
 
 
-def test_rate_limiter_window_slides() -> None:
-    from backend.core.security import LoginRateLimiter
+def test_rate_limiter_window_slides_and_success_forgets(database_url: str) -> None:
+    from backend.core.db import make_engine, make_sessionmaker
+    from backend.core.security import LoginRateLimiter, LoginThrottled
+    from backend.migrate import upgrade
 
-    now = [1000.0]
-    limiter = LoginRateLimiter(per_user=2, per_ip=10, window_s=60, clock=lambda: now[0])
-    limiter.record_failure("ann", "1.2.3.4")
-    now[0] += 30
-    limiter.record_failure("ann", "1.2.3.4")
-    assert limiter.retry_after("ann", "1.2.3.4") == 30
-    now[0] += 31
-    assert limiter.retry_after("ann", "1.2.3.4") is None
+    upgrade(database_url)
+    engine = make_engine(database_url)
+    now = [datetime(2026, 1, 1, tzinfo=UTC)]
+    limiter = LoginRateLimiter(
+        make_sessionmaker(engine), per_user=2, per_ip=3, window_s=60, clock=lambda: now[0]
+    )
+    try:
+        limiter.attempt("ann", "1.2.3.4")
+        now[0] += timedelta(seconds=30)
+        limiter.attempt("Ann", "1.2.3.4")  # usernames count case-insensitively
+        with pytest.raises(LoginThrottled) as throttled:
+            limiter.attempt("ann", "5.6.7.8")
+        assert throttled.value.retry_after == 30  # until the first attempt leaves the window
+        now[0] += timedelta(seconds=31)
+        ok = limiter.attempt("ann", "1.2.3.4")  # the first left the window
+        limiter.succeeded(ok)  # forgets ann's attempts and this one's address row
+        limiter.attempt("ann", "1.2.3.4")
+        limiter.attempt("ann", "1.2.3.4")
+        # The address has 1 + 2 failures left in the window now (its 3 allowed), the
+        # successful attempt's row forgotten: a fourth is refused for any username.
+        with pytest.raises(LoginThrottled):
+            limiter.attempt("bob", "1.2.3.4")
+    finally:
+        engine.dispose()
+
+
+def test_login_attempts_are_counted_across_server_processes(
+    tmp_path: Path, sqlite_url: str
+) -> None:
+    # Two apps on one database stand for two server processes of a scaled deployment (or
+    # one server before and after a restart): failures at one count at the other.
+    first = build_api(tmp_path / "a", sqlite_url, login_failures_per_user=3)
+    second = build_api(tmp_path / "b", sqlite_url, login_failures_per_user=3)
+    first.user("ann", "contractor")
+    bad = {"username": "ann", "password": "x" * 12}
+    assert first.client().post("/api/v1/auth/login", json=bad).status_code == 401
+    assert second.client().post("/api/v1/auth/login", json=bad).status_code == 401
+    assert first.client().post("/api/v1/auth/login", json=bad).status_code == 401
+    good = {"username": "ann", "password": PASSWORD}
+    assert_error(second.client().post("/api/v1/auth/login", json=good), 429, "too_many_requests")
+    for built in (first, second):
+        built.app.state.engine.dispose()
 
 
 def test_tokens_are_shown_once_scoped_and_revocable(api: Api) -> None:

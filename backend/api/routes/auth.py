@@ -17,6 +17,9 @@ from backend.core.errors import ApiError, Unauthorized
 from backend.core.permissions import Permission
 from backend.core.security import (
     SESSION_COOKIE,
+    LoginAttemptRecord,
+    LoginRateLimiter,
+    LoginThrottled,
     consume_login_link,
     create_session,
     csrf_token_for,
@@ -72,6 +75,14 @@ def _too_many(retry_after: float) -> ApiError:
     )
 
 
+def _counted(limiter: LoginRateLimiter, username: str, ip: str) -> LoginAttemptRecord:
+    """Count a sign-in attempt, or answer 429 when there were too many."""
+    try:
+        return limiter.attempt(username, ip)
+    except LoginThrottled as exc:
+        raise _too_many(exc.retry_after) from None
+
+
 def _start_session(
     request: Request, response: Response, session: SessionDep, settings: SettingsDep, user: User
 ) -> LoginResult:
@@ -105,17 +116,15 @@ def login(
     """Sign in with username and password; sets the session cookie, returns the CSRF token."""
     limiter = request.app.state.login_limiter
     ip = _client_ip(request)
-    wait = limiter.retry_after(body.username, ip)
-    if wait is not None:
-        raise _too_many(wait)
+    attempt = _counted(limiter, body.username, ip)
     user = active_user_by_username(session, body.username)
     ok = verify_password(user.password_hash if user else _DUMMY_HASH, body.password)
     if not ok or user is None or not user.is_active:
-        limiter.record_failure(body.username, ip)
         log.warning("failed sign-in for %r from %s", body.username, ip)
         raise Unauthorized("Wrong username or password.", code="bad_credentials")
-    limiter.record_success(body.username)
-    return _start_session(request, response, session, settings, user)
+    result = _start_session(request, response, session, settings, user)
+    limiter.succeeded(attempt)
+    return result
 
 
 @router.post("/login-link", response_model=LoginResult)
@@ -130,18 +139,17 @@ def login_with_link(
     """Sign in with a one-time login link's token (it works once)."""
     limiter = request.app.state.login_limiter
     ip = _client_ip(request)
-    wait = limiter.retry_after("(login-link)", ip)
-    if wait is not None:
-        raise _too_many(wait)
+    attempt = _counted(limiter, "(login-link)", ip)
     user = consume_login_link(session, body.token)
     if user is None:
         session.rollback()
-        limiter.record_failure("(login-link)", ip)
         raise Unauthorized(
             "This login link is invalid, expired or used already; ask an admin for a new one.",
             code="bad_login_link",
         )
-    return _start_session(request, response, session, settings, user)
+    result = _start_session(request, response, session, settings, user)
+    limiter.succeeded(attempt)
+    return result
 
 
 @router.post("/logout", response_model=LogoutResult)
