@@ -24,10 +24,7 @@ import argparse
 import asyncio
 import json
 import os
-import platform
-import socket
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
@@ -35,15 +32,17 @@ import uuid
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
-import httpx
 import numpy as np
 from sqlalchemy import create_engine, text
 from sqlalchemy.engine import make_url
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests"))  # support.server: a real `request3d serve`
 
+from common import cpu_model  # noqa: E402  (bench/common.py)
 from noise import WakeupProbe  # noqa: E402  (bench/noise.py)
+from support.server import start_server, stop_server  # noqa: E402
 
 from backend import crud  # noqa: E402
 from backend.accounts import create_token, create_user  # noqa: E402
@@ -53,12 +52,6 @@ from backend.migrate import upgrade  # noqa: E402
 from backend.tables import Role, SketchAssignment  # noqa: E402
 
 SECRET = "bench-secret-key-" + "y" * 32
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def seed(url: str, data_dir: Path, *, contractors: int, clips: int) -> list[tuple[str, list[int]]]:
@@ -93,39 +86,6 @@ def seed(url: str, data_dir: Path, *, contractors: int, clips: int) -> list[tupl
     finally:
         engine.dispose()
     return out
-
-
-def start_server(data_dir: Path, url: str) -> tuple[subprocess.Popen, str]:
-    """`request3d serve` through the CLI on a free port, waiting for /healthz."""
-    port = _free_port()
-    env = {
-        **os.environ,
-        "REQUEST3D_DATA_DIR": str(data_dir),
-        "REQUEST3D_DATABASE_URL": url,
-        "REQUEST3D_SECRET_KEY": SECRET,
-        "REQUEST3D_LOG_LEVEL": "warning",
-    }
-    log = open(data_dir / "server.log", "w")  # noqa: SIM115
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "backend.cli", "serve", "--port", str(port), "--no-worker"],
-        env=env,
-        stdout=log,
-        stderr=subprocess.STDOUT,
-        cwd=data_dir,
-    )
-    base = f"http://127.0.0.1:{port}"
-    deadline = time.monotonic() + 120
-    while time.monotonic() < deadline:
-        if proc.poll() is not None:
-            raise RuntimeError((data_dir / "server.log").read_text())
-        try:
-            if httpx.get(f"{base}/healthz", timeout=1).status_code == 200:
-                return proc, base
-        except httpx.HTTPError:
-            pass
-        time.sleep(0.2)
-    proc.kill()
-    raise RuntimeError("server did not start")
 
 
 def _request(port: int, token: str, clip_id: int, body: bytes) -> bytes:
@@ -250,8 +210,14 @@ def run_one(name: str, url: str, args: argparse.Namespace) -> dict:
     # a clip for every one of them.
     clips = args.warmup + (args.requests if args.rate else args.requests // args.concurrency) + 1
     accounts = seed(url, data_dir, contractors=args.concurrency, clips=clips)
-    proc, base = start_server(data_dir, url)
-    port = int(base.rsplit(":", 1)[1])
+    server = start_server(
+        data_dir,
+        database_url=url,
+        args=("--no-worker",),
+        extra_env={"REQUEST3D_SECRET_KEY": SECRET},
+        timeout=120,
+    )
+    port, proc = server.port, server.process
     try:
         warm = [(t, c[: args.warmup]) for t, c in accounts]
         asyncio.run(_load(port, warm, args.warmup))
@@ -269,8 +235,7 @@ def run_one(name: str, url: str, args: argparse.Namespace) -> dict:
             (_cpu_seconds(proc.pid) - cpu_before) * 1000 / max(result["submissions"], 1)
         )
     finally:
-        proc.terminate()
-        proc.wait(timeout=30)
+        stop_server(server)
     result["database"] = name
     return result
 
@@ -322,13 +287,7 @@ def main() -> None:
         finally:
             drop()
 
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in subprocess.run(["lscpu"], capture_output=True, text=True).stdout.splitlines():
-            if line.startswith("Model name:"):
-                cpu = line.split(":", 1)[1].strip()
-    except OSError:
-        pass
+    cpu = cpu_model()
     mode = f"open loop at {args.rate:g}/s offered" if args.rate else "closed loop"
     print(f"machine: {cpu}, {os.cpu_count()} cores; concurrency {args.concurrency}; {mode}")
     load = os.getloadavg()

@@ -17,29 +17,22 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import random
 import re
-import socket
-import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-import httpx
+from common import cpu_model  # bench/common.py
 from noise import WakeupProbe  # bench/noise.py
 
 REPO = Path(__file__).resolve().parents[1]
-CHROMIUM_ARGS = [
-    "--no-sandbox",
-    "--disable-gpu",
-    "--disable-background-networking",
-    "--disable-component-update",
-    "--disable-sync",
-    "--no-first-run",
-]
-PASSWORD = "correct horse battery staple"
+sys.path.insert(0, str(REPO / "tests"))  # the browser tests' Chromium flags, a real server
+
+from support.browser import CHROMIUM_ARGS, PASSWORD  # noqa: E402
+from support.server import start_server, stop_server  # noqa: E402
+
 KEY_STATES = [
     ["KeyW"],
     ["KeyW", "KeyA"],
@@ -51,52 +44,6 @@ KEY_STATES = [
     ["KeyS", "KeyA"],
     [],
 ]
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def cpu_model() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True, check=True).stdout
-        for line in out.splitlines():
-            if line.startswith("Model name:"):
-                return line.split(":", 1)[1].strip()
-    except (OSError, subprocess.CalledProcessError):
-        pass
-    return platform.processor() or "unknown"
-
-
-def serve(data_dir: Path, port: int) -> subprocess.Popen:
-    env = {
-        **os.environ,
-        "REQUEST3D_DATA_DIR": str(data_dir),
-        "REQUEST3D_LOG_LEVEL": "warning",
-        "REQUEST3D_EMBEDDED_WORKER": "false",
-        "REQUEST3D_WELFARE_DAILY_HOURS_CAP": "0",
-    }
-    log = (data_dir / "server.log").open("w")
-    process = subprocess.Popen(
-        [sys.executable, "-m", "backend.cli", "serve", "--port", str(port)],
-        env=env,
-        stdout=log,
-        stderr=subprocess.STDOUT,
-        cwd=data_dir,
-    )
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline:
-        if process.poll() is not None:
-            raise RuntimeError((data_dir / "server.log").read_text())
-        try:
-            if httpx.get(f"http://127.0.0.1:{port}/healthz", timeout=1).status_code == 200:
-                return process
-        except httpx.HTTPError:
-            time.sleep(0.2)
-    process.kill()
-    raise RuntimeError("the server did not start")
 
 
 def make_contractor(data_dir: Path) -> None:
@@ -179,16 +126,18 @@ def main() -> int:
     load = os.getloadavg()[0]
     with tempfile.TemporaryDirectory(prefix="r3d-latency-") as tmp:
         data_dir = Path(tmp)
-        port = free_port()
-        process = serve(data_dir, port)
+        server = start_server(
+            data_dir,
+            extra_env={
+                "REQUEST3D_EMBEDDED_WORKER": "false",
+                "REQUEST3D_WELFARE_DAILY_HOURS_CAP": "0",
+            },
+        )
         try:
             make_contractor(data_dir)
-            stats = measure(
-                f"http://127.0.0.1:{port}", args.variant, args.changes, args.chromium, args.seed
-            )
+            stats = measure(server.url, args.variant, args.changes, args.chromium, args.seed)
         finally:
-            process.terminate()
-            process.wait(timeout=30)
+            stop_server(server)
     samples = stats.pop("samples")
     result = {
         "changes": args.changes,

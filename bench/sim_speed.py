@@ -20,6 +20,8 @@ import platform
 import time
 from pathlib import Path
 
+from common import cpu_model  # bench/common.py
+
 import sim  # sets MUJOCO_GL / LP_NUM_THREADS before anything opens a GL context
 from sim.random_actions import sample_actions
 
@@ -27,16 +29,6 @@ DOCS = Path(__file__).resolve().parent.parent / "docs" / "benchmarks.md"
 BEGIN, END = "<!-- sim_speed:begin -->", "<!-- sim_speed:end -->"
 SECTION = "## Arena (sim)"
 GOAL = 2000.0
-
-
-def cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
 
 
 def time_arena(name: str, steps: int, repeats: int, render: bool) -> tuple[float, float]:

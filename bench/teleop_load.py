@@ -30,9 +30,7 @@ import asyncio
 import json
 import multiprocessing
 import os
-import platform
 import random
-import subprocess
 import sys
 import tempfile
 import time
@@ -44,6 +42,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests"))
 sys.path.insert(0, str(REPO))
 
+from common import cpu_model  # noqa: E402  (bench/common.py)
 from noise import LATE_MS, WakeupProbe  # noqa: E402  (bench/noise.py)
 
 from backend.teleop.protocol import HEADER, encode_input  # noqa: E402
@@ -233,17 +232,6 @@ def run_level(
     }
 
 
-def _cpu_model() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
-        for line in out.splitlines():
-            if line.startswith("Model name:"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown CPU"
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--clients", default="10,20,30,40,50,60", help="N values, comma-separated")
@@ -287,7 +275,7 @@ def main() -> None:
         engine.dispose()
         url = server.url.replace("http://", "ws://") + f"/ws/teleop?variant={args.variant}"
         rows = []
-        print(f"machine: {_cpu_model()}, {os.cpu_count()} cores; load {os.getloadavg()[0]:.2f}")
+        print(f"machine: {cpu_model()}, {os.cpu_count()} cores; load {os.getloadavg()[0]:.2f}")
         # Start the arena processes (MuJoCo, EGL) before anything is measured.
         procs = args.processes or os.cpu_count() or 1
         run_level(url, tokens[:procs], 2.0, 1.0, 1, server.process.pid)

@@ -28,6 +28,8 @@ import sys
 import time
 from pathlib import Path
 
+from common import cpu_model  # bench/common.py
+
 ROOT = Path(__file__).resolve().parent.parent
 DOCS = ROOT / "docs" / "benchmarks.md"
 BEGIN, END = "<!-- train_speed:begin -->", "<!-- train_speed:end -->"
@@ -161,17 +163,6 @@ def worker(kind: str, preset: str, precision: str, threads: int, steps: int) -> 
     }
 
 
-def cpu_name() -> str:
-    try:
-        out = subprocess.run(["lscpu"], capture_output=True, text=True).stdout
-        for line in out.splitlines():
-            if line.startswith("Model name:"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
-
-
 def table(results: list[dict], best: dict[str, float]) -> str:
     rows = [
         "| model | preset | precision | batch | step (s, median) | frames/s | model frames/s "
@@ -258,7 +249,7 @@ def main() -> None:
         [
             table(results, best),
             "",
-            f"Machine: {cpu_name()}, {os.cpu_count()} cores, {run['threads']} thread(s); "
+            f"Machine: {cpu_model()}, {os.cpu_count()} cores, {run['threads']} thread(s); "
             f"1-min load average at start {run['load']:.2f} (the machine is shared). "
             f"PyTorch {torch.__version__}, Python {platform.python_version()}.",
             "Matmul peak (2048x2048): a row's own peak is the best of 3 matmuls in that row's "
