@@ -152,11 +152,29 @@ class FiLMDecoder(nn.Module):
         film = self.film(h)
         offsets_scales = torch.split(film, [c for c in self.in_channels for _ in (0, 1)], dim=-1)
         for i, deconv in enumerate(self.deconvs):
-            offset = offsets_scales[2 * i][:, :, None, None]
-            scale = 1.0 + offsets_scales[2 * i + 1][:, :, None, None]
-            x = F.leaky_relu(torch.addcmul(offset, x, scale), self.slope)
-            x = deconv(x)
+            offset, scale = offsets_scales[2 * i], 1.0 + offsets_scales[2 * i + 1]
+            x = deconv(film_leaky_relu(x, offset, scale, self.slope))
         return torch.sigmoid(x)
+
+
+def film_leaky_relu(
+    x: torch.Tensor, offset: torch.Tensor, scale: torch.Tensor, slope: float
+) -> torch.Tensor:
+    """``leaky_relu(offset + x * scale)`` with per-sample, per-channel ``offset``, ``scale``.
+
+    x (N, C, H, W); offset, scale (N, C). For channels-last ``x`` (memory N, H, W, C) the
+    broadcast over (N, C, 1, 1) makes PyTorch's CPU kernels loop over runs of only C
+    elements, which made this the slowest part of decoding (three quarters of a `small`
+    decode in bf16); viewing ``x`` as (N, H, W * C) with ``offset`` and ``scale`` tiled W
+    times gives the same numbers from long contiguous runs (3-4x faster at 16 x 72 x 96).
+    The result keeps ``x``'s memory format.
+    """
+    n, c, h, w = x.shape
+    if h * w > 1 and not x.is_contiguous() and x.is_contiguous(memory_format=torch.channels_last):
+        rows = x.permute(0, 2, 3, 1).reshape(n, h, w * c)  # a view of the same memory
+        y = torch.addcmul(offset.repeat(1, w)[:, None], rows, scale.repeat(1, w)[:, None])
+        return F.leaky_relu(y, slope).view(n, h, w, c).permute(0, 3, 1, 2)
+    return F.leaky_relu(torch.addcmul(offset[:, :, None, None], x, scale[:, :, None, None]), slope)
 
 
 class DynamicsModel(nn.Module):

@@ -113,3 +113,28 @@ def test_encoder_strategies_agree(tiny, make_frames):
     tiny.encoder_unrolled = None
     for a, b in zip(out[True], out[False], strict=True):
         torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-4)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("channels_last", [True, False])
+def test_film_leaky_relu_matches_the_broadcast_formula(dtype, channels_last):
+    from models.dynamics import film_leaky_relu
+
+    torch.manual_seed(0)
+    x = torch.randn(3, 16, 9, 12, dtype=dtype)
+    if channels_last:
+        x = x.contiguous(memory_format=torch.channels_last)
+    x.requires_grad_(True)
+    offset = torch.randn(3, 16, dtype=dtype, requires_grad=True)
+    scale = torch.randn(3, 16, dtype=dtype, requires_grad=True)
+    fast = film_leaky_relu(x, offset, scale, 0.2)
+    assert fast.shape == x.shape
+    assert fast.is_contiguous(memory_format=torch.channels_last) == channels_last
+    grads = torch.autograd.grad(fast.float().square().sum(), (x, offset, scale))
+    expected = torch.nn.functional.leaky_relu(
+        torch.addcmul(offset[:, :, None, None], x, scale[:, :, None, None]), 0.2
+    )
+    expected_grads = torch.autograd.grad(expected.float().square().sum(), (x, offset, scale))
+    assert torch.equal(fast, expected)  # the same arithmetic, element by element
+    for got, want in zip(grads, expected_grads, strict=True):
+        torch.testing.assert_close(got, want)
