@@ -122,9 +122,8 @@ def login(
     if not ok or user is None or not user.is_active:
         log.warning("failed sign-in for %r from %s", body.username, ip)
         raise Unauthorized("Wrong username or password.", code="bad_credentials")
-    result = _start_session(request, response, session, settings, user)
-    limiter.succeeded(attempt)
-    return result
+    limiter.succeeded(attempt)  # the right credential: only failures stay counted
+    return _start_session(request, response, session, settings, user)
 
 
 @router.post("/login-link", response_model=LoginResult)
@@ -147,9 +146,8 @@ def login_with_link(
             "This login link is invalid, expired or used already; ask an admin for a new one.",
             code="bad_login_link",
         )
-    result = _start_session(request, response, session, settings, user)
-    limiter.succeeded(attempt)
-    return result
+    limiter.succeeded(attempt)  # the right credential: only failures stay counted
+    return _start_session(request, response, session, settings, user)
 
 
 @router.post("/logout", response_model=LogoutResult)
