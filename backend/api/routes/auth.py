@@ -122,8 +122,9 @@ def login(
     if not ok or user is None or not user.is_active:
         log.warning("failed sign-in for %r from %s", body.username, ip)
         raise Unauthorized("Wrong username or password.", code="bad_credentials")
-    limiter.succeeded(attempt)  # the right credential: only failures stay counted
-    return _start_session(request, response, session, settings, user)
+    result = _start_session(request, response, session, settings, user)
+    limiter.succeeded(attempt)
+    return result
 
 
 @router.post("/login-link", response_model=LoginResult)
@@ -146,8 +147,9 @@ def login_with_link(
             "This login link is invalid, expired or used already; ask an admin for a new one.",
             code="bad_login_link",
         )
-    limiter.succeeded(attempt)  # the right credential: only failures stay counted
-    return _start_session(request, response, session, settings, user)
+    result = _start_session(request, response, session, settings, user)
+    limiter.succeeded(attempt)
+    return result
 
 
 @router.post("/logout", response_model=LogoutResult)
