@@ -123,6 +123,8 @@ def login(
         log.warning("failed sign-in for %r from %s", body.username, ip)
         raise Unauthorized("Wrong username or password.", code="bad_credentials")
     result = _start_session(request, response, session, settings, user)
+    # After the session's commit: the limiter writes in a transaction of its own, and on
+    # SQLite a second write transaction would wait for this request's.
     limiter.succeeded(attempt)
     return result
 
@@ -148,6 +150,8 @@ def login_with_link(
             code="bad_login_link",
         )
     result = _start_session(request, response, session, settings, user)
+    # After the session's commit: the limiter writes in a transaction of its own, and on
+    # SQLite a second write transaction would wait for this request's.
     limiter.succeeded(attempt)
     return result
 
