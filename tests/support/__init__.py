@@ -9,3 +9,6 @@ Fixtures stay in each folder's ``conftest.py``; plain helpers live here, so that
 imports a ``conftest`` module (there is one per folder, and which of them ``import
 conftest`` finds depends on which folders a run collects).
 """
+
+PASSWORD = "correct horse battery staple"
+"""The password of every account the tests and benchmarks make."""

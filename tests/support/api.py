@@ -17,8 +17,8 @@ from backend.core.config import Settings
 from backend.core.db import make_engine, transaction
 from backend.main import create_app
 from backend.tables import Base, Role, User
+from support import PASSWORD
 
-PASSWORD = "correct horse battery staple"
 TEST_SECRET = "test-secret-key-" + "x" * 32
 
 

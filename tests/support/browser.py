@@ -16,6 +16,7 @@ from typing import Any
 import httpx
 import numpy as np
 
+from support import PASSWORD
 from support.page_hooks import S
 from support.server import REPO_ROOT, LiveServer, start_server, stop_server
 
@@ -30,7 +31,6 @@ CHROMIUM_ARGS = [
 ]
 VIEWPORT = {"width": 1280, "height": 720}
 ARTIFACTS = REPO_ROOT / "test-artifacts" / "frontend"
-PASSWORD = "correct horse battery staple"
 
 # Quick heartbeats so progress shows up within a second or two in the tests.
 SERVER_ENV = {
