@@ -163,8 +163,8 @@ async def _load_at_rate(
 
     Each submission's latency runs from its scheduled time, not from when a connection was
     free to send it, so a slow server cannot hide its queue by slowing the load down
-    (no coordinated omission). One keep-alive connection per account; a submission whose
-    account connections are all busy waits for the first free one, and that wait counts.
+    (no coordinated omission). One keep-alive connection per account; when every
+    connection is busy a submission waits for the first free one, and that wait counts.
     """
     schedule: asyncio.Queue[float | None] = asyncio.Queue()
     latencies: list[float] = []
@@ -275,6 +275,8 @@ def main() -> None:
     )
     parser.add_argument("--json", type=Path, help="also write the results here")
     args = parser.parse_args()
+    if args.rate is not None and args.rate <= 0:
+        parser.error(f"--rate must be a positive number of submissions per second, got {args.rate}")
 
     load_before = os.getloadavg()
     results = []

@@ -87,7 +87,6 @@ async def _client(url: str, token: str, warmup: float, seconds: float, seed: int
     sent: dict[int, float] = {}
     latencies: list[float] = []
     pending: list[int] = []  # seqs not yet seen applied, oldest first
-    server_late = 0
     async with connect(
         url, additional_headers={"Authorization": f"Bearer {token}"}, open_timeout=60
     ) as ws:
@@ -98,13 +97,9 @@ async def _client(url: str, token: str, warmup: float, seconds: float, seed: int
         next_input = start
 
         async def receive() -> None:
-            nonlocal server_late
             async for message in ws:
                 now = time.monotonic()
-                if isinstance(message, str):
-                    end = json.loads(message)
-                    if end.get("type") == "episode_end":
-                        server_late += int(end.get("late_ticks", 0))
+                if isinstance(message, str):  # hello, episode_end: nothing to time
                     continue
                 _, _, episode, step, last_seq, _, _, _ = HEADER.unpack_from(message)
                 if now >= measure_from:
@@ -138,7 +133,6 @@ async def _client(url: str, token: str, warmup: float, seconds: float, seed: int
         "on_time": on_time,
         "missing": missing,
         "latencies": latencies,
-        "server_late": server_late,
     }
 
 
@@ -227,7 +221,6 @@ def run_level(
         "web_cores": web_cpu,
         "client_cores": sum(r["client_cpu"] for r in results) / (warmup + seconds),
         "load": (load_before, os.getloadavg()[0]),
-        "server_late": sum(r["server_late"] for r in results),
         "probe": probe.result.as_dict(),
     }
 

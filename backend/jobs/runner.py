@@ -167,6 +167,7 @@ class JobRunner:
         self.metrics: dict[str, Any] | None = None
         self.log_tail: list[str] = []
         self.log_chars = 0  # characters of this attempt's output written to the database
+        self.log_cut = False  # the database log reached job_log_max_chars
         self.process: subprocess.Popen[bytes] | None = None
 
     # -- the subprocess ---------------------------------------------------------------
@@ -254,13 +255,13 @@ class JobRunner:
     def _within_log_cap(self, text: str) -> str:
         """The part of ``text`` the database may still take (``job_log_max_chars``)."""
         cap = self.settings.job_log_max_chars
-        if not text or self.log_chars > cap:
+        if not text or self.log_cut:
             return ""
         if self.log_chars + len(text) <= cap:
             self.log_chars += len(text)
             return text
         kept = text[: cap - self.log_chars]
-        self.log_chars = cap + 1  # from now on nothing more goes to the database
+        self.log_chars, self.log_cut = cap, True
         path = self.attempt_folder / OUTPUT_FILE
         return (
             f"{kept}\n[log cut: this attempt's log in the database reached {cap} characters "
