@@ -80,7 +80,7 @@ def serve(
     typer.secho(f"request3d is serving at {settings.resolved_public_url}", fg=typer.colors.GREEN)
     try:
         uvicorn.run(
-            "backend.main:create_app",
+            "backend.main:create_served_app",
             factory=True,
             host=settings.host,
             port=settings.port,

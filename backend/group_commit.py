@@ -2,20 +2,27 @@
 
 SQLite has one writer and no group commit of its own: each commit is one fsync of the WAL
 (``synchronous=FULL``), so sketches one transaction each top out at 1/fsync-time (about
-100/s on a busy disk). Here request threads hand their checked sketch (a
-:class:`~backend.crud.SketchPlan`) to one writer thread, which writes everything queued so
-far in one transaction, a savepoint per sketch so that one conflict does not undo the
-others, commits once, and only then wakes each request with its sketch or its error.
-Nothing is acknowledged before its commit, so durability is unchanged; only fsyncs are
-shared. PostgreSQL groups concurrent commits by itself, but the same path serves both.
+100/s on a busy disk). Here requests hand their submission to one writer thread, which
+checks and writes everything queued so far in one transaction, a savepoint per sketch so
+that one rejected sketch does not undo the others, commits once, and only then answers each
+request with its sketch or its error. Nothing is acknowledged before its commit, so
+durability is unchanged; only fsyncs are shared. PostgreSQL groups concurrent commits by
+itself, but the same path serves both.
+
+The request side is a coroutine (:meth:`SketchGroupCommit.submit`): the event loop hands
+the submission over and awaits the answer, so a submission costs no worker thread of the
+server's pool. The checks (idempotency key, lease) run in the writer's transaction, so they
+and the write see the same state.
 """
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import threading
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
 from backend import crud
@@ -25,17 +32,31 @@ log = logging.getLogger("request3d.group_commit")
 MAX_BATCH = 64
 
 
+@dataclass(frozen=True)
+class SketchSubmission:
+    """One sketch as a contractor submitted it (see :func:`backend.crud.prepare_sketch`)."""
+
+    contractor_id: int
+    clip_id: int
+    values: list[float]
+    time_spent_s: float | None
+    idempotency_key: str
+
+
 @dataclass
 class _Item:
-    plan: crud.SketchPlan
+    submission: SketchSubmission
     request_id: str | None
-    done: threading.Event = field(default_factory=threading.Event)
-    result: Sketch | None = None
+    loop: asyncio.AbstractEventLoop
+    future: asyncio.Future[tuple[Sketch, bool]]
+    result: tuple[Sketch, bool] | None = None
     error: BaseException | None = None
+    attempts: int = 0
 
 
 class SketchGroupCommit:
-    """One writer thread that commits queued sketches together (started on first use)."""
+    """One writer thread that checks and commits queued sketches together (started on
+    first use)."""
 
     def __init__(self, factory: sessionmaker[Session], *, max_batch: int = MAX_BATCH) -> None:
         self._factory = factory
@@ -45,24 +66,16 @@ class SketchGroupCommit:
         self._thread: threading.Thread | None = None
         self._closed = False
 
-    def write(self, plan: crud.SketchPlan, *, request_id: str | None = None) -> Sketch:
-        """Write one sketch; returns it once committed, or raises what writing it raised."""
-        item = _Item(plan, request_id)
-        with self._cv:
-            if self._closed:
-                raise RuntimeError("the sketch writer is shut down")
-            if self._thread is None:
-                self._thread = threading.Thread(
-                    target=self._run, name="sketch-group-commit", daemon=True
-                )
-                self._thread.start()
-            self._queue.append(item)
-            self._cv.notify()
-        item.done.wait()
-        if item.error is not None:
-            raise item.error
-        assert item.result is not None
-        return item.result
+    async def submit(
+        self, submission: SketchSubmission, *, request_id: str | None = None
+    ) -> tuple[Sketch, bool]:
+        """Store one sketch; returns it and True once committed, or (a retry with the same
+        idempotency key) the stored one and False; raises what checking or writing it
+        raised (an ``ApiError`` for a rejected sketch)."""
+        loop = asyncio.get_running_loop()
+        item = _Item(submission, request_id, loop, loop.create_future())
+        self._enqueue([item])
+        return await item.future
 
     def close(self) -> None:
         """Stop the writer thread after the queue drains."""
@@ -73,6 +86,21 @@ class SketchGroupCommit:
         if thread is not None:
             thread.join(timeout=30)
 
+    def _enqueue(self, items: list[_Item], *, front: bool = False) -> None:
+        with self._cv:
+            if self._closed and not front:
+                raise RuntimeError("the sketch writer is shut down")
+            if self._thread is None:
+                self._thread = threading.Thread(
+                    target=self._run, name="sketch-group-commit", daemon=True
+                )
+                self._thread.start()
+            if front:  # retries go first, before what arrived since
+                self._queue[:0] = items
+            else:
+                self._queue.extend(items)
+            self._cv.notify()
+
     def _run(self) -> None:
         while True:
             with self._cv:
@@ -82,28 +110,95 @@ class SketchGroupCommit:
                     return
                 batch = self._queue[: self._max_batch]
                 del self._queue[: self._max_batch]
-            self._commit(batch)
+            retry = self._commit(batch)
+            if retry:
+                self._enqueue(retry, front=True)
 
-    def _commit(self, batch: list[_Item]) -> None:
+    def _commit(self, batch: list[_Item]) -> list[_Item]:
+        """Check and write a batch in one transaction; answer every item not to be retried.
+
+        Returns the items that met a unique-key race with another process (the same
+        idempotency key committed there first): checked again in the next transaction,
+        they find that sketch.
+        """
+        retry: list[_Item] = []
         try:
-            with self._factory() as session, session.begin():
-                if len(batch) == 1:  # alone: its error rolls back the whole transaction
-                    session.info["request_id"] = batch[0].request_id
-                    batch[0].result = crud.write_sketch(session, plan=batch[0].plan)
-                for item in batch if len(batch) > 1 else ():
-                    session.info["request_id"] = item.request_id
-                    savepoint = session.begin_nested()
-                    try:
-                        item.result = crud.write_sketch(session, plan=item.plan)
-                        savepoint.commit()
-                    except Exception as exc:  # noqa: BLE001  # handed to the waiting request
-                        savepoint.rollback()
-                        item.error = exc
+            with self._factory() as session:
+                if len(batch) == 1:  # alone: no savepoint, its error undoes the transaction
+                    kept = self._store(session, batch[0], retry)
+                else:
+                    kept = False
+                    for item in batch:
+                        savepoint = session.begin_nested()
+                        if self._store(session, item, retry):
+                            savepoint.commit()
+                            kept = True
+                        else:
+                            savepoint.rollback()
+                if kept:
+                    session.commit()
+                else:
+                    session.rollback()
         except Exception as exc:  # noqa: BLE001  # the commit failed: nothing was stored
             log.exception("group commit of %d sketches failed", len(batch))
+            retry = []
             for item in batch:
                 item.result = None
                 item.error = item.error or exc
-        finally:
-            for item in batch:
-                item.done.set()
+        again = {id(item) for item in retry}
+        for item in batch:
+            if id(item) not in again:
+                _answer_soon(item)
+        return retry
+
+    @staticmethod
+    def _store(session: Session, item: _Item, retry: list[_Item]) -> bool:
+        """Check and write one sketch in the open transaction; True if it may be kept."""
+        session.info["request_id"] = item.request_id
+        item.attempts += 1
+        sub = item.submission
+        try:
+            found = crud.prepare_sketch(
+                session,
+                contractor_id=sub.contractor_id,
+                clip_id=sub.clip_id,
+                values=sub.values,
+                time_spent_s=sub.time_spent_s,
+                idempotency_key=sub.idempotency_key,
+            )
+            if isinstance(found, Sketch):
+                item.result = (found, False)
+            else:
+                item.result = (crud.write_sketch(session, plan=found), True)
+            return True
+        except IntegrityError as exc:
+            # Another process committed a sketch with this key first: look again (once).
+            if item.attempts < 2:
+                retry.append(item)
+            else:
+                item.error = exc
+            return False
+        except Exception as exc:  # noqa: BLE001  # handed to the waiting request
+            item.error = exc
+            return False
+
+
+def _answer_soon(item: _Item) -> None:
+    try:
+        item.loop.call_soon_threadsafe(_answer, item.future, item.result, item.error)
+    except RuntimeError:  # the event loop is closed: the server is gone, nobody waits
+        pass
+
+
+def _answer(
+    future: asyncio.Future[tuple[Sketch, bool]],
+    result: tuple[Sketch, bool] | None,
+    error: BaseException | None,
+) -> None:
+    if future.cancelled():  # the client went away; the sketch is stored all the same
+        return
+    if error is not None:
+        future.set_exception(error)
+    else:
+        assert result is not None
+        future.set_result(result)

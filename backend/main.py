@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import logging
 import uuid
 from pathlib import Path
@@ -14,6 +15,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 import frontend
 from backend import __version__
 from backend.api.main import api_router
+from backend.api.principal_cache import PrincipalCache
 from backend.artifacts import ArtifactStore
 from backend.core.config import Settings, get_settings
 from backend.core.db import make_engine, make_sessionmaker
@@ -143,6 +145,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.templates = Jinja2Templates(directory=FRONTEND_DIR / "templates")
     app.state.artifacts = ArtifactStore.from_settings(settings)
     app.state.signing_key = settings.signing_key()
+    app.state.principals = PrincipalCache(settings.auth_cache_seconds)
     app.state.sketch_writer = SketchGroupCommit(app.state.sessionmaker)
     app.state.login_limiter = LoginRateLimiter(
         app.state.sessionmaker,
@@ -161,4 +164,22 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     from backend.pages import router as pages_router
 
     app.include_router(pages_router)
+    return app
+
+
+def create_served_app() -> FastAPI:
+    """The app as ``request3d serve`` runs it: :func:`create_app`, then the start-up heap
+    frozen out of the garbage collector.
+
+    What is alive once the app is built (modules, FastAPI's routes and models, SQLAlchemy's
+    mappers: a few hundred thousand objects) stays alive for the life of the process. Left in
+    the collector's oldest generation, every full collection walks all of it: 50-150 ms
+    with the event loop stopped, a few times a minute under load, which was the whole p99
+    of sketch submissions. ``gc.freeze()`` moves it to a permanent generation that
+    collections skip (CPython's advice for long-lived servers); cycles created later are
+    collected as before.
+    """
+    app = create_app()
+    gc.collect()
+    gc.freeze()
     return app

@@ -18,6 +18,7 @@ from __future__ import annotations
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime, timedelta
+from functools import partial
 from typing import Annotated, Literal
 
 import anyio.to_thread
@@ -27,6 +28,7 @@ from sqlalchemy import Select, bindparam, func, select, update
 from sqlalchemy.orm import Session
 from starlette.requests import HTTPConnection
 
+from backend.api.principal_cache import PrincipalCache
 from backend.artifacts import ArtifactStore
 from backend.core.config import Settings
 from backend.core.db import READ_ONLY
@@ -136,12 +138,22 @@ def _bearer(conn: HTTPConnection) -> str | None:
     return None
 
 
+def _cache_key(conn: HTTPConnection) -> str | None:
+    """The principal cache's key for this request's credential (None: no credential)."""
+    bearer = _bearer(conn)
+    if bearer is not None:
+        return "token:" + secret_hash(bearer)
+    cookie = conn.cookies.get(SESSION_COOKIE)
+    return "session:" + secret_hash(cookie) if cookie else None
+
+
 def _authenticate(conn: HTTPConnection) -> Principal:
     bearer = _bearer(conn)
     cookie = conn.cookies.get(SESSION_COOKIE)
     if bearer is None and not cookie:
         return Principal(user=None)
     factory = conn.app.state.sessionmaker
+    expires_at: datetime | None
     with factory() as db:
         db.connection(execution_options=READ_ONLY)
         if bearer is not None:
@@ -153,6 +165,7 @@ def _authenticate(conn: HTTPConnection) -> Principal:
                 user=user, via="token", scopes=tuple(token.scopes), token_id=token.id
             )
             touch = _needs_touch(token.last_used_at)
+            expires_at = token.expires_at
         else:
             found = find_session(db, cookie)
             if found is None:
@@ -160,6 +173,7 @@ def _authenticate(conn: HTTPConnection) -> Principal:
             row, user = found
             principal = Principal(user=user, via="session", session_id=row.id, session_token=cookie)
             touch = False
+            expires_at = row.expires_at
         db.expunge_all()
     if touch:
         # Throttled so a busy token costs one write per interval, not one per request.
@@ -169,7 +183,22 @@ def _authenticate(conn: HTTPConnection) -> Principal:
                 .where(ApiToken.id == principal.token_id)
                 .values(last_used_at=datetime.now(UTC))
             )
+    key = _cache_key(conn)
+    if key is not None:
+        principals(conn).put(key, principal, expires_at=expires_at)
     return principal
+
+
+def principals(conn: HTTPConnection) -> PrincipalCache[Principal]:
+    """The app's cache of recently checked credentials."""
+    return conn.app.state.principals
+
+
+def credentials_changed(conn: HTTPConnection) -> None:
+    """Call after committing a change to tokens, sessions or users: this process then
+    checks every credential against the database again (other processes within
+    ``auth_cache_seconds``)."""
+    principals(conn).clear()
 
 
 def _token_live(token: ApiToken) -> bool:
@@ -190,22 +219,48 @@ def _needs_touch(last_used_at: datetime | None) -> bool:
 
 
 def authenticate(conn: HTTPConnection, *, strict: bool = True) -> Principal:
-    """The caller of this request (cached per request).
+    """The caller of this request (cached per request, and per credential for
+    ``auth_cache_seconds``: see :mod:`backend.api.principal_cache`).
 
     With ``strict``, a presented but invalid credential is a 401 and a cookie-authenticated
     state-changing HTTP request without the right ``X-CSRF-Token`` is a 403; without it,
     both make the caller anonymous (used by public routes such as login).
     """
-    cached = getattr(conn.state, "principal", None)
-    if cached is None:
+    principal = _known(conn)
+    if principal is None:
         try:
-            cached = _authenticate(conn)
+            principal = _authenticate(conn)
         except _AuthFailure as exc:
             if strict:
                 raise Unauthorized(str(exc), headers={"WWW-Authenticate": "Bearer"}) from exc
             return Principal(user=None)
-        conn.state.principal = cached
-    principal = cached
+        conn.state.principal = principal
+    return _csrf_checked(conn, principal, strict)
+
+
+async def authenticate_async(conn: HTTPConnection, *, strict: bool = True) -> Principal:
+    """:func:`authenticate` from the event loop: no thread hop when the credential is
+    known (cached or absent), the database query in a worker thread otherwise."""
+    principal = _known(conn)
+    if principal is None:
+        return await anyio.to_thread.run_sync(partial(authenticate, conn, strict=strict))
+    return _csrf_checked(conn, principal, strict)
+
+
+def _known(conn: HTTPConnection) -> Principal | None:
+    """The caller without a database query, if possible: already authenticated in this
+    request, anonymous (no credential), or a credential checked recently."""
+    cached = getattr(conn.state, "principal", None)
+    if cached is not None:
+        return cached
+    key = _cache_key(conn)
+    principal = Principal(user=None) if key is None else principals(conn).get(key)
+    if principal is not None:
+        conn.state.principal = principal
+    return principal
+
+
+def _csrf_checked(conn: HTTPConnection, principal: Principal, strict: bool) -> Principal:
     method = conn.scope.get("method")
     if principal.via == "session" and method is not None and method not in SAFE_METHODS:
         key = conn.app.state.signing_key
@@ -231,10 +286,10 @@ def require(*permissions: Permission) -> Callable[[HTTPConnection], Principal]:
     if not permissions:
         raise TypeError("require() needs at least one Permission")
 
-    def dependency(conn: HTTPConnection) -> Principal:
+    async def dependency(conn: HTTPConnection) -> Principal:
         if Permission.public in permissions:
-            return authenticate(conn, strict=False)
-        principal = authenticate(conn)
+            return await authenticate_async(conn, strict=False)
+        principal = await authenticate_async(conn)
         if principal.user is None:
             raise Unauthorized(
                 "Sign in (POST /api/v1/auth/login) or send Authorization: Bearer <token>.",

@@ -84,6 +84,15 @@ class Settings(BaseSettings):
     login_window_s: float = Field(
         300.0, gt=0, description="Window in seconds over which failed logins are counted."
     )
+    auth_cache_seconds: float = Field(
+        1.0,
+        ge=0,
+        le=300,
+        description="How long a checked bearer token or session cookie is trusted without "
+        "another database lookup. Revocations made by this server apply at once; those made "
+        "by another process (a second server, the CLI) within this many seconds. 0: look up "
+        "every request.",
+    )
     max_body_bytes: int = Field(
         1024 * 1024,
         ge=1024,

@@ -4,15 +4,18 @@ from __future__ import annotations
 
 import io
 import math
+import time
+from concurrent.futures import ThreadPoolExecutor
 from datetime import UTC, datetime, timedelta
 
 import av
 import numpy as np
 import pytest
 from PIL import Image
-from sqlalchemy import func, select, update
+from sqlalchemy import func, insert, select, update
 from support.api import Api, assert_error
 
+from backend.core.db import make_engine
 from backend.tables import AuditEntry, Sketch, SketchAssignment
 
 VALUES = [round(math.sin(i / 8), 4) for i in range(50)]
@@ -129,6 +132,45 @@ def test_idempotent_retry_stores_one_row(api: Api) -> None:
         audit = session.scalars(select(AuditEntry).where(AuditEntry.action == "sketch.create"))
         entries = list(audit)
     assert len(entries) == 1 and entries[0].request_id == first.headers["x-request-id"]
+
+
+def test_the_same_sketch_committed_elsewhere_meanwhile_is_answered_as_a_retry(
+    api: Api, database_url: str
+) -> None:
+    # Another server process stores the same submission (same key) while this one writes
+    # it: the unique key decides, this server answers with the stored sketch (200), one row.
+    (clip_id,) = api.clips(1)
+    ann = api.login("ann", "contractor")
+    ann.get("/api/v1/sketch-queue/next")
+    with api.db() as session:
+        lease = session.scalars(select(SketchAssignment)).one()
+    other_process = make_engine(database_url)
+    try:
+        with other_process.connect() as conn, ThreadPoolExecutor(1) as pool:
+            transaction = conn.begin()
+            conn.execute(
+                insert(Sketch.__table__).values(
+                    clip_id=clip_id,
+                    contractor_id=lease.contractor_id,
+                    assignment_id=lease.id,
+                    values=VALUES,
+                    time_spent_s=42.5,
+                    idempotency_key="raced",
+                    created_at=datetime.now(UTC),
+                )
+            )
+            answer = pool.submit(_submit, ann, clip_id, key="raced")
+            time.sleep(0.5)
+            # The server's write waits on the other transaction (SQLite: its write lock;
+            # PostgreSQL: the unique index), so nothing has been answered yet.
+            assert not answer.done()
+            transaction.commit()
+            response = answer.result(timeout=60)
+    finally:
+        other_process.dispose()
+    assert response.status_code == 200, response.text
+    assert response.json()["values"] == VALUES
+    assert _sketch_count(api) == 1
 
 
 @pytest.mark.parametrize(

@@ -11,7 +11,14 @@ from pydantic import Field
 
 from backend import crud
 from backend.accounts import verify_password
-from backend.api.deps import Principal, SessionDep, SettingsDep, active_user_by_username, require
+from backend.api.deps import (
+    Principal,
+    SessionDep,
+    SettingsDep,
+    active_user_by_username,
+    credentials_changed,
+    require,
+)
 from backend.api.schemas import Body, UserOut
 from backend.core.errors import ApiError, Unauthorized
 from backend.core.permissions import Permission
@@ -168,5 +175,6 @@ def logout(
         user_id = revoke_session(session, who.session_token)
         crud.audit(session, actor_id=user_id, action="auth.logout", target=f"user:{user_id}")
         session.commit()
+        credentials_changed(request)
     response.delete_cookie(SESSION_COOKIE, path="/")
     return LogoutResult()

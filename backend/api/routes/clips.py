@@ -14,16 +14,15 @@ from fastapi import APIRouter, Depends, Header, Request, status
 from fastapi.responses import JSONResponse, Response
 from pydantic import Field
 from sqlalchemy import select
-from sqlalchemy.exc import IntegrityError
 
-from backend import crud, media
+from backend import media
 from backend.api.deps import Pagination, Principal, SessionDep, StoreDep, paginate, require
 from backend.api.files import binary_response, immutable_file
 from backend.api.schemas import Body, IdPath, IdQuery, Out, Page, UtcDatetime
 from backend.artifacts import ArtifactStore
-from backend.core.db import READ_ONLY
 from backend.core.errors import NotFound
 from backend.core.permissions import Permission
+from backend.group_commit import SketchSubmission
 from backend.tables import Clip, SketchAssignment
 
 router = APIRouter(prefix="/clips", tags=["clips"])
@@ -196,11 +195,10 @@ def clip_video(
     status_code=status.HTTP_201_CREATED,
     responses={200: {"model": SketchOut, "description": "A retry: the sketch stored before"}},
 )
-def submit_sketch(
+async def submit_sketch(
     clip_id: IdPath,
     body: SketchCreate,
     request: Request,
-    session: SessionDep,
     who: Annotated[Principal, Depends(require(Permission.sketch))],
     idempotency_key: Annotated[
         str,
@@ -213,29 +211,17 @@ def submit_sketch(
 ) -> Any:
     """Submit a sketch of a clip you hold a lease on; answers only after it is committed."""
     assert who.user_id is not None
-    kwargs = {
-        "contractor_id": who.user_id,
-        "clip_id": clip_id,
-        "values": body.values,
-        "time_spent_s": body.time_spent_s,
-        "idempotency_key": idempotency_key,
-    }
-    # Check in a read-only transaction, then hand the write to the group commit, which
-    # answers only once the sketch is committed (several sketches share one fsync).
-    session.connection(execution_options=READ_ONLY)
-    found = crud.prepare_sketch(session, **kwargs)
-    session.rollback()
-    created = isinstance(found, crud.SketchPlan)
-    sketch = found
-    if created:
-        try:
-            sketch = request.app.state.sketch_writer.write(
-                found, request_id=session.info.get("request_id")
-            )
-        except IntegrityError:
-            # A concurrent retry with the same key committed first: answer with its sketch.
-            session.rollback()
-            sketch, created = crud.submit_sketch(session, **kwargs)
-            session.commit()
+    submission = SketchSubmission(
+        contractor_id=who.user_id,
+        clip_id=clip_id,
+        values=body.values,
+        time_spent_s=body.time_spent_s,
+        idempotency_key=idempotency_key,
+    )
+    # The group commit checks and writes it in its one writer thread and answers only once
+    # it is committed (several sketches share one fsync); no worker thread waits meanwhile.
+    sketch, created = await request.app.state.sketch_writer.submit(
+        submission, request_id=getattr(request.state, "request_id", None)
+    )
     out = SketchOut.model_validate(sketch).model_dump(mode="json")
     return JSONResponse(out, status_code=201 if created else 200)

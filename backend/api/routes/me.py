@@ -11,7 +11,7 @@ from sqlalchemy import update
 
 from backend import crud
 from backend.accounts import MIN_PASSWORD_LENGTH, hash_password, verify_password
-from backend.api.deps import Principal, SessionDep, require
+from backend.api.deps import Principal, SessionDep, credentials_changed, require
 from backend.api.schemas import Body, Out, UserOut
 from backend.core.errors import ApiError
 from backend.core.permissions import ROLE_PERMISSIONS, Permission
@@ -58,6 +58,7 @@ def read_me(request: Request, who: Annotated[Principal, Depends(require(Permissi
 @router.post("/password", response_model=UserOut)
 def change_password(
     body: PasswordBody,
+    request: Request,
     session: SessionDep,
     who: Annotated[Principal, Depends(require(Permission.account))],
 ) -> UserOut:
@@ -81,4 +82,5 @@ def change_password(
     )
     crud.audit(session, actor_id=user.id, action="user.password", target=f"user:{user.id}")
     session.commit()
+    credentials_changed(request)
     return UserOut.model_validate(user)

@@ -5,13 +5,20 @@ from __future__ import annotations
 from datetime import UTC, datetime
 from typing import Annotated
 
-from fastapi import APIRouter, Depends, status
+from fastapi import APIRouter, Depends, Request, status
 from pydantic import Field
 from sqlalchemy import select
 
 from backend import crud
 from backend.accounts import SCOPES, AccountError, create_token
-from backend.api.deps import Pagination, Principal, SessionDep, paginate, require
+from backend.api.deps import (
+    Pagination,
+    Principal,
+    SessionDep,
+    credentials_changed,
+    paginate,
+    require,
+)
 from backend.api.schemas import Body, IdPath, Out, Page, UtcDatetime
 from backend.core.errors import ApiError, Forbidden, NotFound
 from backend.core.permissions import Permission, scopes_for_role
@@ -96,6 +103,7 @@ def add_token(
 @router.delete("/{token_id}", response_model=TokenOut)
 def revoke_token(
     token_id: IdPath,
+    request: Request,
     session: SessionDep,
     who: Annotated[Principal, Depends(require(Permission.account))],
 ) -> TokenOut:
@@ -113,4 +121,5 @@ def revoke_token(
             details={"prefix": row.prefix, "owner_id": row.user_id},
         )
         session.commit()
+        credentials_changed(request)
     return TokenOut.model_validate(row)

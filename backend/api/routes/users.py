@@ -5,7 +5,7 @@ from __future__ import annotations
 from datetime import UTC, datetime
 from typing import Annotated
 
-from fastapi import APIRouter, Depends, Query, status
+from fastapi import APIRouter, Depends, Query, Request, status
 from pydantic import Field
 from sqlalchemy import func, select, update
 
@@ -18,7 +18,15 @@ from backend.accounts import (
     generate_password,
     hash_password,
 )
-from backend.api.deps import Pagination, Principal, SessionDep, SettingsDep, paginate, require
+from backend.api.deps import (
+    Pagination,
+    Principal,
+    SessionDep,
+    SettingsDep,
+    credentials_changed,
+    paginate,
+    require,
+)
 from backend.api.schemas import Body, IdPath, Out, Page, UserOut
 from backend.core.errors import Conflict, NotFound
 from backend.core.permissions import Permission
@@ -103,7 +111,9 @@ def read_user(user_id: IdPath, session: SessionDep, _: Admin) -> UserOut:
 
 
 @router.patch("/{user_id}", response_model=UserOut)
-def change_user(user_id: IdPath, body: UserUpdate, session: SessionDep, who: Admin) -> UserOut:
+def change_user(
+    user_id: IdPath, body: UserUpdate, request: Request, session: SessionDep, who: Admin
+) -> UserOut:
     """Change a user's role, active flag or password (deactivating ends their sessions)."""
     user = _get_user(session, user_id)
     changes: dict[str, object] = {}
@@ -141,6 +151,7 @@ def change_user(user_id: IdPath, body: UserUpdate, session: SessionDep, who: Adm
         details=changes,
     )
     session.commit()
+    credentials_changed(request)
     return UserOut.model_validate(user)
 
 

@@ -1,0 +1,93 @@
+"""Recently checked credentials, so a busy client is not looked up on every request.
+
+A bearer token or session cookie that was checked against the database less than
+``auth_cache_seconds`` ago (1 s by default) is trusted again without a query, and without
+the thread hop the query needs. What that costs: a token revoked, a session ended or a user
+deactivated *by another process* (a second server, the CLI) still works for at most that
+long. This process's own changes take effect at once: every route that revokes or changes
+credentials calls :meth:`PrincipalCache.clear`. A credential's own expiry is always
+honoured: an entry never outlives the token or session it came from. ``0`` turns the cache
+off.
+
+Keys are the credentials' SHA-256 hashes (the same ones the database stores), never the
+credentials themselves.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from typing import Generic, TypeVar
+
+T = TypeVar("T")
+MAX_ENTRIES = 10_000
+
+
+@dataclass(frozen=True)
+class _Entry(Generic[T]):
+    value: T
+    until: float
+    """``time.monotonic()`` after which the entry is stale."""
+    expires_at: datetime | None
+    """The credential's own expiry (aware UTC), if it has one."""
+
+
+class PrincipalCache(Generic[T]):
+    """A small TTL map from a credential hash to who it authenticated."""
+
+    def __init__(
+        self,
+        ttl_s: float,
+        *,
+        max_entries: int = MAX_ENTRIES,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.ttl_s = ttl_s
+        self._clock = clock
+        self._max_entries = max_entries
+        self._entries: dict[str, _Entry[T]] = {}
+        self._lock = threading.Lock()
+
+    @property
+    def enabled(self) -> bool:
+        """False when the TTL is 0 (every request is checked against the database)."""
+        return self.ttl_s > 0
+
+    def get(self, key: str) -> T | None:
+        """The value stored for ``key`` if it is still fresh and its credential unexpired."""
+        entry = self._entries.get(key)
+        if entry is None:
+            return None
+        if self._clock() >= entry.until or (
+            entry.expires_at is not None and datetime.now(UTC) >= entry.expires_at
+        ):
+            with self._lock:
+                if self._entries.get(key) is entry:
+                    del self._entries[key]
+            return None
+        return entry.value
+
+    def put(self, key: str, value: T, *, expires_at: datetime | None = None) -> None:
+        """Remember ``value`` for ``key`` for the TTL (less if ``expires_at`` comes first)."""
+        if not self.enabled:
+            return
+        if expires_at is not None and expires_at.tzinfo is None:
+            expires_at = expires_at.replace(tzinfo=UTC)  # SQLite hands back naive UTC
+        now = self._clock()
+        with self._lock:
+            if len(self._entries) >= self._max_entries:
+                self._entries = {k: e for k, e in self._entries.items() if e.until > now}
+                if len(self._entries) >= self._max_entries:
+                    self._entries.clear()
+            self._entries[key] = _Entry(value, now + self.ttl_s, expires_at)
+
+    def clear(self) -> None:
+        """Forget everything (after this process revoked or changed a credential)."""
+        with self._lock:
+            self._entries.clear()
+
+    def __len__(self) -> int:
+        return len(self._entries)
