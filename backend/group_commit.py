@@ -26,6 +26,7 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
 from backend import crud
+from backend.core.errors import ApiError
 from backend.tables import Sketch
 
 log = logging.getLogger("request3d.group_commit")
@@ -51,7 +52,7 @@ class _Item:
     future: asyncio.Future[tuple[Sketch, bool]]
     result: tuple[Sketch, bool] | None = None
     error: BaseException | None = None
-    attempts: int = 0
+    retries: int = 0
 
 
 class SketchGroupCommit:
@@ -117,28 +118,23 @@ class SketchGroupCommit:
     def _commit(self, batch: list[_Item]) -> list[_Item]:
         """Check and write a batch in one transaction; answer every item not to be retried.
 
-        Returns the items that met a unique-key race with another process (the same
-        idempotency key committed there first): checked again in the next transaction,
-        they find that sketch.
+        Optimistic first: no savepoints, since a rejected sketch (an ``ApiError`` from the
+        checks) has written nothing. Only if the database itself refuses a statement (a
+        unique-key race with another process) is the batch done again with a savepoint per
+        sketch, so that the others still commit. Returns the items that lost such a race:
+        checked again in the next transaction, they find the sketch stored by the winner.
         """
         retry: list[_Item] = []
         try:
-            with self._factory() as session:
-                if len(batch) == 1:  # alone: no savepoint, its error undoes the transaction
-                    kept = self._store(session, batch[0], retry)
+            try:
+                self._write(batch, retry, savepoints=False)
+            except Exception as exc:  # noqa: BLE001  # the database refused a statement
+                if len(batch) == 1:
+                    self._failed(batch[0], exc, retry)
                 else:
-                    kept = False
                     for item in batch:
-                        savepoint = session.begin_nested()
-                        if self._store(session, item, retry):
-                            savepoint.commit()
-                            kept = True
-                        else:
-                            savepoint.rollback()
-                if kept:
-                    session.commit()
-                else:
-                    session.rollback()
+                        item.result = item.error = None
+                    self._write(batch, retry, savepoints=True)
         except Exception as exc:  # noqa: BLE001  # the commit failed: nothing was stored
             log.exception("group commit of %d sketches failed", len(batch))
             retry = []
@@ -151,11 +147,35 @@ class SketchGroupCommit:
                 _answer_soon(item)
         return retry
 
+    def _write(self, batch: list[_Item], retry: list[_Item], *, savepoints: bool) -> None:
+        with self._factory() as session:
+            kept = False
+            for item in batch:
+                if not savepoints:
+                    kept = self._store(session, item) or kept  # a database error propagates
+                    continue
+                savepoint = session.begin_nested()
+                try:
+                    stored = self._store(session, item)
+                except Exception as exc:  # noqa: BLE001  # this sketch only
+                    savepoint.rollback()
+                    self._failed(item, exc, retry)
+                    continue
+                savepoint.commit()
+                kept = stored or kept
+            if kept:
+                session.commit()
+            else:
+                session.rollback()
+
     @staticmethod
-    def _store(session: Session, item: _Item, retry: list[_Item]) -> bool:
-        """Check and write one sketch in the open transaction; True if it may be kept."""
+    def _store(session: Session, item: _Item) -> bool:
+        """Check and write one sketch in the open transaction.
+
+        True if it was written (or found: a retry); False if the checks rejected it, which
+        writes nothing (``item.error`` says why). Anything else propagates.
+        """
         session.info["request_id"] = item.request_id
-        item.attempts += 1
         sub = item.submission
         try:
             found = crud.prepare_sketch(
@@ -171,16 +191,22 @@ class SketchGroupCommit:
             else:
                 item.result = (crud.write_sketch(session, plan=found), True)
             return True
-        except IntegrityError as exc:
-            # Another process committed a sketch with this key first: look again (once).
-            if item.attempts < 2:
-                retry.append(item)
-            else:
-                item.error = exc
-            return False
-        except Exception as exc:  # noqa: BLE001  # handed to the waiting request
+        except ApiError as exc:  # raised before this sketch wrote anything
             item.error = exc
             return False
+
+    @staticmethod
+    def _failed(item: _Item, exc: Exception, retry: list[_Item]) -> None:
+        """A statement of this sketch failed in the database (its writes were undone)."""
+        item.result = None
+        if isinstance(exc, IntegrityError) and item.retries == 0:
+            # Another process committed a sketch with this key first: look again, once.
+            item.retries += 1
+            retry.append(item)
+        else:
+            if not isinstance(exc, IntegrityError):
+                log.error("storing a sketch failed", exc_info=exc)
+            item.error = exc
 
 
 def _answer_soon(item: _Item) -> None:
