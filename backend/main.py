@@ -18,7 +18,7 @@ from backend.api.main import api_router
 from backend.api.principal_cache import PrincipalCache
 from backend.artifacts import ArtifactStore
 from backend.core.config import Settings, get_settings
-from backend.core.db import make_engine, make_sessionmaker
+from backend.core.db import WalCheckpointer, is_sqlite, make_engine, make_sessionmaker
 from backend.core.errors import error_response, install_error_handlers
 from backend.core.security import LoginRateLimiter
 from backend.group_commit import SketchGroupCommit
@@ -168,8 +168,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
 
 def create_served_app() -> FastAPI:
-    """The app as ``request3d serve`` runs it: :func:`create_app`, then the start-up heap
-    frozen out of the garbage collector.
+    """The app as ``request3d serve`` runs it: :func:`create_app`, SQLite's WAL checkpoints
+    moved off the commit path (:class:`~backend.core.db.WalCheckpointer`), and the start-up
+    heap frozen out of the garbage collector.
 
     What is alive once the app is built (modules, FastAPI's routes and models, SQLAlchemy's
     mappers: a few hundred thousand objects) stays alive for the life of the process. Left in
@@ -180,6 +181,8 @@ def create_served_app() -> FastAPI:
     collected as before.
     """
     app = create_app()
+    if is_sqlite(app.state.settings.resolved_database_url):
+        app.state.wal_checkpointer = WalCheckpointer(app.state.engine).start()
     gc.collect()
     gc.freeze()
     return app

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import logging
+import sqlite3
 import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -12,6 +14,8 @@ from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session, sessionmaker
 
 SQLITE_BUSY_TIMEOUT_MS = 10_000
+WAL_CHECKPOINT_INTERVAL_S = 1.0
+log = logging.getLogger("request3d.db")
 
 
 def is_sqlite(url: str) -> bool:
@@ -104,3 +108,62 @@ def transaction(factory: sessionmaker[Session]) -> Iterator[Session]:
     """A session whose work is committed on exit and rolled back on error."""
     with factory() as session, session.begin():
         yield session
+
+
+class WalCheckpointer:
+    """Checkpoints a SQLite database's WAL from a background thread, so commits never do.
+
+    By default the commit that takes the WAL past 1000 pages copies them into the database
+    file and fsyncs it, 10-30 ms on this project's disks: under a steady write load about one
+    commit a second waited that long, and every request queued behind it (the API's p99).
+    The server's connections turn that off (``wal_autocheckpoint=0``) and this thread runs
+    a PASSIVE checkpoint every ``interval_s`` on its own connection instead: it never waits
+    for, or blocks, the writer or readers, and once it has caught up the next write starts
+    the WAL over, so the file stays small. Other processes (workers, the CLI) keep SQLite's
+    automatic checkpoints. Only for file databases; ``request3d serve`` starts one.
+    """
+
+    def __init__(self, engine: Engine, *, interval_s: float = WAL_CHECKPOINT_INTERVAL_S) -> None:
+        database = make_url(str(engine.url)).database
+        if not is_sqlite(str(engine.url)) or not database or database == ":memory:":
+            raise ValueError("WAL checkpoints are for SQLite file databases")
+        self._engine = engine
+        self._database = database
+        self._interval_s = interval_s
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def start(self) -> WalCheckpointer:
+        """Turn off the engine's automatic checkpoints and start checkpointing here."""
+        event.listen(self._engine, "connect", _no_autocheckpoint)
+        self._engine.dispose()  # connections made before this point get the setting too
+        self._thread = threading.Thread(target=self._run, name="wal-checkpoint", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        """Stop the thread after a last checkpoint."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=30)
+
+    def _run(self) -> None:
+        conn = sqlite3.connect(self._database, isolation_level=None, check_same_thread=False)
+        try:
+            conn.execute(f"PRAGMA busy_timeout={SQLITE_BUSY_TIMEOUT_MS}")
+            while True:
+                stopping = self._stop.wait(self._interval_s)
+                try:
+                    conn.execute("PRAGMA wal_checkpoint(PASSIVE)").fetchall()
+                except sqlite3.Error:  # e.g. the database was removed under us; keep trying
+                    log.exception("WAL checkpoint of %s failed", self._database)
+                if stopping:
+                    return
+        finally:
+            conn.close()
+
+
+def _no_autocheckpoint(dbapi_connection, connection_record) -> None:  # noqa: ANN001
+    cursor = dbapi_connection.cursor()
+    cursor.execute("PRAGMA wal_autocheckpoint=0")
+    cursor.close()
