@@ -68,6 +68,9 @@ class ArenaEnv(gymnasium.Env[np.ndarray, np.ndarray]):
             for ground-truth-only rollouts (scripted explorers, coverage statistics). The
             physics and the infos are identical either way.
         overview_size: side in pixels of the square overview frame.
+        share_gl_context: render the first-person frames with the GL context shared by
+            every such environment of this thread (see :mod:`sim.rendering`); for a process
+            that steps many environments in one thread. Frames are identical either way.
     """
 
     metadata: ClassVar[dict[str, Any]] = {"render_modes": ["rgb_array"], "render_fps": CONTROL_HZ}
@@ -81,6 +84,7 @@ class ArenaEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         *,
         render_observations: bool = True,
         overview_size: int = 256,
+        share_gl_context: bool = False,
     ) -> None:
         if size not in SIZES:
             raise ValueError(f"size must be one of {SIZES}; got {size!r}")
@@ -109,6 +113,7 @@ class ArenaEnv(gymnasium.Env[np.ndarray, np.ndarray]):
                 width=WIDTH,
                 height=HEIGHT,
                 geomgroups=_FIRST_PERSON_GROUPS,
+                share_context=share_gl_context,
             )
         self._steps = 0
         self._done = True

@@ -4,11 +4,21 @@ The measured facts behind the settings (``../shared/PLATFORM-NOTES.md``): the de
 map and multisampling make a 96x72 frame cost 30-45 ms; with shadows, multisampling,
 reflections and the skybox off and an offscreen buffer the size of the image it costs a few
 tenths of a millisecond, dominated by the number of vertices, which is why the model also
-asks for one quad per box face and coarse spheres. Each renderer owns its GL context, sized
-to its image, so the first-person camera never clears a bigger buffer than it reads.
+asks for one quad per box face and coarse spheres. Each renderer renders into an offscreen
+buffer sized to its image, so the first-person camera never clears a bigger buffer than it
+reads.
+
+GL contexts: by default each renderer owns one. With ``share_context=True`` the renderers
+of one thread share a single GL context (each keeps its own ``MjrContext`` and buffer):
+a process that steps many arenas in one thread (the teleop arena processes) then never
+switches contexts between them, and a context is made current only when another one was
+(switching cost about 0.08 ms a frame on llvmpipe, and colder caches). A shared renderer
+must be used and closed from the thread that created it.
 """
 
 from __future__ import annotations
+
+import threading
 
 import mujoco
 import numpy as np
@@ -33,6 +43,36 @@ def _gl_context_class() -> type:
     return gl_context.GLContext
 
 
+_thread = threading.local()
+"""Per thread: ``current`` (the GL context last made current here by a renderer),
+``shared`` (the context ``share_context`` renderers use) and ``users`` (how many)."""
+
+
+def _make_current(gl) -> None:  # noqa: ANN001
+    if getattr(_thread, "current", None) is not gl:
+        gl.make_current()
+        _thread.current = gl
+
+
+def _shared_context(width: int, height: int):  # noqa: ANN202
+    if getattr(_thread, "shared", None) is None:
+        _thread.shared = _gl_context_class()(width, height)
+        _thread.users = 0
+    _thread.users += 1
+    return _thread.shared
+
+
+def _release(gl, shared: bool) -> None:  # noqa: ANN001
+    if shared:
+        _thread.users -= 1
+        if _thread.users > 0:
+            return
+        _thread.shared = None
+    if getattr(_thread, "current", None) is gl:
+        _thread.current = None
+    gl.free()
+
+
 class CameraRenderer:
     """Renders one fixed camera of ``model`` to ``(height, width, 3)`` uint8 frames.
 
@@ -48,9 +88,12 @@ class CameraRenderer:
         width: int,
         height: int,
         geomgroups: tuple[int, int, int, int, int, int],
+        share_context: bool = False,
     ) -> None:
         self._model = model
         self._gl = None
+        self._shared = share_context
+        self._thread_id = threading.get_ident()
         self._context: mujoco.MjrContext | None = None
         camera_id = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
         if camera_id < 0:
@@ -72,8 +115,9 @@ class CameraRenderer:
         saved = (model.vis.global_.offwidth, model.vis.global_.offheight)
         model.vis.global_.offwidth, model.vis.global_.offheight = width, height
         try:
-            self._gl = _gl_context_class()(width, height)
-            self._gl.make_current()
+            self._gl = _shared_context(width, height) if share_context else None
+            self._gl = self._gl or _gl_context_class()(width, height)
+            _make_current(self._gl)
             self._context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_100)
             mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._context)
         except Exception:
@@ -87,7 +131,10 @@ class CameraRenderer:
         if self._context is None:
             raise RuntimeError("this renderer was closed; make a new environment to render again")
         # Several environments (or this one's two cameras) may share the thread.
-        self._gl.make_current()
+        self._check_thread()
+        _make_current(self._gl)
+        if self._shared:  # the context's framebuffer binding is the last renderer's
+            mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._context)
         mujoco.mjv_updateScene(
             self._model,
             data,
@@ -104,10 +151,19 @@ class CameraRenderer:
 
     def close(self) -> None:
         """Free the GL resources (idempotent)."""
+        if self._gl is not None and self._shared:
+            self._check_thread()
         if self._context is not None and self._gl is not None:
-            self._gl.make_current()
+            _make_current(self._gl)
             self._context.free()
         self._context = None
         if self._gl is not None:
-            self._gl.free()
+            _release(self._gl, self._shared)
         self._gl = None
+
+    def _check_thread(self) -> None:
+        if self._shared and threading.get_ident() != self._thread_id:
+            raise RuntimeError(
+                "this renderer shares its thread's GL context (share_context=True): use and "
+                "close it from the thread that created it"
+            )

@@ -31,6 +31,7 @@ one control step each; only wall-clock time stretches).
 
 from __future__ import annotations
 
+import gc
 import json
 import logging
 import math
@@ -257,7 +258,8 @@ class Arena:
             return idle.pop()
         import sim
 
-        return sim.make(variant).unwrapped
+        # All sessions of this process step in this thread: one GL context for all of them.
+        return sim.make(variant, share_gl_context=True).unwrapped
 
     def _open(self, sid: int, spec: dict[str, Any]) -> None:
         from sim.controls import Controller
@@ -432,6 +434,12 @@ def main(argv: list[str] | None = None) -> int:
     sock = socket.socket(fileno=int(argv[0]))
     sock.setblocking(True)
     arena = Arena(sock)
+    # What start-up made lives as long as the process: keep it out of the collector, whose
+    # full passes over it would stop the tick loop (see backend.main.create_served_app).
+    import sim  # noqa: F401  # loaded now, not in the first session's tick
+
+    gc.collect()
+    gc.freeze()
     signal.signal(signal.SIGTERM, lambda *_: setattr(arena, "stopping", True))
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the server; it closes us
     arena.run()
