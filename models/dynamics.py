@@ -167,14 +167,16 @@ def film_leaky_relu(
     elements, which made this the slowest part of decoding (three quarters of a `small`
     decode in bf16); viewing ``x`` as (N, H, W * C) with ``offset`` and ``scale`` tiled W
     times gives the same numbers from long contiguous runs (3-4x faster at 16 x 72 x 96).
-    The result keeps ``x``'s memory format.
+    The result keeps ``x``'s memory format. The leaky ReLU runs in place on the fresh
+    ``addcmul`` output (one pass over memory fewer; 9-13% of a batched decode): autograd
+    supports it for a positive slope, and ``addcmul``'s backward needs only its inputs.
     """
     n, c, h, w = x.shape
     if h * w > 1 and not x.is_contiguous() and x.is_contiguous(memory_format=torch.channels_last):
         rows = x.permute(0, 2, 3, 1).reshape(n, h, w * c)  # a view of the same memory
         y = torch.addcmul(offset.repeat(1, w)[:, None], rows, scale.repeat(1, w)[:, None])
-        return F.leaky_relu(y, slope).view(n, h, w, c).permute(0, 3, 1, 2)
-    return F.leaky_relu(torch.addcmul(offset[:, :, None, None], x, scale[:, :, None, None]), slope)
+        return F.leaky_relu_(y, slope).view(n, h, w, c).permute(0, 3, 1, 2)
+    return F.leaky_relu_(torch.addcmul(offset[:, :, None, None], x, scale[:, :, None, None]), slope)
 
 
 class DynamicsModel(nn.Module):

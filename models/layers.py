@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 from models.frames import HEIGHT, WIDTH
@@ -13,6 +14,39 @@ def pooled_size(size: int, stages: int) -> int:
     for _ in range(stages):
         size = (size + 1) // 2
     return size
+
+
+def max_pool_3x3_s2(x: torch.Tensor) -> torch.Tensor:
+    """``F.max_pool2d(x, 3, stride=2, padding=1)`` for even H and W, from element-wise maxima.
+
+    Output (i, j) is the maximum over input rows 2i-1..2i+1 and columns 2j-1..2j+1; taking
+    the rows first reads long contiguous runs of channels-last memory. Bit-identical values
+    (a maximum is exact), 1.3-2x faster on this CPU in bf16 than PyTorch's pooling kernel,
+    which also computes the argmax indices for a backward pass that inference never runs.
+    """
+    n, c, h, w = x.shape
+    if h % 2 or w % 2 or h < 4 or w < 4:
+        return F.max_pool2d(x, 3, stride=2, padding=1)
+    rows = torch.maximum(x[:, :, 0::2], x[:, :, 1::2])  # rows 2i and 2i+1
+    rows[:, :, 1:] = torch.maximum(rows[:, :, 1:], x[:, :, 1 : h - 2 : 2])  # and 2i-1
+    out = torch.maximum(rows[:, :, :, 0::2], rows[:, :, :, 1::2])
+    out[:, :, :, 1:] = torch.maximum(out[:, :, :, 1:], rows[:, :, :, 1 : w - 2 : 2])
+    return out
+
+
+class MaxPool3x3s2(nn.Module):
+    """The appendix's max-pool (window 3, stride 2, 'SAME'-style padding of 1).
+
+    Without autograd (planning, evaluation, imagined clips) it uses
+    :func:`max_pool_3x3_s2`; when gradients flow (training, query synthesis) PyTorch's own
+    pooling and its backward, exactly as ``nn.MaxPool2d(3, 2, 1)``.
+    """
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(N, C, H, W) -> (N, C, ceil(H / 2), ceil(W / 2))"""
+        if torch.is_grad_enabled() and x.requires_grad:
+            return F.max_pool2d(x, 3, stride=2, padding=1)
+        return max_pool_3x3_s2(x)
 
 
 class ResidualBlock(nn.Module):
@@ -50,7 +84,7 @@ class ResNetTrunk(nn.Module):
             layers.append(nn.Conv2d(prev, c, 3, padding=1))
             if dropout > 0:
                 layers.append(nn.Dropout(dropout))
-            layers.append(nn.MaxPool2d(3, stride=2, padding=1))
+            layers.append(MaxPool3x3s2())
             layers.extend(ResidualBlock(c, dropout) for _ in range(blocks_per_stage))
             prev = c
         layers.append(nn.ReLU())
