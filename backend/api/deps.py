@@ -15,7 +15,7 @@ token on state-changing cookie requests, and checks the permission table
 
 from __future__ import annotations
 
-from collections.abc import AsyncIterator, Callable
+from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime, timedelta
 from functools import partial
@@ -275,7 +275,7 @@ def _csrf_checked(conn: HTTPConnection, principal: Principal, strict: bool) -> P
     return principal
 
 
-def require(*permissions: Permission) -> Callable[[HTTPConnection], Principal]:
+def require(*permissions: Permission) -> Callable[[HTTPConnection], Awaitable[Principal]]:
     """A dependency that lets the request through with any one of ``permissions``.
 
     Returns the :class:`Principal`. ``Permission.public`` admits everyone (anonymous

@@ -5,9 +5,10 @@ A bearer token or session cookie that was checked against the database less than
 the thread hop the query needs. What that costs: a token revoked, a session ended or a user
 deactivated *by another process* (a second server, the CLI) still works for at most that
 long. This process's own changes take effect at once: every route that revokes or changes
-credentials calls :meth:`PrincipalCache.clear`. A credential's own expiry is always
-honoured: an entry never outlives the token or session it came from. ``0`` turns the cache
-off.
+credentials calls :meth:`PrincipalCache.clear` after its commit (a check that was already
+reading the database when that commit landed can still be trusted for up to the TTL). A
+credential's own expiry is always honoured: an entry never outlives the token or session it
+came from. ``0`` turns the cache off.
 
 Keys are the credentials' SHA-256 hashes (the same ones the database stores), never the
 credentials themselves.
