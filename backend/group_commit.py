@@ -3,11 +3,11 @@
 SQLite has one writer and no group commit of its own: each commit is one fsync of the WAL
 (``synchronous=FULL``), so sketches one transaction each top out at 1/fsync-time (about
 100/s on a busy disk). Here requests hand their submission to one writer thread, which
-checks and writes everything queued so far in one transaction, a savepoint per sketch so
-that one rejected sketch does not undo the others, commits once, and only then answers each
-request with its sketch or its error. Nothing is acknowledged before its commit, so
-durability is unchanged; only fsyncs are shared. PostgreSQL groups concurrent commits by
-itself, but the same path serves both.
+checks and writes everything queued so far in one transaction (a rejected sketch writes
+nothing, so the others stand; savepoints only when the database itself refuses a
+statement), commits once, and only then answers each request with its sketch or its error.
+Nothing is acknowledged before its commit, so durability is unchanged; only fsyncs are
+shared. PostgreSQL groups concurrent commits by itself, but the same path serves both.
 
 The request side is a coroutine (:meth:`SketchGroupCommit.submit`): the event loop hands
 the submission over and awaits the answer, so a submission costs no worker thread of the

@@ -115,8 +115,10 @@ class CameraRenderer:
         saved = (model.vis.global_.offwidth, model.vis.global_.offheight)
         model.vis.global_.offwidth, model.vis.global_.offheight = width, height
         try:
-            self._gl = _shared_context(width, height) if share_context else None
-            self._gl = self._gl or _gl_context_class()(width, height)
+            if share_context:
+                self._gl = _shared_context(width, height)
+            else:
+                self._gl = _gl_context_class()(width, height)
             _make_current(self._gl)
             self._context = mujoco.MjrContext(model, mujoco.mjtFontScale.mjFONTSCALE_100)
             mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._context)
