@@ -52,6 +52,20 @@ def _fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+def zip_member(name: str, *, compresslevel: int) -> zipfile.ZipInfo:
+    """A deflated zip member with a fixed timestamp (so equal content gives equal bytes).
+
+    ``ZipFile.open`` with a ``ZipInfo`` ignores the archive's ``compresslevel`` (zlib's
+    default 6 then: 2-4x the CPU of level 3 on frames, for a quarter fewer bytes), so the
+    member carries its own.
+    """
+    info = zipfile.ZipInfo(name, date_time=_ZIP_EPOCH)
+    info.compress_type = zipfile.ZIP_DEFLATED
+    level = "compress_level" if hasattr(info, "compress_level") else "_compresslevel"
+    setattr(info, level, compresslevel)  # public from Python 3.13
+    return info
+
+
 def write_npz(arrays: dict[str, np.ndarray], *, compresslevel: int = 3) -> bytes:
     """An ``.npz`` (readable by ``np.load``) whose bytes depend only on the arrays.
 
@@ -59,11 +73,11 @@ def write_npz(arrays: dict[str, np.ndarray], *, compresslevel: int = 3) -> bytes
     different hashes; fixed timestamps keep content addressing deduplicating.
     """
     buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED, compresslevel=compresslevel) as zf:
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as zf:
         for name, array in arrays.items():
-            info = zipfile.ZipInfo(f"{name}.npy", date_time=_ZIP_EPOCH)
-            info.compress_type = zipfile.ZIP_DEFLATED
-            with zf.open(info, "w", force_zip64=True) as f:
+            with zf.open(
+                zip_member(f"{name}.npy", compresslevel=compresslevel), "w", force_zip64=True
+            ) as f:
                 np.lib.format.write_array(f, np.asarray(array), allow_pickle=False)
     return buf.getvalue()
 

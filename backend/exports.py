@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from backend.artifacts import ArtifactStore, write_npz
+from backend.artifacts import ArtifactStore, write_npz, zip_member
 from backend.tables import Clip, Dataset, Demonstration, Sketch, TrainedModel
 
 TRAJECTORY_VERSION = "traj-v1"
@@ -145,10 +145,9 @@ def write_sketches_npz(
     """
     rows = list(rows)
     n = sum(len(s.values) for s, _ in rows)
-    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED, compresslevel=1) as zf:
+    with zipfile.ZipFile(path, "w", zipfile.ZIP_DEFLATED) as zf:
         frames_shape: tuple[int, ...] | None = None
-        info = zipfile.ZipInfo("frames.npy", date_time=(1980, 1, 1, 0, 0, 0))
-        info.compress_type = zipfile.ZIP_DEFLATED
+        info = zip_member("frames.npy", compresslevel=1)
         with zf.open(info, "w", force_zip64=True) as f:
             for i, (sketch, clip) in enumerate(rows):
                 frames = store.load_frames(clip.frames_artifact)[: len(sketch.values)]
@@ -169,8 +168,6 @@ def write_sketches_npz(
             or [np.zeros(0, np.int64)]
         )
         for name, array in (("values", values), ("sketch_ids", ids)):
-            member = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
-            member.compress_type = zipfile.ZIP_DEFLATED
-            with zf.open(member, "w", force_zip64=True) as f:
+            with zf.open(zip_member(f"{name}.npy", compresslevel=1), "w", force_zip64=True) as f:
                 np.lib.format.write_array(f, array, allow_pickle=False)
     return n

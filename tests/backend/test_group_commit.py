@@ -14,7 +14,7 @@ from support.api import Api
 from backend.core.db import make_engine
 from backend.core.errors import ApiError
 from backend.group_commit import SketchGroupCommit, SketchSubmission, _Item
-from backend.tables import Sketch, SketchAssignment
+from backend.tables import AuditEntry, Sketch, SketchAssignment
 
 VALUES = [round(math.cos(i / 7), 4) for i in range(50)]
 
@@ -127,3 +127,55 @@ def test_a_batch_that_loses_a_race_redoes_the_rest_with_savepoints(
     assert raced[1] is False and raced[0].idempotency_key == "raced"
     assert plain[1] is True and plain[0].clip_id == b
     assert _count(api) == 2
+
+
+def test_one_batch_of_several_contractors_is_checked_as_if_one_by_one(api: Api) -> None:
+    # The batch is checked with one query per step for everyone in it: another contractor's
+    # lease, key or earlier sketch of the same batch must not leak into a submission's checks.
+    ann_id, (a, b), _ = _leases(api, 2)
+    bob = api.user("bob", "contractor")
+    with api.db() as session:
+        session.add(
+            SketchAssignment(
+                clip_id=b,
+                contractor_id=bob.id,
+                expires_at=datetime.now(UTC) + timedelta(minutes=10),
+            )
+        )
+    writer = SketchGroupCommit(api.app.state.sessionmaker)
+    loop = asyncio.new_event_loop()
+    try:
+        batch = _batch(
+            loop,
+            [
+                SketchSubmission(ann_id, a, VALUES, 1.0, "k1"),
+                SketchSubmission(bob.id, b, VALUES, 1.0, "k1"),  # same key, another person
+                SketchSubmission(bob.id, a, VALUES, 1.0, "k2"),  # Ann's lease, not his
+                SketchSubmission(ann_id, a, VALUES, 1.0, "k3"),  # her lease, used above
+                SketchSubmission(ann_id, b, VALUES, 1.0, "k1"),  # her key, another clip
+            ],
+        )
+        assert writer._commit(batch) == []
+        ann_a, bob_b, bob_a, again, reused = _outcomes(loop, batch)
+        later = _batch(loop, [SketchSubmission(ann_id, a, VALUES, 1.0, "k1")])
+        assert writer._commit(later) == []
+        (retry,) = _outcomes(loop, later)
+    finally:
+        loop.close()
+    assert ann_a[1] is True and (ann_a[0].contractor_id, ann_a[0].clip_id) == (ann_id, a)
+    assert bob_b[1] is True and (bob_b[0].contractor_id, bob_b[0].clip_id) == (bob.id, b)
+    assert isinstance(bob_a, ApiError) and bob_a.code == "no_lease"
+    assert isinstance(again, ApiError) and again.code == "already_sketched"
+    assert isinstance(reused, ApiError) and reused.code == "idempotency_key_reused"
+    assert retry[1] is False and retry[0].id == ann_a[0].id
+    assert _count(api) == 2
+    with api.db() as session:
+        audit = session.execute(
+            select(AuditEntry.target, AuditEntry.request_id, AuditEntry.user_id).where(
+                AuditEntry.action == "sketch.create"
+            )
+        ).all()
+    # One entry per stored sketch, each with its own request's id.
+    assert sorted(audit) == sorted(
+        [(f"sketch:{ann_a[0].id}", "req-0", ann_id), (f"sketch:{bob_b[0].id}", "req-1", bob.id)]
+    )
