@@ -13,7 +13,9 @@ of one thread share a single GL context (each keeps its own ``MjrContext`` and b
 a process that steps many arenas in one thread (the teleop arena processes) then never
 switches contexts between them, and a context is made current only when another one was
 (switching cost about 0.08 ms a frame on llvmpipe, and colder caches). A shared renderer
-must be used and closed from the thread that created it.
+must be used and closed from the thread that created it. A renderer dropped without
+:meth:`CameraRenderer.close` closes itself (on its own thread), so its GL objects are freed
+in its own context and never in another renderer's.
 """
 
 from __future__ import annotations
@@ -42,6 +44,9 @@ def _gl_context_class() -> type:
         )
     return gl_context.GLContext
 
+
+_orphans: list = []
+"""GL state of renderers dropped on another thread than their own: kept, never freed."""
 
 _thread = threading.local()
 """Per thread: ``current`` (the GL context last made current here by a renderer),
@@ -162,6 +167,21 @@ class CameraRenderer:
         if self._gl is not None:
             _release(self._gl, self._shared)
         self._gl = None
+
+    def __del__(self) -> None:
+        # A renderer dropped without close() must still free its GL objects in its own
+        # context: MjrContext's destructor frees them in whatever context is current, which
+        # would delete another renderer's buffers (their frames then come out wrong). Only
+        # the creating thread can make the context current; elsewhere it is left as it is.
+        if getattr(self, "_context", None) is None:
+            return
+        if threading.get_ident() == self._thread_id:
+            try:
+                self.close()
+            except Exception:  # noqa: BLE001  # at interpreter exit EGL may be gone already
+                pass
+        else:
+            _orphans.append((self._context, self._gl))
 
     def _check_thread(self) -> None:
         if self._shared and threading.get_ident() != self._thread_id:

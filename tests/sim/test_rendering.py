@@ -80,3 +80,27 @@ def test_close_is_idempotent(share: bool) -> None:
     env.reset(seed=0)
     env.close()
     env.close()
+
+
+def test_a_renderer_dropped_without_close_leaves_later_ones_correct() -> None:
+    # Its GL objects must be freed in its own context; freed in whichever context is
+    # current, they would delete a later renderer's buffers and garble its frames.
+    def frames(env, steps: int) -> np.ndarray:  # noqa: ANN001
+        rng = np.random.default_rng(2)
+        out = [env.reset(seed=4)[0]]
+        out += [env.step(rng.uniform(-1, 1, 2))[0] for _ in range(steps)]
+        return np.stack(out)
+
+    reference = sim.make("cliff-medium").unwrapped
+    try:
+        expected = frames(reference, 20)
+    finally:
+        reference.close()
+    dropped = sim.make("cliff-small").unwrapped
+    frames(dropped, 3)
+    later = sim.make("cliff-medium").unwrapped
+    del dropped  # never closed
+    try:
+        assert np.array_equal(frames(later, 20), expected)
+    finally:
+        later.close()
