@@ -8,6 +8,8 @@ seqs match the frame headers, and the actions are what ``sim.controls`` makes of
 from __future__ import annotations
 
 import json
+import os
+import signal
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -43,6 +45,20 @@ class Teleop:
     url: str
     settings: Settings
     tokens: dict[str, str]
+    pid: int  # the server's
+
+    def arena_pids(self) -> list[int]:
+        """The server's arena processes (its children running ``backend.teleop.arena``)."""
+        pids = []
+        for proc in Path("/proc").iterdir():
+            try:
+                ppid = int((proc / "stat").read_text().rsplit(")", 1)[1].split()[1])
+                cmdline = (proc / "cmdline").read_bytes()
+            except (OSError, ValueError, IndexError):
+                continue
+            if ppid == self.pid and b"backend.teleop.arena" in cmdline:
+                pids.append(int(proc.name))
+        return pids
 
     def ws_url(self, query: str = f"variant={VARIANT}") -> str:
         return self.url.replace("http://", "ws://") + "/ws/teleop?" + query
@@ -106,7 +122,7 @@ def _serve(data_dir: Path, database_url: str | None = None) -> Iterator[Teleop]:
                 user = create_user(s, username=name, role=role, password=PASSWORD)
                 _, tokens[name] = create_token(s, user=user, scopes=scopes)
         engine.dispose()
-        yield Teleop(server.url, settings, tokens)
+        yield Teleop(server.url, settings, tokens, server.process.pid)
     finally:
         stop_server(server)
 
@@ -249,6 +265,27 @@ def _refused(teleop: Teleop, who: str | None, query: str | None = None, **kw) ->
             pass
     response = info.value.response
     return response.status_code, json.loads(response.body)["error"]
+
+
+def test_a_dead_arena_process_ends_its_sessions_and_a_new_one_serves_the_next(
+    fresh: Teleop,
+) -> None:
+    with fresh.connect() as ws:
+        assert _recv(ws)["type"] == "hello"
+        assert _recv(ws)[0].episode_start
+        ws.send(encode_input(1, 0b0001))
+        (pid,) = fresh.arena_pids()
+        os.kill(pid, signal.SIGKILL)
+        with pytest.raises(ConnectionClosed) as closed:
+            while True:
+                _recv(ws)
+    assert closed.value.rcvd is not None
+    assert closed.value.rcvd.code == 1011
+    assert "arena process stopped" in closed.value.rcvd.reason
+    with fresh.connect() as ws:  # the hub starts another arena process
+        assert _recv(ws)["type"] == "hello"
+        assert _recv(ws)[0].episode_start
+    assert pid not in fresh.arena_pids()
 
 
 def test_origin_is_checked(teleop: Teleop) -> None:
