@@ -238,7 +238,7 @@ class ArtifactStore:
 
     # -- derived files ----------------------------------------------------------------------
 
-    def derived(self, key: str, build: Callable[[Path], None]) -> Path:
+    def derived(self, key: str, build: Callable[[Path], object]) -> Path:
         """A cached file derived from artifacts, built once by ``build(tmp_path)``.
 
         ``key`` must name the inputs and the format version (e.g. ``"<frames hash>.sprite-v1

@@ -311,7 +311,7 @@ def require(*permissions: Permission) -> Callable[[HTTPConnection], Awaitable[Pr
     return dependency
 
 
-def declares(*permissions: Permission) -> Callable[[], None]:
+def declares(*permissions: Permission) -> Callable[[], Awaitable[None]]:
     """A dependency that only *declares* the permission a route checks by itself.
 
     For routes that must answer a denial their own way (a WebSocket handshake that sends a
