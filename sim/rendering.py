@@ -45,7 +45,7 @@ def _gl_context_class() -> type:
     return gl_context.GLContext
 
 
-_orphans: list = []
+_orphans: list[tuple[object, object]] = []
 """GL state of renderers dropped on another thread than their own: kept, never freed."""
 
 _thread = threading.local()
