@@ -2,9 +2,12 @@
 
 For the ``tiny`` and ``small`` presets, one optimiser step of the dynamics model (latent
 overshooting loss, Adam) and of the reward model (MSE, AdamW), in float32 and in bfloat16
-autocast, each in a fresh subprocess (so peak RSS belongs to that configuration). Utilisation
-is achieved FLOP/s over the float32 and the bfloat16 peak of a 2048x2048 matmul measured with
-the same threads in the same process, just before and after the timed steps (the higher).
+autocast (bfloat16 only on a CPU that has it natively: AVX-512 BF16 or AMX), each in a fresh
+subprocess (so peak RSS belongs to that configuration). Utilisation is achieved FLOP/s over
+the float32 and the bfloat16 peak of a 2048x2048 matmul measured with the same threads in the
+same process, just before and after the timed steps (the higher). ``--batch`` and
+``--sequence-length`` shrink a step to fit a CPU (``--presets paper --kinds dynamics --batch 1
+--sequence-length 300``: the paper's layer sizes, a shorter window than its 900 steps).
 
 FLOPs per step: convolutions and matmuls counted by ``torch.utils.flop_counter`` (forward and
 backward), plus the LSTMs analytically (PyTorch's CPU LSTM kernel is invisible to the
@@ -52,12 +55,45 @@ def matmul_peak(threads: int, dtype_name: str, reps: int = 5) -> float:
     return 2 * 2048**3 / best / 1e9
 
 
+def native_bf16() -> bool:
+    """Whether this CPU multiplies bfloat16 natively (AVX-512 BF16 or AMX)."""
+    from models.training import cpu_supports_bf16
+
+    return cpu_supports_bf16()
+
+
+def matmul_peaks(threads: int, reps: int = 5) -> dict[str, float | None]:
+    """float32 and bfloat16 matmul peaks; bfloat16 only where the CPU has it natively.
+
+    Without native bf16 PyTorch falls back to a reference kernel (about 0.2 GFLOP/s for this
+    matmul on an AVX2-only AMD EPYC, 200x below float32): no meaningful peak, and a minute and
+    a half per matmul. Training picks float32 there (``amp="auto"``).
+    """
+    return {
+        "f32": matmul_peak(threads, "f32", reps),
+        "bf16": matmul_peak(threads, "bf16", reps) if native_bf16() else None,
+    }
+
+
 def _lstm_flops(hidden: int, inputs: int, steps: int) -> float:
     return 3 * 8 * hidden * (inputs + hidden) * steps  # forward + 2x backward
 
 
-def worker(kind: str, preset: str, precision: str, threads: int, steps: int) -> dict:
-    """Time ``steps`` training steps (after 2 warm-up steps) of one configuration."""
+def worker(
+    kind: str,
+    preset: str,
+    precision: str,
+    threads: int,
+    steps: int,
+    batch: int | None = None,
+    sequence_length: int | None = None,
+) -> dict:
+    """Time ``steps`` training steps (after 2 warm-up steps) of one configuration.
+
+    ``batch`` overrides the preset's batch size (trajectories for the dynamics model, frames
+    for the reward model) and ``sequence_length`` the dynamics model's training window: a
+    ``paper`` step (48 windows of 900 steps) does not fit a CPU benchmark's time.
+    """
     import numpy as np
     import torch
     from torch.utils.flop_counter import FlopCounterMode
@@ -74,7 +110,7 @@ def worker(kind: str, preset: str, precision: str, threads: int, steps: int) -> 
         cfg = p.dynamics_train
         model = DynamicsModel(cfg.model).use_channels_last(cfg.channels_last)
         opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-        b, t = cfg.batch_size, cfg.sequence_length
+        b, t = batch or cfg.batch_size, sequence_length or cfg.sequence_length
         frames = torch.rand(b, t + 1, 3, 72, 96)
         actions = torch.rand(b, t, 2) * 2 - 1
         gen = torch.Generator().manual_seed(0)
@@ -101,7 +137,7 @@ def worker(kind: str, preset: str, precision: str, threads: int, steps: int) -> 
         cfg = p.reward_train
         model = RewardModel(cfg.model).use_channels_last(cfg.channels_last)
         opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=cfg.betas)
-        b = cfg.batch_size
+        b = batch or cfg.batch_size
         x = torch.rand(b, 3, 72, 96)
         y = torch.rand(b) * 2 - 1
 
@@ -124,7 +160,7 @@ def worker(kind: str, preset: str, precision: str, threads: int, steps: int) -> 
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     # Peaks measured in this process right around its timed steps: on a shared machine the
     # load changes within minutes, so a denominator from another moment would mislead.
-    peaks = [{k: matmul_peak(threads, k, reps=3) for k in ("f32", "bf16")}]
+    peaks = [matmul_peaks(threads, reps=3)]
     step(0)
     step(1)
     counter = FlopCounterMode(display=False)
@@ -142,16 +178,17 @@ def worker(kind: str, preset: str, precision: str, threads: int, steps: int) -> 
         window.append(w)
         model_frames.append(mf)
         flops.append(counter.get_total_flops() + extra_flops(i))  # counted once; draws vary
-    peaks.append({k: matmul_peak(threads, k, reps=3) for k in ("f32", "bf16")})
+    peaks.append(matmul_peaks(threads, reps=3))
     med = statistics.median(times)
     return {
-        "peak_f32": max(p["f32"] for p in peaks),
-        "peak_bf16": max(p["bf16"] for p in peaks),
+        "peak_f32": _best(p["f32"] for p in peaks),
+        "peak_bf16": _best(p["bf16"] for p in peaks),
         "kind": kind,
         "preset": preset,
         "precision": precision,
         "threads": threads,
         "batch": b,
+        "window": t if kind == "dynamics" else None,
         "step_s": med,
         "step_s_min": min(times),
         "gflop_per_step": float(np.mean(flops)) / 1e9,
@@ -163,22 +200,39 @@ def worker(kind: str, preset: str, precision: str, threads: int, steps: int) -> 
     }
 
 
+def _best(values) -> float | None:
+    values = [v for v in values if v is not None]
+    return max(values) if values else None
+
+
+def _percent(x: float, peak: float | None) -> str:
+    return "n/a" if peak is None else f"{100 * x / peak:.0f}%"
+
+
+def _gflops(x: float | None) -> str:
+    return "n/a" if x is None else f"{x:.0f}"
+
+
+def _batch(r: dict) -> str:
+    return f"{r['batch']} x {r['window']}" if r.get("window") else str(r["batch"])
+
+
 def table(results: list[dict], best: dict[str, float]) -> str:
     rows = [
-        "| model | preset | precision | batch | step (s, median) | frames/s | model frames/s "
-        "| GFLOP/step | GFLOP/s | row's matmul peak f32 / bf16 | % of row's bf16 peak "
-        "| % of best bf16 peak | % of best f32 peak | peak RSS (MB) |",
+        "| model | preset | precision | batch (x window) | step (s, median) | frames/s "
+        "| model frames/s | GFLOP/step | GFLOP/s | row's matmul peak f32 / bf16 "
+        "| % of row's bf16 peak | % of best bf16 peak | % of best f32 peak | peak RSS (MB) |",
         "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in results:
         rows.append(
-            f"| {r['kind']} | {r['preset']} | {r['precision']} | {r['batch']} "
+            f"| {r['kind']} | {r['preset']} | {r['precision']} | {_batch(r)} "
             f"| {r['step_s']:.3f} | {r['frames_per_s']:.0f} | {r['model_frames_per_s']:.0f} "
             f"| {r['gflop_per_step']:.1f} "
-            f"| {r['gflop_s']:.1f} | {r['peak_f32']:.0f} / {r['peak_bf16']:.0f} "
-            f"| {100 * r['gflop_s'] / r['peak_bf16']:.0f}% "
-            f"| {100 * r['gflop_s'] / best['bf16']:.0f}% "
-            f"| {100 * r['gflop_s'] / best['f32']:.0f}% | {r['peak_rss_mb']:.0f} |"
+            f"| {r['gflop_s']:.1f} | {r['peak_f32']:.0f} / {_gflops(r['peak_bf16'])} "
+            f"| {_percent(r['gflop_s'], r['peak_bf16'])} "
+            f"| {_percent(r['gflop_s'], best['bf16'])} "
+            f"| {_percent(r['gflop_s'], best['f32'])} | {r['peak_rss_mb']:.0f} |"
         )
     return "\n".join(rows)
 
@@ -207,42 +261,66 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--presets", nargs="+", default=["tiny", "small"])
     parser.add_argument("--kinds", nargs="+", default=["dynamics", "reward"])
-    parser.add_argument("--precisions", nargs="+", default=["f32", "bf16"])
+    parser.add_argument(
+        "--precisions", nargs="+", help="Default: f32, and bf16 where the CPU has it natively."
+    )
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--steps", type=int, default=5)
+    parser.add_argument(
+        "--batch", type=int, help="Override every row's batch size (e.g. for --presets paper)."
+    )
+    parser.add_argument(
+        "--sequence-length", type=int, help="Override the dynamics rows' training window."
+    )
     parser.add_argument("--write-docs", action="store_true")
     parser.add_argument("--save", help="Also write the raw results to this JSON file.")
     parser.add_argument("--render", help="Only render a --save file (no measuring).")
     parser.add_argument("--worker", nargs=3, metavar=("KIND", "PRESET", "PRECISION"))
     args = parser.parse_args()
     if args.worker:
-        print(json.dumps(worker(*args.worker, args.threads, args.steps)))
+        r = worker(*args.worker, args.threads, args.steps, args.batch, args.sequence_length)
+        print(json.dumps(r))
         return
 
+    if args.precisions is None:
+        args.precisions = ["f32", "bf16"] if native_bf16() else ["f32"]
     if args.render:
         run = json.loads(Path(args.render).read_text())
     else:
         run = {"load": os.getloadavg()[0], "threads": args.threads, "steps": args.steps}
-        run["before"] = {k: matmul_peak(args.threads, k) for k in ("f32", "bf16")}
+        run["native_bf16"] = native_bf16()
+        run["before"] = matmul_peaks(args.threads)
         run["results"] = []
         for kind in args.kinds:
             for preset in args.presets:
                 for precision in args.precisions:
                     cmd = [sys.executable, __file__, "--worker", kind, preset, precision]
                     cmd += ["--threads", str(args.threads), "--steps", str(args.steps)]
+                    if args.batch:
+                        cmd += ["--batch", str(args.batch)]
+                    if args.sequence_length:
+                        cmd += ["--sequence-length", str(args.sequence_length)]
                     out = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, check=True)
                     r = json.loads(out.stdout.strip().splitlines()[-1])
                     run["results"].append(r)
                     print(json.dumps(r), flush=True)
-        run["after"] = {k: matmul_peak(args.threads, k) for k in ("f32", "bf16")}
+        run["after"] = matmul_peaks(args.threads)
         run["command"] = " ".join(a for a in sys.argv[1:] if a not in ("--write-docs",))
         if args.save:
             Path(args.save).write_text(json.dumps(run, indent=1))
     results = run["results"]
     best = {
-        k: max([run["before"][k], run["after"][k]] + [r[f"peak_{k}"] for r in results])
+        k: _best([run["before"][k], run["after"][k]] + [r[f"peak_{k}"] for r in results])
         for k in ("f32", "bf16")
     }
+    bf16_note = (
+        f"bfloat16 {_gflops(best['bf16'])} GFLOP/s; parent before / after all rows: float32 "
+        f"{run['before']['f32']:.0f} / {run['after']['f32']:.0f}, bfloat16 "
+        f"{_gflops(run['before']['bf16'])} / {_gflops(run['after']['bf16'])}"
+        if best["bf16"] is not None
+        else "no native bfloat16 on this CPU, so no bf16 peak or rows; parent before / after "
+        f"all rows: float32 {run['before']['f32']:.0f} / {run['after']['f32']:.0f}"
+    )
     import torch
 
     block = "\n".join(
@@ -254,11 +332,8 @@ def main() -> None:
             f"PyTorch {torch.__version__}, Python {platform.python_version()}.",
             "Matmul peak (2048x2048): a row's own peak is the best of 3 matmuls in that row's "
             "process just before and after its timed steps; the *best* peak is the highest "
-            f"measured anywhere in the run (float32 {best['f32']:.0f}, bfloat16 "
-            f"{best['bf16']:.0f} GFLOP/s; parent before / after all rows: float32 "
-            f"{run['before']['f32']:.0f} / {run['after']['f32']:.0f}, bfloat16 "
-            f"{run['before']['bf16']:.0f} / {run['after']['bf16']:.0f}), the conservative "
-            "denominator.",
+            f"measured anywhere in the run (float32 {best['f32']:.0f} GFLOP/s, {bf16_note}), "
+            "the conservative denominator.",
             f"Command: `.venv/bin/python bench/train_speed.py {run['command']} --write-docs`; "
             f"{run['steps']} timed steps after 2 warm-up steps, median reported.",
         ]

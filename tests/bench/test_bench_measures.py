@@ -83,3 +83,40 @@ def test_the_wakeup_probe_measures_the_interval_it_ran() -> None:
     assert 0 <= result.p50_ms <= result.p99_ms <= result.max_ms
     assert 0 <= result.late <= result.wakeups
     assert "wake-ups" in result.summary()
+
+
+def _training_row(**overrides) -> dict:
+    row = {
+        "kind": "dynamics",
+        "preset": "paper",
+        "precision": "f32",
+        "batch": 1,
+        "window": 300,
+        "step_s": 2.0,
+        "frames_per_s": 150.0,
+        "model_frames_per_s": 100.0,
+        "gflop_per_step": 80.0,
+        "gflop_s": 40.0,
+        "peak_f32": 50.0,
+        "peak_bf16": 200.0,
+        "peak_rss_mb": 900.0,
+    }
+    return row | overrides
+
+
+def test_training_utilisation_is_over_the_row_and_the_best_peaks() -> None:
+    train_speed = _load("train_speed")
+    table = train_speed.table([_training_row()], {"f32": 80.0, "bf16": 400.0})
+    cells = [c.strip() for c in table.splitlines()[-1].strip("|").split("|")]
+    # batch x window, then 40 GFLOP/s over 200 (row's bf16), 400 (best bf16), 80 (best f32)
+    assert cells[3] == "1 x 300"
+    assert cells[9:13] == ["50 / 200", "20%", "10%", "50%"]
+
+
+def test_training_table_without_native_bf16_says_so() -> None:
+    train_speed = _load("train_speed")
+    row = _training_row(peak_bf16=None, window=None, kind="reward", batch=64)
+    table = train_speed.table([row], {"f32": 80.0, "bf16": None})
+    cells = [c.strip() for c in table.splitlines()[-1].strip("|").split("|")]
+    assert cells[3] == "64"
+    assert cells[9:13] == ["50 / n/a", "n/a", "n/a", "50%"]
