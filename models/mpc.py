@@ -43,6 +43,7 @@ import numpy as np
 import torch
 
 from models.frames import to_tensor, to_uint8
+from models.training import cpu_supports_bf16
 
 FORWARD = 0
 """Index of the forward(+)/backward(-) component of an action."""
@@ -239,11 +240,9 @@ def resolve_precision(precision: str, device: torch.device) -> str:
     if device.type == "cuda":
         return "bfloat16" if torch.cuda.is_bf16_supported() else "float32"
     if device.type == "cpu":
-        try:
-            native = bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
-        except (AttributeError, RuntimeError):  # a private check; absent in some builds
-            native = False
-        return "bfloat16" if native else "float32"
+        # The same test as training's amp="auto": oneDNN also "supports" bf16 on AVX-512
+        # CPUs without bf16 dot products, by converting to float32, which is no faster.
+        return "bfloat16" if cpu_supports_bf16() else "float32"
     return "float32"
 
 

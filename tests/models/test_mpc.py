@@ -18,9 +18,11 @@ from models.mpc import (
     MPCPlanner,
     discounted_returns,
     prefix_tree,
+    resolve_precision,
     reward_bonus,
     sample_action_sequences,
 )
+from models.training import resolve_amp
 
 # ---------------------------------------------------------------------------------------------
 # A hand-built world: the latent is the agent's heading, frames show how squarely it faces an
@@ -351,3 +353,15 @@ def test_mpc_episode_end_to_end_in_the_real_arena() -> None:
     assert {tuple(a) for a in episode.actions.tolist()} <= allowed
     summary = episode.summary()
     assert set(summary) >= {"apples_eaten", "violations", "length"}
+
+
+def test_auto_precision_is_the_one_training_picks() -> None:
+    # Planning and training agree on when a CPU's bf16 pays off (native bf16 dot products),
+    # so a model is never planned with in a precision its own training judged too slow.
+    cpu = torch.device("cpu")
+    trains_bf16 = resolve_amp("auto", cpu) is torch.bfloat16
+    assert resolve_precision("auto", cpu) == ("bfloat16" if trains_bf16 else "float32")
+    assert resolve_precision("float32", cpu) == "float32"
+    assert resolve_precision("bfloat16", cpu) == "bfloat16"
+    with pytest.raises(ValueError, match="precision must be"):
+        resolve_precision("fp8", cpu)
