@@ -11,13 +11,14 @@ import os
 import shutil
 from collections.abc import Iterable
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from backend.jobs.context import JobContext
 from backend.jobs.errors import InvalidJobConfig
+from backend.jobs.kinds import JobKind
 
 PresetName = Literal["tiny", "small", "paper"]
 Device = Literal["auto", "cpu", "cuda"]
@@ -76,6 +77,43 @@ def fill_from(values: dict[str, Any], source: Any, names: Iterable[str]) -> dict
 def explicit(config: Any, names: Iterable[str]) -> dict[str, Any]:
     """The job config's values for ``names`` that are set (not None)."""
     return {n: getattr(config, n) for n in names if getattr(config, n) is not None}
+
+
+class TrainingKind(JobKind):
+    """A job kind that runs one of ``models``' training configs (``Preset.<preset_part>``).
+
+    The job config names a preset and overrides its ``knobs`` (fields left None come from the
+    preset), ``seed``, ``device``, ``num_threads`` and, through ``overrides``, any other field.
+    """
+
+    presets = TRAINING_PRESETS
+    distributed = True
+    preset_part: ClassVar[str]
+    """The ``models.presets.Preset`` attribute with the training config (``reward_train``)."""
+    knobs: ClassVar[tuple[str, ...]]
+    """Fields of the job config that override the preset's field of the same name."""
+
+    def _base(self, config: Any) -> Any:
+        return getattr(models_preset(config.preset), self.preset_part)
+
+    def _train_config(self, config: Any) -> Any:
+        """The ``models`` training config this job runs."""
+        changes = {
+            **explicit(config, self.knobs),
+            "seed": config.seed,
+            "device": config.device,
+            "num_threads": config.num_threads,
+            "progress": False,  # the job reports progress itself; tqdm would flood the log
+        }
+        return with_changes(self._base(config), {**changes, **config.overrides})
+
+    def fill(self, config: Any) -> Any:
+        base = self._base(config)
+        with_changes(base, config.overrides)  # refuse unknown override fields at launch
+        return self.Config.model_validate(fill_from(config.model_dump(), base, self.knobs))
+
+    def check(self, config: Any) -> None:
+        self._train_config(config)
 
 
 # -- reference checks at launch (API process) -----------------------------------------------

@@ -14,19 +14,15 @@ from pydantic import Field
 from sqlalchemy.orm import Session
 
 from backend.jobs.context import JobContext, PromoteContext
-from backend.jobs.kinds import JobConfig, JobKind, register
+from backend.jobs.kinds import JobConfig, register
 from backend.jobs.kinds._common import (
-    TRAINING_PRESETS,
     Device,
     PresetName,
     Service,
+    TrainingKind,
     check_dataset,
-    explicit,
     export_dataset,
-    fill_from,
-    models_preset,
     register_checkpoint,
-    with_changes,
 )
 
 KNOBS = (
@@ -65,7 +61,7 @@ class TrainDynamicsConfig(JobConfig):
     )
 
 
-class TrainDynamics(JobKind):
+class TrainDynamics(TrainingKind):
     name = "train_dynamics"
     title = "Train the dynamics model (learned simulator)"
     Config = TrainDynamicsConfig
@@ -79,28 +75,8 @@ class TrainDynamics(JobKind):
         - Working folder `<jobs_dir>/<id>/out/model`: checkpoints every `checkpoint_every`
           steps with the resume state (`train_state*.pt`) that a new attempt continues from.
     """
-    presets = TRAINING_PRESETS
-    distributed = True
-
-    def _train_config(self, config: TrainDynamicsConfig) -> Any:
-        base = models_preset(config.preset).dynamics_train
-        changes = {
-            **explicit(config, KNOBS),
-            "seed": config.seed,
-            "device": config.device,
-            "num_threads": config.num_threads,
-            "progress": False,  # the job reports progress itself; tqdm would flood the log
-        }
-        return with_changes(base, {**changes, **config.overrides})
-
-    def fill(self, config: TrainDynamicsConfig) -> TrainDynamicsConfig:
-        base = models_preset(config.preset).dynamics_train
-        with_changes(base, config.overrides)  # refuse unknown override fields at launch
-        values = fill_from(config.model_dump(), base, KNOBS)
-        return TrainDynamicsConfig.model_validate(values)
-
-    def check(self, config: TrainDynamicsConfig) -> None:
-        self._train_config(config)
+    preset_part = "dynamics_train"
+    knobs = KNOBS
 
     def check_references(self, session: Session, config: TrainDynamicsConfig) -> None:
         check_dataset(session, config.dataset_id)

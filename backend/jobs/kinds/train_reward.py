@@ -16,18 +16,14 @@ from pydantic import Field
 from sqlalchemy.orm import Session
 
 from backend.jobs.context import JobContext, PromoteContext
-from backend.jobs.kinds import JobConfig, JobKind, register
+from backend.jobs.kinds import JobConfig, register
 from backend.jobs.kinds._common import (
-    TRAINING_PRESETS,
     Device,
     PresetName,
+    TrainingKind,
     check_rounds,
-    explicit,
-    fill_from,
-    models_preset,
     register_checkpoint,
     sketch_rows,
-    with_changes,
 )
 
 KNOBS = ("num_seeds", "total_steps", "batch_size", "lr", "test_fraction", "checkpoint_every")
@@ -76,7 +72,7 @@ def _subset(rows: list[Any], fraction: float, seed: int) -> list[Any]:
     return [rows[i] for i in sorted(chosen)]
 
 
-class TrainReward(JobKind):
+class TrainReward(TrainingKind):
     name = "train_reward"
     title = "Train the reward-model ensemble on sketches"
     Config = TrainRewardConfig
@@ -87,27 +83,8 @@ class TrainReward(JobKind):
         - `job.result`: `{"model_id", "metrics", "sketches"}`.
         - Working folder `inputs/sketches.npz` (the export trained on) and `out/model`.
     """
-    presets = TRAINING_PRESETS
-    distributed = True
-
-    def _train_config(self, config: TrainRewardConfig) -> Any:
-        base = models_preset(config.preset).reward_train
-        changes = {
-            **explicit(config, KNOBS),
-            "seed": config.seed,
-            "device": config.device,
-            "num_threads": config.num_threads,
-            "progress": False,
-        }
-        return with_changes(base, {**changes, **config.overrides})
-
-    def fill(self, config: TrainRewardConfig) -> TrainRewardConfig:
-        base = models_preset(config.preset).reward_train
-        with_changes(base, config.overrides)
-        return TrainRewardConfig.model_validate(fill_from(config.model_dump(), base, KNOBS))
-
-    def check(self, config: TrainRewardConfig) -> None:
-        self._train_config(config)
+    preset_part = "reward_train"
+    knobs = KNOBS
 
     def check_references(self, session: Session, config: TrainRewardConfig) -> None:
         check_rounds(session, config.round_ids)

@@ -22,22 +22,18 @@ from pydantic import Field
 from sqlalchemy.orm import Session
 
 from backend.jobs.context import JobContext, PromoteContext
-from backend.jobs.kinds import JobConfig, JobKind, register
+from backend.jobs.kinds import JobConfig, register
 from backend.jobs.kinds._common import (
-    TRAINING_PRESETS,
     Device,
     PresetName,
     Service,
+    TrainingKind,
     check_dataset,
     check_rounds,
-    explicit,
     export_dataset,
-    fill_from,
     invalid,
-    models_preset,
     register_checkpoint,
     sketch_rows,
-    with_changes,
 )
 
 KNOBS = ("total_steps", "batch_size", "lr", "test_fraction", "checkpoint_every")
@@ -78,7 +74,7 @@ class TrainSparseRewardConfig(JobConfig):
     )
 
 
-class TrainSparseReward(JobKind):
+class TrainSparseReward(TrainingKind):
     name = "train_sparse_reward"
     title = "Train the sparse-feedback classifier (baseline)"
     Config = TrainSparseRewardConfig
@@ -89,24 +85,8 @@ class TrainSparseReward(JobKind):
         - `job.result`: `{"model_id", "metrics"}`.
         - Working folder `inputs/labels/*.npz` (label clips in the `models.data` schema).
     """
-    presets = TRAINING_PRESETS
-    distributed = True
-
-    def _train_config(self, config: TrainSparseRewardConfig) -> Any:
-        base = models_preset(config.preset).sparse_train
-        changes = {
-            **explicit(config, KNOBS),
-            "seed": config.seed,
-            "device": config.device,
-            "num_threads": config.num_threads,
-            "progress": False,
-        }
-        return with_changes(base, {**changes, **config.overrides})
-
-    def fill(self, config: TrainSparseRewardConfig) -> TrainSparseRewardConfig:
-        base = models_preset(config.preset).sparse_train
-        with_changes(base, config.overrides)
-        return TrainSparseRewardConfig.model_validate(fill_from(config.model_dump(), base, KNOBS))
+    preset_part = "sparse_train"
+    knobs = KNOBS
 
     def check(self, config: TrainSparseRewardConfig) -> None:
         if config.labels_from == "demonstrations" and config.dataset_id is None:
