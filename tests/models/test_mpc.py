@@ -365,3 +365,14 @@ def test_auto_precision_is_the_one_training_picks() -> None:
     assert resolve_precision("bfloat16", cpu) == "bfloat16"
     with pytest.raises(ValueError, match="precision must be"):
         resolve_precision("fp8", cpu)
+
+
+@pytest.mark.parametrize("native", [True, False])
+def test_auto_precision_follows_the_cpus_native_bf16(
+    native: bool, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # Whatever this machine is: with native bf16 dot products auto plans in bf16, without
+    # them in float32 (oneDNN's own check also says yes where bf16 is only emulated).
+    monkeypatch.setattr("models.mpc.cpu_supports_bf16", lambda: native)
+    expected = "bfloat16" if native else "float32"
+    assert resolve_precision("auto", torch.device("cpu")) == expected
