@@ -151,10 +151,23 @@ class FiLMDecoder(nn.Module):
         x = self.linear(h).view(-1, self.first_channels, fh, fw)
         film = self.film(h)
         offsets_scales = torch.split(film, [c for c in self.in_channels for _ in (0, 1)], dim=-1)
+        bias = None
         for i, deconv in enumerate(self.deconvs):
             offset, scale = offsets_scales[2 * i], 1.0 + offsets_scales[2 * i + 1]
-            x = deconv(film_leaky_relu(x, offset, scale, self.slope))
-        return torch.sigmoid(x)
+            if bias is not None:
+                # The previous layer's bias, folded into this FiLM's offset:
+                # offset + (y + b) * scale = (offset + b * scale) + y * scale.
+                offset = (offset + bias * scale).to(offset.dtype)
+            x = F.conv_transpose2d(
+                film_leaky_relu(x, offset, scale, self.slope),
+                deconv.weight,
+                None,
+                deconv.stride,
+                deconv.padding,
+                deconv.output_padding,
+            )
+            bias = deconv.bias
+        return torch.sigmoid(add_channel_bias(x, bias.to(x.dtype)))
 
 
 def film_leaky_relu(
@@ -172,11 +185,56 @@ def film_leaky_relu(
     supports it for a positive slope, and ``addcmul``'s backward needs only its inputs.
     """
     n, c, h, w = x.shape
+    film = _FiLMLeakyReLU.apply if torch.is_grad_enabled() else _film_leaky_relu
     if h * w > 1 and not x.is_contiguous() and x.is_contiguous(memory_format=torch.channels_last):
         rows = x.permute(0, 2, 3, 1).reshape(n, h, w * c)  # a view of the same memory
-        y = torch.addcmul(offset.repeat(1, w)[:, None], rows, scale.repeat(1, w)[:, None])
-        return F.leaky_relu_(y, slope).view(n, h, w, c).permute(0, 3, 1, 2)
-    return F.leaky_relu_(torch.addcmul(offset[:, :, None, None], x, scale[:, :, None, None]), slope)
+        y = film(rows, offset.repeat(1, w)[:, None], scale.repeat(1, w)[:, None], slope)
+        return y.view(n, h, w, c).permute(0, 3, 1, 2)
+    return film(x, offset[:, :, None, None], scale[:, :, None, None], slope)
+
+
+def _film_leaky_relu(
+    x: torch.Tensor, offset: torch.Tensor, scale: torch.Tensor, slope: float
+) -> torch.Tensor:
+    return F.leaky_relu_(torch.addcmul(offset, x, scale), slope)
+
+
+class _FiLMLeakyReLU(torch.autograd.Function):
+    """``leaky_relu(offset + x * scale)`` (broadcasting ``offset`` and ``scale``) with a
+    backward of five passes over ``x``'s size where autograd's takes six: ``addcmul``'s own
+    derivative multiplies ``x`` by its scalar ``value`` (1) before using it."""
+
+    @staticmethod
+    def forward(ctx, x, offset, scale, slope):  # type: ignore[override]
+        y = _film_leaky_relu(x, offset, scale, slope)
+        ctx.save_for_backward(x, scale, y)
+        ctx.slope = slope
+        ctx.shapes = (offset.shape, scale.shape)
+        return y
+
+    @staticmethod
+    def backward(ctx, grad):  # type: ignore[override]
+        x, scale, y = ctx.saved_tensors
+        offset_shape, scale_shape = ctx.shapes
+        # y > 0 exactly where the pre-activation is > 0, for a positive slope.
+        grad = torch.ops.aten.leaky_relu_backward(grad, y, ctx.slope, True)
+        grad_x = grad * scale if ctx.needs_input_grad[0] else None
+        grad_offset = grad.sum_to_size(offset_shape) if ctx.needs_input_grad[1] else None
+        grad_scale = (grad * x).sum_to_size(scale_shape) if ctx.needs_input_grad[2] else None
+        return grad_x, grad_offset, grad_scale, None
+
+
+def add_channel_bias(x: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+    """``x + bias[:, None, None]`` for x (N, C, H, W), bias (C,), in long runs of memory.
+
+    The same view as :func:`film_leaky_relu` for channels-last ``x``: a broadcast over
+    (1, C, 1, 1) there loops over runs of C elements (3 for an RGB frame).
+    """
+    n, c, h, w = x.shape
+    if h * w > 1 and not x.is_contiguous() and x.is_contiguous(memory_format=torch.channels_last):
+        rows = x.permute(0, 2, 3, 1).reshape(n, h, w * c)
+        return (rows + bias.repeat(w)).view(n, h, w, c).permute(0, 3, 1, 2)
+    return x + bias[:, None, None]
 
 
 class DynamicsModel(nn.Module):

@@ -138,3 +138,56 @@ def test_film_leaky_relu_matches_the_broadcast_formula(dtype, channels_last):
     assert torch.equal(fast, expected)  # the same arithmetic, element by element
     for got, want in zip(grads, expected_grads, strict=True):
         torch.testing.assert_close(got, want)
+
+
+def _decoder_with_biased_deconvs(decoder, h):
+    """The appendix's decoder written plainly: each transposed convolution adds its own bias."""
+    from models.dynamics import film_leaky_relu
+
+    fh, fw = decoder.first_shape
+    x = decoder.linear(h).view(-1, decoder.first_channels, fh, fw)
+    film = torch.split(decoder.film(h), [c for c in decoder.in_channels for _ in (0, 1)], -1)
+    for i, deconv in enumerate(decoder.deconvs):
+        x = deconv(film_leaky_relu(x, film[2 * i], 1.0 + film[2 * i + 1], decoder.slope))
+    return torch.sigmoid(x)
+
+
+@pytest.mark.parametrize("channels_last", [True, False])
+def test_decoder_folds_each_bias_into_the_next_film_offset(channels_last):
+    # The decoder applies a transposed convolution's bias through the next layer's FiLM
+    # offset (and adds the last one before the sigmoid) because oneDNN's bias gradient of a
+    # channels-last bf16 transposed convolution is slow; the function must be the same.
+    torch.manual_seed(0)
+    model = DynamicsModel(presets.get("tiny").dynamics_train.model)
+    model.use_channels_last(channels_last)
+    decoder = model.decoder
+    for deconv in decoder.deconvs:  # biases far from their zero-ish initialisation
+        torch.nn.init.normal_(deconv.bias, std=0.5)
+    h = torch.randn(5, decoder.linear.in_features)
+    got, want = decoder(h), _decoder_with_biased_deconvs(decoder, h)
+    torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-4)
+    params = [d.bias for d in decoder.deconvs] + [d.weight for d in decoder.deconvs]
+    got_grads = torch.autograd.grad(got.square().sum(), params)
+    want_grads = torch.autograd.grad(want.square().sum(), params)
+    for g, w in zip(got_grads, want_grads, strict=True):  # float32 sums in another order
+        torch.testing.assert_close(g, w, atol=1e-4, rtol=1e-3)
+    assert all(g.abs().sum() > 0 for g in got_grads[: len(decoder.deconvs)])
+
+
+@pytest.mark.parametrize("channels_last", [True, False])
+def test_add_channel_bias_matches_the_broadcast(channels_last):
+    from models.dynamics import add_channel_bias
+
+    torch.manual_seed(0)
+    x = torch.randn(2, 3, 6, 8)
+    if channels_last:
+        x = x.contiguous(memory_format=torch.channels_last)
+    bias = torch.randn(3, requires_grad=True)
+    got = add_channel_bias(x, bias)
+    assert torch.equal(got, x + bias[:, None, None])
+    assert got.is_contiguous(memory_format=torch.channels_last) == channels_last
+    (grad,) = torch.autograd.grad((got * torch.arange(got.numel()).view_as(got)).sum(), bias)
+    (want,) = torch.autograd.grad(
+        ((x + bias[:, None, None]) * torch.arange(x.numel()).view_as(x)).sum(), bias
+    )
+    torch.testing.assert_close(grad, want)
