@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -49,6 +50,48 @@ class MaxPool3x3s2(nn.Module):
         return max_pool_3x3_s2(x)
 
 
+class Dropout(nn.Dropout):
+    """``nn.Dropout`` whose CPU masks come from NumPy's SFC64 generator.
+
+    PyTorch's CPU ``bernoulli_`` draws one Mersenne-Twister number per element, about
+    8 ns each here: the masks of the reward model's nine full-resolution dropouts were half
+    of its training step. 32 random bits per element from ``SFC64.random_raw`` and one
+    comparison cost about 1.3 ns. The same dropout: each element kept with probability
+    ``1 - p`` (to within 2**-32) and scaled by ``1 / (1 - p)``, gradients through the same
+    mask. The generator is seeded from PyTorch's default generator on every call, so
+    ``torch.manual_seed`` makes the masks reproducible. Other devices (CUDA's fused
+    dropout) and the ``inplace`` form use ``F.dropout``.
+    """
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """(any shape) -> the same shape and memory format"""
+        if not self.training or self.p == 0.0:
+            return x
+        if x.device.type != "cpu" or self.inplace or not 0.0 < self.p < 1.0:
+            return F.dropout(x, self.p, True, self.inplace)
+        return x * dropout_noise(x, self.p)
+
+
+def dropout_noise(x: torch.Tensor, p: float) -> torch.Tensor:
+    """Zeros with probability ``p``, else ``1 / (1 - p)``, shaped and laid out like ``x``."""
+    if (
+        x.dim() == 4
+        and not x.is_contiguous()
+        and x.is_contiguous(memory_format=torch.channels_last)
+    ):
+        n, c, h, w = x.shape
+        order, inverse = (n, h, w, c), (0, 3, 1, 2)
+    else:
+        order, inverse = tuple(x.shape), tuple(range(x.dim()))
+    count = x.numel()
+    seed = int(torch.randint(0, 2**63 - 1, (), dtype=torch.int64).item())
+    bits = np.random.SFC64(seed).random_raw((count + 1) // 2).view(np.uint32)[:count]
+    keep = torch.from_numpy(bits >= np.uint32(round(p * 2**32)))
+    scale = torch.tensor(1.0 / (1.0 - p), dtype=x.dtype)
+    noise = torch.where(keep, scale, torch.zeros((), dtype=x.dtype))
+    return noise.view(order).permute(inverse)
+
+
 class ResidualBlock(nn.Module):
     """``x + conv(relu(conv(relu(x))))`` with optional dropout after the first conv and after
     the sum (the reward model's placement; the dynamics encoder uses no dropout)."""
@@ -57,7 +100,7 @@ class ResidualBlock(nn.Module):
         super().__init__()
         self.conv1 = nn.Conv2d(channels, channels, 3, padding=1)
         self.conv2 = nn.Conv2d(channels, channels, 3, padding=1)
-        self.drop = nn.Dropout(dropout) if dropout > 0 else nn.Identity()
+        self.drop = Dropout(dropout) if dropout > 0 else nn.Identity()
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """(N, C, H, W) -> (N, C, H, W)"""
@@ -83,7 +126,7 @@ class ResNetTrunk(nn.Module):
         for c in channels:
             layers.append(nn.Conv2d(prev, c, 3, padding=1))
             if dropout > 0:
-                layers.append(nn.Dropout(dropout))
+                layers.append(Dropout(dropout))
             layers.append(MaxPool3x3s2())
             layers.extend(ResidualBlock(c, dropout) for _ in range(blocks_per_stage))
             prev = c

@@ -24,7 +24,7 @@ import torch
 from torch import nn
 
 from models.frames import CHANNELS
-from models.layers import ResNetTrunk
+from models.layers import Dropout, ResNetTrunk
 
 
 @dataclass(frozen=True)
@@ -52,7 +52,7 @@ class RewardModel(nn.Module):
         prev = self.trunk.out_features
         for i, width in enumerate(config.hidden):
             layers.append(nn.Linear(prev, width))
-            layers.append(nn.Dropout(config.dropout))
+            layers.append(Dropout(config.dropout))
             # The pseudocode has a ReLU after the first hidden layer only.
             if i == 0:
                 layers.append(nn.ReLU())
