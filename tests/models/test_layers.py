@@ -32,7 +32,7 @@ def test_inference_max_pool_equals_pytorchs(shape, channels_last: bool, dtype) -
     assert torch.equal(leaf.grad, reference.grad)
 
 
-@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16, torch.float16, torch.float64])
 @pytest.mark.parametrize("channels_last", [False, True])
 def test_dropout_keeps_one_minus_p_scaled_and_masks_the_gradient(channels_last, dtype) -> None:  # noqa: ANN001
     torch.manual_seed(0)
