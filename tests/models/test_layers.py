@@ -50,7 +50,7 @@ def test_dropout_keeps_one_minus_p_scaled_and_masks_the_gradient(channels_last, 
     scale = torch.tensor(1 / 0.9, dtype=dtype)
     assert torch.equal(y[kept], x.detach()[kept] * scale)
     (grad,) = torch.autograd.grad(y.float().sum(), x)
-    assert torch.equal(grad[kept], scale.float().to(dtype).expand(int(kept.sum())))
+    assert torch.equal(grad[kept], scale.expand(int(kept.sum())))
     assert torch.equal(grad[~kept], torch.zeros(n - int(kept.sum()), dtype=dtype))
     # Independent per element: no correlation between neighbouring channels or pixels.
     k = kept.float()
