@@ -158,16 +158,47 @@ class FiLMDecoder(nn.Module):
                 # The previous layer's bias, folded into this FiLM's offset:
                 # offset + (y + b) * scale = (offset + b * scale) + y * scale.
                 offset = (offset + bias * scale).to(offset.dtype)
-            x = F.conv_transpose2d(
-                film_leaky_relu(x, offset, scale, self.slope),
-                deconv.weight,
-                None,
-                deconv.stride,
-                deconv.padding,
-                deconv.output_padding,
-            )
+            x = film_leaky_relu(x, offset, scale, self.slope)
+            if i == 0 and torch.is_grad_enabled():  # training and query synthesis
+                x = conv_transpose_by_matmul(
+                    x, deconv.weight, deconv.stride, deconv.padding, self.output_shapes[0]
+                )
+                if self.deconvs[1].weight.is_contiguous(memory_format=torch.channels_last):
+                    x = x.contiguous(memory_format=torch.channels_last)
+            else:
+                x = F.conv_transpose2d(
+                    x, deconv.weight, None, deconv.stride, deconv.padding, deconv.output_padding
+                )
             bias = deconv.bias
         return torch.sigmoid(add_channel_bias(x, bias.to(x.dtype)))
+
+
+def conv_transpose_by_matmul(
+    x: torch.Tensor,
+    weight: torch.Tensor,
+    stride: tuple[int, ...],
+    padding: tuple[int, ...],
+    output_size: tuple[int, int],
+) -> torch.Tensor:
+    """``F.conv_transpose2d(x, weight, None, stride, padding)`` at ``output_size``, as one
+    matmul and a fold (col2im): every input pixel times the weight, overlap-added.
+
+    x (N, C_in, H, W), weight (C_in, C_out, kh, kw) -> (N, C_out, *output_size). For the
+    decoder's first layer (3 x 4 pixels, stride 3) oneDNN's transposed convolution
+    backward reached 60-90 GFLOP/s in bf16 at the appendix's 1024 -> 512 channels; this
+    form's forward + backward is 3-4x faster there (one large matmul each way) and as fast
+    at `small`'s 256 -> 128. Its forward alone is slower than oneDNN's (the fold), so the
+    decoder uses it only when gradients flow. Wider inputs make the columns large, so the
+    other layers stay convolutions.
+    """
+    n, c_in, h, w = x.shape
+    # One 2-D matmul: torch.matmul on the (N, H * W, C_in) transposed view takes a batched
+    # path 40x slower on this CPU.
+    pixels = x.permute(0, 2, 3, 1).reshape(n * h * w, c_in)
+    cols = (pixels @ weight.reshape(c_in, -1)).view(n, h * w, -1)
+    return F.fold(
+        cols.transpose(1, 2), output_size, tuple(weight.shape[2:]), stride=stride, padding=padding
+    )
 
 
 def film_leaky_relu(

@@ -2,6 +2,7 @@
 
 import pytest
 import torch
+import torch.nn.functional as F
 
 from models import presets
 from models.dynamics import DynamicsModel, Latent
@@ -166,6 +167,8 @@ def test_decoder_folds_each_bias_into_the_next_film_offset(channels_last):
     h = torch.randn(5, decoder.linear.in_features)
     got, want = decoder(h), _decoder_with_biased_deconvs(decoder, h)
     torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-4)
+    with torch.no_grad():  # planning's path: the first layer a transposed convolution again
+        torch.testing.assert_close(decoder(h), want.detach(), atol=1e-5, rtol=1e-4)
     params = [d.bias for d in decoder.deconvs] + [d.weight for d in decoder.deconvs]
     got_grads = torch.autograd.grad(got.square().sum(), params)
     want_grads = torch.autograd.grad(want.square().sum(), params)
@@ -191,3 +194,36 @@ def test_add_channel_bias_matches_the_broadcast(channels_last):
         ((x + bias[:, None, None]) * torch.arange(x.numel()).view_as(x)).sum(), bias
     )
     torch.testing.assert_close(grad, want)
+
+
+@pytest.mark.parametrize(
+    "shape, channels, stride, padding, output_size",
+    [
+        ((3, 8, 3, 4), (8, 5), 3, 1, (9, 12)),  # the decoder's first layer
+        ((2, 4, 5, 6), (4, 3), 2, 1, (10, 12)),
+        ((2, 3, 4, 4), (3, 2), 1, 1, (4, 4)),
+    ],
+)
+def test_conv_transpose_by_matmul_is_the_transposed_convolution(
+    shape, channels, stride, padding, output_size
+):
+    from models.dynamics import conv_transpose_by_matmul
+
+    torch.manual_seed(0)
+    x = torch.randn(*shape, requires_grad=True)
+    weight = torch.randn(*channels, 4 if stride > 1 else 3, 4 if stride > 1 else 3)
+    weight.requires_grad_(True)
+    got = conv_transpose_by_matmul(x, weight, (stride, stride), (padding, padding), output_size)
+    h, w = shape[2:]
+    k = weight.shape[2]
+    output_padding = tuple(
+        o - ((i - 1) * stride - 2 * padding + k) for i, o in zip((h, w), output_size, strict=True)
+    )
+    want = F.conv_transpose2d(x, weight, None, stride, padding, output_padding)
+    assert got.shape == want.shape == (shape[0], channels[1], *output_size)
+    torch.testing.assert_close(got, want, atol=1e-5, rtol=1e-5)
+    probe = torch.randn_like(want)
+    got_grads = torch.autograd.grad((got * probe).sum(), (x, weight))
+    want_grads = torch.autograd.grad((want * probe).sum(), (x, weight))
+    for g, w_ in zip(got_grads, want_grads, strict=True):
+        torch.testing.assert_close(g, w_, atol=1e-4, rtol=1e-4)
