@@ -103,7 +103,8 @@ def _small() -> Preset:
                 num_prediction_sequences=4, predictions_length=24, num_prediction_steps_sampled=4
             ),
             preset="small",
-            # ~100 GFLOP per step: ~2-3 s on this CPU, so 4000 steps is a few hours.
+            # ~110 GFLOP per step: 0.65 s (bf16) to 1.5 s (float32) on the AMX Xeon VMs, 3.5 s
+            # on an AVX2-only one (docs/benchmarks.md), so 4000 steps is 45 min to 4 hours.
             total_steps=4000,
             batch_size=8,
             sequence_length=48,
@@ -113,7 +114,8 @@ def _small() -> Preset:
             log_every=25,
             checkpoint_every=500,
         ),
-        # ~1 s per batch of 64 here: 3 members x 3000 batches is about 2.5 hours.
+        # 0.16 s (bf16) to 0.3 s (float32) per batch of 64 on the AMX Xeon VMs
+        # (docs/benchmarks.md): 3 members x 3000 batches is 25-45 minutes there.
         reward_train=RewardTrainConfig(preset="small", total_steps=3000, checkpoint_every=500),
         sparse_train=SparseRewardTrainConfig(
             preset="small", total_steps=3000, checkpoint_every=500
