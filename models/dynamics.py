@@ -212,8 +212,8 @@ def film_leaky_relu(
     decode in bf16); viewing ``x`` as (N, H, W * C) with ``offset`` and ``scale`` tiled W
     times gives the same numbers from long contiguous runs (3-4x faster at 16 x 72 x 96).
     The result keeps ``x``'s memory format. The leaky ReLU runs in place on the fresh
-    ``addcmul`` output (one pass over memory fewer; 9-13% of a batched decode): autograd
-    supports it for a positive slope, and ``addcmul``'s backward needs only its inputs.
+    ``addcmul`` output (one pass over memory fewer; 9-13% of a batched decode); with
+    gradients :class:`_FiLMLeakyReLU` does the same and computes the backward itself.
     """
     n, c, h, w = x.shape
     film = _FiLMLeakyReLU.apply if torch.is_grad_enabled() else _film_leaky_relu
