@@ -80,7 +80,13 @@ def bench_preset(name: str, args: argparse.Namespace) -> dict[str, float]:
             latent = planner.encode(history[:1], actions[:0])
             planner.imagine(latent, sequences, share_prefixes=share)
 
-    imagine(seqs[:8], True)  # warm up
+    # Warm up every path once with the timed call: oneDNN generates a kernel for each new
+    # (layer, batch size) on first use, and the shared path's batch sizes change at nearly
+    # every step, so its first call measures kernel generation (about 1.2 s at `tiny`),
+    # which an episode pays once, in its first replan (the episode below includes it).
+    imagine(seqs, True)
+    imagine(seqs, False)
+    imagine(seqs[:1], False)
     with Timer() as t:
         imagine(seqs, True)
     out["shared_s"], out["shared_cpu_s"] = t.wall, t.cpu

@@ -13,3 +13,14 @@
 - :mod:`models.diagnostics` - rollout strips and videos, MSE vs horizon, reward checks
 - :mod:`models.cli` - ``request3d models ...`` / ``python -m models ...``
 """
+
+import os
+
+# oneDNN keeps the CPU kernels it generates for each convolution shape in a cache of 1024
+# by default. The MPC planner's shared-prefix batches change size at nearly every step, so
+# a replan needs a few thousand (layer, batch size) kernels and the default cache evicted
+# and regenerated them on every replan: `tiny` rollouts of one replan 3.4-3.9 s with the
+# default against 2.7-2.8 s with room for them (docs/benchmarks.md, MPC). Read by oneDNN
+# when it first creates a kernel, so this must run before any model computes; a value
+# already in the environment wins.
+os.environ.setdefault("ONEDNN_PRIMITIVE_CACHE_CAPACITY", "8192")

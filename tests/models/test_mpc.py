@@ -376,3 +376,20 @@ def test_auto_precision_follows_the_cpus_native_bf16(
     monkeypatch.setattr("models.mpc.cpu_supports_bf16", lambda: native)
     expected = "bfloat16" if native else "float32"
     assert resolve_precision("auto", torch.device("cpu")) == expected
+
+
+@pytest.mark.parametrize("preset_value, expected", [(None, "8192"), ("300", "300")])
+def test_importing_models_sizes_onednns_kernel_cache(preset_value, expected):
+    # The planner's changing batch sizes need more than oneDNN's default 1024 cached
+    # kernels; a value the operator set is kept.
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "ONEDNN_PRIMITIVE_CACHE_CAPACITY"}
+    if preset_value is not None:
+        env["ONEDNN_PRIMITIVE_CACHE_CAPACITY"] = preset_value
+    code = "import os, models; print(os.environ['ONEDNN_PRIMITIVE_CACHE_CAPACITY'])"
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == expected
