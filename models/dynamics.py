@@ -217,11 +217,20 @@ def film_leaky_relu(
     """
     n, c, h, w = x.shape
     film = _FiLMLeakyReLU.apply if torch.is_grad_enabled() else _film_leaky_relu
-    if h * w > 1 and not x.is_contiguous() and x.is_contiguous(memory_format=torch.channels_last):
-        rows = x.permute(0, 2, 3, 1).reshape(n, h, w * c)  # a view of the same memory
+    rows = _channels_last_rows(x)
+    if rows is not None:
         y = film(rows, offset.repeat(1, w)[:, None], scale.repeat(1, w)[:, None], slope)
         return y.view(n, h, w, c).permute(0, 3, 1, 2)
     return film(x, offset[:, :, None, None], scale[:, :, None, None], slope)
+
+
+def _channels_last_rows(x: torch.Tensor) -> torch.Tensor | None:
+    """A channels-last (N, C, H, W) tensor as an (N, H, W * C) view of the same memory, or
+    None when ``x`` is not channels-last (or is 1 x 1, where both layouts agree)."""
+    n, c, h, w = x.shape
+    if h * w > 1 and not x.is_contiguous() and x.is_contiguous(memory_format=torch.channels_last):
+        return x.permute(0, 2, 3, 1).reshape(n, h, w * c)
+    return None
 
 
 def _film_leaky_relu(
@@ -262,8 +271,8 @@ def add_channel_bias(x: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
     (1, C, 1, 1) there loops over runs of C elements (3 for an RGB frame).
     """
     n, c, h, w = x.shape
-    if h * w > 1 and not x.is_contiguous() and x.is_contiguous(memory_format=torch.channels_last):
-        rows = x.permute(0, 2, 3, 1).reshape(n, h, w * c)
+    rows = _channels_last_rows(x)
+    if rows is not None:
         return (rows + bias.repeat(w)).view(n, h, w, c).permute(0, 3, 1, 2)
     return x + bias[:, None, None]
 
