@@ -119,6 +119,11 @@ class FiLMDecoder(nn.Module):
                 f"decoder_channels must have 4 entries (the fifth layer outputs RGB), got "
                 f"{config.decoder_channels}"
             )
+        if not config.leaky_relu_slope >= 0:
+            raise ValueError(
+                f"leaky_relu_slope must be >= 0 (the leaky ReLUs run in place and their backward "
+                f"reads the sign of the output), got {config.leaky_relu_slope}"
+            )
         self.slope = config.leaky_relu_slope
         self.first_channels = config.decoder_first_channels
         h, w = self.first_shape

@@ -227,3 +227,12 @@ def test_conv_transpose_by_matmul_is_the_transposed_convolution(
     want_grads = torch.autograd.grad((want * probe).sum(), (x, weight))
     for g, w_ in zip(got_grads, want_grads, strict=True):
         torch.testing.assert_close(g, w_, atol=1e-4, rtol=1e-4)
+
+
+@pytest.mark.parametrize("slope", [-0.1, float("nan")])
+def test_decoder_rejects_a_negative_leaky_relu_slope(slope):
+    import dataclasses
+
+    config = dataclasses.replace(presets.get("tiny").dynamics_train.model, leaky_relu_slope=slope)
+    with pytest.raises(ValueError, match="leaky_relu_slope must be >= 0"):
+        DynamicsModel(config)
