@@ -1,6 +1,6 @@
 FROM python:3.11-slim
-# Headless OpenGL for MuJoCo's offscreen renderer.
-RUN apt-get update && apt-get install -y --no-install-recommends libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6 \
+# Headless OpenGL for MuJoCo's offscreen renderer; jemalloc for training and planning (models/allocator.py).
+RUN apt-get update && apt-get install -y --no-install-recommends libegl1 libegl-mesa0 libgl1-mesa-dri libosmesa6 libjemalloc2 \
     && rm -rf /var/lib/apt/lists/*
 ENV MUJOCO_GL=egl PYTHONUNBUFFERED=1
 # CPU build of torch by default; pass --build-arg TORCH_INDEX=https://download.pytorch.org/whl/cu124 for GPU workers.

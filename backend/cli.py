@@ -15,6 +15,7 @@ import typer
 from backend.core.config import get_settings
 from backend.jobs.run import die_with_parent
 from backend.pipeline.cli import app as pipeline_app
+from models.cli import allocator_for
 from models.cli import app as models_app
 
 app = typer.Typer(
@@ -191,7 +192,13 @@ def tokens_create(
 
 
 def main() -> None:
-    """Entry point for ``python -m backend.cli``."""
+    """Entry point of the ``request3d`` command and of ``python -m backend.cli``.
+
+    ``request3d models`` commands that compute with the models first re-execute under the
+    memory allocator of :mod:`models.allocator`, as ``python -m models`` does.
+    """
+    if sys.argv[1:2] == ["models"]:
+        allocator_for(sys.argv[2:])
     app()
 
 

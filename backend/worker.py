@@ -26,6 +26,7 @@ from backend.core.db import make_engine, make_sessionmaker, transaction
 from backend.jobs import queue
 from backend.jobs.kinds import load_kinds
 from backend.jobs.runner import JobRunner, Outcome
+from models.allocator import allocator_env
 
 log = logging.getLogger("request3d.worker")
 
@@ -67,6 +68,7 @@ def run_worker(
     ``kinds`` limits the worker to those job kinds (e.g. keep CPU-only machines off
     training). Returns the outcomes of the jobs it ran.
     """
+    allocator_env()  # a bad REQUEST3D_ALLOCATOR fails here, not at the first job's start
     stop = stop or threading.Event()
     if install_signal_handlers:
         handler = _stop_once(stop)

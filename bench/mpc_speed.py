@@ -32,6 +32,8 @@ import numpy as np
 import torch
 from common import cpu_model  # bench/common.py
 
+from models.allocator import ENV_VAR, current_allocator, reexec_with_allocator
+
 DOCS = Path(__file__).resolve().parent.parent / "docs" / "benchmarks.md"
 SECTION = "## Query synthesis and MPC"
 BEGIN, END = "<!-- mpc_speed:begin -->", "<!-- mpc_speed:end -->"
@@ -203,7 +205,8 @@ def table(results: dict[str, dict[str, float]], args: argparse.Namespace, loads:
         lines.append(f"| {label} | " + " | ".join(cells) + " |")
     head = (
         f"Machine: {cpu_model()}, {os.cpu_count()} cores, torch {torch.__version__}, "
-        f"{torch.get_num_threads()} intra-op thread(s); load average (1, 5, 15 min) "
+        f"{torch.get_num_threads()} intra-op thread(s), allocator {current_allocator()} "
+        f"(models/allocator.py); load average (1, 5, 15 min) "
         f"{loads[0]} before, {loads[1]} after. Loop timed on {args.loop_rollouts} of the 128 "
         f"rollouts and scaled to 128. Episode in `{args.variant}`."
     )
@@ -233,6 +236,7 @@ def main() -> None:
     parser.add_argument("--variant", default="blocks-medium", help="arena of the episode")
     parser.add_argument("--write-docs", action="store_true", help=f"record the table in {DOCS}")
     args = parser.parse_args()
+    reexec_with_allocator()  # as training and evaluation jobs run (REQUEST3D_ALLOCATOR)
     if args.threads:
         torch.set_num_threads(args.threads)
     loads = [load()]
@@ -248,10 +252,10 @@ def main() -> None:
     text = table(results, args, tuple(loads))
     print(text)
     if args.write_docs:
-        env = (
-            f"OMP_WAIT_POLICY={os.environ['OMP_WAIT_POLICY']} "
-            if "OMP_WAIT_POLICY" in os.environ
-            else ""
+        env = "".join(
+            f"{name}={os.environ[name]} "
+            for name in ("OMP_WAIT_POLICY", ENV_VAR)
+            if name in os.environ
         )
         command = env + ".venv/bin/python " + " ".join(sys.argv)
         write_docs(text, command)

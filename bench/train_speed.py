@@ -33,6 +33,8 @@ from pathlib import Path
 
 from common import cpu_model  # bench/common.py
 
+from models.allocator import CHOICES, ENV_VAR, allocator_env
+
 ROOT = Path(__file__).resolve().parent.parent
 DOCS = ROOT / "docs" / "benchmarks.md"
 BEGIN, END = "<!-- train_speed:begin -->", "<!-- train_speed:end -->"
@@ -180,7 +182,10 @@ def worker(
         flops.append(counter.get_total_flops() + extra_flops(i))  # counted once; draws vary
     peaks.append(matmul_peaks(threads, reps=3))
     med = statistics.median(times)
+    from models.allocator import current_allocator
+
     return {
+        "allocator": current_allocator(),
         "peak_f32": _best(p["f32"] for p in peaks),
         "peak_bf16": _best(p["bf16"] for p in peaks),
         "kind": kind,
@@ -219,14 +224,15 @@ def _batch(r: dict) -> str:
 
 def table(results: list[dict], best: dict[str, float]) -> str:
     rows = [
-        "| model | preset | precision | batch (x window) | step (s, median) | frames/s "
+        "| model | preset | precision | allocator | batch (x window) | step (s, median) | frames/s "
         "| model frames/s | GFLOP/step | GFLOP/s | row's matmul peak f32 / bf16 "
         "| % of row's bf16 peak | % of best bf16 peak | % of best f32 peak | peak RSS (MB) |",
-        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "|---|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in results:
         rows.append(
-            f"| {r['kind']} | {r['preset']} | {r['precision']} | {_batch(r)} "
+            f"| {r['kind']} | {r['preset']} | {r['precision']} "
+            f"| {r.get('allocator', 'system')} | {_batch(r)} "
             f"| {r['step_s']:.3f} | {r['frames_per_s']:.0f} | {r['model_frames_per_s']:.0f} "
             f"| {r['gflop_per_step']:.1f} "
             f"| {r['gflop_s']:.1f} | {r['peak_f32']:.0f} / {_gflops(r['peak_bf16'])} "
@@ -272,6 +278,14 @@ def main() -> None:
     parser.add_argument(
         "--sequence-length", type=int, help="Override the dynamics rows' training window."
     )
+    parser.add_argument(
+        "--allocators",
+        nargs="+",
+        default=["auto"],
+        choices=CHOICES,
+        help="Run every row under each memory allocator (models/allocator.py), e.g. "
+        "--allocators system auto for a side-by-side comparison. Default: auto.",
+    )
     parser.add_argument("--write-docs", action="store_true")
     parser.add_argument("--save", help="Also write the raw results to this JSON file.")
     parser.add_argument("--render", help="Only render a --save file (no measuring).")
@@ -294,16 +308,20 @@ def main() -> None:
         for kind in args.kinds:
             for preset in args.presets:
                 for precision in args.precisions:
-                    cmd = [sys.executable, __file__, "--worker", kind, preset, precision]
-                    cmd += ["--threads", str(args.threads), "--steps", str(args.steps)]
-                    if args.batch:
-                        cmd += ["--batch", str(args.batch)]
-                    if args.sequence_length:
-                        cmd += ["--sequence-length", str(args.sequence_length)]
-                    out = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, check=True)
-                    r = json.loads(out.stdout.strip().splitlines()[-1])
-                    run["results"].append(r)
-                    print(json.dumps(r), flush=True)
+                    for allocator in args.allocators:
+                        cmd = [sys.executable, __file__, "--worker", kind, preset, precision]
+                        cmd += ["--threads", str(args.threads), "--steps", str(args.steps)]
+                        if args.batch:
+                            cmd += ["--batch", str(args.batch)]
+                        if args.sequence_length:
+                            cmd += ["--sequence-length", str(args.sequence_length)]
+                        env = allocator_env({**os.environ, ENV_VAR: allocator})
+                        out = subprocess.run(
+                            cmd, capture_output=True, text=True, cwd=ROOT, check=True, env=env
+                        )
+                        r = json.loads(out.stdout.strip().splitlines()[-1])
+                        run["results"].append(r)
+                        print(json.dumps(r), flush=True)
         run["after"] = matmul_peaks(args.threads)
         run["command"] = " ".join(a for a in sys.argv[1:] if a not in ("--write-docs",))
         if args.save:

@@ -1,5 +1,5 @@
 """``python -m models ...`` (also under ``torchrun -m models ...``): the models CLI."""
 
-from models.cli import app
+from models.cli import main
 
-app()
+main()

@@ -203,3 +203,34 @@ def reward_report(
     (out / "ranking.json").write_text(json.dumps(ranking, indent=2))
     (out / "group_losses.json").write_text(json.dumps(losses, indent=2))
     typer.echo(json.dumps(losses, indent=2))
+
+
+COMPUTE_COMMANDS = (
+    "train-dynamics",
+    "train-reward",
+    "train-sparse-reward",
+    "rollouts",
+    "reward-report",
+)
+"""Commands that compute with the models: they run under :mod:`models.allocator`."""
+
+
+def allocator_for(args: list[str]) -> None:
+    """Before a computing command (``args[0]``), re-execute this program under the memory
+    allocator of :mod:`models.allocator`; a bad ``REQUEST3D_ALLOCATOR`` exits with 1."""
+    from models.allocator import AllocatorError, reexec_with_allocator
+
+    if args[:1] and args[0] in COMPUTE_COMMANDS:
+        try:
+            reexec_with_allocator()
+        except AllocatorError as exc:
+            typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
+            raise SystemExit(1) from None
+
+
+def main() -> None:
+    """Entry point of ``python -m models``."""
+    import sys
+
+    allocator_for(sys.argv[1:])
+    app()

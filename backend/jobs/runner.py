@@ -53,6 +53,7 @@ from backend.jobs.errors import LeaseLost
 from backend.jobs.kinds import get_kind
 from backend.jobs.run import die_with_parent
 from backend.tables import Job, JobStatus
+from models.allocator import allocator_env
 
 log = logging.getLogger("request3d.worker")
 
@@ -97,8 +98,9 @@ def detect_gpus(settings: Settings) -> int:
 
 
 def subprocess_env(settings: Settings, *, direct: bool) -> dict[str, str]:
-    """The job's environment: the worker's, with every path setting made absolute."""
-    env = dict(os.environ)
+    """The job's environment: the worker's, with every path setting made absolute and the
+    memory allocator of :mod:`models.allocator` (``REQUEST3D_ALLOCATOR``)."""
+    env = allocator_env(os.environ)
     env.update(
         {
             "PYTHONUNBUFFERED": "1",

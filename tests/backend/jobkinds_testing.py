@@ -3,7 +3,8 @@
 ``test_counter`` counts to ``steps``, one step every ``step_seconds``, and checkpoints its
 counter into ``out/counter.json`` after every step, as a training job checkpoints its model:
 a new attempt resumes from the checkpoint. Every attempt appends a line to ``out/runs.jsonl``
-and writes its pid to ``out/pid.<attempt>`` so tests can see who ran and when.
+(with the memory allocator it runs under) and writes its pid to ``out/pid.<attempt>`` so
+tests can see who ran and when.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from sqlalchemy.orm import Session
 from backend.jobs.context import JobContext, PromoteContext, write_json_atomic
 from backend.jobs.kinds import JobConfig, JobKind, register
 from backend.tables import AuditEntry
+from models.allocator import current_allocator
 
 
 class CounterConfig(JobConfig):
@@ -46,7 +48,8 @@ class Counter(JobKind):
         checkpoint = ctx.out_dir / "counter.json"
         start = json.loads(checkpoint.read_text())["count"] if checkpoint.exists() else 0
         with (ctx.out_dir / "runs.jsonl").open("a") as f:
-            f.write(json.dumps({"attempt": ctx.attempt, "start": start, "t": time.time()}) + "\n")
+            start_line = {"attempt": ctx.attempt, "start": start, "t": time.time()}
+            f.write(json.dumps({**start_line, "allocator": current_allocator()}) + "\n")
         if ctx.attempt <= config.fail_attempts:
             raise RuntimeError(f"failing attempt {ctx.attempt} on purpose")
         for count in range(start + 1, config.steps + 1):

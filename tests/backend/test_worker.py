@@ -148,6 +148,9 @@ def test_worker_runs_a_job_streams_progress_and_promotes(
     assert sorted(steps) == [1, 2, 3, 4, 5, 6]
     assert "counted 6" in logs and "test_counter" in logs
     assert [p.target for p in promoted] == [f"job:{job_id}"]
+    # The job subprocess runs under the allocator of models.allocator (jemalloc: ./run
+    # installs it).
+    assert _runs(tmp_path, job_id)[0]["allocator"] == "jemalloc"
 
 
 def test_a_chatty_job_log_is_cut_in_the_database_and_kept_whole_on_disk(

@@ -100,6 +100,7 @@ def _training_row(**overrides) -> dict:
         "peak_f32": 50.0,
         "peak_bf16": 200.0,
         "peak_rss_mb": 900.0,
+        "allocator": "jemalloc",
     }
     return row | overrides
 
@@ -108,9 +109,10 @@ def test_training_utilisation_is_over_the_row_and_the_best_peaks() -> None:
     train_speed = _load("train_speed")
     table = train_speed.table([_training_row()], {"f32": 80.0, "bf16": 400.0})
     cells = [c.strip() for c in table.splitlines()[-1].strip("|").split("|")]
-    # batch x window, then 40 GFLOP/s over 200 (row's bf16), 400 (best bf16), 80 (best f32)
-    assert cells[3] == "1 x 300"
-    assert cells[9:13] == ["50 / 200", "20%", "10%", "50%"]
+    # allocator, batch x window, then 40 GFLOP/s over 200 (row's bf16), 400 (best bf16), 80
+    # (best f32)
+    assert cells[3:5] == ["jemalloc", "1 x 300"]
+    assert cells[10:14] == ["50 / 200", "20%", "10%", "50%"]
 
 
 def test_training_table_without_native_bf16_says_so() -> None:
@@ -118,5 +120,5 @@ def test_training_table_without_native_bf16_says_so() -> None:
     row = _training_row(peak_bf16=None, window=None, kind="reward", batch=64)
     table = train_speed.table([row], {"f32": 80.0, "bf16": None})
     cells = [c.strip() for c in table.splitlines()[-1].strip("|").split("|")]
-    assert cells[3] == "64"
-    assert cells[9:13] == ["50 / n/a", "n/a", "n/a", "50%"]
+    assert cells[3:5] == ["jemalloc", "64"]
+    assert cells[10:14] == ["50 / n/a", "n/a", "n/a", "50%"]
