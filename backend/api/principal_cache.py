@@ -10,12 +10,20 @@ reading the database when that commit landed can still be trusted for up to the 
 credential's own expiry is always honoured: an entry never outlives the token or session it
 came from. ``0`` turns the cache off.
 
+Each entry lasts a random 75-100% of the TTL (``spread``). Entries stored at the same
+moment (a client's connections warming up together, every contractor's first request after
+a restart) would otherwise expire together and be checked again together, every TTL, for
+as long as the load lasts: on PostgreSQL each check is a few milliseconds of round trips in
+a worker thread, and 16 at once stalled the event loop for 40-130 ms once a second (the
+sketch benchmark's p99 at 300/s, docs/benchmarks.md, API).
+
 Keys are the credentials' SHA-256 hashes (the same ones the database stores), never the
 credentials themselves.
 """
 
 from __future__ import annotations
 
+import random
 import threading
 import time
 from collections.abc import Callable
@@ -25,6 +33,8 @@ from typing import Generic, TypeVar
 
 T = TypeVar("T")
 MAX_ENTRIES = 10_000
+SPREAD = 0.25
+"""Entries expire at a random moment in the last quarter of the TTL (see the module)."""
 
 
 @dataclass(frozen=True)
@@ -45,9 +55,15 @@ class PrincipalCache(Generic[T]):
         *,
         max_entries: int = MAX_ENTRIES,
         clock: Callable[[], float] = time.monotonic,
+        spread: float = SPREAD,
+        rng: random.Random | None = None,
     ) -> None:
+        if not 0.0 <= spread < 1.0:
+            raise ValueError(f"spread must be in [0, 1), got {spread}")
         self.ttl_s = ttl_s
         self._clock = clock
+        self._spread = spread
+        self._rng = rng or random.Random()
         self._max_entries = max_entries
         self._entries: dict[str, _Entry[T]] = {}
         self._lock = threading.Lock()
@@ -72,7 +88,8 @@ class PrincipalCache(Generic[T]):
         return entry.value
 
     def put(self, key: str, value: T, *, expires_at: datetime | None = None) -> None:
-        """Remember ``value`` for ``key`` for the TTL (less if ``expires_at`` comes first)."""
+        """Remember ``value`` for ``key`` for a random ``1 - spread`` to 1 times the TTL
+        (less if ``expires_at`` comes first)."""
         if not self.enabled:
             return
         if expires_at is not None and expires_at.tzinfo is None:
@@ -83,7 +100,8 @@ class PrincipalCache(Generic[T]):
                 self._entries = {k: e for k, e in self._entries.items() if e.until > now}
                 if len(self._entries) >= self._max_entries:
                     self._entries.clear()
-            self._entries[key] = _Entry(value, now + self.ttl_s, expires_at)
+            lifetime = self.ttl_s * (1.0 - self._spread * self._rng.random())
+            self._entries[key] = _Entry(value, now + lifetime, expires_at)
 
     def clear(self) -> None:
         """Forget everything (after this process revoked or changed a credential)."""

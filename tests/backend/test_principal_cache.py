@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import random
 from datetime import UTC, datetime, timedelta
 from pathlib import Path
 
+import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import event, update
 from support.api import assert_error, build_api
@@ -23,7 +25,7 @@ class Clock:
 
 def test_entries_last_the_ttl_and_never_outlive_their_credential() -> None:
     clock = Clock()
-    cache: PrincipalCache[str] = PrincipalCache(2.0, clock=clock)
+    cache: PrincipalCache[str] = PrincipalCache(2.0, clock=clock, spread=0.0)
     cache.put("a", "ann")
     cache.put("b", "bob", expires_at=datetime.now(UTC) - timedelta(seconds=1))
     cache.put("c", "cat", expires_at=(datetime.now(UTC) + timedelta(hours=1)).replace(tzinfo=None))
@@ -34,6 +36,26 @@ def test_entries_last_the_ttl_and_never_outlive_their_credential() -> None:
     clock.now += 0.2
     assert cache.get("a") is None and cache.get("c") is None
     assert len(cache) == 0  # stale entries are dropped when met
+
+
+def test_entries_stored_together_expire_spread_over_the_last_quarter_of_the_ttl() -> None:
+    # So that credentials first seen together are not all checked again together, every
+    # TTL, for as long as the load lasts.
+    clock = Clock()
+    cache: PrincipalCache[int] = PrincipalCache(1.0, clock=clock, rng=random.Random(0))
+    for i in range(400):
+        cache.put(f"k{i}", i)
+    alive = []
+    for k in range(11):  # 0.70, 0.73, ... 1.00 s after the put
+        clock.now = 100.0 + 0.70 + 0.03 * k
+        alive.append(sum(cache.get(f"k{i}") is not None for i in range(400)))
+    assert alive[:2] == [400, 400]  # nothing before 0.75 TTL
+    assert alive[-1] == 0  # nothing after the TTL
+    drops = [a - b for a, b in zip(alive, alive[1:], strict=False)]
+    # 48 expected in every 0.03 s from 0.76 on (400 entries over 0.25 s)
+    assert all(25 <= d <= 75 for d in drops[2:]), (alive, drops)
+    with pytest.raises(ValueError, match="spread"):
+        PrincipalCache(1.0, spread=1.0)
 
 
 def test_clear_forgets_everything_and_a_zero_ttl_stores_nothing() -> None:
