@@ -44,16 +44,26 @@ def load() -> str:
 
 
 class Timer:
+    """Wall and CPU seconds of a block; on a GPU its queued kernels are waited for at both
+    ends, so the wall time is the work's."""
+
     def __enter__(self) -> Timer:
+        _sync()
         self.wall, self.cpu = time.perf_counter(), time.process_time()
         return self
 
     def __exit__(self, *exc) -> None:
+        _sync()
         self.wall = time.perf_counter() - self.wall
         self.cpu = time.process_time() - self.cpu
 
 
-def build(preset_name: str, precision: str):
+def _sync() -> None:
+    if torch.cuda.is_available() and torch.cuda.is_initialized():
+        torch.cuda.synchronize()
+
+
+def build(preset_name: str, precision: str, device: str = "auto"):
     from models import presets
     from models.dynamics import DynamicsModel
     from models.mpc import MPCConfig, MPCPlanner
@@ -62,17 +72,17 @@ def build(preset_name: str, precision: str):
     torch.manual_seed(0)
     preset = presets.get(preset_name)
     dynamics, reward = DynamicsModel(preset.dynamics), RewardModel(preset.reward)
-    planner = MPCPlanner(dynamics, reward, MPCConfig(precision=precision))
+    planner = MPCPlanner(dynamics, reward, MPCConfig(precision=precision, device=device))
     return dynamics, reward, planner
 
 
 def bench_preset(name: str, args: argparse.Namespace) -> dict[str, float]:
     from models.mpc import autocast, sample_action_sequences
 
-    dynamics, reward, planner = build(name, args.precision)
+    dynamics, reward, planner = build(name, args.precision, args.device)
     cfg = planner.config
     n, horizon = cfg.num_samples, cfg.horizon
-    out: dict[str, float] = {"precision": planner.precision}
+    out: dict[str, float] = {"precision": planner.precision, "device": planner.device.type}
     history = np.random.default_rng(0).integers(0, 256, (851, 72, 96, 3), dtype=np.uint8)
     actions = np.zeros((850, 2), np.float32)
     seqs, _, _ = sample_action_sequences(n, horizon, generator=torch.Generator().manual_seed(0))
@@ -110,7 +120,7 @@ def bench_preset(name: str, args: argparse.Namespace) -> dict[str, float]:
         out[f"replan_{frames}_s"], out[f"replan_{frames}_cpu_s"] = t.wall, t.cpu
 
     out.update(bench_episode(planner, args))
-    out.update(bench_synthesis(dynamics, reward, args))
+    out.update(bench_synthesis(dynamics, reward, args, planner.device))
     return out
 
 
@@ -136,13 +146,15 @@ def bench_episode(planner, args: argparse.Namespace) -> dict[str, float]:
     }
 
 
-def bench_synthesis(dynamics, reward, args: argparse.Namespace) -> dict[str, float]:
+def bench_synthesis(
+    dynamics, reward, args: argparse.Namespace, device: torch.device
+) -> dict[str, float]:
     from models.mpc import autocast, resolve_precision
 
-    device = torch.device("cpu")
     precision = resolve_precision(args.precision, device)
-    latent = dynamics.encode(torch.rand(16, 10, 3, 72, 96), torch.zeros(16, 9, 2)).detach()
-    u = torch.zeros(16, 50, 2, requires_grad=True)
+    obs = torch.rand(16, 10, 3, 72, 96, device=device)
+    latent = dynamics.encode(obs, torch.zeros(16, 9, 2, device=device)).detach()
+    u = torch.zeros(16, 50, 2, device=device, requires_grad=True)
 
     def step() -> None:
         with autocast(device, precision):
@@ -154,6 +166,10 @@ def bench_synthesis(dynamics, reward, args: argparse.Namespace) -> dict[str, flo
     with Timer() as t:
         step()
     return {"synthesis_step_s": t.wall, "synthesis_step_cpu_s": t.cpu}
+
+
+def _on(r: dict) -> str:
+    return "" if r.get("device", "cpu") == "cpu" else f", {r['device']}"
 
 
 def table(results: dict[str, dict[str, float]], args: argparse.Namespace, loads: tuple) -> str:
@@ -175,7 +191,9 @@ def table(results: dict[str, dict[str, float]], args: argparse.Namespace, loads:
     ]
     names = list(results)
     lines = [
-        "| | " + " | ".join(f"`{n}` ({results[n]['precision']})" for n in names) + " |",
+        "| | "
+        + " | ".join(f"`{n}` ({results[n]['precision']}{_on(results[n])})" for n in names)
+        + " |",
         "|---|" + "---:|" * len(names),
     ]
     for label, key, fmt in rows:
@@ -231,6 +249,7 @@ def main() -> None:
     parser.add_argument("--presets", default="tiny,small", help="comma-separated presets")
     parser.add_argument("--precision", default="auto", help="auto, float32 or bfloat16")
     parser.add_argument("--threads", type=int, default=0, help="intra-op threads (0: default)")
+    parser.add_argument("--device", default="auto", help="auto (CUDA when present), cpu or cuda")
     parser.add_argument("--loop-rollouts", type=int, default=8, help="rollouts the loop times")
     parser.add_argument("--episode-steps", type=int, default=900, help="0 skips the episode")
     parser.add_argument("--variant", default="blocks-medium", help="arena of the episode")

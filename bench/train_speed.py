@@ -40,21 +40,33 @@ DOCS = ROOT / "docs" / "benchmarks.md"
 BEGIN, END = "<!-- train_speed:begin -->", "<!-- train_speed:end -->"
 
 
-def matmul_peak(threads: int, dtype_name: str, reps: int = 5) -> float:
-    """Best GFLOP/s of a 2048x2048 matmul."""
+def matmul_peak(threads: int, dtype_name: str, reps: int = 5, device: str = "cpu") -> float:
+    """Best GFLOP/s of a square matmul: 2048 on a CPU, 8192 on a GPU (float32 there without
+    TF32, PyTorch's default)."""
     import torch
 
     torch.set_num_threads(threads)
     dtype = {"f32": torch.float32, "bf16": torch.bfloat16}[dtype_name]
-    a = torch.rand(2048, 2048).to(dtype)
-    b = torch.rand(2048, 2048).to(dtype)
+    n = 8192 if device == "cuda" else 2048
+    a = torch.rand(n, n, device=device).to(dtype)
+    b = torch.rand(n, n, device=device).to(dtype)
     a @ b
+    _sync(device)
     best = float("inf")
     for _ in range(reps):
         t = time.perf_counter()
         a @ b
+        _sync(device)
         best = min(best, time.perf_counter() - t)
-    return 2 * 2048**3 / best / 1e9
+    return 2 * n**3 / best / 1e9
+
+
+def _sync(device: str) -> None:
+    """Wait for the GPU's queued work (timings of CUDA kernels); nothing on a CPU."""
+    if device == "cuda":
+        import torch
+
+        torch.cuda.synchronize()
 
 
 def native_bf16() -> bool:
@@ -64,21 +76,41 @@ def native_bf16() -> bool:
     return cpu_supports_bf16()
 
 
-def matmul_peaks(threads: int, reps: int = 5) -> dict[str, float | None]:
-    """float32 and bfloat16 matmul peaks; bfloat16 only where the CPU has it natively.
+def matmul_peaks(threads: int, reps: int = 5, device: str = "cpu") -> dict[str, float | None]:
+    """float32 and bfloat16 matmul peaks; bfloat16 only where the CPU has it natively (any
+    CUDA GPU the models run on has it).
 
     Without native bf16 PyTorch falls back to a reference kernel (about 0.2 GFLOP/s for this
     matmul on an AVX2-only AMD EPYC, 200x below float32): no meaningful peak, and a minute and
     a half per matmul. Training picks float32 there (``amp="auto"``).
     """
+    bf16 = device == "cuda" or native_bf16()
     return {
-        "f32": matmul_peak(threads, "f32", reps),
-        "bf16": matmul_peak(threads, "bf16", reps) if native_bf16() else None,
+        "f32": matmul_peak(threads, "f32", reps, device),
+        "bf16": matmul_peak(threads, "bf16", reps, device) if bf16 else None,
     }
 
 
 def _lstm_flops(hidden: int, inputs: int, steps: int) -> float:
     return 3 * 8 * hidden * (inputs + hidden) * steps  # forward + 2x backward
+
+
+def uncounted_lstm_flops(model, loss, starts) -> float:
+    """FLOPs of the dynamics model's LSTMs that ``FlopCounterMode`` does not see in one
+    training step with these start points (``starts`` (B, N)).
+
+    PyTorch's fused LSTM kernels (the next-state LSTM everywhere, the encoder's on CUDA) are
+    invisible to the counter; the encoder LSTM unrolled into matmuls (the CPU default,
+    ``encode_at``) it counts itself, so it is not added again.
+    """
+    m = model.config
+    b = starts.shape[0]
+    device = next(model.parameters()).device.type
+    unrolled = model.encoder_unrolled if model.encoder_unrolled is not None else device == "cpu"
+    enc_in = model.encoder_resnet.out_features + m.action_size
+    encoder = 0.0 if unrolled else _lstm_flops(m.latent_size, enc_in, b * int(starts.max()))
+    steps = b * loss.num_prediction_sequences * loss.predictions_length
+    return encoder + _lstm_flops(m.latent_size, m.action_size, steps)
 
 
 def worker(
@@ -89,8 +121,12 @@ def worker(
     steps: int,
     batch: int | None = None,
     sequence_length: int | None = None,
+    device: str = "cpu",
 ) -> dict:
     """Time ``steps`` training steps (after 2 warm-up steps) of one configuration.
+
+    On ``device="cuda"`` the model, data and autocast are the GPU's, each step ends in a
+    synchronize, and peak memory is the GPU's (``torch.cuda.max_memory_allocated``).
 
     ``batch`` overrides the preset's batch size (trajectories for the dynamics model, frames
     for the reward model) and ``sequence_length`` the dynamics model's training window: a
@@ -110,26 +146,20 @@ def worker(
     p = presets.get(preset)
     if kind == "dynamics":
         cfg = p.dynamics_train
-        model = DynamicsModel(cfg.model).use_channels_last(cfg.channels_last)
+        model = DynamicsModel(cfg.model).use_channels_last(cfg.channels_last).to(device)
         opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
         b, t = batch or cfg.batch_size, sequence_length or cfg.sequence_length
-        frames = torch.rand(b, t + 1, 3, 72, 96)
-        actions = torch.rand(b, t, 2) * 2 - 1
+        frames = torch.rand(b, t + 1, 3, 72, 96, device=device)
+        actions = torch.rand(b, t, 2, device=device) * 2 - 1
         gen = torch.Generator().manual_seed(0)
-        draws = [sample_overshooting(b, t, cfg.loss, gen) for _ in range(steps + 3)]
+        draws = [sample_overshooting(b, t, cfg.loss, gen, device) for _ in range(steps + 3)]
 
         def loss_of(i):
             s, o = draws[i]
             return overshooting_loss(model, frames, actions, s, o, cfg.loss.predictions_length)
 
         def extra_flops(i):
-            s, _ = draws[i]
-            m = cfg.model
-            enc_in = model.encoder_resnet.out_features + m.action_size
-            n, length = cfg.loss.num_prediction_sequences, cfg.loss.predictions_length
-            return _lstm_flops(m.latent_size, enc_in, b * int(s.max())) + _lstm_flops(
-                m.latent_size, m.action_size, b * n * length
-            )
+            return uncounted_lstm_flops(model, cfg.loss, draws[i][0])
 
         def frames_of(i):
             s, o = draws[i]
@@ -137,11 +167,11 @@ def worker(
 
     else:
         cfg = p.reward_train
-        model = RewardModel(cfg.model).use_channels_last(cfg.channels_last)
+        model = RewardModel(cfg.model).use_channels_last(cfg.channels_last).to(device)
         opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, betas=cfg.betas)
         b = batch or cfg.batch_size
-        x = torch.rand(b, 3, 72, 96)
-        y = torch.rand(b) * 2 - 1
+        x = torch.rand(b, 3, 72, 96, device=device)
+        y = torch.rand(b, device=device) * 2 - 1
 
         def loss_of(i):
             return torch.nn.functional.mse_loss(model(x).float(), y)
@@ -153,25 +183,28 @@ def worker(
             return b, b
 
     def step(i):
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=amp):
+        with torch.autocast(device, dtype=torch.bfloat16, enabled=amp):
             loss = loss_of(i)
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
+        _sync(device)
 
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     # Peaks measured in this process right around its timed steps: on a shared machine the
     # load changes within minutes, so a denominator from another moment would mislead.
-    peaks = [matmul_peaks(threads, reps=3)]
+    peaks = [matmul_peaks(threads, reps=3, device=device)]
     step(0)
     step(1)
     counter = FlopCounterMode(display=False)
     with counter:
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=amp):
+        with torch.autocast(device, dtype=torch.bfloat16, enabled=amp):
             loss = loss_of(2)
         loss.backward()
     opt.zero_grad(set_to_none=True)
     times, flops, window, model_frames = [], [], [], []
+    if device == "cuda":
+        torch.cuda.reset_peak_memory_stats()
     for i in range(3, steps + 3):
         t0 = time.perf_counter()
         step(i)
@@ -180,7 +213,7 @@ def worker(
         window.append(w)
         model_frames.append(mf)
         flops.append(counter.get_total_flops() + extra_flops(i))  # counted once; draws vary
-    peaks.append(matmul_peaks(threads, reps=3))
+    peaks.append(matmul_peaks(threads, reps=3, device=device))
     med = statistics.median(times)
     from models.allocator import current_allocator
 
@@ -200,7 +233,9 @@ def worker(
         "gflop_s": float(np.mean(flops)) / 1e9 / med,
         "frames_per_s": float(np.mean(window)) / med,
         "model_frames_per_s": float(np.mean(model_frames)) / med,
+        "device": device,
         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "peak_gpu_mb": torch.cuda.max_memory_allocated() / 2**20 if device == "cuda" else None,
         "rss_before_mb": rss0 / 1024,
     }
 
@@ -222,6 +257,11 @@ def _batch(r: dict) -> str:
     return f"{r['batch']} x {r['window']}" if r.get("window") else str(r["batch"])
 
 
+def _memory(r: dict) -> str:
+    gpu = r.get("peak_gpu_mb")
+    return f"{r['peak_rss_mb']:.0f}" + ("" if gpu is None else f" (GPU {gpu:.0f})")
+
+
 def table(results: list[dict], best: dict[str, float]) -> str:
     rows = [
         "| model | preset | precision | allocator | batch (x window) | step (s, median) | frames/s "
@@ -238,9 +278,17 @@ def table(results: list[dict], best: dict[str, float]) -> str:
             f"| {r['gflop_s']:.1f} | {r['peak_f32']:.0f} / {_gflops(r['peak_bf16'])} "
             f"| {_percent(r['gflop_s'], r['peak_bf16'])} "
             f"| {_percent(r['gflop_s'], best['bf16'])} "
-            f"| {_percent(r['gflop_s'], best['f32'])} | {r['peak_rss_mb']:.0f} |"
+            f"| {_percent(r['gflop_s'], best['f32'])} | {_memory(r)} |"
         )
     return "\n".join(rows)
+
+
+def _gpu_note(run: dict) -> str:
+    if run.get("device") != "cuda":
+        return ""
+    import torch
+
+    return f", timed on {torch.cuda.get_device_name(0)} (peak memory: RSS (GPU))"
 
 
 def write_docs(block: str) -> None:
@@ -286,24 +334,34 @@ def main() -> None:
         help="Run every row under each memory allocator (models/allocator.py), e.g. "
         "--allocators system auto for a side-by-side comparison. Default: auto.",
     )
+    parser.add_argument(
+        "--device",
+        default="cpu",
+        choices=("cpu", "cuda"),
+        help="cuda: time the steps on the GPU against its own matmul peaks (bf16 always).",
+    )
     parser.add_argument("--write-docs", action="store_true")
     parser.add_argument("--save", help="Also write the raw results to this JSON file.")
     parser.add_argument("--render", help="Only render a --save file (no measuring).")
     parser.add_argument("--worker", nargs=3, metavar=("KIND", "PRESET", "PRECISION"))
     args = parser.parse_args()
     if args.worker:
-        r = worker(*args.worker, args.threads, args.steps, args.batch, args.sequence_length)
+        r = worker(
+            *args.worker, args.threads, args.steps, args.batch, args.sequence_length, args.device
+        )
         print(json.dumps(r))
         return
 
     if args.precisions is None:
-        args.precisions = ["f32", "bf16"] if native_bf16() else ["f32"]
+        bf16 = args.device == "cuda" or native_bf16()
+        args.precisions = ["f32", "bf16"] if bf16 else ["f32"]
     if args.render:
         run = json.loads(Path(args.render).read_text())
     else:
         run = {"load": os.getloadavg()[0], "threads": args.threads, "steps": args.steps}
         run["native_bf16"] = native_bf16()
-        run["before"] = matmul_peaks(args.threads)
+        run["device"] = args.device
+        run["before"] = matmul_peaks(args.threads, device=args.device)
         run["results"] = []
         for kind in args.kinds:
             for preset in args.presets:
@@ -311,6 +369,7 @@ def main() -> None:
                     for allocator in args.allocators:
                         cmd = [sys.executable, __file__, "--worker", kind, preset, precision]
                         cmd += ["--threads", str(args.threads), "--steps", str(args.steps)]
+                        cmd += ["--device", args.device]
                         if args.batch:
                             cmd += ["--batch", str(args.batch)]
                         if args.sequence_length:
@@ -322,7 +381,7 @@ def main() -> None:
                         r = json.loads(out.stdout.strip().splitlines()[-1])
                         run["results"].append(r)
                         print(json.dumps(r), flush=True)
-        run["after"] = matmul_peaks(args.threads)
+        run["after"] = matmul_peaks(args.threads, device=args.device)
         run["command"] = " ".join(a for a in sys.argv[1:] if a not in ("--write-docs",))
         if args.save:
             Path(args.save).write_text(json.dumps(run, indent=1))
@@ -345,10 +404,12 @@ def main() -> None:
         [
             table(results, best),
             "",
-            f"Machine: {cpu_model()}, {os.cpu_count()} cores, {run['threads']} thread(s); "
+            f"Machine: {cpu_model()}, {os.cpu_count()} cores, {run['threads']} thread(s)"
+            f"{_gpu_note(run)}; "
             f"1-min load average at start {run['load']:.2f} (the machine is shared). "
             f"PyTorch {torch.__version__}, Python {platform.python_version()}.",
-            "Matmul peak (2048x2048): a row's own peak is the best of 3 matmuls in that row's "
+            f"Matmul peak ({'8192x8192' if run.get('device') == 'cuda' else '2048x2048'}): a row's "
+            "own peak is the best of 3 matmuls in that row's "
             "process just before and after its timed steps; the *best* peak is the highest "
             f"measured anywhere in the run (float32 {best['f32']:.0f} GFLOP/s, {bf16_note}), "
             "the conservative denominator.",

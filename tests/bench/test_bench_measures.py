@@ -122,3 +122,42 @@ def test_training_table_without_native_bf16_says_so() -> None:
     cells = [c.strip() for c in table.splitlines()[-1].strip("|").split("|")]
     assert cells[3:5] == ["jemalloc", "64"]
     assert cells[10:14] == ["50 / n/a", "n/a", "n/a", "50%"]
+
+
+@pytest.mark.parametrize("unrolled", [True, False])
+def test_training_flops_count_each_lstm_once(unrolled: bool) -> None:
+    # The counted FLOPs plus the analytic ones for what the counter cannot see come to the
+    # same total whichever way the encoder LSTM runs (unrolled matmuls, which the counter
+    # sees, or PyTorch's fused kernel, which it does not).
+    import torch
+    from torch.utils.flop_counter import FlopCounterMode
+
+    from models import presets
+    from models.dynamics import DynamicsModel, overshooting_loss, sample_overshooting
+
+    train_speed = _load("train_speed")
+    cfg = presets.get("tiny").dynamics_train
+    torch.manual_seed(0)
+    model = DynamicsModel(cfg.model)
+    b, t = 2, cfg.sequence_length
+    frames, actions = torch.rand(b, t + 1, 3, 72, 96), torch.rand(b, t, 2) * 2 - 1
+    starts, offsets = sample_overshooting(b, t, cfg.loss, torch.Generator().manual_seed(0))
+
+    def total(encoder_unrolled: bool) -> float:
+        model.encoder_unrolled = encoder_unrolled
+        counter = FlopCounterMode(display=False)
+        with counter:
+            loss = overshooting_loss(
+                model, frames, actions, starts, offsets, cfg.loss.predictions_length
+            )
+            loss.backward()
+        return counter.get_total_flops() + train_speed.uncounted_lstm_flops(model, cfg.loss, starts)
+
+    other = total(not unrolled)
+    assert total(unrolled) == pytest.approx(other, rel=1e-3)
+    # and the encoder LSTM is a visible share of it (this test could fail)
+    m = cfg.model
+    encoder = train_speed._lstm_flops(
+        m.latent_size, model.encoder_resnet.out_features + 2, b * int(starts.max())
+    )
+    assert encoder > 0.01 * other
