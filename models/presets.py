@@ -103,8 +103,9 @@ def _small() -> Preset:
                 num_prediction_sequences=4, predictions_length=24, num_prediction_steps_sampled=4
             ),
             preset="small",
-            # ~110 GFLOP per step: 0.65 s (bf16) to 1.5 s (float32) on the AMX Xeon VMs, 3.5 s
-            # on an AVX2-only one (docs/benchmarks.md), so 4000 steps is 45 min to 4 hours.
+            # ~106 GFLOP per step: 0.54 s (bf16) to 1.2 s (float32) on the AMX Xeon VMs under
+            # the kept allocator (models/allocator.py), 3.5 s on an AVX2-only one
+            # (docs/benchmarks.md), so 4000 steps is 36 min to 4 hours.
             total_steps=4000,
             batch_size=8,
             sequence_length=48,
