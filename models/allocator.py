@@ -26,6 +26,7 @@ training and evaluation commands re-execute themselves once under it
 
 from __future__ import annotations
 
+import ctypes.util
 import os
 import platform
 import sys
@@ -63,12 +64,14 @@ def _library_dirs() -> list[Path]:
 
 
 def find_jemalloc() -> str | None:
-    """Path of ``libjemalloc.so.2`` in the system's library folders, or None."""
+    """Path of ``libjemalloc.so.2`` in the system's library folders (else its name, if the
+    dynamic linker's cache knows it: ``LD_PRELOAD`` finds it by name then), or None."""
     for folder in _library_dirs():
         candidate = folder / JEMALLOC_NAME
         if candidate.is_file():
             return str(candidate)
-    return None
+    found = ctypes.util.find_library("jemalloc")
+    return found if found == JEMALLOC_NAME else None
 
 
 def _on_glibc() -> bool:
