@@ -118,36 +118,21 @@ def test_reexec_keeps_the_process_and_its_arguments():
 def test_cli_training_commands_run_under_the_allocator():
     # A bad choice stops a computing command before it starts, with a readable message,
     # and leaves the others alone.
-    env = {**BASE, **_pythonpath(), ENV_VAR: "bogus"}
-    bad = subprocess.run(
-        [sys.executable, "-m", "models", "train-dynamics", "--help"],
-        env=env,
-        capture_output=True,
-        text=True,
-    )
-    assert bad.returncode == 1
-    assert "error: REQUEST3D_ALLOCATOR='bogus' is not one of" in bad.stderr
-    bad = subprocess.run(
-        [sys.executable, "-m", "backend.cli", "models", "train-reward", "--help"],
-        env=env,
-        capture_output=True,
-        text=True,
-    )
-    assert bad.returncode == 1
-    assert "error: REQUEST3D_ALLOCATOR='bogus' is not one of" in bad.stderr
-    ok = subprocess.run(
-        [sys.executable, "-m", "backend.cli", "models", "params", "--preset", "tiny"],
-        env=env,
-        capture_output=True,
-        text=True,
-    )
+    bad = {**BASE, **_pythonpath(), ENV_VAR: "bogus"}
+
+    def run(*args: str, env: dict[str, str]) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, *args], env=env, capture_output=True, text=True)
+
+    for command in (
+        ("-m", "models", "train-dynamics"),
+        ("-m", "backend.cli", "models", "train-reward"),
+    ):
+        refused = run(*command, "--help", env=bad)
+        assert refused.returncode == 1, command
+        assert "error: REQUEST3D_ALLOCATOR='bogus' is not one of" in refused.stderr
+    ok = run("-m", "backend.cli", "models", "params", "--preset", "tiny", env=bad)
     assert ok.returncode == 0, ok.stderr
-    good = subprocess.run(
-        [sys.executable, "-m", "models", "train-dynamics", "--help"],
-        env={**BASE, **_pythonpath()},
-        capture_output=True,
-        text=True,
-    )
+    good = run("-m", "models", "train-dynamics", "--help", env={**BASE, **_pythonpath()})
     assert good.returncode == 0 and "--preset" in good.stdout
 
 
