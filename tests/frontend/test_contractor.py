@@ -312,6 +312,10 @@ def test_a_sketch_drawn_while_the_server_is_down_arrives_exactly_once(site: Site
             route.fulfill(response=response)
 
     context.route(f"**/api/v1/clips/{clip_id}/sketches", lose_first_ack)
+    # The page as served claims nothing about the outbox until it has read IndexedDB (it
+    # holds the sketch from the closed tab), so waiting for "0" below waits for the drain.
+    served = context.request.get("/sketch").text()
+    assert 'data-outbox-count=""' in served and "all sketches sent" not in served
     again = context.new_page()
     again.console_errors = []
     again.goto("/sketch")

@@ -57,7 +57,12 @@ export class RewardSketch extends HTMLElement {
     new ResizeObserver(() => this.resize()).observe(this.area);
     this.timer = setInterval(() => this.renderTimer(), 250);
     this.resize();
-    this.outbox.changed();
+    // Until the outbox has been read the page says so (not "all sent": it may hold sketches
+    // from a closed tab).
+    this.outbox.changed().catch((error) => {
+      this.querySelector("[data-outbox]").textContent = "could not read this browser's unsent sketches";
+      showError(this.errorBox, {message: `Could not read the sketches kept in this browser: ${error.message}`});
+    });
     this.outbox.drain().then(() => this.loadNext());
   }
 
