@@ -15,6 +15,7 @@ import typer
 from backend.core.config import get_settings
 from backend.jobs.run import die_with_parent
 from backend.pipeline.cli import app as pipeline_app
+from models.allocator import AllocatorError, allocator_env
 from models.cli import allocator_for
 from models.cli import app as models_app
 
@@ -58,6 +59,12 @@ def serve(
     os.environ.update({k: str(v) for k, v in overrides.items()})
     settings = get_settings()
     logging.basicConfig(level=settings.log_level.upper(), format="%(levelname)s %(message)s")
+    run_worker = settings.run_embedded_worker if worker is None else worker
+    if run_worker:
+        try:
+            allocator_env()  # the worker's jobs start under it: a bad value stops us here
+        except AllocatorError as exc:
+            _fail(str(exc))
 
     if settings.is_embedded:
         from backend.migrate import upgrade
@@ -69,7 +76,6 @@ def serve(
 
     first_run(settings)
 
-    run_worker = settings.run_embedded_worker if worker is None else worker
     worker_process: subprocess.Popen[bytes] | None = None
     if run_worker:
         worker_process = subprocess.Popen(

@@ -102,3 +102,12 @@ def test_db_upgrade_and_users_create(tmp_path: Path) -> None:
     assert token.stdout.strip().split()[-1].startswith("r3d_")
     unknown = request3d("tokens", "create", "--username", "bob", "--scope", "root", env=env)
     assert unknown.returncode == 1 and "unknown scope" in unknown.stderr
+
+
+def test_serve_refuses_a_bad_allocator_before_writing_anything(tmp_path: Path) -> None:
+    # The embedded worker's jobs would fail to start: say so at once, not in the worker's log.
+    env = {"REQUEST3D_DATA_DIR": str(tmp_path / "data"), "REQUEST3D_ALLOCATOR": "tcmalloc"}
+    proc = request3d("serve", "--port", "1", env=env)
+    assert proc.returncode == 1
+    assert "error: REQUEST3D_ALLOCATOR='tcmalloc' is not one of" in proc.stderr
+    assert not (tmp_path / "data").exists()  # no database, no admin created
