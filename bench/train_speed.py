@@ -33,7 +33,7 @@ from pathlib import Path
 
 from common import cpu_model  # bench/common.py
 
-from models.allocator import CHOICES, ENV_VAR, allocator_env
+from models.allocator import CHOICES, ENV_VAR, allocator_env, current_allocator
 
 ROOT = Path(__file__).resolve().parent.parent
 DOCS = ROOT / "docs" / "benchmarks.md"
@@ -215,8 +215,6 @@ def worker(
         flops.append(counter.get_total_flops() + extra_flops(i))  # counted once; draws vary
     peaks.append(matmul_peaks(threads, reps=3, device=device))
     med = statistics.median(times)
-    from models.allocator import current_allocator
-
     return {
         "allocator": current_allocator(),
         "peak_f32": _best(p["f32"] for p in peaks),

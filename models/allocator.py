@@ -129,8 +129,8 @@ def current_allocator() -> str:
             return "jemalloc"
     except OSError:
         pass
-    tunables = os.environ.get("GLIBC_TUNABLES", "")
-    if "glibc.malloc.mmap_max=0" in tunables.split(":"):
+    tunables = os.environ.get("GLIBC_TUNABLES", "").split(":")
+    if all(t in tunables for t in GLIBC_TUNABLES.split(":")):
         return "glibc"
     return "system"
 

@@ -48,8 +48,8 @@ class Counter(JobKind):
         checkpoint = ctx.out_dir / "counter.json"
         start = json.loads(checkpoint.read_text())["count"] if checkpoint.exists() else 0
         with (ctx.out_dir / "runs.jsonl").open("a") as f:
-            start_line = {"attempt": ctx.attempt, "start": start, "t": time.time()}
-            f.write(json.dumps({**start_line, "allocator": current_allocator()}) + "\n")
+            line = {"attempt": ctx.attempt, "start": start, "allocator": current_allocator()}
+            f.write(json.dumps({**line, "t": time.time()}) + "\n")
         if ctx.attempt <= config.fail_attempts:
             raise RuntimeError(f"failing attempt {ctx.attempt} on purpose")
         for count in range(start + 1, config.steps + 1):
