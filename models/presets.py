@@ -7,7 +7,9 @@ configs are nested in them (``preset.dynamics_train.model``).
 
 Deviations from the paper's hyperparameters, all for CPU budgets: ``tiny`` and ``small`` use a
 larger dynamics learning rate (the paper's 2e-4 is tuned for 1M steps) and shorter windows and
-overshooting horizons.
+overshooting horizons. One deviation in every preset: the dynamics model's first
+``decoder_warmup_steps`` (200; ``tiny`` 50) train only the decoder, without which the latent
+collapsed in every run measured here (``DynamicsTrainConfig.decoder_warmup_steps``).
 """
 
 from __future__ import annotations
@@ -65,6 +67,7 @@ def _tiny() -> Preset:
             batch_size=8,
             sequence_length=12,
             lr=2e-3,
+            decoder_warmup_steps=50,
             eval_every=50,
             eval_windows=8,
             log_every=10,

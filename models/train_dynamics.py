@@ -78,6 +78,13 @@ class DynamicsTrainConfig:
     """Adam learning rate (paper: 2e-4)."""
     grad_clip: float = 0.0
     """Clip the gradient norm to this value; 0 = off (the paper does not clip)."""
+    decoder_warmup_steps: int = 200
+    """Optimiser steps at the start that update only the decoder (the encoder and the
+    next-state model keep their initial weights). Not in the paper; without it the latent
+    collapses: while the decoder does not yet produce the mean frame, every sample's error
+    points the same way, the encoder and next-state LSTMs are pushed into saturation within
+    about 100 steps, their state stops depending on the observations, and the model stays a
+    mean-frame predictor (measured in docs/results.md). 0 = off."""
     eval_every: int = 1000
     """Compute the test loss every this many steps (and at the end)."""
     eval_windows: int = 48
@@ -114,6 +121,16 @@ class _LossModule(nn.Module):
         return overshooting_loss(self.model, frames, actions, starts, offsets, self.length)
 
 
+def hold_latent_models(model: DynamicsModel) -> None:
+    """Drop the gradients of everything but the decoder, so that this step changes only the
+    decoder (Adam skips parameters without a gradient, its moments and step count included).
+    Gradients are dropped after the backward pass, so DistributedDataParallel still reduces
+    every parameter as usual."""
+    for name, param in model.named_parameters():
+        if not name.startswith("decoder."):
+            param.grad = None
+
+
 def _test_set(
     config: DynamicsTrainConfig, test: TrajectorySource, runtime
 ) -> list[tuple[np.ndarray, np.ndarray, torch.Tensor, torch.Tensor]]:
@@ -130,6 +147,28 @@ def _test_set(
         (frames[i], actions[i], starts[i], offsets[i])
         for i in (mine[j : j + step] for j in range(0, len(mine), step))
     ]
+
+
+def mean_frame(source: TrajectorySource, seed: int, frames: int = 2048) -> np.ndarray:
+    """The mean of ``frames`` frames drawn uniformly from ``source`` (float (72, 96, 3) in
+    [0, 1]): the best prediction that ignores the observations."""
+    sampled, _ = source.sample_windows(frames, 0, np.random.default_rng([seed, 104729]))
+    return sampled[:, 0].mean(axis=0, dtype=np.float64).astype(np.float32) / 255.0
+
+
+def mean_frame_loss(mean: np.ndarray, batches: list, runtime=None) -> float:
+    """The overshooting loss of always predicting ``mean`` on the fixed test windows (of all
+    processes under torchrun): the level a model that has learnt nothing from its
+    observations sits at (a collapsed latent gives a test loss at or above it)."""
+    total = torch.zeros(2, dtype=torch.float64)
+    for frames, _, starts, offsets in batches:
+        targets = (starts[:, :, None] + offsets).reshape(len(frames), -1).numpy()
+        picked = np.take_along_axis(frames, targets[:, :, None, None, None], axis=1)
+        err = picked.astype(np.float32) / 255.0 - mean
+        total += torch.tensor([float(np.square(err).sum()), targets.size], dtype=torch.float64)
+    if runtime is not None:
+        total = all_reduce_sum(total.to(runtime.device), runtime).cpu()
+    return float(total[0] / total[1].clamp(min=1))
 
 
 def evaluate(
@@ -229,6 +268,12 @@ def train(
         save_train_state(out_dir, runtime, step, model, optimizer, rng_state(np_rng, generators))
 
     try:
+        if test_batches is not None:
+            # What predicting the mean frame scores on the same windows: a test loss that
+            # stays at this level means the model learnt nothing from its observations.
+            metrics["losses/test_mean_frame"] = mean_frame_loss(
+                mean_frame(train, config.seed), test_batches, runtime
+            )
         if step == 0 and test_batches is not None:
             # The untrained model's test loss starts the curve.
             metrics["losses/test"] = evaluate(model, test_batches, config, runtime, amp_dtype)
@@ -246,6 +291,8 @@ def train(
                 loss = loss_module(frames, actions, starts, offsets)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
+            if step < config.decoder_warmup_steps:
+                hold_latent_models(model)
             if config.grad_clip > 0:
                 nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
             optimizer.step()

@@ -7,12 +7,14 @@ import subprocess
 import sys
 import textwrap
 
+import numpy as np
 import pytest
 import torch
 
 from models import checkpoint, presets, synthetic, train_dynamics
 from models.configs import replace
-from models.data import TrajectorySource
+from models.data import TrajectorySource, save_trajectory
+from models.dynamics import DynamicsModel
 
 
 def tiny_config(**changes):
@@ -122,3 +124,70 @@ def test_finished_run_is_not_retrained(tmp_path, trajectories):
     again = []
     second = train_dynamics.train(cfg, train=trajectories, out_dir=tmp_path, callback=again.append)
     assert again == [] and second["losses/train"] == first["losses/train"]
+
+
+def test_decoder_warmup_changes_only_the_decoder(tmp_path, trajectories):
+    from models.training import seed_everything
+
+    seed_everything(0)  # as train() does before building the model
+    initial = DynamicsModel(presets.get("tiny").dynamics).state_dict()
+
+    def changed(run: str, **changes) -> set[str]:
+        cfg = tiny_config(total_steps=2, log_every=1, **changes)
+        train_dynamics.train(cfg, train=trajectories, out_dir=tmp_path / run)
+        trained = checkpoint.load_dynamics(tmp_path / run).state_dict()
+        return {k.split(".")[0] for k in initial if not torch.equal(initial[k], trained[k])}
+
+    assert changed("held", decoder_warmup_steps=2) == {"decoder"}
+    everything = {"encoder_resnet", "encoder_lstm", "next_state_lstm", "decoder"}
+    assert changed("one_step", decoder_warmup_steps=1) == everything  # step 2 trains them all
+    assert changed("off", decoder_warmup_steps=0) == everything
+
+
+def test_mean_frame_loss_is_the_loss_of_predicting_the_mean():
+    rng = np.random.default_rng(0)
+    frames = rng.integers(0, 256, (2, 7, 72, 96, 3), dtype=np.uint8)
+    starts = torch.tensor([[1, 3], [2, 1]])
+    offsets = torch.tensor([[[0, 2], [1, 3]], [[0, 1], [3, 2]]])
+    mean = rng.uniform(0, 1, (72, 96, 3)).astype(np.float32)
+    want = np.mean(
+        [
+            np.square(frames[b, starts[b, n] + offsets[b, n, k]] / 255.0 - mean).sum()
+            for b in range(2)
+            for n in range(2)
+            for k in range(2)
+        ]
+    )
+    batches = [
+        (frames[:1], None, starts[:1], offsets[:1]),
+        (frames[1:], None, starts[1:], offsets[1:]),
+    ]
+    assert train_dynamics.mean_frame_loss(mean, batches) == pytest.approx(want, rel=1e-5)
+
+
+@pytest.mark.slow
+def test_tiny_learns_the_arena_beyond_the_mean_frame(tmp_path):
+    # The regression test for the latent collapse (docs/results.md): explorer demonstrations
+    # of the real arena; a model whose latent stops depending on the observations sits at or
+    # above the mean frame's test loss (measured on this data after 300 steps: 250 against
+    # the mean frame's 253 without the decoder warm-up, 197 with a 200-step one; the tiny
+    # preset warms up for 50).
+    import sim
+    from sim.explorer import run_episode
+
+    env = sim.make("cliff-small")
+    try:
+        for seed in range(8):
+            episode = run_episode("cliff-small", seed)
+            r = sim.replay("cliff-small", seed, episode.actions[:300], env=env)
+            save_trajectory(tmp_path / "demos" / f"d{seed}.npz", r.frames, r.actions)
+    finally:
+        env.close()
+    train, test = TrajectorySource.from_dir(tmp_path / "demos").split(0.25, seed=0)
+    m = train_dynamics.train(
+        tiny_config(total_steps=300, eval_every=100, eval_windows=16),
+        train=train,
+        test=test,
+        out_dir=tmp_path / "dyn",
+    )
+    assert m["losses/test"] < 0.9 * m["losses/test_mean_frame"], m

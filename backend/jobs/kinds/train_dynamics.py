@@ -71,7 +71,12 @@ class TrainDynamics(TrainingKind):
           store, `config` = the job's resolved config, `metrics` = the final
           `losses/train` / `losses/test`, `source_dataset_id`, `job_id`.
         - `job.result`: `{"model_id", "metrics"}`.
-        - Progress: `losses/train` every `log_every` steps, `losses/test` every `eval_every`.
+        - Progress: `losses/train` every `log_every` steps, `losses/test` every `eval_every`,
+          and once `losses/test_mean_frame`: the test loss of always predicting the training
+          data's mean frame. A `losses/test` that stays at that level means the model has
+          learnt nothing from its observations (a collapsed latent). The first
+          `decoder_warmup_steps` steps (default 200; set it in `overrides`) train only the
+          decoder, which prevents that collapse (docs/results.md).
         - Working folder `<jobs_dir>/<id>/out/model`: checkpoints every `checkpoint_every`
           steps with the resume state (`train_state*.pt`) that a new attempt continues from.
     """
