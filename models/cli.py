@@ -64,6 +64,10 @@ def train_dynamics_cmd(
     preset: Preset = "tiny",
     steps: Steps = None,
     batch_size: Annotated[int | None, typer.Option(help="Override the batch size.")] = None,
+    decoder_warmup_steps: Annotated[
+        int | None,
+        typer.Option(help="Override the steps at the start that train only the decoder."),
+    ] = None,
     seed: Seed = 0,
     test_fraction: TestFraction = 0.1,
     device: Device = "auto",
@@ -83,7 +87,15 @@ def train_dynamics_cmd(
     config = replace(
         presets.get(preset).dynamics_train,
         **_overrides(
-            steps, seed, device, amp, num_threads, progress, data_version, batch_size=batch_size
+            steps,
+            seed,
+            device,
+            amp,
+            num_threads,
+            progress,
+            data_version,
+            batch_size=batch_size,
+            decoder_warmup_steps=decoder_warmup_steps,
         ),
     )
     _print_metrics(train_dynamics.train(config, train=train, test=test, out_dir=out, resume=resume))

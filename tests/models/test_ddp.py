@@ -20,6 +20,7 @@ def test_two_process_torchrun_on_cpu(tmp_path, traj_dir):
         "-m", "models", "train-dynamics", "--preset", "tiny", "--data", str(traj_dir),
         "--out", str(out), "--steps", "3", "--device", "cpu", "--num-threads", "1",
         "--no-progress", "--test-fraction", "0.25",
+        "--decoder-warmup-steps", "1",  # steps 2 and 3 train every part
     ]  # fmt: skip
     proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
