@@ -75,7 +75,7 @@ class TrainDynamics(TrainingKind):
           and once `losses/test_mean_frame`: the test loss of always predicting the training
           data's mean frame. A `losses/test` that stays at that level means the model has
           learnt nothing from its observations (a collapsed latent). The first
-          `decoder_warmup_steps` steps (default 200; set it in `overrides`) train only the
+          `decoder_warmup_steps` steps (200, `tiny` 50; set it in `overrides`) train only the
           decoder, which prevents that collapse (docs/results.md).
         - Working folder `<jobs_dir>/<id>/out/model`: checkpoints every `checkpoint_every`
           steps with the resume state (`train_state*.pt`) that a new attempt continues from.
