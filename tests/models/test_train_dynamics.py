@@ -169,15 +169,17 @@ def test_mean_frame_loss_is_the_loss_of_predicting_the_mean():
 def test_tiny_learns_the_arena_beyond_the_mean_frame(tmp_path):
     # The regression test for the latent collapse (docs/results.md): explorer demonstrations
     # of the real arena; a model whose latent stops depending on the observations sits at or
-    # above the mean frame's test loss (measured on this data after 300 steps: 250 against
-    # the mean frame's 253 without the decoder warm-up, 197 with a 200-step one; the tiny
-    # preset warms up for 50).
+    # above the mean frame's test loss. Measured on this data (one thread, 300 steps, seeds
+    # 0-2 of the training): test loss / mean frame's 0.99-1.15 without the decoder warm-up,
+    # 0.48-0.63 with the tiny preset's 50-step one, 0.58-0.65 with 200. Eight demonstrations
+    # (two held out) were too few: the ratio with the warm-up ranged 0.70-1.06 with the
+    # training seed and the machine's thread count.
     import sim
     from sim.explorer import run_episode
 
     env = sim.make("cliff-small")
     try:
-        for seed in range(8):
+        for seed in range(16):
             episode = run_episode("cliff-small", seed)
             r = sim.replay("cliff-small", seed, episode.actions[:300], env=env)
             save_trajectory(tmp_path / "demos" / f"d{seed}.npz", r.frames, r.actions)
@@ -185,9 +187,9 @@ def test_tiny_learns_the_arena_beyond_the_mean_frame(tmp_path):
         env.close()
     train, test = TrajectorySource.from_dir(tmp_path / "demos").split(0.25, seed=0)
     m = train_dynamics.train(
-        tiny_config(total_steps=300, eval_every=100, eval_windows=16),
+        tiny_config(total_steps=300, eval_every=100, eval_windows=32),
         train=train,
         test=test,
         out_dir=tmp_path / "dyn",
     )
-    assert m["losses/test"] < 0.9 * m["losses/test_mean_frame"], m
+    assert m["losses/test"] < 0.8 * m["losses/test_mean_frame"], m
