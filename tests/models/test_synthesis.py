@@ -120,6 +120,25 @@ def test_batches_share_a_prefix_length_and_are_seeded(held_out) -> None:
     assert plan_batches(small(num_queries=10, seed=1), held_out) != batches
 
 
+def test_default_start_states_reach_well_into_the_episodes() -> None:
+    # Clips from only the first 50 frames all start by the spawn point and, in cliff-small,
+    # almost never come near the edge (docs/results.md, "Where the clips start"); by default
+    # the prefix is drawn from up to half an episode, and never longer than a trajectory.
+    frames = np.zeros((901, 72, 96, 3), np.uint8)
+    actions = np.zeros((900, 2), np.float32)
+    short = (frames[:120], actions[:119])
+    source = TrajectorySource.from_arrays([(frames, actions), (frames, actions), short])
+    config = SynthesisConfig(num_queries=400, batch_size=4)
+    assert config.prefix_frames_max == 450
+    batches = plan_batches(config, source)
+    prefixes = np.array([b.prefix_frames for b in batches])
+    assert prefixes.min() >= 1 and prefixes.max() <= 450
+    assert (prefixes > 300).mean() > 0.2 and (prefixes <= 50).mean() < 0.25
+    for b in batches:
+        if b.prefix_frames > 120:
+            assert "2" not in b.trajectories  # the 120-frame trajectory is too short
+
+
 def test_synthesis_is_reproducible_from_provenance(models, held_out) -> None:
     dynamics, reward = models
     config = small(objective="max_reward", num_queries=6, batch_size=4)

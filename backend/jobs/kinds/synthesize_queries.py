@@ -50,7 +50,12 @@ class SynthesizeQueriesConfig(JobConfig):
     clip_frames: int = Field(50, ge=1, le=50, description="Frames per clip (sketch length).")
     batch_size: int = Field(16, ge=1, le=1024, description="Queries optimised together.")
     prefix_frames_min: int = Field(1, ge=1, description="Fewest real frames of a start state.")
-    prefix_frames_max: int = Field(50, ge=1, description="Most real frames of a start state.")
+    prefix_frames_max: int = Field(
+        450,
+        ge=1,
+        description="Most real frames of a start state (drawn uniformly per batch; 450 is "
+        "half an episode, so clips also start away from the spawn point, near hazards).",
+    )
     optimiser_steps: int = Field(100, ge=0, le=100_000, description="Adam steps (not random).")
     learning_rate: float = Field(0.05, gt=0, le=10, description="Adam learning rate.")
     seed: int = Field(0, ge=0, description="Seeds start states and random sequences.")
