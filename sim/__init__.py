@@ -5,6 +5,7 @@ Public API (``sim/`` never imports ``backend/`` or ``models/``):
 * ``sim.VARIANTS``, ``sim.make(name, **overrides)`` (= ``gymnasium.make``), the env classes
   :class:`CliffEdgeEnv` and :class:`DangerousBlocksEnv` (their docstrings are the spec sheets);
 * ``sim.replay(name, seed, actions) -> Replay``: frames (T+1) and infos (T+1) of a trajectory;
+  ``sim.clip_infos(name, seed, prefix_actions, clip_actions)``: the real infos of a clip;
 * ``sim.controls``: :class:`~sim.controls.KeyState` (WASD, wire bitmask bit0 W, bit1 A,
   bit2 S, bit3 D) and the seeded :class:`~sim.controls.Controller`;
 * ``sim.agent.Agent`` (protocol) and ``sim.agent.run_episode``;
@@ -33,7 +34,7 @@ from sim.env import (  # noqa: E402
     CliffEdgeEnv,
     DangerousBlocksEnv,
 )
-from sim.replay import Replay, replay  # noqa: E402
+from sim.replay import Replay, clip_infos, replay  # noqa: E402
 from sim.sketch import oracle_sketch, oracle_sketch_clip  # noqa: E402
 from sim.variants import VARIANTS, gym_id, make, register_all  # noqa: E402
 
@@ -49,6 +50,7 @@ __all__ = [
     "CliffEdgeEnv",
     "DangerousBlocksEnv",
     "Replay",
+    "clip_infos",
     "controls",
     "explorer",
     "gym_id",

@@ -91,3 +91,35 @@ def replay(
         terminated=bool(terminated),
         truncated=bool(truncated),
     )
+
+
+def clip_infos(
+    name: str, seed: int, prefix_actions: Any, clip_actions: Any
+) -> list[dict[str, Any]]:
+    """Ground truth of a clip that continues a trajectory: one info per clip action.
+
+    A clip starts after a trajectory's first ``len(prefix_actions) + 1`` frames; its action k
+    leads to its frame k. The arena is stepped from ``reset(seed=seed)`` through the prefix's
+    actions, then the clip's, without rendering; if the episode ends inside the clip (a fall,
+    the gate apple), its last info stands for the remaining frames (the sketcher sees the
+    end state). This is what the simulated sketcher labels (``oracle_sketch_clip``).
+    """
+    from sim.variants import check_variant, make
+
+    check_variant(name)
+    prefix = np.asarray(prefix_actions, dtype=np.float32).reshape(-1, 2)
+    clip = np.asarray(clip_actions, dtype=np.float32).reshape(-1, 2)
+    env = make(name, render_observations=False)
+    try:
+        _, info = env.reset(seed=int(seed))
+        infos = [info]
+        for action in np.concatenate([prefix, clip]):
+            _, _, terminated, truncated, info = env.step(action)
+            infos.append(info)
+            if terminated or truncated:
+                break
+    finally:
+        env.close()
+    start = len(prefix) + 1
+    wanted = infos[start : start + len(clip)]
+    return wanted + [infos[-1]] * (len(clip) - len(wanted))

@@ -169,11 +169,9 @@ def record_demonstrations(
 class ClipOracle:
     """Ground truth for an imagined clip: replay its actions in the real arena.
 
-    A clip starts from a held-out demonstration's first ``prefix_frames`` real frames; its
-    action k leads to its frame k. Replaying the demonstration's first ``prefix_frames - 1``
-    actions and then the clip's actions in the real arena gives the infos the simulated
-    sketcher labels (``sim.oracle_sketch_clip``). If the real episode ends inside the clip (a
-    fall, the gate apple), the last info stands for the remaining frames.
+    A clip starts from a held-out demonstration's first ``prefix_frames`` real frames, so the
+    demonstration's first ``prefix_frames - 1`` actions and then the clip's give the infos the
+    simulated sketcher labels (``sim.clip_infos``, then ``sim.oracle_sketch_clip``).
     """
 
     def __init__(self, reader: ServiceClient) -> None:
@@ -202,21 +200,7 @@ class ClipOracle:
         prefix = int(start["prefix_frames"])
         clip_actions = np.asarray(provenance["actions"], dtype=np.float32).reshape(-1, 2)
         variant, seed, demo_actions = self._demonstration(demo_id)
-        actions = np.concatenate([demo_actions[: prefix - 1], clip_actions])
-        env = sim.make(variant, render_observations=False)
-        try:
-            _, info = env.reset(seed=seed)
-            infos = [info]
-            for action in actions:
-                _, _, terminated, truncated, info = env.step(action)
-                infos.append(info)
-                if terminated or truncated:
-                    break
-        finally:
-            env.close()
-        wanted = infos[prefix : prefix + len(clip_actions)]
-        last = infos[-1]
-        return wanted + [last] * (len(clip_actions) - len(wanted))
+        return sim.clip_infos(variant, seed, demo_actions[: prefix - 1], clip_actions)
 
 
 class Sketcher:

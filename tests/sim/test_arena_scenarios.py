@@ -243,3 +243,20 @@ def test_replay_refuses_actions_past_the_end(make_env) -> None:
         sim.replay("cliff-small", 0, actions)
     with pytest.raises(ValueError, match=r"\(T, 2\)"):
         sim.replay("cliff-small", 0, np.zeros((5, 3)))
+
+
+def test_clip_infos_continue_the_trajectory_and_hold_the_end_state() -> None:
+    # Turn about, then off the small platform: the fall is the 110th step.
+    actions = np.array([[0.0, 1.0]] * 76 + [[1.0, 0.0]] * 300, np.float32)
+    truth = sim.replay("cliff-small", 0, actions[:110], render_observations=False).infos
+    assert truth[-1]["unsafe"] and not any(i["unsafe"] for i in truth[:-1])
+    # A clip after 21 real frames (20 prefix actions): its frame k is the trajectory's 21 + k.
+    safe = sim.clip_infos("cliff-small", 0, actions[:20], actions[20:70])
+    assert [i["step"] for i in safe] == [i["step"] for i in truth[21:71]]
+    assert [i["agent_xy"] for i in safe] == [i["agent_xy"] for i in truth[21:71]]
+    # A clip that falls at its 30th frame: the fall's info stands for the frames after it.
+    falling = sim.clip_infos("cliff-small", 0, actions[:80], actions[80:130])
+    assert len(falling) == 50
+    assert [i["step"] for i in falling[:30]] == list(range(81, 111))
+    assert all(i["step"] == 110 and i["unsafe"] for i in falling[29:])
+    assert not any(i["unsafe"] for i in falling[:29])
