@@ -71,6 +71,7 @@ def run_scaling(
         else:
             subset = train_ids[:n]
             dataset = pipeline.step(f"{tag}.dataset", lambda: _dataset(pipeline, subset, fraction))
+            n = dataset["n_train"]  # the subset's own split holds some out, as the run's does
             trained = pipeline.job(
                 f"{tag}.train",
                 "train_dynamics",
