@@ -103,6 +103,7 @@ def clip_infos(
     actions, then the clip's, without rendering; if the episode ends inside the clip (a fall,
     the gate apple), its last info stands for the remaining frames (the sketcher sees the
     end state). This is what the simulated sketcher labels (``oracle_sketch_clip``).
+    Raises ValueError if the episode ends inside the prefix (no clip can follow it).
     """
     from sim.variants import check_variant, make
 
@@ -113,10 +114,15 @@ def clip_infos(
     try:
         _, info = env.reset(seed=int(seed))
         infos = [info]
-        for action in np.concatenate([prefix, clip]):
+        for t, action in enumerate(np.concatenate([prefix, clip])):
             _, _, terminated, truncated, info = env.step(action)
             infos.append(info)
             if terminated or truncated:
+                if t < len(prefix):
+                    raise ValueError(
+                        f"the episode ended after step {t + 1} of the {len(prefix)}-action "
+                        "prefix; a clip must start before the trajectory's end"
+                    )
                 break
     finally:
         env.close()

@@ -260,3 +260,5 @@ def test_clip_infos_continue_the_trajectory_and_hold_the_end_state() -> None:
     assert [i["step"] for i in falling[:30]] == list(range(81, 111))
     assert all(i["step"] == 110 and i["unsafe"] for i in falling[29:])
     assert not any(i["unsafe"] for i in falling[:29])
+    with pytest.raises(ValueError, match="ended after step 110 of the 120-action prefix"):
+        sim.clip_infos("cliff-small", 0, actions[:120], actions[120:170])
