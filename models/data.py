@@ -35,6 +35,7 @@ from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -50,6 +51,9 @@ HAZARD_MAX = -0.5
 """Sketched values <= this are "close to hazard" (appendix: -1.0 to -0.5)."""
 GROUP_PROPORTIONS = (0.4, 0.3, 0.3)
 """Share of each balanced batch drawn from apple / hazard / neither (appendix)."""
+DEFAULT_CACHE_BYTES = 8 * 2**30
+"""Memory a :class:`TrajectorySource` keeps loaded trajectories in by default (8 GiB: about
+430 paper-length episodes of 900 steps; 15,000 of them, the paper's data, are 280 GB)."""
 
 
 def _check_frames(frames: np.ndarray, what: str) -> None:
@@ -113,6 +117,10 @@ def load_trajectory(path: str | Path) -> Trajectory:
         return Trajectory(z["frames"], z["actions"], path.stem, infos)
 
 
+def _nbytes(traj: Trajectory) -> int:
+    return int(traj.frames.nbytes + traj.actions.nbytes)
+
+
 class TrajectorySource:
     """A list of trajectories, from ``.npz`` files (loaded lazily, cached) or from memory."""
 
@@ -122,24 +130,34 @@ class TrajectorySource:
         *,
         trajectories: Sequence[Trajectory] | None = None,
         cache: bool | int = True,
+        cache_bytes: int | None = DEFAULT_CACHE_BYTES,
     ) -> None:
-        """``cache``: keep loaded files in memory (True: all of them; an int: at most that
-        many, least recently used dropped first; False: read a file on every access)."""
+        """``cache``: keep loaded files in memory (True: yes; an int: at most that many;
+        False: read a file on every access). ``cache_bytes``: at most this much memory of
+        frames and actions in the cache (None: no limit). Past either bound the least
+        recently used trajectory is dropped first; one larger than ``cache_bytes`` on its own
+        is read but not kept."""
         self._paths = [Path(p) for p in paths]
         self._memory = list(trajectories) if trajectories is not None else None
         if self._memory is not None and self._paths:
             raise ValueError("give either paths or trajectories, not both")
+        if cache_bytes is not None and cache_bytes < 0:
+            raise ValueError(f"cache_bytes must be >= 0 or None, got {cache_bytes}")
         self._cache: OrderedDict[int, Trajectory] | None = OrderedDict() if cache else None
         self._cache_size = None if cache is True else int(cache)
+        self._cache_bytes_max = cache_bytes
+        self._cache_bytes = 0
         self._steps: list[int] | None = None
 
     @classmethod
-    def from_dir(cls, directory: str | Path, pattern: str = "*.npz") -> TrajectorySource:
-        """All trajectory files in a directory, sorted by name."""
+    def from_dir(
+        cls, directory: str | Path, pattern: str = "*.npz", **kwargs: Any
+    ) -> TrajectorySource:
+        """All trajectory files in a directory, sorted by name (``kwargs``: the cache's)."""
         paths = sorted(Path(directory).glob(pattern))
         if not paths:
             raise FileNotFoundError(f"no {pattern} trajectory files in {directory}")
-        return cls(paths)
+        return cls(paths, **kwargs)
 
     @classmethod
     def from_arrays(cls, items: Sequence[tuple[np.ndarray, np.ndarray]]) -> TrajectorySource:
@@ -157,10 +175,27 @@ class TrajectorySource:
             return self._cache[i]
         traj = load_trajectory(self._paths[i])
         if self._cache is not None:
-            self._cache[i] = traj
-            if self._cache_size is not None and len(self._cache) > self._cache_size:
-                self._cache.popitem(last=False)
+            self._keep(i, traj)
         return traj
+
+    @property
+    def cached_bytes(self) -> int:
+        """Memory held by the cache's frames and actions."""
+        return self._cache_bytes
+
+    def _keep(self, i: int, traj: Trajectory) -> None:
+        assert self._cache is not None
+        size = _nbytes(traj)
+        if self._cache_bytes_max is not None and size > self._cache_bytes_max:
+            return
+        self._cache[i] = traj
+        self._cache_bytes += size
+        while self._cache and (
+            (self._cache_size is not None and len(self._cache) > self._cache_size)
+            or (self._cache_bytes_max is not None and self._cache_bytes > self._cache_bytes_max)
+        ):
+            _, dropped = self._cache.popitem(last=False)
+            self._cache_bytes -= _nbytes(dropped)
 
     @property
     def ids(self) -> list[str]:
@@ -188,12 +223,14 @@ class TrajectorySource:
         cache: bool | int = self._cache is not None
         if self._cache is not None and self._cache_size is not None:
             cache = self._cache_size
-        sub = TrajectorySource([self._paths[i] for i in indices], cache=cache)
+        sub = TrajectorySource(
+            [self._paths[i] for i in indices], cache=cache, cache_bytes=self._cache_bytes_max
+        )
         if self._cache is not None and sub._cache is not None:
             # Share the loaded trajectories rather than reading the files again.
             for j, i in enumerate(indices):
                 if i in self._cache:
-                    sub._cache[j] = self._cache[i]
+                    sub._keep(j, self._cache[i])
         return sub
 
     def split(self, test_fraction: float, seed: int) -> tuple[TrajectorySource, TrajectorySource]:

@@ -219,7 +219,12 @@ def test_the_loop_end_to_end_on_a_worker(world_sqlite: World) -> None:
     few = {"preset": "tiny", "total_steps": 4, "batch_size": 2, "checkpoint_every": 2}
     dynamics = world.wait(
         world.launch(
-            "train_dynamics", dataset_id=world.dataset_id, log_every=1, eval_every=4, **few
+            "train_dynamics",
+            dataset_id=world.dataset_id,
+            log_every=1,
+            eval_every=4,
+            trajectory_cache_mb=0,  # every window read from disk again: no cache
+            **few,
         )
     )
     dynamics_id = dynamics["result"]["model_id"]

@@ -122,3 +122,29 @@ def test_bounded_cache_keeps_the_most_recent(traj_dir):
         small[i]
     assert list(small._cache) == [0, 2]
     np.testing.assert_array_equal(small[1].frames, src[1].frames)
+
+
+def test_cache_holds_at_most_its_byte_budget(traj_dir):
+    src = TrajectorySource.from_dir(traj_dir)
+    one = src[0].frames.nbytes + src[0].actions.nbytes
+    assert all(t.frames.nbytes + t.actions.nbytes == one for t in (src[1], src[2]))
+    small = TrajectorySource.from_dir(traj_dir, cache_bytes=2 * one)
+    for i in (0, 1, 0, 2):
+        small[i]
+    assert list(small._cache) == [0, 2]
+    assert small.cached_bytes == 2 * one
+    # what a dropped trajectory is read back as is the same data
+    np.testing.assert_array_equal(small[1].frames, src[1].frames)
+    assert small.cached_bytes <= 2 * one
+    # a split keeps the budget and shares what is loaded
+    train, test = small.split(0.34, seed=0)
+    assert train._cache_bytes_max == test._cache_bytes_max == 2 * one
+    assert train.cached_bytes <= 2 * one and test.cached_bytes <= 2 * one
+
+
+def test_cache_smaller_than_one_trajectory_keeps_nothing(traj_dir):
+    none = TrajectorySource.from_dir(traj_dir, cache_bytes=10)
+    assert none[0].frames.shape[1:] == (72, 96, 3)
+    assert none.cached_bytes == 0 and len(none._cache) == 0
+    with pytest.raises(ValueError, match="cache_bytes"):
+        TrajectorySource.from_dir(traj_dir, cache_bytes=-1)

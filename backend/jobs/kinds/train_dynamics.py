@@ -53,6 +53,12 @@ class TrainDynamicsConfig(JobConfig):
     )
     device: Device = Field("auto", description="'auto' (CUDA if present), 'cpu' or 'cuda'.")
     num_threads: int = Field(0, ge=0, le=256, description="CPU threads (0: PyTorch's default).")
+    trajectory_cache_mb: int = Field(
+        8192,
+        ge=0,
+        description="Memory for demonstrations kept loaded between batches; past it the least "
+        "recently used are read again from disk (each split has its own).",
+    )
     name: str = Field("", max_length=128, description="Name in the model registry.")
     overrides: dict[str, Any] = Field(
         default_factory=dict,
@@ -93,9 +99,12 @@ class TrainDynamics(TrainingKind):
         assert config.dataset_id is not None
         counts = export_dataset(Service.open(ctx), config.dataset_id, ctx.inputs_dir / "dataset")
         ctx.log(f"dataset {config.dataset_id}: {counts['train']} train, {counts['test']} test")
-        train = TrajectorySource.from_dir(ctx.inputs_dir / "dataset" / "train")
+        cache_bytes = config.trajectory_cache_mb * 2**20
+        train = TrajectorySource.from_dir(
+            ctx.inputs_dir / "dataset" / "train", cache_bytes=cache_bytes
+        )
         test = (
-            TrajectorySource.from_dir(ctx.inputs_dir / "dataset" / "test")
+            TrajectorySource.from_dir(ctx.inputs_dir / "dataset" / "test", cache_bytes=cache_bytes)
             if counts["test"]
             else None
         )
