@@ -12,6 +12,7 @@ per seed, each resumable); load with :func:`models.checkpoint.load_reward_ensemb
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -68,6 +69,11 @@ class RewardTrainConfig:
     """AdamW betas (paper: 0.7, 0.9)."""
     test_fraction: float = 0.1
     """Share of each group held out when ``train`` is called without a test source."""
+    ema_decay: float = 0.0
+    """Evaluate and save an exponential moving average of the weights, updated after every
+    batch with this decay (e.g. 0.98: about the last 50 batches); 0 = off, the last iterate
+    as in the paper. At a constant learning rate the last iterate's test loss per group
+    moves several-fold from one evaluation to the next (docs/results.md)."""
     eval_every: int = 500
     """Compute the test losses every this many steps (and at the end)."""
     log_every: int = 100
@@ -118,6 +124,25 @@ def predict_values(
     return np.concatenate(preds) if preds else np.zeros(0, np.float32)
 
 
+class WeightAverage:
+    """An exponential moving average of a model's weights (a copy of the model)."""
+
+    def __init__(self, model: torch.nn.Module, decay: float) -> None:
+        self.module = copy.deepcopy(model)
+        self.module.requires_grad_(False)
+        self.decay = decay
+
+    @torch.no_grad()
+    def update(self, model: torch.nn.Module) -> None:
+        """average <- decay * average + (1 - decay) * weights."""
+        averaged = list(self.module.parameters())
+        torch._foreach_lerp_(averaged, list(model.parameters()), 1.0 - self.decay)
+
+    def load(self, state: dict | None, model: torch.nn.Module) -> None:
+        """The saved average, or (a state from before averaging was on) the weights."""
+        self.module.load_state_dict(state if state is not None else model.state_dict())
+
+
 def _train_member(
     config: RewardTrainConfig,
     member: int,
@@ -142,6 +167,9 @@ def _train_member(
     )
     np_rng = np.random.default_rng([seed, runtime.rank])
     seed_everything(seed + 1_000_003 * runtime.rank)  # dropout masks differ per rank
+    if not 0.0 <= config.ema_decay < 1.0:
+        raise ValueError(f"ema_decay must be in [0, 1), got {config.ema_decay}")
+    ema = WeightAverage(model, config.ema_decay) if config.ema_decay else None
     step = 0
     loaded = load_train_state(out_dir, runtime) if resume else None
     if loaded is not None:
@@ -149,6 +177,8 @@ def _train_member(
         model.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
         step = state["step"]
+        if ema is not None:
+            ema.load(state["extra"].get("ema"), model)
         if rng is not None:
             set_rng_state(rng, np_rng, {})
         else:
@@ -176,7 +206,7 @@ def _train_member(
         if runtime.is_main:
             checkpoint.save(
                 out_dir,
-                model,
+                model if ema is None else ema.module,
                 config.model,
                 {
                     "step": step,
@@ -189,7 +219,10 @@ def _train_member(
                 data_version=data_version,
                 train_config=config,
             )
-        save_train_state(out_dir, runtime, step, model, optimizer, rng_state(np_rng, {}))
+        extra = {"ema": ema.module.state_dict()} if ema is not None else None
+        save_train_state(
+            out_dir, runtime, step, model, optimizer, rng_state(np_rng, {}), extra=extra
+        )
 
     try:
         while step < config.total_steps:
@@ -202,6 +235,8 @@ def _train_member(
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             optimizer.step()
+            if ema is not None:
+                ema.update(model)
             step += 1
             running += float(loss.detach())
             running_n += 1
@@ -214,7 +249,7 @@ def _train_member(
                 now = all_reduce_mean({"losses/train": running / max(running_n, 1)}, runtime)
                 running, running_n = 0.0, 0
                 if eval_now:
-                    now.update(group_losses(model, test, dev))
+                    now.update(group_losses(model if ema is None else ema.module, test, dev))
                 metrics.update(now)
                 reporter.report(step, now)
             if step % config.checkpoint_every == 0 or last:

@@ -1,6 +1,7 @@
 """Reward ensemble training on synthetic sketches; the ensemble API the planner uses."""
 
 import numpy as np
+import pytest
 import torch
 
 from models import checkpoint, diagnostics, presets, train_reward
@@ -108,3 +109,42 @@ def test_ranking_finds_mis_sketched_clip(sketches):
     assert ranking[0]["sketch_id"] == "sketch3" and ranking[0]["loss"] > 0
     assert all(r["loss"] < 1e-9 for r in ranking[1:])
     assert sum(r["timesteps"] for r in ranking) == 160
+
+
+def test_weight_average_is_what_is_evaluated_saved_and_resumed(tmp_path, sketches):
+    train, test = sketches.split(0.2, seed=0)
+    cfg = tiny_config(
+        total_steps=6, checkpoint_every=3, eval_every=3, log_every=3, num_seeds=1, ema_decay=0.5
+    )
+    straight = tmp_path / "straight"
+    seen = []
+    train_reward.train(cfg, train=train, test=test, out_dir=straight, callback=seen.append)
+    member = straight / "member_0"
+    state = torch.load(member / "train_state.pt", weights_only=False)
+    saved = checkpoint.load_reward_model(member).state_dict()
+    last = state["model"]
+    average = state["extra"]["ema"]
+    assert all(torch.equal(saved[k], average[k]) for k in saved)  # the average is saved
+    assert any(not torch.equal(saved[k], last[k]) for k in saved)  # not the last iterate
+    # the reported test loss is the average's
+    model = checkpoint.load_reward_model(member)
+    assert (
+        abs(
+            train_reward.group_losses(model, test, torch.device("cpu"))["losses/test"]
+            - seen[-1]["metrics"]["losses/test"]
+        )
+        < 1e-6
+    )
+    # stopped after 3 steps and continued: the same average as without the stop
+    stopped = tmp_path / "stopped"
+    train_reward.train(replace(cfg, total_steps=3), train=train, test=test, out_dir=stopped)
+    train_reward.train(cfg, train=train, test=test, out_dir=stopped)
+    resumed = checkpoint.load_reward_model(stopped / "member_0").state_dict()
+    assert all(torch.equal(resumed[k], saved[k]) for k in saved)
+
+
+def test_weight_average_decay_must_be_below_one(tmp_path, sketches):
+    with pytest.raises(ValueError, match="ema_decay"):
+        train_reward.train(
+            tiny_config(ema_decay=1.0, num_seeds=1), train=sketches, out_dir=tmp_path
+        )
