@@ -9,7 +9,9 @@ the same work folder resumes: everything is done, so nothing is launched again.
 from __future__ import annotations
 
 import json
+import math
 import os
+import re
 import subprocess
 import sys
 import time
@@ -133,3 +135,60 @@ def test_tiny_pipeline_end_to_end_then_resume(tmp_path: Path) -> None:
         assert 0 <= point["apples_eaten"]["median"] <= 3
     assert "## Dynamics model vs dataset size" in (work / "scaling" / "scaling.md").read_text()
     assert (work / "scaling" / "scaling.png").stat().st_size > 1000
+
+    # The diagnostic scripts docs/results.md quotes run on a finished run's folders.
+    _check_clip_start_coverage(work / "service", state["jobs"]["main.round1_random"])
+    _check_diagnose_mpc(work / "service" / "jobs" / str(state["jobs"]["main.evaluate_mpc"]))
+
+
+SCRIPTS = Path(__file__).resolve().parents[2] / "scripts"
+
+
+def _script(name: str, *args: str, env: dict[str, str] | None = None) -> str:
+    done = subprocess.run(
+        [sys.executable, str(SCRIPTS / name), *args],
+        capture_output=True,
+        text=True,
+        timeout=5 * 60,
+        env={**os.environ, **(env or {})},
+    )
+    assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
+    return done.stdout
+
+
+def _check_clip_start_coverage(service: Path, synthesis_job: int) -> None:
+    clips = 6
+    out = _script(
+        "clip-start-coverage", str(service), str(synthesis_job), "5", "40", env={"CLIPS": "6"}
+    )
+    pattern = re.compile(
+        r"prefix 1\.\.(\d+): timesteps apple (\d+), hazard (\d+), neither (\d+); "
+        r"clips with an apple (\d+), with a hazard (\d+), of (\d+)"
+    )
+    rows = [pattern.fullmatch(line) for line in out.splitlines()]
+    assert all(rows) and len(rows) == 2, out
+    for row, prefix_max in zip(rows, (5, 40), strict=True):
+        assert row is not None
+        n = [int(g) for g in row.groups()]
+        assert n[0] == prefix_max and n[6] == clips
+        assert n[1] + n[2] + n[3] == clips * 50  # every timestep of every clip, once
+        assert n[4] <= min(clips, n[1]) and n[5] <= min(clips, n[2])
+    with pytest.raises(AssertionError, match="no held-out demonstrations"):
+        _script("clip-start-coverage", str(service), "999999")
+
+
+def _check_diagnose_mpc(job_dir: Path) -> None:
+    episodes = sorted((job_dir / "out" / "episodes").glob("*/*.npz"))
+    assert episodes
+    out = _script("diagnose-mpc", str(job_dir), "7").splitlines()
+    assert len(out) == len(episodes) + 1, out
+    for line, path in zip(out, episodes, strict=False):
+        assert line.startswith(f"{path.parent.name}/{path.stem}: ")
+    seed = re.fullmatch(
+        r"seed 7: best sequence turns (\d+) steps \((left|right)\), predicted return (\S+); "
+        r"highest predicted reward (\S+); rollouts with a bonus (\d+)/(\d+); .*",
+        out[-1],
+    )
+    assert seed is not None, out[-1]
+    assert math.isfinite(float(seed.group(3))) and math.isfinite(float(seed.group(4)))
+    assert int(seed.group(5)) <= int(seed.group(6))
