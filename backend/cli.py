@@ -115,7 +115,7 @@ def worker_command(
     ] = None,
 ) -> None:
     """Claim and run jobs from the queue until stopped."""
-    from backend.worker import run_worker
+    from backend.worker import CodeChanged, run_worker
 
     settings = get_settings()
     logging.basicConfig(level=settings.log_level.upper(), format="%(levelname)s %(message)s")
@@ -123,6 +123,12 @@ def worker_command(
         run_worker(settings, once=once, kinds=kind or None)
     except ValueError as exc:
         _fail(str(exc))
+    except CodeChanged as exc:
+        # The same process (PID, arguments, environment) with the code now on disk.
+        logging.getLogger("request3d.worker").warning("%s", exc)
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os.execv(sys.executable, list(sys.orig_argv))
 
 
 @db_app.command("upgrade")

@@ -8,6 +8,11 @@ with torchrun (or run one worker per GPU with ``CUDA_VISIBLE_DEVICES``).
 
 SIGTERM or SIGINT stop the worker gracefully: the running job's subprocess is stopped and
 the job is handed back without using up an attempt; the next worker resumes it.
+
+When the service's code on disk changes under a running worker (an upgrade), the worker
+claims nothing more, hands back a finished job before promoting it (its outputs stay in the
+job's folder, so the new code resumes or promotes them), and raises :class:`CodeChanged`;
+``request3d worker`` then restarts itself with the new code (``backend.jobs.code_stamp``).
 """
 
 from __future__ import annotations
@@ -24,11 +29,16 @@ from sqlalchemy.exc import SQLAlchemyError
 from backend.core.config import Settings
 from backend.core.db import make_engine, make_sessionmaker, transaction
 from backend.jobs import queue
+from backend.jobs.code_stamp import code_stamp, package_roots
 from backend.jobs.kinds import load_kinds
 from backend.jobs.runner import JobRunner, Outcome
 from models.allocator import allocator_env
 
 log = logging.getLogger("request3d.worker")
+
+
+class CodeChanged(Exception):
+    """The code on disk is not the code this worker runs: restart the worker."""
 
 
 def make_worker_id() -> str:
@@ -66,7 +76,8 @@ def run_worker(
     """Claim and run jobs until stopped (or, with ``once``, at most one job).
 
     ``kinds`` limits the worker to those job kinds (e.g. keep CPU-only machines off
-    training). Returns the outcomes of the jobs it ran.
+    training). Returns the outcomes of the jobs it ran. Raises :class:`CodeChanged` when
+    the service's code on disk changes (``backend.jobs.code_stamp``).
     """
     allocator_env()  # a bad REQUEST3D_ALLOCATOR fails here, not at the first job's start
     stop = stop or threading.Event()
@@ -83,6 +94,12 @@ def run_worker(
     engine = make_engine(settings.resolved_database_url)
     sessions = make_sessionmaker(engine)
     worker_id = make_worker_id()
+    roots = package_roots(settings.extra_job_kinds)
+    stamp = code_stamp(roots)
+
+    def code_changed() -> bool:
+        return code_stamp(roots) != stamp
+
     outcomes: list[Outcome] = []
     log.info(
         "worker %s started (database %s, jobs in %s)",
@@ -92,6 +109,8 @@ def run_worker(
     )
     try:
         while not stop.is_set():
+            if code_changed():
+                raise CodeChanged(f"worker {worker_id}: the code on disk changed; restarting")
             try:
                 with transaction(sessions) as session:
                     lease = queue.claim(
@@ -110,7 +129,13 @@ def run_worker(
                 stop.wait(settings.job_poll_seconds)
                 continue
             log.info("worker %s claimed job %s attempt %s", worker_id, lease.job_id, lease.attempt)
-            outcomes.append(JobRunner(settings, sessions, lease, stop=stop).run())
+            runner = JobRunner(settings, sessions, lease, stop=stop, code_changed=code_changed)
+            outcomes.append(runner.run())
+            if runner.handed_back_for_new_code:
+                raise CodeChanged(
+                    f"worker {worker_id}: the code on disk changed while job {lease.job_id} ran; "
+                    "handed it back unpromoted; restarting"
+                )
             if once:
                 break
     finally:

@@ -29,6 +29,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -157,6 +158,9 @@ class JobRunner:
     lease: queue.Lease
     stop: threading.Event = field(default_factory=threading.Event)
     gpus: int | None = None
+    code_changed: Callable[[], bool] | None = None
+    """Asked when the subprocess has exited: True hands the job back unpromoted (the code on
+    disk is no longer the code this process promotes with; ``backend.worker``)."""
 
     def __post_init__(self) -> None:
         self.kind = get_kind(self.lease.kind)
@@ -171,6 +175,7 @@ class JobRunner:
         self.log_chars = 0  # characters of this attempt's output written to the database
         self.log_cut = False  # the database log reached job_log_max_chars
         self.process: subprocess.Popen[bytes] | None = None
+        self.handed_back_for_new_code = False
 
     # -- the subprocess ---------------------------------------------------------------
 
@@ -338,6 +343,13 @@ class JobRunner:
     # -- endings ----------------------------------------------------------------------
 
     def _finish(self, returncode: int) -> Outcome:
+        if self.code_changed is not None and self.code_changed():
+            log.warning(
+                "job %s: the code on disk changed while it ran; handing it back unpromoted",
+                self.lease.job_id,
+            )
+            self.handed_back_for_new_code = True
+            return self._release()
         result_path = self.attempt_folder / RESULT_FILE
         if returncode != 0 or not result_path.exists():
             tail = "\n".join(self.log_tail[-LOG_TAIL_ON_ERROR:])

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -47,7 +48,7 @@ def workers(database_url: str, tmp_path: Path) -> Iterator[Callable[..., subproc
     """Start `request3d worker` processes; all are stopped at the end of the test."""
     started: list[subprocess.Popen] = []
 
-    def start(name: str = "w", **settings: str) -> subprocess.Popen:
+    def start(name: str = "w", path_first: Path | None = None, **settings: str) -> subprocess.Popen:
         env = {
             **os.environ,
             "REQUEST3D_DATABASE_URL": database_url,
@@ -61,7 +62,9 @@ def workers(database_url: str, tmp_path: Path) -> Iterator[Callable[..., subproc
             "REQUEST3D_JOB_RETRY_DELAY_SECONDS": "0",
             "REQUEST3D_JOB_CANCEL_GRACE_SECONDS": "0.5",
             "REQUEST3D_LOG_LEVEL": "info",
-            "PYTHONPATH": os.pathsep.join([str(HERE), str(REPO)]),
+            "PYTHONPATH": os.pathsep.join(
+                [*([str(path_first)] if path_first else []), str(HERE), str(REPO)]
+            ),
         }
         env.update({f"REQUEST3D_{k.upper()}": v for k, v in settings.items()})
         log = (tmp_path / f"worker-{name}-{len(started)}.log").open("w")
@@ -272,6 +275,58 @@ def test_stopped_worker_hands_its_job_back_without_using_an_attempt(
     job = _wait_status(sessions, job_id, "succeeded", "failed")
     assert job.status == JobStatus.succeeded and job.attempts == 1
     assert job.result["resumed_from"] >= 3
+
+
+def test_code_changed_under_a_worker_hands_the_job_back_and_restarts_it(
+    sessions: sessionmaker[Session], workers, tmp_path: Path
+) -> None:
+    # An upgrade under a running worker: the job's subprocess runs the new code, the worker
+    # would promote with the old. Here the "upgrade" touches the job kind's own module (a
+    # copy, so the checkout is left alone).
+    plugins = tmp_path / "plugins"
+    plugins.mkdir()
+    kind_file = plugins / "jobkinds_testing.py"
+    shutil.copy(HERE / "jobkinds_testing.py", kind_file)
+    job_id = _enqueue(sessions, steps=20, step_seconds=0.05)
+    worker = workers("w", path_first=plugins)
+    _wait(lambda: _job(sessions, job_id).step >= 3, 30, "progress")
+    later = kind_file.stat().st_mtime_ns + 5_000_000_000
+    os.utime(kind_file, ns=(later, later))
+    job = _wait_status(sessions, job_id, "succeeded", "failed")
+    assert job.status == JobStatus.succeeded
+    assert job.attempts == 1  # the hand-back used no attempt
+    runs = _runs(tmp_path, job_id)
+    # first run: counted to the end, not promoted; second, after the restart: resumed at the
+    # end and promoted
+    assert [(r["attempt"], r["start"]) for r in runs if "start" in r] == [(1, 0), (1, 20)]
+    assert job.result["resumed_from"] == 20
+    with sessions() as s:
+        assert (
+            len(s.scalars(select(AuditEntry).where(AuditEntry.action == "test.promote")).all()) == 1
+        )
+    assert worker.poll() is None  # the same process, restarted in place (same PID)
+    log = (tmp_path / "worker-w-0.log").read_text()
+    assert "code on disk changed while it ran; handing it back unpromoted" in log
+    assert log.count("started (database") == 2
+
+
+def test_code_stamp_follows_python_files_only(tmp_path: Path) -> None:
+    from backend.jobs.code_stamp import code_stamp
+
+    (tmp_path / "pkg").mkdir()
+    module = tmp_path / "pkg" / "a.py"
+    module.write_text("x = 1\n")
+    (tmp_path / "README.md").write_text("docs")
+    first = code_stamp([tmp_path])
+    assert code_stamp([tmp_path]) == first
+    (tmp_path / "README.md").write_text("other docs")
+    assert code_stamp([tmp_path]) == first
+    module.write_text("x = 22\n")
+    edited = code_stamp([tmp_path])
+    assert edited != first
+    (tmp_path / "pkg" / "b.py").write_text("")
+    assert code_stamp([tmp_path]) != edited
+    assert code_stamp([module]) != code_stamp([tmp_path])  # a file root is that file alone
 
 
 def test_multi_gpu_worker_launches_training_under_torchrun() -> None:
