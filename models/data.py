@@ -35,7 +35,6 @@ from collections import OrderedDict
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -151,13 +150,18 @@ class TrajectorySource:
 
     @classmethod
     def from_dir(
-        cls, directory: str | Path, pattern: str = "*.npz", **kwargs: Any
+        cls,
+        directory: str | Path,
+        pattern: str = "*.npz",
+        *,
+        cache: bool | int = True,
+        cache_bytes: int | None = DEFAULT_CACHE_BYTES,
     ) -> TrajectorySource:
-        """All trajectory files in a directory, sorted by name (``kwargs``: the cache's)."""
+        """All trajectory files in a directory, sorted by name (cache as in ``__init__``)."""
         paths = sorted(Path(directory).glob(pattern))
         if not paths:
             raise FileNotFoundError(f"no {pattern} trajectory files in {directory}")
-        return cls(paths, **kwargs)
+        return cls(paths, cache=cache, cache_bytes=cache_bytes)
 
     @classmethod
     def from_arrays(cls, items: Sequence[tuple[np.ndarray, np.ndarray]]) -> TrajectorySource:

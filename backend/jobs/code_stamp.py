@@ -16,6 +16,8 @@ The stamp is the paths, sizes and modification times of the ``.py`` files of the
 from __future__ import annotations
 
 import hashlib
+import importlib
+import sys
 from collections.abc import Iterable
 from pathlib import Path
 
@@ -25,9 +27,6 @@ PACKAGES = ("backend", "models", "sim")
 def package_roots(extra_modules: Iterable[str] = ()) -> list[Path]:
     """The folders of the service's own packages, and the files (or package folders) of
     ``extra_modules`` (imported ones only)."""
-    import importlib
-    import sys
-
     roots = [Path(importlib.import_module(name).__file__).parent for name in PACKAGES]
     for name in extra_modules:
         module = sys.modules.get(name)

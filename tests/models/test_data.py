@@ -137,9 +137,13 @@ def test_cache_holds_at_most_its_byte_budget(traj_dir):
     np.testing.assert_array_equal(small[1].frames, src[1].frames)
     assert small.cached_bytes <= 2 * one
     # a split keeps the budget and shares what is loaded
+    loaded = set(small._cache)
     train, test = small.split(0.34, seed=0)
     assert train._cache_bytes_max == test._cache_bytes_max == 2 * one
     assert train.cached_bytes <= 2 * one and test.cached_bytes <= 2 * one
+    # each loaded trajectory went to the subset that holds it, without reading its file again
+    shared = {train.ids[j] for j in train._cache} | {test.ids[j] for j in test._cache}
+    assert shared == {small.ids[i] for i in loaded}
 
 
 def test_cache_smaller_than_one_trajectory_keeps_nothing(traj_dir):
