@@ -22,6 +22,7 @@ from backend.core.db import WalCheckpointer, is_sqlite, make_engine, make_sessio
 from backend.core.errors import error_response, install_error_handlers
 from backend.core.security import LoginRateLimiter
 from backend.group_commit import SketchGroupCommit
+from backend.jobs.code_stamp import CodeWatch, package_roots
 
 log = logging.getLogger("request3d")
 
@@ -147,6 +148,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.signing_key = settings.signing_key()
     app.state.principals = PrincipalCache(settings.auth_cache_seconds)
     app.state.sketch_writer = SketchGroupCommit(app.state.sessionmaker)
+    # Stamped once here; /healthz and the dashboard say when the code on disk has changed
+    # since (the worker restarts itself then; this process needs a restart).
+    app.state.code_watch = CodeWatch(package_roots(settings.extra_job_kinds), min_interval_s=2.0)
     app.state.login_limiter = LoginRateLimiter(
         app.state.sessionmaker,
         per_user=settings.login_failures_per_user,

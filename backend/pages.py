@@ -158,6 +158,10 @@ def render(
             "page_data": {"user": user, **(data or {})},
             "admin_sections": ADMIN_SECTIONS,
             "can_manage_users": who is not None and who.can(P.users_manage),
+            # Operators see when this server runs older code than is on disk.
+            "code_changed": (
+                who is not None and who.can(P.dashboard) and request.app.state.code_watch.changed()
+            ),
             **context,
         },
     )

@@ -29,7 +29,7 @@ from sqlalchemy.exc import SQLAlchemyError
 from backend.core.config import Settings
 from backend.core.db import make_engine, make_sessionmaker, transaction
 from backend.jobs import queue
-from backend.jobs.code_stamp import code_stamp, package_roots
+from backend.jobs.code_stamp import CodeWatch, package_roots
 from backend.jobs.kinds import load_kinds
 from backend.jobs.runner import JobRunner, Outcome
 from models.allocator import allocator_env
@@ -94,12 +94,7 @@ def run_worker(
     engine = make_engine(settings.resolved_database_url)
     sessions = make_sessionmaker(engine)
     worker_id = make_worker_id()
-    roots = package_roots(settings.extra_job_kinds)
-    stamp = code_stamp(roots)
-
-    def code_changed() -> bool:
-        return code_stamp(roots) != stamp
-
+    code_changed = CodeWatch(package_roots(settings.extra_job_kinds)).changed
     outcomes: list[Outcome] = []
     log.info(
         "worker %s started (database %s, jobs in %s)",

@@ -1,6 +1,9 @@
-"""The one error shape (pinned), request limits, unknown fields, the append-only audit log."""
+"""The one error shape (pinned), request limits, unknown fields, the append-only audit log,
+and what /healthz and the dashboard say about the code they run."""
 
 from __future__ import annotations
+
+from pathlib import Path
 
 import fastapi
 import fastapi.routing
@@ -201,3 +204,25 @@ def test_an_empty_episode_can_be_stored(sqlite_api: Api) -> None:
             frames_artifact=api.store.put_frames(api.frames(2)),
             incomplete=False,
         )
+
+
+def test_healthz_and_dashboard_say_when_the_code_on_disk_changed(
+    sqlite_api: Api, tmp_path: Path
+) -> None:
+    from backend.jobs.code_stamp import CodeWatch
+
+    olga = sqlite_api.login("olga", "operator")
+    ann = sqlite_api.login("ann", "contractor")
+    assert olga.get("/healthz").json()["code_current"] is True
+    assert "data-code-changed" not in olga.get("/admin").text
+    # The server's own watch, pointed at a folder this test may edit.
+    (tmp_path / "code").mkdir()
+    (tmp_path / "code" / "kind.py").write_text("x = 1\n")
+    sqlite_api.app.state.code_watch = CodeWatch([tmp_path / "code"])
+    (tmp_path / "code" / "kind.py").write_text("x = 2\n")
+    assert olga.get("/healthz").json()["code_current"] is False
+    for page in ("/admin", "/admin/jobs"):
+        assert "restart the server" in olga.get(page).text, page
+    admin = sqlite_api.login("ada", "admin")
+    assert "restart the server" in admin.get("/admin/users").text
+    assert "data-code-changed" not in ann.get("/").text  # contractors are not told

@@ -329,6 +329,23 @@ def test_code_stamp_follows_python_files_only(tmp_path: Path) -> None:
     assert code_stamp([module]) != code_stamp([tmp_path])  # a file root is that file alone
 
 
+def test_code_watch_rechecks_at_most_every_interval_and_stays_changed(tmp_path: Path) -> None:
+    from backend.jobs.code_stamp import CodeWatch, package_roots
+
+    module = tmp_path / "a.py"
+    module.write_text("x = 1\n")
+    watch = CodeWatch([tmp_path], min_interval_s=3600)
+    eager = CodeWatch([tmp_path])
+    module.write_text("x = 22\n")
+    assert not watch.changed()  # not looked again within the hour
+    assert eager.changed()
+    module.write_text("x = 1\n")  # same size; the modification time still differs
+    assert eager.changed()  # once changed, changed until restart
+    # Extra job kind modules are found without importing them; unknown ones are left out.
+    roots = package_roots(["tests.backend.jobkinds_testing", "no_such_module.kinds"])
+    assert [r.name for r in roots] == ["backend", "models", "sim", "jobkinds_testing.py"]
+
+
 def test_multi_gpu_worker_launches_training_under_torchrun() -> None:
     lease = queue.Lease(
         job_id=7, kind="train_dynamics", config={}, attempt=2, token="t", worker_id="w"

@@ -1,7 +1,7 @@
 """Liveness and readiness."""
 
 from fastapi import APIRouter, Depends, Request
-from pydantic import BaseModel
+from pydantic import BaseModel, Field
 from sqlalchemy import text
 
 from backend import __version__
@@ -17,6 +17,11 @@ class Health(BaseModel):
     status: str
     version: str
     database: str
+    code_current: bool = Field(
+        description="False when the service's Python code on disk changed after this server "
+        "started: the job workers restart themselves then, this server needs a restart to "
+        "validate job launches with the new code."
+    )
 
 
 @router.get("/healthz", response_model=Health, dependencies=[Depends(require(Permission.public))])
@@ -25,4 +30,9 @@ def healthz(request: Request) -> Health:
     engine = request.app.state.engine
     with engine.connect() as conn:
         conn.execute(text("SELECT 1"))
-    return Health(status="ok", version=__version__, database=engine.dialect.name)
+    return Health(
+        status="ok",
+        version=__version__,
+        database=engine.dialect.name,
+        code_current=not request.app.state.code_watch.changed(),
+    )
