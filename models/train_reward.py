@@ -167,8 +167,6 @@ def _train_member(
     )
     np_rng = np.random.default_rng([seed, runtime.rank])
     seed_everything(seed + 1_000_003 * runtime.rank)  # dropout masks differ per rank
-    if not 0.0 <= config.ema_decay < 1.0:
-        raise ValueError(f"ema_decay must be in [0, 1), got {config.ema_decay}")
     ema = WeightAverage(model, config.ema_decay) if config.ema_decay else None
     step = 0
     loaded = load_train_state(out_dir, runtime) if resume else None
@@ -272,6 +270,8 @@ def train(
     ``ensemble.json``. Without ``test``, ``train`` is split within groups by
     ``config.test_fraction``. Returns the mean over members of each final metric, plus
     ``members`` (each member's metrics)."""
+    if not 0.0 <= config.ema_decay < 1.0:  # before anything is set up or written
+        raise ValueError(f"ema_decay must be in [0, 1), got {config.ema_decay}")
     out_dir = Path(out_dir)
     if test is None and config.test_fraction > 0:
         train, test = train.split(config.test_fraction, config.seed)

@@ -144,7 +144,7 @@ def test_weight_average_is_what_is_evaluated_saved_and_resumed(tmp_path, sketche
 
 
 def test_weight_average_decay_must_be_below_one(tmp_path, sketches):
+    out = tmp_path / "run"
     with pytest.raises(ValueError, match="ema_decay"):
-        train_reward.train(
-            tiny_config(ema_decay=1.0, num_seeds=1), train=sketches, out_dir=tmp_path
-        )
+        train_reward.train(tiny_config(ema_decay=1.0, num_seeds=1), train=sketches, out_dir=out)
+    assert not out.exists()  # nothing written

@@ -159,7 +159,12 @@ def _script(name: str, *args: str, env: dict[str, str] | None = None) -> str:
 def _check_clip_start_coverage(service: Path, synthesis_job: int) -> None:
     clips = 6
     out = _script(
-        "clip-start-coverage", str(service), str(synthesis_job), "5", "40", env={"CLIPS": "6"}
+        "clip-start-coverage",
+        str(service),
+        str(synthesis_job),
+        "5",
+        "40",
+        env={"CLIPS": str(clips)},
     )
     pattern = re.compile(
         r"prefix 1\.\.(\d+): timesteps apple (\d+), hazard (\d+), neither (\d+); "
