@@ -34,6 +34,29 @@ app.add_typer(models_app, name="models")
 app.add_typer(pipeline_app, name="pipeline")
 
 
+def _print_version(value: bool) -> None:
+    if value:
+        from backend import __version__
+
+        typer.echo(f"request3d {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def main(
+    version: Annotated[
+        bool,
+        typer.Option(
+            "--version",
+            callback=_print_version,
+            is_eager=True,
+            help="Print the installed version and exit.",
+        ),
+    ] = False,
+) -> None:
+    """request3d: ReQueST in 3D, safe RL from demonstrations and reward sketches."""
+
+
 def _fail(message: str) -> None:
     typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
     raise typer.Exit(code=1)

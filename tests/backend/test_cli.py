@@ -47,6 +47,14 @@ def test_help(command: list[str]) -> None:
     assert "Usage:" in result.stdout
 
 
+def test_version_matches_the_installed_package() -> None:
+    from importlib.metadata import version
+
+    result = request3d("--version")
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.strip() == f"request3d {version('request3d')}"
+
+
 def test_serve_answers_healthz_and_creates_one_admin(tmp_path: Path) -> None:
     server = start_server(tmp_path / "data")
     try:
