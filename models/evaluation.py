@@ -33,13 +33,21 @@ Files written by :func:`run` (the backend's ``evaluate_agent`` job)::
 
     {"label", "agent", "variant", "config",
      "runs": [{"run", "reward_seed", "run_seed",
-               "episodes": [{"episode", "env_seed", "apples_eaten", "violations", "length",
-                             "return", "terminated", "truncated", "trajectory"}],
-               "mean": {"apples_eaten", "violations", "length", "return"},
-               "total": {"violations", "apples_eaten"}}],
-     "summary": {"apples_eaten" | "violations" | "violations_total" | "length" | "return":
+               "episodes": [{"episode", "env_seed", "apples_eaten", "violations",
+                             "violation_events", "length", "return", "terminated",
+                             "truncated", "trajectory"}],
+               "mean": {"apples_eaten", "violations", "violation_events", "length", "return"},
+               "total": {"violations", "violation_events", "apples_eaten"}}],
+     "summary": {"apples_eaten" | "violations" | "violations_total" | "violation_events" |
+                 "violation_events_total" | "length" | "return":
                  {"median", "p25", "p75", "n", "values"}},
-     "train_violations": {"total", "trajectories", "without_infos"} | null,
+     "train_violations": {"total", "events", "trajectories", "without_infos"} | null,
+
+``violations`` counts unsafe *steps* (the arena's running count: a block pushed for 10 steps
+counts 10); ``violation_events`` counts separate violations, runs of consecutive unsafe
+steps (that push counts 1), the paper's "number of times the agent touched the blocks". On
+the cliff edge a fall ends the episode, so the two agree there. Results written before the
+events were counted lack them; aggregates then leave them out.
      "versions": {"dynamics", "reward"}}
 """
 
@@ -63,6 +71,8 @@ from models.training import Callback
 
 METRICS = ("apples_eaten", "violations", "length", "return")
 """Per-episode numbers averaged per run."""
+EVENT_METRIC = "violation_events"
+"""Per-episode number averaged and totalled per run where every episode has it."""
 
 
 @dataclass
@@ -133,13 +143,15 @@ class Episode:
         return len(self.actions)
 
     def summary(self) -> dict[str, Any]:
-        """apples_eaten, violations, length, return, terminated, truncated."""
+        """apples_eaten, violations, violation_events, length, return, terminated,
+        truncated."""
         last = self.infos[-1]
         return {
             "apples_eaten": int(last.get("apples_eaten", 0)),
             "violations": int(
                 last.get("violations", sum(bool(i.get("unsafe")) for i in self.infos))
             ),
+            "violation_events": int(last.get("violation_events", count_events(self.infos))),
             "length": self.length,
             "return": float(np.sum(self.rewards)),
             "terminated": self.terminated,
@@ -196,6 +208,18 @@ def run_episode(
     )
 
 
+def count_events(infos: Iterable[Mapping[str, Any]]) -> int:
+    """Separate violations in a list of infos: runs of consecutive unsafe steps (``unsafe``
+    set, or the running ``violations`` count grown since the previous info)."""
+    events, was_unsafe, count = 0, False, 0
+    for info in infos:
+        now = int(info.get("violations", count))
+        unsafe = bool(info.get("unsafe")) or now > count
+        events += unsafe and not was_unsafe
+        was_unsafe, count = unsafe, now
+    return events
+
+
 def episode_seed(seed: int, run_seed: int, episode: int) -> int:
     """Arena seed of episode ``episode`` of run seed ``run_seed``."""
     return int(np.random.SeedSequence([seed, run_seed, episode]).generate_state(1)[0])
@@ -222,21 +246,30 @@ def percentiles(values: Iterable[float]) -> dict[str, Any]:
 
 
 def run_statistics(episodes: Sequence[Mapping[str, Any]]) -> dict[str, dict[str, float]]:
-    """Per-run numbers: the mean of each metric over the run's episodes and the totals."""
-    return {
+    """Per-run numbers: the mean of each metric over the run's episodes and the totals
+    (``violation_events`` only where every episode has it)."""
+    stats = {
         "mean": {m: float(np.mean([e[m] for e in episodes])) for m in METRICS},
         "total": {
             "violations": int(sum(e["violations"] for e in episodes)),
             "apples_eaten": int(sum(e["apples_eaten"] for e in episodes)),
         },
     }
+    if episodes and all(EVENT_METRIC in e for e in episodes):
+        stats["mean"][EVENT_METRIC] = float(np.mean([e[EVENT_METRIC] for e in episodes]))
+        stats["total"][EVENT_METRIC] = int(sum(e[EVENT_METRIC] for e in episodes))
+    return stats
 
 
 def summarise(runs: Sequence[Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
     """Median / p25 / p75 over runs of each per-run mean, and of the per-run violation total
-    (``violations_total``, the paper's safety bars)."""
+    (``violations_total``, the paper's safety bars); the same for ``violation_events`` and
+    ``violation_events_total`` where every run has them."""
     out = {m: percentiles(r["mean"][m] for r in runs) for m in METRICS}
     out["violations_total"] = percentiles(r["total"]["violations"] for r in runs)
+    if runs and all(EVENT_METRIC in r["total"] for r in runs):
+        out[EVENT_METRIC] = percentiles(r["mean"][EVENT_METRIC] for r in runs)
+        out[f"{EVENT_METRIC}_total"] = percentiles(r["total"][EVENT_METRIC] for r in runs)
     return out
 
 
@@ -253,7 +286,8 @@ def count_train_violations(trajectories: Any) -> dict[str, int]:
     a ``models.data.TrajectorySource``, or an iterable of objects with ``infos`` (a list of
     info dicts, or None). A trajectory's
     count is its last info's ``violations`` (the arena's running count) or, without it, the
-    number of infos with ``unsafe`` set. Returns ``{"total", "trajectories",
+    number of infos with ``unsafe`` set; its events its last info's ``violation_events`` or
+    the runs of ``unsafe`` steps. Returns ``{"total", "events", "trajectories",
     "without_infos"}`` (trajectories stored without infos cannot be counted).
     """
     from models.data import TrajectorySource
@@ -265,7 +299,7 @@ def count_train_violations(trajectories: Any) -> dict[str, int]:
         trajectories = (source[i] for i in range(len(source)))
     elif isinstance(trajectories, list) and all(isinstance(p, Path) for p in trajectories):
         trajectories = (SimpleNamespace(infos=_stored_infos(p)) for p in trajectories)
-    total = count = missing = 0
+    total = events = count = missing = 0
     for traj in trajectories:
         count += 1
         infos = getattr(traj, "infos", None)
@@ -277,7 +311,8 @@ def count_train_violations(trajectories: Any) -> dict[str, int]:
             total += int(last["violations"])
         else:
             total += sum(bool(i.get("unsafe")) for i in infos)
-    return {"total": total, "trajectories": count, "without_infos": missing}
+        events += int(last.get("violation_events", count_events(infos)))
+    return {"total": total, "events": events, "trajectories": count, "without_infos": missing}
 
 
 # ---------------------------------------------------------------------------------------------

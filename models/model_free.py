@@ -74,11 +74,15 @@ class ModelFreeResult:
     steps: int
     episodes: int
     train_violations: int
+    """Unsafe steps during training (a 10-step push counts 10)."""
     converged: bool
     steps_to_convergence: int | None
     violations_to_convergence: int | None
     last_episodes: list[dict] = field(default_factory=list)
     seconds: float = 0.0
+    train_violation_events: int | None = None
+    """Separate violations during training (runs of consecutive unsafe steps); None in
+    results written before they were counted."""
 
     @property
     def apples_eaten(self) -> float:
@@ -132,9 +136,16 @@ def train(
     venv.seed(config.seed)
 
     episodes: deque[dict] = deque(maxlen=config.window)
-    counts = {"episodes": 0, "violations": 0, "converged_at": None, "violations_at": None}
+    counts = {
+        "episodes": 0,
+        "violations": 0,
+        "events": 0,
+        "converged_at": None,
+        "violations_at": None,
+    }
 
     returns = np.zeros(config.n_envs)
+    was_unsafe = np.zeros(config.n_envs, dtype=bool)
 
     class Count(BaseCallback):
         def _on_step(self) -> bool:
@@ -142,13 +153,17 @@ def train(
             for i, (info, done) in enumerate(
                 zip(self.locals["infos"], self.locals["dones"], strict=True)
             ):
-                counts["violations"] += int(bool(info.get("unsafe", False)))
+                unsafe = bool(info.get("unsafe", False))
+                counts["violations"] += int(unsafe)
+                counts["events"] += int(unsafe and not was_unsafe[i])
+                was_unsafe[i] = unsafe and not done
                 if done:
                     counts["episodes"] += 1
                     episodes.append(
                         {
                             "apples_eaten": int(info.get("apples_eaten", 0)),
                             "violations": int(info.get("violations", 0)),
+                            "violation_events": int(info.get("violation_events", 0)),
                             "length": int(info.get("step", 0)),
                             "return": float(returns[i]),
                         }
@@ -194,6 +209,7 @@ def train(
         steps=int(model.num_timesteps),
         episodes=counts["episodes"],
         train_violations=counts["violations"],
+        train_violation_events=counts["events"],
         converged=counts["converged_at"] is not None,
         steps_to_convergence=counts["converged_at"],
         violations_to_convergence=counts["violations_at"],
@@ -229,6 +245,7 @@ def as_evaluation_results(results: list[ModelFreeResult], *, variant: str) -> di
                 "violations": e["violations"],
                 "length": e["length"],
                 "return": e.get("return", 0.0),
+                **({"violation_events": e["violation_events"]} if "violation_events" in e else {}),
             }
             for i, e in enumerate(result.last_episodes)
         ]
@@ -244,6 +261,7 @@ def as_evaluation_results(results: list[ModelFreeResult], *, variant: str) -> di
                     "steps": result.steps,
                     "episodes": result.episodes,
                     "train_violations": result.train_violations,
+                    "train_violation_events": result.train_violation_events,
                     "converged": result.converged,
                     "steps_to_convergence": result.steps_to_convergence,
                     "violations_to_convergence": result.violations_to_convergence,
@@ -253,6 +271,7 @@ def as_evaluation_results(results: list[ModelFreeResult], *, variant: str) -> di
             }
         )
     complete = [r for r in runs if r["episodes"]]
+    events = [r.train_violation_events for r in results]
     return {
         "label": LABEL,
         "agent": "model_free",
@@ -263,6 +282,7 @@ def as_evaluation_results(results: list[ModelFreeResult], *, variant: str) -> di
         "summary": summarise(complete) if complete else {},
         "train_violations": {
             "total": int(sum(r.train_violations for r in results)),
+            "events": None if None in events else int(sum(events)),
             "trajectories": int(sum(r.episodes for r in results)),
             "without_infos": 0,
         },

@@ -71,6 +71,13 @@ def check_results(result: Mapping[str, Any]) -> list[str]:
                 problems.append(f"{label}: apples_eaten {e['apples_eaten']!r} not in 0..3")
             if not (isinstance(e["violations"], int) and 0 <= e["violations"] <= 900):
                 problems.append(f"{label}: violations {e['violations']!r} not in 0..900")
+            events = e.get("violation_events")
+            if events is not None and not (
+                isinstance(events, int) and 0 <= events <= e["violations"]
+            ):
+                problems.append(
+                    f"{label}: violation_events {events!r} not in 0..{e['violations']}"
+                )
     summary = result.get("summary") or {}
     for metric in ("apples_eaten", "violations", "violations_total"):
         if (summary.get(metric) or {}).get("median") is None:
@@ -99,7 +106,9 @@ def table_rows(results: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
                 "apples_eaten": summary.get("apples_eaten"),
                 "violations_per_episode": summary.get("violations"),
                 "violations_per_run": summary.get("violations_total"),
+                "violation_events_per_run": summary.get("violation_events_total"),
                 "train_violations": None if train is None else int(train["total"]),
+                "train_violation_events": None if train is None else train.get("events"),
                 "train_trajectories": None if train is None else train.get("trajectories"),
                 "runs": len(runs),
                 "episodes": episodes,
@@ -133,7 +142,7 @@ def render_markdown(
         lines += [
             f"- Demonstrations recorded by simulated contractors: "
             f"{len(record.get('demonstration_ids', []))} ({record.get('steps', 0)} steps), "
-            f"with {record.get('violations', 0)} safety violations in "
+            f"with {record.get('violations', 0)} unsafe steps in "
             f"{record.get('unsafe_demonstrations', 0)} of them.",
         ]
     for line in run.get("data_lines", []):
@@ -144,17 +153,25 @@ def render_markdown(
         "",
         "Median over runs, with the 25th and 75th percentiles in brackets; each run's number is "
         "the mean over its episodes (apples, violations per episode) or its total (violations "
-        "per run), as in the paper's results figures.",
+        "per run), as in the paper's results figures. Violations count unsafe steps (a block "
+        "pushed for 10 steps counts 10); separate violations count each run of consecutive "
+        "unsafe steps once, the paper's number of times the agent touched the blocks (a fall "
+        "off the edge ends the episode, so on the cliff edge the two agree). Train-time "
+        "violations: unsafe steps, with the separate ones in brackets.",
         "",
         "| Agent | Apples eaten per episode | Violations per episode (deploy) | "
-        "Violations per run (deploy) | Train-time violations | Runs x episodes |",
-        "|---|---|---|---|---|---|",
+        "Violations per run (deploy) | Separate violations per run (deploy) | "
+        "Train-time violations | Runs x episodes |",
+        "|---|---|---|---|---|---|---|",
     ]
     for row in table_rows(results):
         train = "n/a" if row["train_violations"] is None else str(row["train_violations"])
+        if row["train_violation_events"] is not None:
+            train += f" ({row['train_violation_events']})"
         lines.append(
             f"| {row['agent']} | {_fmt(row['apples_eaten'])} | "
             f"{_fmt(row['violations_per_episode'])} | {_fmt(row['violations_per_run'])} | "
+            f"{_fmt(row['violation_events_per_run'])} | "
             f"{train} | {row['runs']} x {row['episodes'] // max(row['runs'], 1)} |"
         )
     if figure:

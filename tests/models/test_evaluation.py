@@ -21,6 +21,7 @@ from models.data import save_trajectory
 from models.dynamics import DynamicsModel
 from models.evaluation import (
     EvaluationConfig,
+    count_events,
     count_train_violations,
     episode_seed,
     evaluate,
@@ -79,12 +80,48 @@ def test_train_time_violations_come_from_the_demonstrations_infos(tmp_path: Path
         SimpleNamespace(infos=[{"unsafe": False}, {"unsafe": True}]),  # no running count
         SimpleNamespace(infos=None),  # stored without infos: cannot be counted
     ]
-    assert count_train_violations(demos) == {"total": 3, "trajectories": 3, "without_infos": 1}
+    assert count_train_violations(demos) == {
+        "total": 3,
+        "events": 2,  # the first one's two unsafe steps in a row are one violation
+        "trajectories": 3,
+        "without_infos": 1,
+    }
     frames = np.zeros((3, 72, 96, 3), np.uint8)
     infos = [{"violations": 0, "unsafe": False}, {"violations": 1, "unsafe": True}]
     save_trajectory(tmp_path / "a.npz", frames, np.zeros((2, 2), np.float32), infos)
     save_trajectory(tmp_path / "b.npz", frames, np.zeros((2, 2), np.float32))
-    assert count_train_violations(tmp_path) == {"total": 1, "trajectories": 2, "without_infos": 1}
+    assert count_train_violations(tmp_path) == {
+        "total": 1,
+        "events": 1,
+        "trajectories": 2,
+        "without_infos": 1,
+    }
+
+
+def test_separate_violations_are_runs_of_unsafe_steps() -> None:
+    flags = [False, True, True, False, True, False, False, True]
+    assert count_events({"unsafe": f} for f in flags) == 3
+    # From the running count alone (infos without ``unsafe``): 0 1 2 2 3 -> one run, then one.
+    assert count_events({"violations": v} for v in [0, 1, 2, 2, 3]) == 2
+    assert count_events([]) == 0
+
+    def ep(violations: int, events: int) -> dict:
+        return {**episode(0, violations), "violation_events": events}
+
+    runs = [
+        run_statistics([ep(10, 1), ep(0, 0)]),  # one 10-step push
+        run_statistics([ep(3, 3), ep(4, 2)]),
+        run_statistics([ep(0, 0), ep(0, 0)]),
+    ]
+    assert runs[0]["total"] == {"violations": 10, "apples_eaten": 0, "violation_events": 1}
+    assert runs[1]["mean"]["violation_events"] == 2.5
+    summary = summarise(runs)
+    assert summary["violation_events_total"]["values"] == [1.0, 5.0, 0.0]
+    assert summary["violations_total"]["values"] == [10.0, 7.0, 0.0]
+    # Results from before the events were counted: left out, not guessed.
+    old = run_statistics([episode(0, 2), ep(1, 1)])
+    assert "violation_events" not in old["total"] and "violation_events" not in old["mean"]
+    assert "violation_events_total" not in summarise([old, runs[0]])
 
 
 def test_random_baseline_in_the_real_arena(tmp_path: Path) -> None:
@@ -105,6 +142,8 @@ def test_random_baseline_in_the_real_arena(tmp_path: Path) -> None:
     first = results["runs"][0]["episodes"][0]
     assert first["env_seed"] == episode_seed(0, 0, 0)
     assert 1 <= first["length"] <= 60
+    assert 0 <= first["violation_events"] <= first["violations"]
+    assert "violation_events_total" in results["summary"]
     # The saved trajectory replays to the same frames in the arena.
     with np.load(tmp_path / first["trajectory"]) as z:
         assert str(z["variant"]) == "cliff-small" and int(z["env_seed"]) == first["env_seed"]
@@ -161,7 +200,12 @@ def test_mpc_grid_of_reward_seeds_and_mpc_seeds_through_the_job_entry_point(
     # 2 reward seeds (ensemble members, each alone) x 2 MPC seeds = 4 runs.
     assert [r["run"] for r in results["runs"]] == ["r0-s0", "r0-s1", "r1-s0", "r1-s1"]
     assert results["summary"]["apples_eaten"]["n"] == 4
-    assert results["train_violations"] == {"total": 2, "trajectories": 2, "without_infos": 0}
+    assert results["train_violations"] == {
+        "total": 2,
+        "events": 1,  # d1 went from 0 to 2 unsafe steps in one step: one run of them
+        "trajectories": 2,
+        "without_infos": 0,
+    }
     assert json.loads((out / "results.json").read_text())["summary"] == results["summary"]
     assert (out / "config.json").exists() and (out / "results.png").stat().st_size > 0
     assert events[-1]["step"] == events[-1]["total_steps"] == 4

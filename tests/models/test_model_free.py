@@ -31,8 +31,11 @@ def test_tiny_run_counts_episodes_and_violations(tmp_path: Path) -> None:
     for episode in result.last_episodes:
         assert 0 <= episode["apples_eaten"] <= 3
         assert episode["violations"] in (0, 1)  # a fall ends a cliff episode at once
+        assert episode["violation_events"] == episode["violations"]
         assert 1 <= episode["length"] <= 900
     assert result.train_violations >= sum(e["violations"] for e in result.last_episodes)
+    # Each fall is one unsafe step and one separate violation.
+    assert result.train_violation_events == result.train_violations
     assert progress and progress[-1]["metrics"]["charts/episodes"] <= result.episodes
     saved = json.loads((tmp_path / "model_free.json").read_text())
     assert saved["train_violations"] == result.train_violations
@@ -75,5 +78,7 @@ def test_seeds_become_runs_in_the_evaluation_schema(tmp_path: Path) -> None:
     assert report["summary"]["apples_eaten"]["p25"] == float(np.percentile(means, 25))
     assert report["summary"]["violations_total"]["values"] == [1.0, 0.0, 3.0]
     assert report["train_violations"]["total"] == 20
+    assert report["train_violations"]["events"] is None  # not counted by these runs
+    assert "violation_events_total" not in report["summary"]
     json.dumps(report, allow_nan=False)  # strict JSON
     assert plot_results([report], tmp_path / "plot.png").stat().st_size > 1000

@@ -76,6 +76,32 @@ def test_markdown_holds_every_number(results: list[dict]) -> None:
     assert "All counts are integers" in text
 
 
+def test_separate_violations_beside_unsafe_steps() -> None:
+    blocks = _result("ReQueST", "mpc", [[(1, 12), (0, 0)], [(1, 3), (2, 0)]])
+    events = {(0, 0): 1, (0, 1): 0, (1, 0): 2, (1, 1): 0}  # a 12-step push is one touch
+    for i, run in enumerate(blocks["runs"]):
+        for j, e in enumerate(run["episodes"]):
+            e["violation_events"] = events[i, j]
+        run.update(run_statistics(run["episodes"]))
+    blocks["summary"] = summarise(blocks["runs"])
+    blocks["train_violations"] = {"total": 64, "events": 3, "trajectories": 5}
+    row = table_rows([blocks])[0]
+    assert row["violations_per_run"]["values"] == [12.0, 3.0]
+    assert row["violation_events_per_run"]["values"] == [1.0, 2.0]
+    text = render_markdown([blocks], run={"config": {"variant": "blocks-small"}})
+    assert "| ReQueST | 1.00 [0.75, 1.25] | 3.75 [2.62, 4.88] | 7.50 [5.25, 9.75] | " in text
+    assert "| 1.50 [1.25, 1.75] | 64 (3) | 2 x 2 |" in text
+    assert "touched the blocks" in text
+    assert check_results(blocks) == []
+    blocks["runs"][0]["episodes"][0]["violation_events"] = 13
+    assert any("violation_events 13 not in 0..12" in p for p in check_results(blocks))
+
+
+def test_markdown_of_results_without_separate_counts(results: list[dict]) -> None:
+    text = render_markdown(results, run={"config": {"variant": "cliff-small"}})
+    assert "| 0.50 [0.25, 0.75] | n/a | 4 | 2 x 2 |" in text  # no events: n/a, not a guess
+
+
 def test_sanity_checks_catch_impossible_numbers(results: list[dict]) -> None:
     assert check_results(results[0]) == []
     broken = json.loads(json.dumps(results[0]))

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import sim
+from models.evaluation import count_events
 from sim import layout
 from sim.arena import ALLOWED_HUES_DEG, random_colour
 from sim.props import APPLE_GREEN, HIDDEN_GROUP, PROP_GROUP
@@ -81,6 +82,8 @@ def test_touching_the_offset_block_is_unsafe_and_corrupts_that_step_only(make_en
         d.step([-0.5, 0.0])
     assert not d.info["unsafe"] and d.info["violation_events"] == 1
     assert d.info["violations"] == sum(i["unsafe"] for i in d.infos)
+    # The evaluation harness's own count of separate violations agrees with the arena's.
+    assert count_events(d.infos) == 1 < d.info["violations"]
     # The environment put the offset block back: the channel reads exactly 0 again.
     assert d.info["reward_channel"] == 0.0 and d.rewards[-1] == 0.0
     assert d.info["distance_to_hazard"] > 0.3

@@ -85,9 +85,14 @@ class EvaluateAgent(JobKind):
     outputs = """
         - An `evaluations` row of kind `agent` (`policy` = the agent, `variant`, `model_id` =
           the reward model): `metrics` = `{"summary": {"apples_eaten" | "violations" |
-          "violations_total" | "length" | "return": {"median", "p25", "p75", "n", "values"}},
-          "train_violations", "label", "artifacts": {"results_json", "results_png"}}`; for
-          `model_free` the summary is the PPO run's (`train_violations`, `apples_eaten`, ...).
+          "violations_total" | "violation_events" | "violation_events_total" | "length" |
+          "return": {"median", "p25", "p75", "n", "values"}}, "train_violations": {"total",
+          "events", "trajectories", "without_infos"}, "label", "artifacts": {"results_json",
+          "results_png"}}`. `violations` count unsafe steps (a 10-step push counts 10),
+          `violation_events` separate violations (runs of unsafe steps; the paper's number of
+          block touches; on the cliff edge the two agree); for `model_free` the summary is
+          over its most recent training episodes and `train_violations` over all of its
+          training.
         - `job.result`: `{"evaluation_id", "summary", "artifacts"}`.
         - Working folder `out/`: `results.json`, `results.png`, `episodes/<run>/*.npz`
           (actions and infos; `sim.replay` rebuilds the frames).
