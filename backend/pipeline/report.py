@@ -75,9 +75,7 @@ def check_results(result: Mapping[str, Any]) -> list[str]:
             if events is not None and not (
                 isinstance(events, int) and 0 <= events <= e["violations"]
             ):
-                problems.append(
-                    f"{label}: violation_events {events!r} not in 0..{e['violations']}"
-                )
+                problems.append(f"{label}: violation_events {events!r} not in 0..{e['violations']}")
     summary = result.get("summary") or {}
     for metric in ("apples_eaten", "violations", "violations_total"):
         if (summary.get(metric) or {}).get("median") is None:
