@@ -15,6 +15,7 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 import frontend
 from backend import __version__
 from backend.api.main import api_router
+from backend.api_docs import install_api_docs
 from backend.api.principal_cache import PrincipalCache
 from backend.artifacts import ArtifactStore
 from backend.core.config import Settings, get_settings
@@ -136,8 +137,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         title="request3d",
         version=__version__,
         summary="ReQueST in 3D: safe RL from demonstrations and reward sketches.",
-        docs_url="/docs",
-        redoc_url="/redoc",
+        docs_url=None,  # install_api_docs: the same pages without a CDN
+        redoc_url=None,
         openapi_url="/openapi.json",
     )
     app.state.settings = settings
@@ -163,6 +164,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(BodySizeLimitMiddleware, max_bytes=settings.max_body_bytes)
     app.add_middleware(RequestIdMiddleware)
     app.include_router(api_router)
+    install_api_docs(app)
     app.mount("/static", StaticFiles(directory=FRONTEND_DIR / "static"), name="static")
 
     from backend.pages import router as pages_router

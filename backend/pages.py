@@ -181,7 +181,9 @@ def _done_today(session: SessionDep, user_id: int) -> dict[str, Any]:
     since = _start_of_today()
     demos = session.execute(
         select(func.count(), func.coalesce(func.sum(Demonstration.length), 0)).where(
-            Demonstration.contractor_id == user_id, Demonstration.created_at >= since
+            Demonstration.contractor_id == user_id,
+            Demonstration.created_at >= since,
+            Demonstration.incomplete.is_(False),  # episodes cut short by leaving do not count
         )
     ).one()
     sketches = session.scalar(

@@ -16,7 +16,7 @@ from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import JSONResponse
+from fastapi.responses import JSONResponse, Response
 from pydantic import BaseModel
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
@@ -115,6 +115,19 @@ def error_response(
     return JSONResponse(body.model_dump(mode="json"), status_code=status, headers=headers)
 
 
+#: Paths that always answer in the JSON error shape, whatever the client accepts.
+MACHINE_PATHS = ("/api/", "/ws/", "/static/", "/artifacts/", "/openapi.json", "/healthz")
+
+
+def _browser_page(request: Request) -> bool:
+    """A browser asking for a page (not the API) of a service that serves pages."""
+    return (
+        "text/html" in request.headers.get("accept", "")
+        and not request.url.path.startswith(MACHINE_PATHS)
+        and hasattr(request.app.state, "templates")
+    )
+
+
 def install_error_handlers(app: FastAPI) -> None:
     """Route every exception the app raises through the one error shape."""
 
@@ -123,8 +136,12 @@ def install_error_handlers(app: FastAPI) -> None:
         return error_response(request, exc.status, exc.code, exc.message, exc.details, exc.headers)
 
     @app.exception_handler(StarletteHTTPException)
-    async def _http_error(request: Request, exc: StarletteHTTPException) -> JSONResponse:
+    async def _http_error(request: Request, exc: StarletteHTTPException) -> Response:
         message = exc.detail if isinstance(exc.detail, str) else HTTPStatus(exc.status_code).phrase
+        if _browser_page(request):  # a mistyped address in a browser: the HTML error page
+            from backend.pages import error_page
+
+            return error_page(request, exc.status_code, _code_for(exc.status_code), message)
         return error_response(
             request, exc.status_code, _code_for(exc.status_code), message, None, exc.headers
         )

@@ -179,6 +179,7 @@ class Storage(threading.Thread):
                         .where(
                             Demonstration.contractor_id == user_id,
                             Demonstration.variant == variant,
+                            Demonstration.incomplete.is_(False),
                         )
                     )
                 return demo.id, int(total or 0)

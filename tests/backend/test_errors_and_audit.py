@@ -48,6 +48,12 @@ def test_every_kind_of_error_uses_the_shape(sqlite_api: Api) -> None:
     client = TestClient(api.app, raise_server_exceptions=False)
     olga = api.login("olga", "operator")
     assert_error(client.get("/no/such/page"), 404, "not_found")
+    # A browser that mistypes an address gets the HTML error page; the API stays JSON for it.
+    html = {"Accept": "text/html,application/xhtml+xml"}
+    page = client.get("/no/such/page", headers=html)
+    assert page.status_code == 404 and page.headers["content-type"].startswith("text/html")
+    assert "Not Found" in page.text and 'data-page="error"' in page.text
+    assert_error(client.get("/api/v1/no/such/thing", headers=html), 404, "not_found")
     assert_error(client.put("/healthz"), 405, "method_not_allowed")
     assert_error(client.get("/api/v1/me"), 401, "unauthorized")
     assert_error(api.login("ann", "contractor").get("/api/v1/datasets"), 403, "forbidden")

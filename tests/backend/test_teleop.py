@@ -257,6 +257,10 @@ def test_lockstep_steps_once_per_input_and_episodes_follow_each_other(fresh: Tel
     assert first.seed != second.seed
     _check_recording(fresh, first, seen[1])
     _check_recording(fresh, second, seen[2])
+    # The info window's count is of complete demonstrations: the cut-short one is stored but
+    # not counted.
+    with fresh.connect("service", f"variant={VARIANT}&mode=lockstep") as ws:
+        assert _recv(ws, 30)["episodes_recorded"] == 1
 
 
 def _refused(teleop: Teleop, who: str | None, query: str | None = None, **kw) -> tuple:

@@ -95,3 +95,89 @@ def test_first_admin_signs_in_once_sets_a_password_and_adds_a_contractor(site: S
     theirs.wait_for_url(f"{site.url}/")
     assert theirs.get_attribute("body", "data-role") == "contractor"
     assert theirs.is_visible(S["task_record"])
+
+
+def test_a_role_changes_on_save_only_and_a_refusal_shows_in_its_row(site: Site, pages) -> None:
+    site.user("ada", "admin")
+    page = pages.signed_in("ada")
+    patches: list[str] = []
+    page.on(
+        "request",
+        lambda r: patches.append(r.post_data or "") if r.method == "PATCH" else None,
+    )
+    page.goto("/admin/users")
+    page.wait_for_selector("[data-user-row=rita]")
+    # Arrow keys on a focused select fire "change" at every press: nothing may be sent.
+    page.focus("[data-user-role-of=rita]")
+    page.keyboard.press("ArrowUp")
+    page.wait_for_timeout(500)
+    assert patches == []
+    assert page.input_value("[data-user-role-of=rita]") != "researcher"
+    roles = {u["username"]: u["role"] for u in site.api("ada").get("/api/v1/users").json()["items"]}
+    assert roles["rita"] == "researcher"
+    page.select_option("[data-user-role-of=rita]", "operator")
+    page.click("[data-user-role-save=rita]")
+    page.wait_for_function(
+        "document.querySelector('[data-user-role-save=rita]')?.disabled === true"
+    )
+    roles = {u["username"]: u["role"] for u in site.api("ada").get("/api/v1/users").json()["items"]}
+    assert roles["rita"] == "operator" and len(patches) == 1
+    # Deactivating asks first; dismissing the question changes nothing.
+    page.once("dialog", lambda d: d.dismiss())
+    page.click("[data-user-active=admin]")
+    page.wait_for_timeout(300)
+    assert len(patches) == 1
+    page.once("dialog", lambda d: d.accept())
+    page.click("[data-user-active=admin]")
+    page.wait_for_selector("[data-user-row=admin] >> text=deactivated")
+    # Now ada is the last active admin: demoting herself is refused, in her row, and her row
+    # goes on showing the role she still has.
+    page.select_option("[data-user-role-of=ada]", "contractor")
+    page.click("[data-user-role-save=ada]")
+    error = page.wait_for_selector("[data-user-row-error=ada]:not([hidden])")
+    assert "admin" in error.inner_text() and error.get_attribute("data-error-code")
+    assert page.input_value("[data-user-role-of=ada]") == "admin"
+    assert page.is_hidden("[data-user-error]")
+    roles = {u["username"]: u["role"] for u in site.api("ada").get("/api/v1/users").json()["items"]}
+    assert roles["ada"] == "admin"
+    page.click("[data-user-active=admin]")  # activating asks nothing
+    page.wait_for_selector("[data-user-row=admin] >> text=active")
+    assert_no_console_errors(page, allow=lambda m: "409 (Conflict)" in m)  # the refusal
+
+
+def test_an_empty_sketch_queue_is_not_time_on_task(site: Site, pages) -> None:
+    site.user("cleo", "contractor")
+    page = pages.signed_in("cleo")
+    beats: list[str] = []
+    page.on("request", lambda r: beats.append(r.url) if "welfare/heartbeat" in r.url else None)
+    page.goto("/sketch")
+    page.wait_for_selector("[data-sketch-empty]:not([hidden])")
+    assert page.get_attribute("welfare-meter", "data-paused") is not None
+    # Heartbeats come every 2 s here while someone works; moving the mouse over a page with
+    # nothing to sketch for 5 s sends none, and credits nothing.
+    for i in range(10):
+        page.mouse.move(300 + 20 * i, 300)
+        page.wait_for_timeout(500)
+    assert beats == []
+    assert page.request.get("/api/v1/welfare/me").json()["seconds_today"] == 0
+    assert_no_console_errors(page)
+
+
+def test_api_reference_pages_render_without_internet(site: Site, pages) -> None:
+    page = pages.new()
+    elsewhere: list[tuple[str, str]] = []
+    here = (site.url + "/", "blob:" + site.url + "/")  # ReDoc's web worker is a blob of its own
+    page.on(
+        "request",
+        lambda r: None if r.url.startswith(here) else elsewhere.append((r.resource_type, r.url)),
+    )
+    page.goto("/docs")
+    page.wait_for_selector("[data-path='/api/v1/clips/{clip_id}/sketches']")
+    assert page.locator(".opblock").count() > 30
+    page.goto("/redoc")
+    page.wait_for_selector('text="/api/v1/sketch-queue/next"', timeout=30_000)
+    # Scripts, styles and the schema came from the service itself, none from a CDN; ReDoc's
+    # "API docs by Redocly" footer asks for its logo, an image that may stay missing.
+    assert [u for kind, u in elsewhere if kind != "image"] == [], elsewhere
+    assert all("redoc.ly" in u for _, u in elsewhere), elsewhere
+    assert_no_console_errors(page, allow=lambda m: "ERR_NAME_NOT_RESOLVED" in m)

@@ -107,6 +107,11 @@ def test_contractor_records_a_demonstration_by_holding_keys(site: Site, pages) -
     assert page.is_visible(S["recorder_prompt"])
     assert_fits_width(page)
     screenshot(page, "record-before-start")
+    # Tabbing onto the view does not start an episode (the prompt asks for a click or Enter).
+    page.focus(S["recorder_view"])
+    page.wait_for_timeout(800)
+    assert page.get_attribute(S["recorder"], "data-connection") == "idle"
+    assert page.is_visible(S["recorder_prompt"])
     page.click(S["recorder_view"])  # the view takes focus; the session starts
     page.wait_for_selector(f"{S['recorder']}[data-connection=open]", timeout=30_000)
     page.wait_for_function(
@@ -136,7 +141,9 @@ def test_contractor_records_a_demonstration_by_holding_keys(site: Site, pages) -
         """() => { const r = document.querySelector('wasd-recorder');
         return {frames: r.frameLog, sent: [...r.sentKeys.entries()], stats: r.stats()}; }"""
     )
-    assert page.inner_text(S["recorder_debug"]).startswith("input→frame p50")
+    # The latency readout is kept off the contractor's view (it shows with ?debug).
+    assert page.is_hidden(S["recorder_debug"])
+    assert page.text_content(S["recorder_debug"]).startswith("input→frame p50")
     assert_no_console_errors(page)
     sent = dict(log["sent"])
     # What the plan holds, in order (pressing S then D passes through S alone).
@@ -175,6 +182,23 @@ def test_contractor_records_a_demonstration_by_holding_keys(site: Site, pages) -
 
     stats = log["stats"]
     assert stats["n"] >= len(masks) - 1
+    # Leaving cuts episode 2 short: stored, flagged incomplete, and not counted as recorded.
+    page.goto("/")
+    with site.db() as session:
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline:
+            demos = session.scalars(
+                select(Demonstration).where(Demonstration.contractor_id == site.users["dave"])
+            ).all()
+            if len(demos) == 2:
+                break
+            time.sleep(0.2)
+            session.expire_all()
+        assert sorted(d.incomplete for d in demos) == [False, True]
+    page.reload()
+    assert page.inner_text(S["today_demonstrations"]) == "1"
+    page.goto("/record/blocks-small?debug")
+    assert page.is_visible(S["recorder_debug"])
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
     (ARTIFACTS / "recorder-latency-test.json").write_text(json.dumps(stats, indent=1))
 

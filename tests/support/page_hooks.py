@@ -40,6 +40,7 @@ S = {
     "outbox": "[data-outbox]",
     # welfare
     "welfare_today": "[data-welfare-today]",
+    "today_demonstrations": "[data-today-demonstrations]",
     "break_reminder": "[data-break-reminder]",
     # jobs
     "launch_kind": "[data-launch-kind]",

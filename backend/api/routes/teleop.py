@@ -82,7 +82,11 @@ def _episodes_recorded(websocket: WebSocket, user_id: int, variant: str) -> int:
             session.scalar(
                 select(func.count())
                 .select_from(Demonstration)
-                .where(Demonstration.contractor_id == user_id, Demonstration.variant == variant)
+                .where(
+                    Demonstration.contractor_id == user_id,
+                    Demonstration.variant == variant,
+                    Demonstration.incomplete.is_(False),
+                )
             )
             or 0
         )

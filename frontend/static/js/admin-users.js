@@ -11,30 +11,62 @@ function reveal(label, secret) {
   document.querySelector("[data-user-secret-box]").hidden = false;
 }
 
-async function change(user, body) {
+async function change(user, body, rowError) {
   showError(errorBox, null);
-  try { await api(`/api/v1/users/${user.id}`, {method: "PATCH", body}); await list(); } catch (error) { showError(errorBox, error); }
+  showError(rowError, null);
+  try {
+    await api(`/api/v1/users/${user.id}`, {method: "PATCH", body});
+    await list();
+    return true;
+  } catch (error) {
+    showError(rowError, error);
+    return false;
+  }
 }
 
-async function link(user) {
+async function link(user, rowError) {
   showError(errorBox, null);
+  showError(rowError, null);
   try {
     const out = await api(`/api/v1/users/${user.id}/login-link`, {method: "POST"});
     reveal(`One-time sign-in link for ${user.username} (works once, for ${out.expires_in_hours} h):`, out.url);
-  } catch (error) { showError(errorBox, error); }
+  } catch (error) { showError(rowError, error); }
+}
+
+// A role changes only on its row's Save button, never on the select alone: arrow keys on a
+// focused select fire "change" at every press, and the next option down may be "admin".
+function roleCell(user, rowError) {
+  const role = el("select", {"aria-label": `Role of ${user.username}`, "data-user-role-of": user.username},
+    roles.map((r) => el("option", {value: r, selected: r === user.role}, r)));
+  const save = el("button", {type: "button", disabled: true, "data-user-role-save": user.username}, "Save role");
+  role.addEventListener("change", () => { save.disabled = role.value === user.role; });
+  save.addEventListener("click", async () => {
+    save.disabled = true;
+    if (!(await change(user, {role: role.value}, rowError))) {
+      role.value = user.role; // refused: show the role the account still has
+    }
+  });
+  return el("td", {}, role, " ", save);
+}
+
+function activeButton(user, rowError) {
+  const label = user.is_active ? "Deactivate" : "Activate";
+  return el("button", {type: "button", "data-user-active": user.username, onclick: () => {
+    if (user.is_active && !window.confirm(`Deactivate ${user.username}? They are signed out and cannot sign in until activated again.`)) return;
+    change(user, {is_active: !user.is_active}, rowError);
+  }}, label);
 }
 
 async function list() {
   const page = await api("/api/v1/users?limit=500");
   document.querySelector("[data-user-rows]").replaceChildren(...page.items.map((u) => {
-    const role = el("select", {"aria-label": `Role of ${u.username}`, "data-user-role-of": u.username},
-      roles.map((r) => el("option", {value: r, selected: r === u.role}, r)));
-    role.addEventListener("change", () => change(u, {role: role.value}));
+    const rowError = el("p", {class: "error-text small", role: "alert", "data-user-row-error": u.username, hidden: true});
     return el("tr", {"data-user-row": u.username},
       el("td", {}, el("strong", {}, u.username), el("span", {class: "small muted"}, ` #${u.id}`)),
-      el("td", {}, role), el("td", {}, u.is_active ? "active" : "deactivated"), el("td", {}, when(u.created_at)),
-      el("td", {}, el("button", {type: "button", onclick: () => change(u, {is_active: !u.is_active})}, u.is_active ? "Deactivate" : "Activate"),
-        " ", u.is_active ? el("button", {type: "button", "data-user-link": u.username, onclick: () => link(u)}, "Sign-in link") : ""));
+      roleCell(u, rowError), el("td", {}, u.is_active ? "active" : "deactivated"), el("td", {}, when(u.created_at)),
+      el("td", {}, activeButton(u, rowError),
+        " ", u.is_active ? el("button", {type: "button", "data-user-link": u.username, onclick: () => link(u, rowError)}, "Sign-in link") : "",
+        rowError));
   }));
 }
 

@@ -107,8 +107,10 @@ export function when(iso) {
 /** Show an error (ApiError or Error) in a [role=alert] element. */
 export function showError(node, error) {
   if (!node) return;
-  if (!error) { node.hidden = true; node.textContent = ""; return; }
-  node.textContent = error.code && error.code !== "http_error" ? `${error.message} (${error.code})` : error.message;
+  if (!error) { node.hidden = true; node.textContent = ""; delete node.dataset.errorCode; return; }
+  // The words for people; the machine code stays on the node for support and tests.
+  node.textContent = error.message;
+  if (error.code) node.dataset.errorCode = error.code;
   node.hidden = false;
 }
 

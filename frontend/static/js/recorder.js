@@ -8,7 +8,7 @@
 //
 // Input-to-frame latency: from the key event's timestamp to the moment the first frame whose
 // header says the server applied that input (last_seq >= seq) is drawn into the canvas, in
-// the animation frame after it was decoded. The debug overlay shows p50/p99; `stats()`
+// the animation frame after it was decoded. The debug overlay (with ?debug) shows p50/p99; `stats()`
 // returns them for tests and bench/recorder_latency.py.
 
 const KEY_BITS = {KeyW: 1, KeyA: 2, KeyS: 4, KeyD: 8};
@@ -30,6 +30,8 @@ export class WasdRecorder extends HTMLElement {
     this.ctx = this.canvas.getContext("2d");
     this.prompt = this.querySelector("[data-recorder-prompt]");
     this.debug = this.querySelector("[data-recorder-debug]");
+    // The latency readout is for whoever tunes the service (open the page with ?debug).
+    this.debug.hidden = !new URLSearchParams(location.search).has("debug");
     this.errorBox = this.querySelector("[data-recorder-error]");
     this.ws = null;
     this.keys = 0;
@@ -56,7 +58,7 @@ export class WasdRecorder extends HTMLElement {
     this.view.addEventListener("blur", () => this.onBlur());
     this.view.addEventListener("pointerdown", () => {
       this.view.focus();
-      if (!this.ws) this.connect(); // reconnect after a drop, focus or not
+      this.start(); // also reconnects after a drop
     });
     this.view.addEventListener("keydown", (e) => this.onKey(e, true));
     this.view.addEventListener("keyup", (e) => this.onKey(e, false));
@@ -128,6 +130,14 @@ export class WasdRecorder extends HTMLElement {
   // -- keys ---------------------------------------------------------------------------------
 
   onFocus() {
+    // Focus alone (Tab) never starts an episode: a click or Enter does (the prompt says so);
+    // it only resumes steering one that runs.
+    if (this.blocked || !this.ws) return;
+    this.prompt.hidden = true;
+    this.view.classList.add("focused");
+  }
+
+  start() {
     if (this.blocked) return;
     this.prompt.hidden = true;
     this.view.classList.add("focused");
@@ -147,7 +157,7 @@ export class WasdRecorder extends HTMLElement {
 
   onKey(event, down) {
     if (event.code === "Escape" && down) { this.view.blur(); return; }
-    if (event.code === "Enter" && down && !this.ws) { this.connect(); return; }
+    if (event.code === "Enter" && down && !this.ws) { this.start(); return; }
     const bit = KEY_BITS[event.code];
     if (!bit) return;
     event.preventDefault();

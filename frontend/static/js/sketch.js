@@ -133,6 +133,8 @@ export class RewardSketch extends HTMLElement {
 
   showClip(clip) {
     this.clip = clip;
+    // Waiting for a clip is not time on task: the meter counts only while one is shown.
+    document.querySelector("welfare-meter")?.toggleAttribute("data-paused", !clip);
     const empty = this.querySelector("[data-sketch-empty]");
     empty.hidden = Boolean(clip) || this.blocked;
     this.dataset.clipId = clip ? clip.id : "";

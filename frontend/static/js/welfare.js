@@ -3,7 +3,8 @@
 // While the person is working (the page is visible and they used it in the last minute), it
 // sends a heartbeat every few seconds; the server credits the time between heartbeats and
 // answers with today's total, the limit and whether a break is due (backend/welfare.py).
-// Over the limit it fires "welfare-cap" so the page stops handing out new work.
+// Over the limit it fires "welfare-cap" so the page stops handing out new work. A page pauses
+// it with the data-paused attribute (the sketch page while it has no clip to show).
 import {api, duration, pageData} from "./api.js";
 
 const IDLE_AFTER_MS = 60_000;
