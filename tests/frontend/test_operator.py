@@ -266,6 +266,7 @@ def test_operator_launches_a_tiny_training_job_and_watches_it(
     assert_no_console_errors(page)
     # Cancel it (the test needs to see it run, not finish): the worker stops the subprocess.
     if page.is_visible(S["job_cancel"]):
+        page.once("dialog", lambda dialog: dialog.accept())  # cancelling asks first
         page.click(S["job_cancel"])
         page.wait_for_function(
             "['cancelled', 'succeeded']"

@@ -1,7 +1,8 @@
 // Contractor welfare: time on task per person, daily hour caps.
-import {api, duration, el, every, showError, when} from "./api.js";
+import {api, duration, el, every, pageData, showError, when} from "./api.js";
 
 const errorBox = document.querySelector("[data-page-error]");
+const defaultCap = pageData().default_cap_hours || null;
 let editing = false;
 
 function week(byDay) {
@@ -13,8 +14,27 @@ function week(byDay) {
   })));
 }
 
+/** Why the browser refuses the limit typed in, read from the input's own min, max and step. */
+function refusal(input) {
+  const v = input.validity;
+  if (v.valid) return null;
+  if (v.badInput) return "Enter the limit as a number of hours, e.g. 2.5, or leave it empty for the default.";
+  if (v.rangeUnderflow || v.rangeOverflow) {
+    return `A daily limit is between ${input.min} and ${input.max} hours (you entered ${input.value}); leave it empty for the default.`;
+  }
+  if (v.stepMismatch) return `Use steps of ${input.step} hours (e.g. 2.25), or leave it empty for the default.`;
+  return input.validationMessage;
+}
+
 async function save(row, input) {
   showError(errorBox, null);
+  const problem = refusal(input);
+  if (problem) {
+    input.setCustomValidity(problem);
+    input.reportValidity();
+    showError(errorBox, new Error(`${row.username}: ${problem}`));
+    return;
+  }
   const value = input.value.trim();
   try {
     await api(`/api/v1/welfare/contractors/${row.user_id}/cap`, {method: "PUT", body: {daily_hours: value === "" ? null : Number(value)}});
@@ -23,14 +43,22 @@ async function save(row, input) {
   } catch (error) { showError(errorBox, error); }
 }
 
+/** Whose limit applies: the person's own (clearing it restores the default) or the default. */
+function capNote(r) {
+  if (r.own_cap) return `own limit${defaultCap ? ` (default ${defaultCap} h)` : ""}; clear it for the default`;
+  return defaultCap ? `the default, ${defaultCap} h` : "no limit (no default set)";
+}
+
 async function refresh(force = false) {
   if (editing && !force) return;
   const rows = await api("/api/v1/welfare/contractors");
   document.querySelector("[data-contractor-rows]").replaceChildren(...(rows.length ? rows.map((r) => {
-    const input = el("input", {type: "number", min: 0.5, max: 24, step: 0.5, value: r.own_cap ? r.cap_hours : "",
-      placeholder: r.cap_hours ? `${r.cap_hours} (default)` : "none", style: "width:7rem", "data-cap-input": r.user_id,
+    const input = el("input", {type: "number", min: 0.5, max: 24, step: 0.25, value: r.own_cap ? r.cap_hours : "",
+      placeholder: defaultCap ? `${defaultCap} (default)` : "none (default)", style: "width:7rem", "data-cap-input": r.user_id,
       "aria-label": `Daily limit in hours for ${r.username}`});
     input.addEventListener("focus", () => { editing = true; });
+    // The custom message set on Save stays until the value changes.
+    input.addEventListener("input", () => input.setCustomValidity(""));
     input.addEventListener("keydown", (e) => { if (e.key === "Enter") save(r, input); });
     const over = r.cap_hours && r.seconds_today >= r.cap_hours * 3600;
     return el("tr", {"data-contractor-row": r.username},
@@ -41,9 +69,10 @@ async function refresh(force = false) {
       el("td", {}, week(r.seconds_by_day)),
       el("td", {class: "num"}, r.demonstrations_today), el("td", {class: "num"}, r.sketches_today),
       el("td", {}, el("span", {class: "row", style: "gap:.3rem"}, input,
-        el("button", {type: "button", "data-cap-save": r.user_id, onclick: () => save(r, input)}, "Save"))),
+        el("button", {type: "button", "data-cap-save": r.user_id, onclick: () => save(r, input)}, "Save")),
+        el("div", {class: "small muted", "data-cap-kind": r.own_cap ? "own" : "default"}, capNote(r))),
       el("td", {class: "small"}, when(r.last_active_at)));
-  }) : [el("tr", {}, el("td", {colspan: 9, class: "muted"}, "No contractors yet."))]));
+  }) : [el("tr", {}, el("td", {colspan: 9, class: "empty-state", "data-empty": true}, "No contractors yet: add accounts with the contractor role."))]));
 }
 
 every(10_000, () => refresh().catch((error) => showError(errorBox, error)));

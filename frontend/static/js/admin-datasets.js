@@ -29,9 +29,13 @@ async function preview() {
   } catch (error) { showError(errorBox, error); }
 }
 
+const emptyRow = (text) => el("tr", {}, el("td", {colspan: 5, class: "empty-state", "data-empty": true}, text));
+
 async function list() {
   const page = await api("/api/v1/datasets?limit=100");
-  document.querySelector("[data-dataset-rows]").replaceChildren(...page.items.map((d) => el("tr", {"data-dataset-row": d.id},
+  const rows = document.querySelector("[data-dataset-rows]");
+  if (!page.items.length) { rows.replaceChildren(emptyRow("No datasets yet: create one with the form.")); return; }
+  rows.replaceChildren(...page.items.map((d) => el("tr", {"data-dataset-row": d.id},
     el("td", {}, el("strong", {}, d.name), el("div", {class: "small muted"}, `#${d.id} · ${when(d.created_at)}`)),
     el("td", {class: "small"}, describe(d.filters)),
     el("td", {class: "num"}, d.n_train), el("td", {class: "num"}, d.n_test),

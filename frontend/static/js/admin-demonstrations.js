@@ -6,6 +6,9 @@ const GRID_SIZE = 24;
 const form = document.querySelector("[data-demo-filters]");
 const errorBox = document.querySelector("[data-page-error]");
 
+/** A short line saying what is missing (in a grid it spans every column). */
+const emptyNote = (text) => el("p", {class: "empty-state", "data-empty": true}, text);
+
 function query() {
   const q = new URLSearchParams();
   const variant = form.variant.value;
@@ -29,7 +32,13 @@ async function grid() {
   const rate = Number(form.speed.value);
   document.querySelector("[data-grid-summary]").textContent =
     `${head.total} demonstration(s) match; showing the newest ${shown.length}${items.length > shown.length ? ` of ${items.length}` : ""} at ${rate}× speed.`;
-  document.querySelector("[data-video-grid]").replaceChildren(...shown.map((d) => {
+  const box = document.querySelector("[data-video-grid]");
+  if (!shown.length) {
+    box.replaceChildren(emptyNote(head.total ? "No demonstration matches these filters."
+      : "No demonstrations yet: contractors record them on the Record page."));
+    return;
+  }
+  box.replaceChildren(...shown.map((d) => {
     const video = el("video", {src: `/api/v1/dashboard/demonstrations/${d.id}/video.mp4`, muted: true, loop: true,
       autoplay: true, playsinline: true, preload: "metadata", "aria-label": `Demonstration ${d.id}`});
     video.muted = true;
@@ -53,11 +62,13 @@ async function coverage() {
     stat("with violations", c.with_violations),
     stat("ate every apple", c.apples_eaten.counts[3] || 0));
   document.querySelector("[data-coverage-apples]").bars = c.apples_eaten.counts.map((v, i) => ({label: String(i), value: v}));
-  document.querySelector("[data-heatmaps]").replaceChildren(...c.heatmaps.map((h) => {
+  const maps = c.heatmaps.map((h) => {
     const map = el("heat-map", {title: `${h.variant} (±${h.extent} m)`, "data-heatmap": h.variant});
     map.grid = h.counts;
     return map;
-  }));
+  });
+  document.querySelector("[data-heatmaps]").replaceChildren(...(maps.length ? maps
+    : [emptyNote("No visited positions yet: they come from recorded demonstrations.")]));
 }
 
 async function refresh() {

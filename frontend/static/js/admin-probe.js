@@ -13,6 +13,9 @@ async function init() {
     api("/api/v1/models?kind=dynamics&limit=100"), api("/api/v1/models?kind=reward&limit=100"),
     api("/api/v1/datasets?limit=100"), api("/api/v1/evaluations?limit=100")]);
   form.dynamics.replaceChildren(...dyn.items.map((m) => option(m.id, `#${m.id} ${m.name || m.preset}`)));
+  // The probe drives a dynamics model: without one, Start could only fail.
+  form.querySelector("[data-probe-no-dynamics]").hidden = dyn.items.length > 0;
+  form.querySelector("[data-probe-start]").disabled = !dyn.items.length;
   form.reward.append(...rew.items.map((m) => option(m.id, `#${m.id} ${m.name || m.preset}`)));
   const demos = [];
   for (const d of datasets.items.slice(0, 10)) {

@@ -9,10 +9,15 @@ async function choices() {
     api("/api/v1/models?kind=dynamics&limit=200"), api("/api/v1/models?kind=reward&limit=200"),
     api("/api/v1/datasets?limit=200")]);
   form.dynamics_model_id.replaceChildren(...dyn.items.map((m) => el("option", {value: m.id}, `#${m.id} ${m.name || m.preset}`)));
+  // Synthesis imagines the clips in a dynamics model: without one there is nothing to launch.
+  document.querySelector("[data-round-no-dynamics]").hidden = dyn.items.length > 0;
+  form.querySelector("[data-round-create]").disabled = !dyn.items.length;
   form.reward_model_id.append(...rew.items.map((m) => el("option", {value: m.id}, `#${m.id} ${m.name || m.preset}`)));
   form.dataset_id.append(...datasets.items.map((d) => el("option", {value: d.id}, `#${d.id} ${d.name}`)));
   if (rew.items.length) form.reward_model_id.value = rew.items[0].id;
 }
+
+const emptyRow = (cols, text) => el("tr", {}, el("td", {colspan: cols, class: "empty-state", "data-empty": true}, text));
 
 function bar(done, total) {
   const fraction = total ? Math.min(1, done / total) : 0;
@@ -24,17 +29,19 @@ async function list() {
   const [rounds, jobs] = await Promise.all([
     api("/api/v1/rounds?limit=100"),
     api("/api/v1/jobs?kind=synthesize_queries&status=queued&status=running&status=cancelling&limit=50")]);
-  document.querySelector("[data-round-rows]").replaceChildren(...rounds.items.map((r) => el("tr", {"data-round-row": r.id},
+  const roundRows = rounds.items.map((r) => el("tr", {"data-round-row": r.id},
     el("td", {}, `#${r.id}`), el("td", {}, r.objective), el("td", {class: "small"}, r.model_ids.map((i) => `#${i}`).join(" ") || "–"),
     el("td", {}, bar(r.clips_published, r.n_clips)), el("td", {}, bar(r.sketches, r.clips_published)),
     el("td", {}, r.job_id ? el("a", {href: `/admin/jobs/${r.job_id}`}, `#${r.job_id}`) : "–"),
-    el("td", {class: "small"}, r.notes || ""))));
+    el("td", {class: "small"}, r.notes || "")));
+  document.querySelector("[data-round-rows]").replaceChildren(...(roundRows.length ? roundRows
+    : [emptyRow(7, "No rounds yet: synthesise the first one (objective random) with the form.")]));
   const rows = await Promise.all(jobs.items.map((j) => api(`/api/v1/jobs/${j.id}?log_lines=0&metric_points=0`)));
   document.querySelector("[data-synthesis-rows]").replaceChildren(...(rows.length ? rows.map((j) => el("tr", {"data-synthesis-row": j.id},
     el("td", {}, el("a", {href: `/admin/jobs/${j.id}`}, `#${j.id}`)), el("td", {}, j.config.objective),
     el("td", {class: "num"}, j.config.num_queries), el("td", {}, el("span", {class: `pill ${j.status}`}, j.status)),
     el("td", {}, bar(j.progress.step, j.progress.total_steps || 0))))
-    : [el("tr", {}, el("td", {colspan: 5, class: "muted"}, "Nothing being synthesised."))]));
+    : [emptyRow(5, "Nothing being synthesised.")]));
 }
 
 form.addEventListener("submit", async (event) => {

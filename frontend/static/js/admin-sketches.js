@@ -42,6 +42,10 @@ async function stats() {
   }));
 }
 
+/** A short line saying what is missing (in a grid it spans every column). */
+const emptyNote = (text) => el("p", {class: "empty-state", "data-empty": true}, text);
+const emptyRow = (text) => el("tr", {}, el("td", {colspan: 5, class: "empty-state", "data-empty": true}, text));
+
 function miniPlot(series, title) {
   const plot = el("line-plot", {title, height: 120, "y-min": -10, "y-max": 10});
   plot.series = series;
@@ -52,7 +56,13 @@ async function grid() {
   const head = await api(`/api/v1/sketches?limit=1&${q()}`);
   const offset = Math.max(0, head.total - 24);
   const page = await api(`/api/v1/sketches?limit=24&offset=${offset}&${q()}`);
-  document.querySelector("[data-sketch-grid]").replaceChildren(...page.items.reverse().map((s) => el("figure", {"data-sketch": s.id},
+  const box = document.querySelector("[data-sketch-grid]");
+  if (!page.items.length) {
+    box.replaceChildren(emptyNote(filters.round_id.value ? "No sketches in this round yet."
+      : "No sketches yet: contractors sketch the clips of a query round on the Sketch page."));
+    return;
+  }
+  box.replaceChildren(...page.items.reverse().map((s) => el("figure", {"data-sketch": s.id},
     el("img", {src: `/api/v1/clips/${s.clip_id}/sprite`, alt: `Frames of clip ${s.clip_id}`, class: "strip", loading: "lazy"}),
     miniPlot([{name: "", points: s.values.map((v, i) => [i, v * 10])}], ""),
     el("figcaption", {}, `sketch #${s.id} · clip #${s.clip_id} · round ${s.provenance.round_id ?? "–"} · contractor ${s.contractor_id}`
@@ -63,6 +73,10 @@ async function rewardModels() {
   const page = await api("/api/v1/models?kind=reward&limit=100");
   ranking.model_id.replaceChildren(...page.items.map((m) => el("option", {value: m.id}, `#${m.id} ${m.name || m.preset || ""}`)));
   if (!page.items.length) ranking.model_id.append(el("option", {value: ""}, "no reward models yet"));
+  ranking.querySelector("button").disabled = !page.items.length;
+  document.querySelector("[data-ranking-rows]").replaceChildren(emptyRow(page.items.length
+    ? "Choose a reward model and press Rank."
+    : "No reward model yet: train one with a train_reward job on the Jobs page, then rank the sketches."));
 }
 
 async function rank() {
@@ -71,6 +85,10 @@ async function rank() {
   params.set("model_id", ranking.model_id.value);
   params.set("limit", "50");
   const rows = await api(`/api/v1/dashboard/sketches/ranking?${params}`);
+  if (!rows.length) {
+    document.querySelector("[data-ranking-rows]").replaceChildren(emptyRow("No sketches to rank yet."));
+    return;
+  }
   document.querySelector("[data-ranking-rows]").replaceChildren(...rows.map((r) => {
     const button = el("button", {type: "button", "data-resketch": r.sketch_id, disabled: Boolean(r.resketch_clip_id)},
       r.resketch_clip_id ? `re-sketch queued (clip #${r.resketch_clip_id})` : "Mark for re-sketching");

@@ -27,6 +27,22 @@ function unwrap(schema, root) {
   return {schema: s, nullable: false};
 }
 
+// Words of field names that read badly title-cased ("Lr", "Cache Mb").
+const WORDS = {lr: "learning rate", mb: "(MB)", gb: "(GB)", id: "ID", ids: "IDs", num: "number of",
+  ema: "EMA", mpc: "MPC", mse: "MSE", kl: "KL", rl: "RL", cpu: "CPU", gpu: "GPU", fps: "FPS"};
+
+/** Pydantic's automatic title of a field ("trajectory_cache_mb" -> "Trajectory Cache Mb"). */
+function autoTitle(name) {
+  return name.split("_").map((w) => w.charAt(0).toUpperCase() + w.slice(1)).join(" ");
+}
+
+/** A label for a config field: its schema title when someone wrote one, else its name in words. */
+export function fieldLabel(name, title) {
+  if (title && title !== autoTitle(name)) return title;
+  const text = name.split("_").filter(Boolean).map((w) => WORDS[w.toLowerCase()] ?? w).join(" ");
+  return text.charAt(0).toUpperCase() + text.slice(1);
+}
+
 function fieldKind(s) {
   if (s.enum) return "enum";
   if (s.type === "boolean") return "boolean";
@@ -89,7 +105,7 @@ export class JobLauncher extends HTMLElement {
       const fieldPath = [...path, name];
       const id = `f-${fieldPath.join("-")}`;
       if (kind === "object") {
-        const set = el("fieldset", {class: "form-grid", style: "grid-column: 1 / -1"}, el("legend", {}, f.title || name));
+        const set = el("fieldset", {class: "form-grid", style: "grid-column: 1 / -1"}, el("legend", {}, fieldLabel(name, raw.title)));
         container.append(set);
         this.build(f, root, fieldPath, set);
         continue;
@@ -107,7 +123,7 @@ export class JobLauncher extends HTMLElement {
       }
       input.dataset.field = fieldPath.join(".");
       const hint = f.description ? el("span", {class: "hint"}, f.description) : null;
-      const label = el("label", {for: id}, f.title || name, input, hint, el("span", {class: "error-text small", "data-field-error": fieldPath.join(".")}));
+      const label = el("label", {for: id}, fieldLabel(name, f.title), input, hint, el("span", {class: "error-text small", "data-field-error": fieldPath.join(".")}));
       container.append(label);
       this.inputs.push({input, path: fieldPath, kind, schema: f, nullable});
     }
@@ -212,8 +228,46 @@ export class JobList extends HTMLElement {
       el("td", {}, progressBar(j.progress), el("span", {class: "small muted"}, `${j.progress.step}${j.progress.total_steps ? ` / ${j.progress.total_steps}` : ""}`)),
       el("td", {class: "num"}, `${j.attempts}/${j.max_attempts}`),
       el("td", {}, when(j.created_at)), el("td", {}, when(j.finished_at)))));
-    if (!page.items.length) this.body.replaceChildren(el("tr", {}, el("td", {colspan: 7, class: "muted"}, "No jobs yet.")));
+    if (!page.items.length) {
+      this.body.replaceChildren(el("tr", {}, el("td", {colspan: 7, class: "empty-state", "data-empty": true}, "No jobs yet: launch one with the form above.")));
+    }
   }
+}
+
+// Metrics whose typical sizes differ more than this share no chart (apples eaten beside
+// episode length would flatten the apples to a line on the axis).
+const SCALE_RATIO = 20;
+
+/** A metric's typical size: its largest absolute value. */
+function scaleOf(points) {
+  return Math.max(0, ...points.map((p) => Math.abs(p[1])));
+}
+
+/**
+ * The charts of one metric group ("losses", "charts"): its metrics, in runs of similar
+ * scale, one chart per run. Returns [{key, group, title, series: [[name, points], ...]}].
+ */
+function chartsOf(group, series) {
+  const sorted = [...series].sort((a, b) => scaleOf(a[1]) - scaleOf(b[1]));
+  const zero = sorted.filter(([, points]) => scaleOf(points) === 0);
+  const runs = [];
+  for (const entry of sorted.filter(([, points]) => scaleOf(points) > 0)) {
+    const run = runs[runs.length - 1];
+    if (run && scaleOf(entry[1]) <= scaleOf(run[0][1]) * SCALE_RATIO) run.push(entry);
+    else runs.push([entry]);
+  }
+  // An all-zero metric squashes nothing: it joins the smallest-scale chart.
+  if (zero.length && runs.length) runs[0].push(...zero);
+  else if (zero.length) runs.push(zero);
+  // The most often reported metrics first: the chart a reader (and a test) looks at first.
+  const count = (run) => run.reduce((n, [, points]) => n + points.length, 0);
+  runs.sort((a, b) => count(b) - count(a));
+  return runs.map((run) => {
+    const names = run.map(([name]) => name).sort();
+    const short = names.map((n) => n.split("/").slice(1).join("/") || n);
+    return {key: names.join(","), group, series: run.sort((a, b) => a[0].localeCompare(b[0])),
+      title: runs.length > 1 ? `${group}: ${short.join(", ")}` : group};
+  });
 }
 
 export class JobMonitor extends HTMLElement {
@@ -229,7 +283,7 @@ export class JobMonitor extends HTMLElement {
     this.config = el("pre", {class: "logs small", "data-job-config": true});
     this.replaceChildren(
       el("section", {class: "card"}, this.header, this.progress, this.actions, this.errorBox),
-      el("section", {class: "card"}, el("h2", {}, "Loss curves"), this.plots, this.metricsTable),
+      el("section", {class: "card"}, el("h2", {}, "Metrics"), this.plots, this.metricsTable),
       el("section", {class: "card"}, el("h2", {}, "Logs"), this.logs),
       el("details", {class: "card"}, el("summary", {}, "Resolved config and result"), this.config));
     this.lossPlots = new Map();
@@ -265,7 +319,7 @@ export class JobMonitor extends HTMLElement {
       el("span", {class: "small", "data-job-step": p.step}, `step ${p.step}${p.total_steps ? ` of ${p.total_steps}` : ""}${p.fraction !== null ? ` (${Math.round(p.fraction * 100)}%)` : ""}`));
     this.actions.replaceChildren();
     if (["queued", "running"].includes(j.status)) {
-      this.actions.append(el("button", {type: "button", class: "danger", "data-job-cancel": true, onclick: () => this.act("cancel")}, "Cancel"));
+      this.actions.append(el("button", {type: "button", class: "danger", "data-job-cancel": true, onclick: () => this.cancel()}, "Cancel"));
     }
     if (["failed", "cancelled"].includes(j.status)) {
       this.actions.append(
@@ -295,21 +349,34 @@ export class JobMonitor extends HTMLElement {
       }
     }
     if (!groups.size) {
-      this.plots.replaceChildren(el("p", {class: "muted", "data-no-curves": true}, "No metrics reported yet."));
+      this.plots.replaceChildren(el("p", {class: "empty-state", "data-no-curves": true, "data-empty": true}, "No metrics reported yet."));
       this.lossPlots.clear();
+      this.chartKeys = null;
       return;
     }
-    this.plots.querySelector("[data-no-curves]")?.remove();
     const order = [...groups.keys()].sort((a, b) => (a === "losses" ? -1 : b === "losses" ? 1 : a.localeCompare(b)));
-    for (const group of order) {
-      let plot = this.lossPlots.get(group);
-      if (!plot) {
-        plot = el("line-plot", {title: group, "x-label": "step", "data-curve": group});
-        this.lossPlots.set(group, plot);
-        this.plots.append(plot);
-      }
-      plot.series = [...groups.get(group)].map(([name, points]) => ({name: name.split("/").slice(1).join("/") || name, points}));
+    const charts = order.flatMap((group) => chartsOf(group, groups.get(group)));
+    const keys = charts.map((c) => c.key).join("|");
+    if (keys !== this.chartKeys) {
+      // Which metrics share a chart changed (a new metric or scale): lay the charts out again.
+      this.chartKeys = keys;
+      this.lossPlots.clear();
+      this.plots.replaceChildren(...charts.map((c) => {
+        const plot = el("line-plot", {title: c.title, "x-label": "step", "data-curve": c.group, "data-metrics": c.key});
+        this.lossPlots.set(c.key, plot);
+        return plot;
+      }));
     }
+    for (const c of charts) {
+      this.lossPlots.get(c.key).series = c.series.map(([name, points]) => ({name: name.split("/").slice(1).join("/") || name, points}));
+    }
+  }
+
+  cancel() {
+    const j = this.job;
+    const what = j.status === "running" ? "It stops at its next report; resume it later with Retry." : "It will not run.";
+    if (!window.confirm(`Cancel job #${j.id} (${j.kind})? ${what}`)) return;
+    this.act("cancel");
   }
 
   async act(action, body) {

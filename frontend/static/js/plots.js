@@ -16,15 +16,29 @@ function svg(tag, attrs = {}, text) {
   return node;
 }
 
+/**
+ * [lo, hi] widened when it is empty or tiny next to its values, so that the scale and its
+ * ticks stay readable: all-zero data gets 0..1, a constant v gets v ± |v|/2.
+ */
+export function span(lo, hi) {
+  if (!Number.isFinite(lo) || !Number.isFinite(hi)) return [lo, hi];
+  if (hi - lo > 1e-9 * Math.max(Math.abs(lo), Math.abs(hi))) return [lo, hi];
+  const mid = (lo + hi) / 2;
+  if (Math.abs(mid) < 1e-12) return [0, 1];
+  return [mid - Math.abs(mid) / 2, mid + Math.abs(mid) / 2];
+}
+
 /** About `count` round tick values covering [lo, hi]. */
 export function ticks(lo, hi, count = 5) {
   if (!Number.isFinite(lo) || !Number.isFinite(hi)) return [];
-  if (lo === hi) { lo -= 1; hi += 1; }
+  [lo, hi] = span(lo, hi);
   const raw = (hi - lo) / count;
   const mag = 10 ** Math.floor(Math.log10(raw));
   const step = [1, 2, 2.5, 5, 10].map((m) => m * mag).find((s) => s >= raw) || raw;
   const out = [];
-  for (let v = Math.ceil(lo / step) * step; v <= hi + step * 1e-9; v += step) out.push(+v.toFixed(10));
+  // k * step, not a running sum, and rounded to significant digits, not decimals:
+  // toFixed(10) turned 2.5e-10 into 3e-10.
+  for (let k = Math.ceil(lo / step - 1e-9); k * step <= hi + step * 1e-9; k++) out.push(+(k * step).toPrecision(12));
   return out;
 }
 
@@ -32,6 +46,22 @@ function fmt(v) {
   const a = Math.abs(v);
   if (a !== 0 && (a >= 1e5 || a < 1e-3)) return v.toExponential(1);
   return String(+v.toPrecision(4));
+}
+
+const LEGEND_ROW = 14;
+
+/** Legend entries flowed into rows (x in SVG units, row index); drawn above the plotted area. */
+function legendLayout(names, width) {
+  const items = [];
+  let x = 4;
+  let row = 0;
+  for (const name of names) {
+    const w = 16 + Math.ceil(name.length * 6.2) + 12;
+    if (x > 4 && x + w > width - 4) { x = 4; row += 1; }
+    items.push({name, x, row});
+    x += w;
+  }
+  return {items, rows: items.length ? row + 1 : 0};
 }
 
 class Plot extends HTMLElement {
@@ -44,6 +74,7 @@ class Plot extends HTMLElement {
 
   frame(width, height) {
     this.replaceChildren();
+    delete this.dataset.empty;
     const root = svg("svg", {viewBox: `0 0 ${width} ${height}`, class: "plot", role: "img"});
     const title = this.getAttribute("title");
     if (title) {
@@ -54,6 +85,27 @@ class Plot extends HTMLElement {
     return root;
   }
 
+  /** Where the legend starts: under the title, if there is one. */
+  get legendTop() { return this.getAttribute("title") ? 16 : 2; }
+
+  /** Top of the plotted area, below the title and `rows` legend rows. */
+  plotTop(rows) { return Math.max(24, this.legendTop + rows * LEGEND_ROW + 10); }
+
+  /** The legend in its own rows above the plotted area, so it never covers the data. */
+  legend(root, layout, colorOf, {bar = false} = {}) {
+    for (const [i, item] of layout.items.entries()) {
+      const y = this.legendTop + item.row * LEGEND_ROW + 11;
+      const swatch = bar ? {y: y - 8, height: 9} : {y: y - 5, height: 3};
+      root.append(svg("rect", {x: item.x, width: 10, fill: colorOf(i), ...swatch}));
+      root.append(svg("text", {x: item.x + 14, y, "data-legend": item.name}, item.name));
+    }
+  }
+
+  /** Left margin wide enough for the longest y tick label, so none is cut off. */
+  leftMargin(labels, least) {
+    return Math.max(least, 10 + Math.ceil(Math.max(0, ...labels.map((t) => t.length)) * 6.5));
+  }
+
   axes(root, box, xs, ys, {xFormat = fmt, yFormat = fmt} = {}) {
     const {x0, x1, y0, y1, sx, sy} = box;
     root.append(svg("line", {x1: x0, y1: y1, x2: x1, y2: y1, stroke: "#b9c0cc"}));
@@ -61,10 +113,10 @@ class Plot extends HTMLElement {
     for (const t of ys) {
       const y = sy(t);
       root.append(svg("line", {x1: x0, y1: y, x2: x1, y2: y, stroke: "#eef0f4"}));
-      root.append(svg("text", {x: x0 - 4, y: y + 3, "text-anchor": "end"}, yFormat(t)));
+      root.append(svg("text", {x: x0 - 4, y: y + 3, "text-anchor": "end", "data-tick": "y"}, yFormat(t)));
     }
     for (const t of xs) {
-      root.append(svg("text", {x: sx(t), y: y1 + 13, "text-anchor": "middle"}, xFormat(t)));
+      root.append(svg("text", {x: sx(t), y: y1 + 13, "text-anchor": "middle", "data-tick": "x"}, xFormat(t)));
     }
     const xl = this.getAttribute("x-label");
     const yl = this.getAttribute("y-label");
@@ -72,8 +124,10 @@ class Plot extends HTMLElement {
     if (yl) root.append(svg("text", {x: x0, y: y0 - 6}, yl));
   }
 
-  empty(root, w, h, message = "no data yet") {
-    root.append(svg("text", {x: w / 2, y: h / 2, "text-anchor": "middle"}, message));
+  /** A note instead of empty axes (`data-empty` on the element for pages and tests). */
+  empty(root, w, h, message = "No data yet.") {
+    this.dataset.empty = "true";
+    root.append(svg("text", {x: w / 2, y: h / 2, "text-anchor": "middle", class: "empty"}, message));
   }
 }
 
@@ -83,31 +137,30 @@ export class LinePlot extends Plot {
 
   draw() {
     const W = this.plotWidth;
-    const H = Number(this.getAttribute("height") || 220);
-    const root = this.frame(W, H);
     const series = this.series.filter((s) => s.points?.length);
+    const named = series.length > 1 || series.some((s) => s.name);
+    const legend = legendLayout(named ? series.map((s) => s.name || "") : [], W);
+    const H = Number(this.getAttribute("height") || 220) + legend.rows * LEGEND_ROW;
+    const root = this.frame(W, H);
     this.dataset.points = String(series.reduce((n, s) => n + s.points.length, 0));
     if (!series.length) { this.empty(root, W, H); return; }
     const all = series.flatMap((s) => s.points);
-    let [xmin, xmax] = [Math.min(...all.map((p) => p[0])), Math.max(...all.map((p) => p[0]))];
+    const [xmin, xmax] = span(Math.min(...all.map((p) => p[0])), Math.max(...all.map((p) => p[0])));
     let [ymin, ymax] = [Math.min(...all.map((p) => p[1])), Math.max(...all.map((p) => p[1]))];
     if (this.hasAttribute("y-min")) ymin = Number(this.getAttribute("y-min"));
     if (this.hasAttribute("y-max")) ymax = Number(this.getAttribute("y-max"));
-    if (xmin === xmax) { xmin -= 1; xmax += 1; }
-    if (ymin === ymax) { ymin -= 1; ymax += 1; }
-    const box = {x0: 48, x1: W - 8, y0: 24, y1: H - 30};
+    [ymin, ymax] = span(ymin, ymax);
+    const ys = ticks(ymin, ymax, 4);
+    const box = {x0: this.leftMargin(ys.map(fmt), 48), x1: W - 8, y0: this.plotTop(legend.rows), y1: H - 30};
     box.sx = (x) => box.x0 + ((x - xmin) / (xmax - xmin)) * (box.x1 - box.x0);
     box.sy = (y) => box.y1 - ((y - ymin) / (ymax - ymin)) * (box.y1 - box.y0);
-    this.axes(root, box, ticks(xmin, xmax, 5), ticks(ymin, ymax, 4));
+    this.axes(root, box, ticks(xmin, xmax, 5), ys);
+    const colorOf = (i) => series[i].color || COLORS[i % COLORS.length];
     series.forEach((s, i) => {
-      const color = s.color || COLORS[i % COLORS.length];
       const d = s.points.map((p, k) => `${k ? "L" : "M"}${box.sx(p[0]).toFixed(1)},${box.sy(p[1]).toFixed(1)}`).join("");
-      root.append(svg("path", {d, fill: "none", stroke: color, "stroke-width": s.width || 1.8, "stroke-dasharray": s.dash || "none", "data-series": s.name}));
-      if (series.length > 1 || s.name) {
-        root.append(svg("rect", {x: box.x1 - 130, y: 8 + i * 13, width: 9, height: 3, fill: color}));
-        root.append(svg("text", {x: box.x1 - 117, y: 13 + i * 13}, s.name || ""));
-      }
+      root.append(svg("path", {d, fill: "none", stroke: colorOf(i), "stroke-width": s.width || 1.8, "stroke-dasharray": s.dash || "none", "data-series": s.name}));
     });
+    this.legend(root, legend, colorOf);
   }
 }
 
@@ -124,18 +177,19 @@ export class BarPlot extends Plot {
       const {counts, edges} = this._hist;
       bars = counts.map((c, i) => ({label: fmt(edges[i]), value: c, lo: edges[i], hi: edges[i + 1]}));
     }
-    if (!bars?.length) { this.empty(root, W, H); return; }
-    const total = bars.reduce((n, b) => n + b.value, 0);
+    const total = (bars || []).reduce((n, b) => n + b.value, 0);
     this.dataset.total = String(total);
+    // All-zero counts are no data too: empty axes would look like a broken chart.
+    if (!bars?.length || !total) { this.empty(root, W, H); return; }
     const ymax = Math.max(1, ...bars.map((b) => b.value));
-    const box = {x0: 40, x1: W - 8, y0: 22, y1: H - 28};
+    const ys = ticks(0, ymax, 4).filter((t) => Number.isInteger(t) || ymax < 5);
+    const box = {x0: this.leftMargin(ys.map(fmt), 40), x1: W - 8, y0: 22, y1: H - 28};
     const bw = (box.x1 - box.x0) / bars.length;
     box.sx = (i) => box.x0 + (i + 0.5) * bw;
     box.sy = (y) => box.y1 - (y / ymax) * (box.y1 - box.y0);
     const every = Math.ceil(bars.length / 8);
     const xs = bars.map((_, i) => i).filter((i) => i % every === 0);
-    this.axes(root, box, xs, ticks(0, ymax, 4).filter((t) => Number.isInteger(t) || ymax < 5),
-      {xFormat: (i) => bars[i].label});
+    this.axes(root, box, xs, ys, {xFormat: (i) => bars[i].label});
     bars.forEach((b, i) => {
       const y = box.sy(b.value);
       const rect = svg("rect", {x: box.x0 + i * bw + 1, y, width: Math.max(1, bw - 2), height: box.y1 - y, fill: b.color || COLORS[0]});
@@ -150,18 +204,20 @@ export class RangePlot extends Plot {
 
   draw() {
     const W = this.plotWidth;
-    const H = Number(this.getAttribute("height") || 220);
-    const root = this.frame(W, H);
     const groups = (this._groups || []).filter((g) => g.items.length);
-    if (!groups.length) { this.empty(root, W, H, "no results yet"); return; }
     const names = [...new Set(groups.flatMap((g) => g.items.map((it) => it.name)))];
+    const legend = legendLayout(names, W);
+    const H = Number(this.getAttribute("height") || 220) + legend.rows * LEGEND_ROW;
+    const root = this.frame(W, H);
+    if (!groups.length) { this.empty(root, W, H, "No results yet."); return; }
     const all = groups.flatMap((g) => g.items.flatMap((it) => [it.p25, it.p75, it.median])).filter(Number.isFinite);
-    const ymax = Math.max(1e-9, ...all);
-    const box = {x0: 40, x1: W - 8, y0: 24, y1: H - 30};
+    const [, ymax] = span(0, Math.max(0, ...all));
+    const ys = ticks(0, ymax, 4);
+    const box = {x0: this.leftMargin(ys.map(fmt), 40), x1: W - 8, y0: this.plotTop(legend.rows), y1: H - 30};
     const gw = (box.x1 - box.x0) / groups.length;
     box.sy = (y) => box.y1 - (y / ymax) * (box.y1 - box.y0);
     box.sx = (i) => box.x0 + (i + 0.5) * gw;
-    this.axes(root, box, groups.map((_, i) => i), ticks(0, ymax, 4), {xFormat: (i) => groups[i].label});
+    this.axes(root, box, groups.map((_, i) => i), ys, {xFormat: (i) => groups[i].label});
     groups.forEach((g, gi) => {
       const bw = (gw * 0.8) / names.length;
       g.items.forEach((it) => {
@@ -179,10 +235,7 @@ export class RangePlot extends Plot {
         }
       });
     });
-    names.forEach((name, k) => {
-      root.append(svg("rect", {x: box.x1 - 120, y: 6 + k * 13, width: 9, height: 9, fill: COLORS[k % COLORS.length]}));
-      root.append(svg("text", {x: box.x1 - 107, y: 14 + k * 13}, name));
-    });
+    this.legend(root, legend, (k) => COLORS[k % COLORS.length], {bar: true});
   }
 }
 

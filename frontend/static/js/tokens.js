@@ -15,7 +15,7 @@ async function list() {
       el("td", {}, when(t.created_at)), el("td", {}, when(t.expires_at)), el("td", {}, when(t.last_used_at)),
       el("td", {}, status),
       el("td", {}, status === "active" ? el("button", {type: "button", class: "danger", "data-token-revoke": t.id, onclick: () => revoke(t)}, "Revoke") : ""));
-  }) : [el("tr", {}, el("td", {colspan: 8, class: "muted"}, "No tokens yet."))]));
+  }) : [el("tr", {}, el("td", {colspan: 8, class: "empty-state", "data-empty": true}, "No tokens yet: create one with the form above."))]));
 }
 
 async function revoke(t) {
@@ -23,14 +23,25 @@ async function revoke(t) {
   try { await api(`/api/v1/tokens/${t.id}`, {method: "DELETE"}); await list(); } catch (error) { showError(errorBox, error); }
 }
 
+/** Show a new token's secret once; null hides the last one (a new attempt is not it). */
+function showSecret(secret) {
+  document.querySelector("[data-token-secret]").textContent = secret || "";
+  document.querySelector("[data-token-secret-box]").hidden = !secret;
+}
+
 form.addEventListener("submit", async (event) => {
   event.preventDefault();
   showError(errorBox, null);
+  showSecret(null);
   const scopes = [...form.querySelectorAll("input[name=scopes]:checked")].map((i) => i.value);
+  if (!scopes.length) {
+    showError(errorBox, new Error("Tick at least one scope: a token without scopes can do nothing."));
+    form.querySelector("input[name=scopes]")?.focus();
+    return;
+  }
   try {
     const created = await api("/api/v1/tokens", {method: "POST", body: {name: form.name.value, scopes, days: Number(form.days.value)}});
-    document.querySelector("[data-token-secret]").textContent = created.secret;
-    document.querySelector("[data-token-secret-box]").hidden = false;
+    showSecret(created.secret);
     form.name.value = "";
     await list();
   } catch (error) { showError(errorBox, error); }
