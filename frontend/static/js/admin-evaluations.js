@@ -69,7 +69,7 @@ async function refresh() {
     el("td", {class: "num"}, show(stat(e.metrics, "apples_eaten"))), el("td", {class: "num"}, show(stat(e.metrics, "violations"))),
     el("td", {}, e.job_id ? el("a", {href: `/admin/jobs/${e.job_id}`}, `#${e.job_id}`) : "–"),
     el("td", {}, el("button", {type: "button", onclick: () => open(e)}, "Details"))))
-    : [el("tr", {}, el("td", {colspan: 9, class: "muted"}, "No evaluations yet."))]));
+    : [el("tr", {}, el("td", {colspan: 9, class: "empty-state", "data-empty": true}, "No evaluations yet: run an evaluate_agent job from the Jobs page."))]));
   for (const key of ["apples_eaten", "violations"]) {
     const byVariant = new Map();
     for (const e of items) {

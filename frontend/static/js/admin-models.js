@@ -13,7 +13,7 @@ async function list() {
     el("td", {}, m.job_id ? el("a", {href: `/admin/jobs/${m.job_id}`}, `#${m.job_id}`) : "–"),
     el("td", {}, when(m.created_at)),
     el("td", {}, el("button", {type: "button", "data-model-open": m.id, onclick: () => open(m)}, "Open"))))
-    : [el("tr", {}, el("td", {colspan: 7, class: "muted"}, "No models yet: train one from the Jobs page."))]));
+    : [el("tr", {}, el("td", {colspan: 7, class: "empty-state", "data-empty": true}, "No models yet: train one from the Jobs page."))]));
   const wanted = Number(new URLSearchParams(location.search).get("model"));
   const first = page.items.find((m) => m.id === wanted);
   if (first) open(first);
