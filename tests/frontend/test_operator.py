@@ -175,6 +175,10 @@ def test_every_dashboard_page_renders(site: Site, data: dict, pages) -> None:
         elif name == "admin-evaluations":
             page.wait_for_selector("[data-eval-row]")
             assert page.locator("[data-eval-plot=apples_eaten] rect").count() >= 2
+            # Separate violations where the results count them; "–" for older results.
+            mpc_row = data["models"]["evaluation"]
+            assert page.inner_text(f"[data-eval-events='{mpc_row}']").startswith("0 [0, 0]")
+            assert "–" in [c.inner_text() for c in page.locator("[data-eval-events]").all()]
             page.click(f"[data-eval-row='{data['models']['evaluation']}'] button")
             page.wait_for_selector("[data-eval-episode]")
             assert page.locator("[data-eval-episode]").count() == 2

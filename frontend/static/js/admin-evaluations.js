@@ -67,9 +67,10 @@ async function refresh() {
     el("td", {}, `#${e.id}`), el("td", {}, e.kind), el("td", {}, LABELS[e.policy] || e.policy || "–"), el("td", {}, e.variant || "–"),
     el("td", {}, e.model_id ? `#${e.model_id}` : "–"),
     el("td", {class: "num"}, show(stat(e.metrics, "apples_eaten"))), el("td", {class: "num"}, show(stat(e.metrics, "violations"))),
+    el("td", {class: "num", "data-eval-events": e.id}, show(stat(e.metrics, "violation_events"))),
     el("td", {}, e.job_id ? el("a", {href: `/admin/jobs/${e.job_id}`}, `#${e.job_id}`) : "–"),
     el("td", {}, el("button", {type: "button", onclick: () => open(e)}, "Details"))))
-    : [el("tr", {}, el("td", {colspan: 9, class: "empty-state", "data-empty": true}, "No evaluations yet: run an evaluate_agent job from the Jobs page."))]));
+    : [el("tr", {}, el("td", {colspan: 10, class: "empty-state", "data-empty": true}, "No evaluations yet: run an evaluate_agent job from the Jobs page."))]));
   for (const key of ["apples_eaten", "violations"]) {
     const byVariant = new Map();
     for (const e of items) {
