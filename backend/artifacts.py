@@ -35,7 +35,6 @@ import numpy as np
 
 HASH_PATTERN = re.compile(r"^[0-9a-f]{64}$")
 MANIFEST_FORMAT = "request3d-dir-v1"
-IMMUTABLE_CACHE = "public, max-age=31536000, immutable"
 _CHUNK = 1 << 20
 _ZIP_EPOCH = (1980, 1, 1, 0, 0, 0)
 

@@ -15,8 +15,8 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 import frontend
 from backend import __version__
 from backend.api.main import api_router
-from backend.api_docs import install_api_docs
 from backend.api.principal_cache import PrincipalCache
+from backend.api_docs import install_api_docs
 from backend.artifacts import ArtifactStore
 from backend.core.config import Settings, get_settings
 from backend.core.db import WalCheckpointer, is_sqlite, make_engine, make_sessionmaker

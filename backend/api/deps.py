@@ -296,13 +296,15 @@ def require(*permissions: Permission) -> Callable[[HTTPConnection], Awaitable[Pr
                 headers={"WWW-Authenticate": "Bearer"},
             )
         if not any(principal.can(p) for p in permissions):
-            how = "token's scopes" if principal.via == "token" else "role"
-            has = ", ".join(principal.scopes) if principal.via == "token" else principal.role
             needs = " or ".join(repr(p.value) for p in permissions)
-            raise Forbidden(
-                f"Your {how} ({has}) does not allow {needs}.",
-                details={"needs": [p.value for p in permissions]},
-            )
+            # Blame what is missing: the role when no scope could help, else the token's scopes.
+            by_role = any(role_allows(principal.role, p) for p in permissions)
+            if principal.via == "token" and by_role:
+                scopes = ", ".join(principal.scopes)
+                message = f"Your token's scopes ({scopes}) do not allow {needs}."
+            else:
+                message = f"Your role ({principal.role}) does not allow {needs}."
+            raise Forbidden(message, details={"needs": [p.value for p in permissions]})
         return principal
 
     # Read by the role x route matrix test (tests/backend/test_permissions.py).

@@ -7,9 +7,8 @@ from pathlib import Path
 from fastapi import Request
 from fastapi.responses import FileResponse, Response
 
-from backend.artifacts import IMMUTABLE_CACHE
-
-# Clip media and exports are behind per-user checks, so shared caches must not keep them.
+# Every file the API serves needs a signed-in caller (and many a per-user check), so shared
+# caches must never keep one: private, but a year in the caller's own cache.
 PRIVATE_IMMUTABLE_CACHE = "private, max-age=31536000, immutable"
 
 
@@ -20,13 +19,12 @@ def immutable_file(
     etag: str,
     media_type: str,
     filename: str | None = None,
-    private: bool = False,
     headers: dict[str, str] | None = None,
 ) -> Response:
     """Serve a file that never changes at its URL; answers 304 to a matching If-None-Match."""
     quoted = f'"{etag}"'
     all_headers = {
-        "Cache-Control": PRIVATE_IMMUTABLE_CACHE if private else IMMUTABLE_CACHE,
+        "Cache-Control": PRIVATE_IMMUTABLE_CACHE,
         "ETag": quoted,
         **(headers or {}),
     }

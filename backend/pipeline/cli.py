@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import contextlib
-import json
 import os
 import platform
 import shlex
@@ -18,24 +17,24 @@ from typing import Annotated, Any
 import typer
 
 from backend.pipeline.client import ServiceError
-from backend.pipeline.config import PRESETS, preset
+from backend.pipeline.config import PRESETS, parse_settings, preset
 
 app = typer.Typer(help="Run the paper's whole procedure against the service.", no_args_is_help=True)
 
 
 def _overrides(pairs: list[str]) -> dict[str, Any]:
-    out: dict[str, Any] = {}
+    """The ``--set KEY=VALUE`` pairs, each parsed as its setting's type (ValueError naming
+    the setting otherwise); nothing is checked against a service here."""
+    raw: dict[str, str] = {}
     for pair in pairs:
-        key, sep, raw = pair.partition("=")
+        key, sep, value = pair.partition("=")
         if not sep:
             raise typer.BadParameter(f"--set takes KEY=VALUE, got {pair!r}")
-        try:
-            out[key] = json.loads(raw)
-        except json.JSONDecodeError:
-            out[key] = raw
-    if "baselines" in out:
-        out["baselines"] = tuple(out["baselines"])
-    return out
+        key = key.strip()
+        if key == "variant":
+            raise ValueError(f"set the arena with --variant {value}, not --set variant=...")
+        raw[key] = value
+    return parse_settings(raw)
 
 
 def _machine() -> str:
@@ -108,15 +107,21 @@ def run_command(
     name: Annotated[str, typer.Option(help="Prefix of the run's datasets and accounts.")] = "",
     set_: Annotated[
         list[str] | None,
-        typer.Option("--set", help="Override a pipeline setting, e.g. --set demonstrations=20."),
+        typer.Option(
+            "--set",
+            help="Override a pipeline setting (repeat the option), e.g. --set demonstrations=20;"
+            " docs/pipeline.md lists them.",
+        ),
     ] = None,
 ) -> None:
     """Run the whole ReQueST loop and its baselines; write the report."""
     from backend.pipeline.run import Pipeline
 
+    # Every setting is parsed and checked (types, ranges, the job kinds' schemas) before
+    # anything is created, here or on the service.
     try:
         config = preset(preset_name, variant, **_overrides(set_ or []))
-    except (ValueError, TypeError) as exc:
+    except ValueError as exc:
         typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
         raise typer.Exit(code=2) from exc
     if service is not None and not token:

@@ -180,8 +180,10 @@ def test_tokens_are_shown_once_scoped_and_revocable(api: Api) -> None:
     me = bearer.get("/api/v1/me").json()
     assert me["via"] == "token" and me["scopes"] == ["read"] and me["csrf_token"] is None
     assert bearer.get("/api/v1/datasets").status_code == 200
-    # A read-only token cannot write, even though the researcher's role could launch jobs.
-    assert_error(bearer.post("/api/v1/jobs", json={"kind": "x", "config": {}}), 403, "forbidden")
+    # A read-only token cannot write, even though the researcher's role could launch jobs:
+    # the message blames the token's scopes.
+    denied = assert_error(bearer.post("/api/v1/jobs", json={"kind": "x", "config": {}}), 403)
+    assert denied["message"] == "Your token's scopes (read) do not allow 'jobs:launch'."
     assert_error(bearer.post("/api/v1/tokens", json={"scopes": ["read"]}), 403)
 
     assert client.delete(f"/api/v1/tokens/{token_id}").json()["revoked_at"] is not None
@@ -206,7 +208,9 @@ def test_tokens_never_grant_more_than_the_role(api: Api) -> None:
     # Even a token with every scope stays within the contractor role.
     api.token("ann", ["read", "write", "jobs", "teleop:lockstep"])
     everything = api.bearer("ann", ["read", "write", "jobs", "teleop:lockstep"])
-    assert_error(everything.get("/api/v1/datasets"), 403, "forbidden")
+    denied = assert_error(everything.get("/api/v1/datasets"), 403, "forbidden")
+    # No scope could help: the message names the role, not the token.
+    assert denied["message"].startswith("Your role (contractor) does not allow")
     assert everything.get("/api/v1/sketch-queue/next").status_code == 204
 
 

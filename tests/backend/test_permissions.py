@@ -26,8 +26,9 @@ from backend.core.permissions import (
 )
 from backend.tables import Role
 
-# Framework routes that are public by design: the OpenAPI schema and its viewers, static files.
-FRAMEWORK_PUBLIC = {"/openapi.json", "/docs", "/docs/oauth2-redirect", "/redoc", "/static"}
+# Framework routes that are public by design: the OpenAPI schema, static files (the API
+# reference pages themselves are routes of backend.api_docs that declare Permission.public).
+FRAMEWORK_PUBLIC = {"/openapi.json", "/static", "/static/api-docs"}
 
 
 def declared_permissions(route) -> set[Permission]:  # noqa: ANN001

@@ -228,7 +228,8 @@ def test_models_register_and_download_with_config(api: Api, tmp_path: Path) -> N
     one = rita.get(f"/api/v1/evaluations/{evaluations['items'][0]['id']}").json()
     assert one["policy"] == "mpc"
     artifact = rita.get(f"/api/v1/artifacts/{digest}")
-    assert artifact.headers["cache-control"] == "public, max-age=31536000, immutable"
+    # Behind sign-in: a shared cache must not keep it, the caller's own may for a year.
+    assert artifact.headers["cache-control"] == "private, max-age=31536000, immutable"
     assert artifact.headers["etag"] == f'"{digest}"'
     assert json.loads(artifact.content)["format"] == "request3d-dir-v1"
     assert_error(rita.get(f"/api/v1/artifacts/{'0' * 64}"), 404)

@@ -164,7 +164,6 @@ def clip_sprite(
         path,
         etag=path.name,
         media_type="image/png",
-        private=True,
         headers={
             "X-Frame-Count": str(info.frames),
             "X-Sprite-Columns": str(info.columns),
@@ -186,7 +185,7 @@ def clip_video(
     """The clip as an H.264 MP4 (plays in browsers; use the sprite for exact frames)."""
     clip = visible_clip(session, who, clip_id)
     path = media.video_path(store, clip.frames_artifact)
-    return immutable_file(request, path, etag=path.name, media_type="video/mp4", private=True)
+    return immutable_file(request, path, etag=path.name, media_type="video/mp4")
 
 
 @router.post(

@@ -113,7 +113,7 @@ def demonstration_video(
     if demo is None:
         raise NotFound(f"No demonstration {demonstration_id}.")
     path = dashboard.demonstration_video(store, demo.frames_artifact)
-    return immutable_file(request, path, etag=path.name, media_type="video/mp4", private=True)
+    return immutable_file(request, path, etag=path.name, media_type="video/mp4")
 
 
 def _model(session: SessionDep, model_id: int, kind: str) -> TrainedModel:
@@ -167,7 +167,7 @@ def model_rollout(
     path = dashboard.rollout_strip(
         store, cache, model, demo, start=start, context=context, horizon=horizon, every=every
     )
-    return immutable_file(request, path, etag=path.name, media_type="image/png", private=True)
+    return immutable_file(request, path, etag=path.name, media_type="image/png")
 
 
 @router.get(
@@ -320,7 +320,7 @@ def evaluation_episode_video(
         path = dashboard.episode_video(store, settings, evaluation, run, episode)
     except FileNotFoundError as exc:
         raise _missing(exc) from exc
-    return immutable_file(request, path, etag=path.name, media_type="video/mp4", private=True)
+    return immutable_file(request, path, etag=path.name, media_type="video/mp4")
 
 
 @router.get(
@@ -367,4 +367,4 @@ def evaluation_counterfactual_strip(
         raise _missing(exc) from exc
     except IndexError as exc:
         raise NotFound(str(exc)) from exc
-    return immutable_file(request, path, etag=path.name, media_type="image/png", private=True)
+    return immutable_file(request, path, etag=path.name, media_type="image/png")

@@ -158,5 +158,4 @@ def export_dataset(
         etag=path.name,
         media_type="application/zip",
         filename=f"dataset-{dataset.id}.zip",
-        private=True,
     )

@@ -160,5 +160,4 @@ def download_trajectory(
         etag=path.name,
         media_type="application/octet-stream",
         filename=f"{demo.id}.npz",
-        private=True,
     )

@@ -87,5 +87,4 @@ def download_checkpoint(
         etag=path.name,
         media_type="application/zip",
         filename=f"model-{model.id}.zip",
-        private=True,
     )
