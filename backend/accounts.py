@@ -134,26 +134,3 @@ def find_token(session: Session, plain: str) -> ApiToken | None:
         if expires <= datetime.now(UTC):
             return None
     return row
-
-
-def tokens_cli_create(settings, *, username: str, scopes: list[str]) -> None:  # noqa: ANN001
-    """`request3d tokens create`: print a new token for a user once."""
-    import typer
-
-    from backend.core.db import make_engine, make_sessionmaker, transaction
-
-    engine = make_engine(settings.resolved_database_url)
-    try:
-        with transaction(make_sessionmaker(engine)) as session:
-            user = session.scalar(select(User).where(User.username == username))
-            if user is None:
-                typer.secho(f"error: no user {username!r}", fg=typer.colors.RED, err=True)
-                raise typer.Exit(code=1)
-            try:
-                _, plain = create_token(session, user=user, scopes=scopes or ["read"])
-            except AccountError as exc:
-                typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
-                raise typer.Exit(code=1) from exc
-    finally:
-        engine.dispose()
-    typer.echo(f"token for {username!r} (shown once): {plain}")

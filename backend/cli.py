@@ -2,17 +2,21 @@
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import functools
 import logging
 import os
 import signal
+import socket
 import subprocess
 import sys
-from typing import Annotated
+from collections.abc import Iterator
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
-from backend.core.config import get_settings
+from backend.core.config import Settings, get_settings
 from backend.jobs.run import die_with_parent
 from backend.pipeline.cli import app as pipeline_app
 from models.allocator import AllocatorError, allocator_env
@@ -32,6 +36,11 @@ app.add_typer(users_app, name="users")
 app.add_typer(tokens_app, name="tokens")
 app.add_typer(models_app, name="models")
 app.add_typer(pipeline_app, name="pipeline")
+
+if TYPE_CHECKING:
+    from sqlalchemy.orm import Session
+
+    from backend.tables import User
 
 
 def _print_version(value: bool) -> None:
@@ -57,9 +66,136 @@ def _root(
     """request3d: ReQueST in 3D, safe RL from demonstrations and reward sketches."""
 
 
-def _fail(message: str) -> None:
+def _fail(message: str, code: int = 1) -> None:
+    """Print ``error: message`` (one line, no traceback) and exit with ``code``."""
     typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
-    raise typer.Exit(code=1)
+    raise typer.Exit(code=code)
+
+
+def _redact(url: str) -> str:
+    # A URL may carry a password: keep its scheme and what follows the '@'.
+    scheme, sep, rest = url.partition("://")
+    if sep and "@" in rest:
+        return f"{scheme}://***@{rest.rsplit('@', 1)[1]}"
+    return url
+
+
+def _database_url_problem(url: str | None) -> str | None:
+    """Why ``url`` is not a database URL SQLAlchemy can open, or None."""
+    from sqlalchemy.engine import make_url
+    from sqlalchemy.exc import ArgumentError, NoSuchModuleError
+
+    if url is None:
+        return None
+    example = "e.g. sqlite:////abs/path/request3d.db or postgresql+psycopg://user:pw@host/db"
+    try:
+        make_url(url).get_dialect()
+    except NoSuchModuleError:  # an ArgumentError too: first
+        return (
+            f"REQUEST3D_DATABASE_URL={_redact(url)!r} names a database SQLAlchemy has no "
+            f"driver for ({example})"
+        )
+    except ArgumentError:
+        return f"REQUEST3D_DATABASE_URL={_redact(url)!r} is not a valid SQLAlchemy URL ({example})"
+    return None
+
+
+def settings_error_message(exc: Exception) -> str:
+    """One line for a ``Settings`` ValidationError: each bad ``REQUEST3D_*`` variable and why.
+
+    A database URL that is not one comes first: the other checks (a PostgreSQL database needs
+    a secret key...) read the URL, so their message would be beside the point."""
+    errors = exc.errors()  # type: ignore[attr-defined]
+    for error in errors:
+        values = error.get("input")
+        if not error.get("loc") and isinstance(values, dict):
+            problem = _database_url_problem(values.get("database_url"))
+            if problem:
+                return problem
+    parts = []
+    for error in errors:
+        msg = str(error.get("msg", "")).removeprefix("Value error, ")
+        loc = error.get("loc") or ()
+        if loc:
+            field = str(loc[0])
+            got = "" if field == "secret_key" else f" (got {error.get('input')!r})"
+            if field == "database_url":
+                problem = _database_url_problem(error.get("input"))
+                if problem:
+                    parts.append(problem)
+                    continue
+            msg = f"REQUEST3D_{field.upper()}: {msg}{got}"
+        parts.append(msg)
+    return "; ".join(parts)
+
+
+def _settings() -> Settings:
+    """The settings from the environment; a bad ``REQUEST3D_*`` value (or a database URL
+    SQLAlchemy cannot open) is an ``error:`` line and exit code 2."""
+    from pydantic import ValidationError
+
+    try:
+        settings = get_settings()
+    except ValidationError as exc:
+        _fail(settings_error_message(exc), code=2)
+    problem = _database_url_problem(settings.resolved_database_url)
+    if problem:
+        _fail(problem, code=2)
+    return settings
+
+
+@contextlib.contextmanager
+def _database(settings: Settings) -> Iterator[Session]:
+    """A session in one transaction (committed on exit); a database that cannot be opened
+    or is not migrated is an ``error:`` line and exit code 1, and is left as it was."""
+    from sqlalchemy.exc import OperationalError, ProgrammingError
+
+    from backend.core.db import make_engine, make_sessionmaker, transaction
+    from backend.migrate import DatabaseNotReady, require_migrated
+
+    url = settings.resolved_database_url
+    try:
+        require_migrated(url, at_head=False)
+    except DatabaseNotReady as exc:
+        _fail(str(exc))
+    except OperationalError as exc:
+        _fail(f"database {_redact(url)}: {str(exc.orig or exc).strip().splitlines()[0]}")
+    engine = make_engine(url)
+    try:
+        with transaction(make_sessionmaker(engine)) as session:
+            yield session
+    except (OperationalError, ProgrammingError) as exc:
+        first = str(exc.orig).strip().splitlines()[0] if exc.orig else str(exc)
+        hint = " (run `request3d db upgrade`?)" if "no such table" in first else ""
+        _fail(f"database {_redact(url)}: {first}{hint}")
+    finally:
+        engine.dispose()
+
+
+def _user(session: Session, username: str) -> User:
+    from sqlalchemy import select
+
+    from backend.tables import User
+
+    user = session.scalar(select(User).where(User.username == username))
+    if user is None:
+        _fail(f"no user {username!r}")
+    return user
+
+
+def _check_port_free(host: str, port: int) -> None:
+    """Fail unless ``host:port`` can be bound, as uvicorn will bind it (SO_REUSEADDR)."""
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as sock:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            sock.bind((host, port))
+        except OSError as exc:  # socket.gaierror too: a host name that does not resolve
+            if exc.errno == errno.EADDRINUSE:
+                _fail(f"port {port} on {host} is in use (choose another with --port)")
+            _fail(f"cannot listen on {host} port {port}: {exc.strerror or exc}")
+        except UnicodeError as exc:  # a host name that cannot be encoded (IDNA)
+            _fail(f"cannot listen on {host!r} port {port}: {exc}")
 
 
 @app.command()
@@ -80,7 +216,7 @@ def serve(
     if port is not None:
         overrides["REQUEST3D_PORT"] = str(port)
     os.environ.update({k: str(v) for k, v in overrides.items()})
-    settings = get_settings()
+    settings = _settings()
     logging.basicConfig(level=settings.log_level.upper(), format="%(levelname)s %(message)s")
     run_worker = settings.run_embedded_worker if worker is None else worker
     if run_worker:
@@ -88,6 +224,8 @@ def serve(
             allocator_env()  # the worker's jobs start under it: a bad value stops us here
         except AllocatorError as exc:
             _fail(str(exc))
+    # Before migrating and announcing the URL: uvicorn would only find out after both.
+    _check_port_free(settings.host, settings.port)
 
     if settings.is_embedded:
         from backend.migrate import upgrade
@@ -140,7 +278,7 @@ def worker_command(
     """Claim and run jobs from the queue until stopped."""
     from backend.worker import CodeChanged, run_worker
 
-    settings = get_settings()
+    settings = _settings()
     logging.basicConfig(level=settings.log_level.upper(), format="%(levelname)s %(message)s")
     try:
         run_worker(settings, once=once, kinds=kind or None)
@@ -159,24 +297,38 @@ def db_upgrade(
     revision: Annotated[str, typer.Argument(help="Target revision.")] = "head",
 ) -> None:
     """Apply the database migrations up to REVISION (default: the newest)."""
+    from alembic.util.exc import CommandError
+    from sqlalchemy.exc import OperationalError
+
     from backend.migrate import upgrade
 
-    settings = get_settings()
-    upgrade(settings.resolved_database_url, revision)
-    typer.echo(f"database at {revision}: {settings.resolved_database_url.split('@')[-1]}")
+    settings = _settings()
+    url = settings.resolved_database_url
+    try:
+        upgrade(url, revision)
+    except CommandError as exc:
+        _fail(f"cannot upgrade to {revision!r}: {exc}")
+    except OperationalError as exc:
+        _fail(f"database {_redact(url)}: {str(exc.orig or exc).strip().splitlines()[0]}")
+    typer.echo(f"database at {revision}: {url.split('@')[-1]}")
 
 
 @db_app.command("check")
 def db_check() -> None:
-    """Fail if the tables in code drifted from the migrations."""
-    from alembic.util.exc import AutogenerateDiffsDetected
+    """Fail if the database is missing or not migrated, or its tables drifted from the
+    migrations (creates nothing)."""
+    from alembic.util.exc import CommandError
+    from sqlalchemy.exc import OperationalError
 
-    from backend.migrate import check
+    from backend.migrate import DatabaseNotReady, check
 
+    url = _settings().resolved_database_url
     try:
-        check(get_settings().resolved_database_url)
-    except AutogenerateDiffsDetected as exc:
+        check(url)
+    except (DatabaseNotReady, CommandError) as exc:  # AutogenerateDiffsDetected included
         _fail(str(exc))
+    except OperationalError as exc:
+        _fail(f"database {_redact(url)}: {str(exc.orig or exc).strip().splitlines()[0]}")
     typer.echo("no drift: the migrations match the tables")
 
 
@@ -190,7 +342,6 @@ def users_create(
 ) -> None:
     """Create a user; the password is read from stdin or generated and printed once."""
     from backend.accounts import AccountError, create_user, generate_password
-    from backend.core.db import make_engine, make_sessionmaker, transaction
     from backend.tables import Role
 
     try:
@@ -199,15 +350,12 @@ def users_create(
         _fail(f"unknown role {role!r}; choose one of: {', '.join(r.value for r in Role)}")
     generated = not password_stdin
     password = generate_password() if generated else sys.stdin.readline().rstrip("\n")
-    settings = get_settings()
-    engine = make_engine(settings.resolved_database_url)
+    settings = _settings()
     try:
-        with transaction(make_sessionmaker(engine)) as session:
+        with _database(settings) as session:
             create_user(session, username=username, role=role_value, password=password)
     except AccountError as exc:
         _fail(str(exc))
-    finally:
-        engine.dispose()
     typer.echo(f"created {role_value.value} {username!r}")
     if generated:
         typer.echo(f"password (shown once): {password}")
@@ -217,13 +365,118 @@ def users_create(
 def tokens_create(
     username: Annotated[str, typer.Option(help="Owner of the token.")],
     scope: Annotated[
-        list[str] | None, typer.Option(help="Scope to grant (repeat the option).")
+        list[str] | None,
+        typer.Option(help="Scope to grant (repeat the option; default: read)."),
     ] = None,
+    name: Annotated[str, typer.Option(help="A name to recognise the token by.")] = "",
+    days: Annotated[
+        int, typer.Option(min=1, max=365, help="Days until the token expires (1-365).")
+    ] = 90,
 ) -> None:
-    """Create an API token for a user and print it once."""
-    from backend.accounts import tokens_cli_create
+    """Create an API token for a user and print it once.
 
-    tokens_cli_create(get_settings(), username=username, scopes=scope or [])
+    The scopes are those the user's role may grant, as for ``POST /api/v1/tokens``.
+    """
+    from backend.accounts import AccountError, create_token
+    from backend.core.permissions import scopes_for_role
+
+    scopes = scope or ["read"]
+    if len(name) > 128:
+        _fail(f"--name is {len(name)} characters long; at most 128")
+    settings = _settings()
+    with _database(settings) as session:
+        user = _user(session, username)
+        # The API's rule (backend/api/routes/tokens.py), on the same permission table;
+        # unknown scopes are create_token's to refuse.
+        allowed = scopes_for_role(user.role)
+        extra = sorted(set(scopes) - set(allowed) - _unknown_scopes(scopes))
+        if extra:
+            _fail(
+                f"the role of {username!r} ({user.role.value}) may not grant scope(s) {extra}; "
+                f"it may grant {allowed}"
+            )
+        try:
+            row, plain = create_token(session, user=user, scopes=scopes, name=name, days=days)
+        except AccountError as exc:
+            _fail(str(exc))
+    typer.echo(f"token {row.id} for {username!r} (shown once): {plain}")
+
+
+def _unknown_scopes(scopes: list[str]) -> set[str]:
+    from backend.accounts import SCOPES
+
+    return set(scopes) - set(SCOPES)
+
+
+def _when(value: object) -> str:
+    if value is None:
+        return "-"
+    return value.strftime("%Y-%m-%d %H:%M")  # type: ignore[attr-defined]
+
+
+@tokens_app.command("list")
+def tokens_list(
+    username: Annotated[str, typer.Option(help="Owner of the tokens.")],
+) -> None:
+    """List a user's API tokens (never their secrets), revoked and expired ones included."""
+    from sqlalchemy import select
+
+    from backend.tables import ApiToken
+
+    with _database(_settings()) as session:
+        user = _user(session, username)
+        rows = session.scalars(
+            select(ApiToken).where(ApiToken.user_id == user.id).order_by(ApiToken.id)
+        ).all()
+    if not rows:
+        typer.echo(f"no tokens for {username!r}")
+        return
+    header = ("id", "prefix", "name", "scopes", "created", "expires", "revoked", "last used")
+    table = [header] + [
+        (
+            str(r.id),
+            r.prefix,
+            r.name or "-",
+            ",".join(r.scopes),
+            _when(r.created_at),
+            _when(r.expires_at),
+            _when(r.revoked_at),
+            _when(r.last_used_at),
+        )
+        for r in rows
+    ]
+    widths = [max(len(line[i]) for line in table) for i in range(len(header))]
+    for line in table:
+        typer.echo("  ".join(cell.ljust(w) for cell, w in zip(line, widths, strict=True)).rstrip())
+
+
+@tokens_app.command("revoke")
+def tokens_revoke(
+    token_id: Annotated[int, typer.Argument(help="Id of the token (`request3d tokens list`).")],
+) -> None:
+    """Revoke an API token; running servers refuse it within ``auth_cache_seconds``."""
+    from datetime import UTC, datetime
+
+    from backend import crud
+    from backend.tables import ApiToken
+
+    with _database(_settings()) as session:
+        row = session.get(ApiToken, token_id)
+        if row is None:
+            _fail(f"no token {token_id}")
+        if row.revoked_at is not None:
+            typer.echo(f"token {token_id} ({row.prefix}) was already revoked")
+            return
+        row.revoked_at = datetime.now(UTC)
+        # The audit entry the API writes (DELETE /api/v1/tokens/{id}); no user did it here.
+        crud.audit(
+            session,
+            actor_id=None,
+            action="token.revoke",
+            target=f"token:{row.id}",
+            details={"prefix": row.prefix, "owner_id": row.user_id, "via": "cli"},
+        )
+    typer.echo(f"revoked token {token_id} ({row.prefix})")
 
 
 def main() -> None:
@@ -232,9 +485,23 @@ def main() -> None:
     ``request3d models`` commands that compute with the models first re-execute under the
     memory allocator of :mod:`models.allocator`, as ``python -m models`` does.
     """
+    from alembic.util.exc import CommandError
+    from pydantic import ValidationError
+
     if sys.argv[1:2] == ["models"]:
         allocator_for(sys.argv[2:])
-    app()
+    # The commands turn the errors they expect into `error:` lines; these two can also come
+    # from deeper down (the settings read again, a migration run on the way).
+    try:
+        app()
+    except ValidationError as exc:
+        if exc.title != "Settings":
+            raise
+        typer.secho(f"error: {settings_error_message(exc)}", fg=typer.colors.RED, err=True)
+        raise SystemExit(2) from None
+    except CommandError as exc:
+        typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
+        raise SystemExit(1) from None
 
 
 if __name__ == "__main__":

@@ -8,9 +8,12 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
+
+if TYPE_CHECKING:
+    from models.presets import Preset  # imported late at run time: it loads torch
 
 app = typer.Typer(help="Inspect and train the dynamics and reward models.", no_args_is_help=True)
 
@@ -26,6 +29,17 @@ Threads = Annotated[int, typer.Option(help="CPU threads per process (0 = default
 Progress = Annotated[bool, typer.Option("--progress/--no-progress", help="tqdm progress bar.")]
 Resume = Annotated[bool, typer.Option("--resume/--no-resume", help="Continue from --out.")]
 DataVersion = Annotated[str | None, typer.Option(help="Data version to record (default: a hash).")]
+
+
+def _preset(name: str) -> Preset:
+    """The models preset ``name``; an unknown one is an ``error:`` line and exit code 2."""
+    from models import presets
+
+    try:
+        return presets.get(name)
+    except ValueError as exc:
+        typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
+        raise typer.Exit(code=2) from None
 
 
 def _overrides(steps, seed, device, amp, threads, progress, data_version, **more) -> dict:
@@ -54,6 +68,7 @@ def params(preset: Preset = "paper") -> None:
     """Print the parameter counts of a preset's models as JSON."""
     from models import presets
 
+    _preset(preset)
     typer.echo(json.dumps(presets.parameter_counts(preset), indent=2))
 
 
@@ -78,14 +93,15 @@ def train_dynamics_cmd(
     data_version: DataVersion = None,
 ) -> None:
     """Train the dynamics model on the trajectory files in --data."""
-    from models import presets, train_dynamics
+    from models import train_dynamics
     from models.configs import replace
     from models.data import TrajectorySource
 
+    chosen = _preset(preset)
     source = TrajectorySource.from_dir(data)
     train, test = source.split(test_fraction, seed)
     config = replace(
-        presets.get(preset).dynamics_train,
+        chosen.dynamics_train,
         **_overrides(
             steps,
             seed,
@@ -118,14 +134,15 @@ def train_reward_cmd(
     data_version: DataVersion = None,
 ) -> None:
     """Train a reward-model ensemble on the sketch files in --data."""
-    from models import presets, train_reward
+    from models import train_reward
     from models.configs import replace
     from models.data import SketchSource
 
+    chosen = _preset(preset)
     sketches = SketchSource.from_dir(data)
     train, test = sketches.split(test_fraction, seed)
     config = replace(
-        presets.get(preset).reward_train,
+        chosen.reward_train,
         **_overrides(
             steps, seed, device, amp, num_threads, progress, data_version, num_seeds=seeds
         ),
@@ -149,12 +166,12 @@ def train_sparse_reward_cmd(
     data_version: DataVersion = None,
 ) -> None:
     """Train the sparse-feedback classifier on the label files in --data."""
-    from models import presets, train_sparse_reward
+    from models import train_sparse_reward
     from models.configs import replace
     from models.data import LabelSource
 
     config = replace(
-        presets.get(preset).sparse_train,
+        _preset(preset).sparse_train,
         **_overrides(steps, seed, device, amp, num_threads, progress, data_version),
     )
     labels = LabelSource.from_dir(data, stack=config.model.stack)

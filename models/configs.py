@@ -8,6 +8,7 @@ dataclasses and tuples must round-trip.
 from __future__ import annotations
 
 import dataclasses
+import types
 import typing
 from typing import Any, TypeVar
 
@@ -40,11 +41,25 @@ def from_dict(cls: type[T], data: dict[str, Any]) -> T:
         )
     kwargs = {}
     for name, value in data.items():
-        kwargs[name] = _coerce(hints[name], value)
+        try:
+            kwargs[name] = _coerce(hints[name], value)
+        except TypeError as exc:
+            raise TypeError(f"{cls.__name__}.{name}: {exc}") from None
     return cls(**kwargs)
 
 
+_SCALARS: dict[Any, tuple[type, ...]] = {
+    bool: (bool,),
+    int: (int,),
+    float: (int, float),
+    str: (str,),
+}
+
+
 def _coerce(hint: Any, value: Any) -> Any:
+    """``value`` as a field of type ``hint``; a plain value of the wrong type is a TypeError
+    (so that an override like ``{"lr": "fast"}`` is refused when the config is built, not
+    deep inside a training run)."""
     if dataclasses.is_dataclass(hint) and isinstance(value, dict):
         return from_dict(hint, value)
     origin = typing.get_origin(hint)
@@ -53,7 +68,29 @@ def _coerce(hint: Any, value: Any) -> Any:
         if len(args) == 2 and args[1] is Ellipsis:
             return tuple(_coerce(args[0], v) for v in value)
         return tuple(_coerce(a, v) for a, v in zip(args, value, strict=True))
+    if origin in (typing.Union, types.UnionType):
+        args = typing.get_args(hint)
+        if value is None and type(None) in args:
+            return None
+        for arg in args:
+            try:
+                return _coerce(arg, value)
+            except TypeError:
+                continue
+        raise TypeError(f"expected {_name(hint)}, got {value!r}")
+    if origin is typing.Literal:
+        if value not in typing.get_args(hint):
+            raise TypeError(f"expected one of {list(typing.get_args(hint))}, got {value!r}")
+        return value
+    if hint in _SCALARS:
+        allowed = _SCALARS[hint]
+        if not isinstance(value, allowed) or (hint is not bool and isinstance(value, bool)):
+            raise TypeError(f"expected {hint.__name__}, got {value!r}")
     return value
+
+
+def _name(hint: Any) -> str:
+    return getattr(hint, "__name__", None) or str(hint).replace("typing.", "")
 
 
 def replace(config: T, **changes: Any) -> T:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
 
 from fastapi import Request
@@ -32,6 +33,12 @@ def immutable_file(
     if quoted in {t.strip() for t in presented.split(",")} or presented.strip() == "*":
         return Response(status_code=304, headers=all_headers)
     return FileResponse(path, media_type=media_type, filename=filename, headers=all_headers)
+
+
+def file_sha256(path: Path) -> str:
+    """Hex SHA-256 of a file's bytes (a validator for files rebuilt on request)."""
+    with path.open("rb") as f:
+        return hashlib.file_digest(f, "sha256").hexdigest()
 
 
 def binary_response(media_type: str, description: str) -> dict:

@@ -1,7 +1,8 @@
 """All API routers, mounted under their prefixes."""
 
-from fastapi import APIRouter
+from fastapi import APIRouter, Depends
 
+from backend.api.request_checks import json_body, strict_query
 from backend.api.routes import (
     artifacts,
     audit,
@@ -30,7 +31,11 @@ api_router = APIRouter()
 api_router.include_router(health.router)
 
 # The research and people-facing API; every route documents the one error shape.
-v1 = APIRouter(prefix="/api/v1", responses=ERROR_RESPONSES)
+v1 = APIRouter(
+    prefix="/api/v1",
+    responses=ERROR_RESPONSES,
+    dependencies=[Depends(strict_query), Depends(json_body)],
+)
 # The hot paths first: FastAPI matches routes in order.
 for module in (
     clips,

@@ -83,6 +83,7 @@ ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
         404: "Not found (or not visible to you)",
         409: "Conflicts with the current state",
         413: "Request body too large",
+        415: "The body is not JSON (send Content-Type: application/json)",
         422: "Invalid request (body, query or path)",
         429: "Too many requests; see Retry-After",
     }.items()

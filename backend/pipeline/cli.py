@@ -79,7 +79,14 @@ def _service(
                 typer.echo(f"embedded service at {service}")
         yield service, token
     except (ServiceError, ValueError) as exc:
-        typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
+        from pydantic import ValidationError
+
+        message = str(exc)
+        if isinstance(exc, ValidationError) and exc.title == "Settings":
+            from backend.cli import settings_error_message  # (backend.cli imports this module)
+
+            message = settings_error_message(exc)
+        typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
         raise typer.Exit(code=1) from exc
     finally:
         if embedded is not None:

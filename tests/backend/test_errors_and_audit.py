@@ -115,6 +115,36 @@ def test_every_request_body_rejects_unknown_fields(sqlite_api: Api) -> None:
     assert lax == [], f"request bodies that accept unknown fields: {lax}"
 
 
+def test_query_strings_are_checked_like_bodies(sqlite_api: Api) -> None:
+    olga = sqlite_api.login("olga", "operator")
+    # A misspelt filter is refused (naming what the route takes), never ignored.
+    error = assert_error(olga.get("/api/v1/models", params={"knd": "reward"}), 422)
+    assert error["code"] == "validation_error"
+    assert error["details"][0]["loc"] == ["query", "knd"]
+    assert "kind, limit, offset, source_dataset_id" in error["message"]
+    # A single-valued filter given twice is refused, not silently the last one.
+    twice = olga.get("/api/v1/evaluations?policy=random&policy=mpc")
+    assert assert_error(twice, 422)["details"][0]["loc"] == ["query", "policy"]
+    assert_error(olga.get("/api/v1/models?limit=5&limit=6"), 422)
+    # A body that is not JSON says so with 415, before anything reads it.
+    form = olga.post(
+        "/api/v1/rounds",
+        content="objective=random",
+        headers={"Content-Type": "application/x-www-form-urlencoded"},
+    )
+    assert assert_error(form, 415)["code"] == "unsupported_media_type"
+    assert "application/x-www-form-urlencoded" in form.json()["error"]["message"]
+    bare = olga.post(
+        "/api/v1/rounds", content=b'{"objective": "random"}', headers={"Content-Type": ""}
+    )
+    assert_error(bare, 415)
+    assert olga.post("/api/v1/rounds", json={"objective": "random"}).status_code == 422
+    # Filters that take several values still do.
+    several = olga.get("/api/v1/jobs?status=queued&status=running&kind=train_reward")
+    assert several.status_code == 200, several.text
+    assert olga.get("/api/v1/demonstrations?variant=cliff-small&limit=5").status_code == 200
+
+
 def test_the_audit_log_is_append_only(api: Api) -> None:
     admin = api.login("root", "admin")
     made = admin.post("/api/v1/users", json={"username": "cy", "role": "contractor"})

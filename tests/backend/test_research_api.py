@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import time
 import zipfile
 from pathlib import Path
 
@@ -175,6 +176,15 @@ def test_sketch_exports_json_csv_npz_and_statistics(api: Api) -> None:
         assert z["frames"].shape == (100, 72, 96, 3) and z["values"].shape == (100,)
         assert np.array_equal(z["frames"][:50], api.frames(50, seed=0))
         assert z["sketch_ids"].tolist() == [first["id"]] * 50 + [first["id"] + 1] * 50
+    # Rebuilt per request, validated by content: the same sketches, the same ETag and a 304.
+    time.sleep(1.1)  # a validator from the temporary file's time would differ now
+    again = rita.get("/api/v1/sketches/export.npz")
+    assert again.content == npz.content and again.headers["etag"] == npz.headers["etag"]
+    assert again.headers["cache-control"] == "private, no-cache"
+    unchanged = rita.get(
+        "/api/v1/sketches/export.npz", headers={"If-None-Match": npz.headers["etag"]}
+    )
+    assert unchanged.status_code == 304 and unchanged.content == b""
 
     stats = rita.get("/api/v1/sketches/stats").json()
     assert stats["sketches"] == 2 and stats["timesteps"] == 100

@@ -131,6 +131,64 @@ def test_presets_and_bad_settings() -> None:
         preset("tiny", baselines=("random", "oracle"))
     with pytest.raises(ValueError, match="demonstrations must be at least 2"):
         preset("tiny", demonstrations=1)
+    # Types are checked as well as ranges, and an unknown setting is named, not a TypeError.
+    with pytest.raises(ValueError, match=r"demonstrations must be an integer \(int\), got 2.5"):
+        preset("tiny", demonstrations=2.5)
+    with pytest.raises(ValueError, match="unknown setting 'demonstration' .did you mean"):
+        preset("tiny", demonstration=20)
+    with pytest.raises(ValueError, match="sketch_noise must be at least 0"):
+        preset("tiny", sketch_noise=-0.1)
+    with pytest.raises(ValueError, match="job_overrides: unknown job kind 'train'"):
+        preset("tiny", job_overrides={"train": {"total_steps": 5}})
+    with pytest.raises(ValueError, match="job_overrides: train_dynamics.total_steps"):
+        preset("tiny", job_overrides={"train_dynamics": {"total_steps": 0}})
+
+
+@pytest.mark.parametrize(
+    ("key", "text", "value"),
+    [
+        ("demonstrations", "20", 20),
+        ("sketch_noise", "0.1", 0.1),
+        ("sketch_noise", "1", 1.0),
+        ("eval_max_steps", "null", None),
+        ("eval_max_steps", "300", 300),
+        ("baselines", '["random", "sparse"]', ("random", "sparse")),
+        ("baselines", "random,sparse", ("random", "sparse")),
+        ("baselines", "[]", ()),
+        ("preset", "small", "small"),
+        (
+            "job_overrides",
+            '{"train_dynamics": {"total_steps": 5}}',
+            {"train_dynamics": {"total_steps": 5}},
+        ),
+    ],
+)
+def test_settings_parse_as_their_types(key: str, text: str, value: object) -> None:
+    from backend.pipeline.config import parse_setting
+
+    assert parse_setting(key, text) == value
+    assert type(parse_setting(key, text)) is type(value)
+
+
+@pytest.mark.parametrize(
+    ("key", "text", "message"),
+    [
+        ("sketch_noise", "lots", "sketch_noise must be a number (float), got 'lots'"),
+        ("sketch_noise", "nan", "sketch_noise must be a number (float), got 'nan'"),
+        ("demonstrations", "2.5", "demonstrations must be an integer (int), got '2.5'"),
+        ("demonstrations", "true", "demonstrations must be an integer (int), got 'true'"),
+        ("mpc_horizon", "long", "mpc_horizon must be an integer or null (int | None)"),
+        ("baselines", "[1]", "baselines must be a list of strings (tuple[str, ...])"),
+        ("job_overrides", "[]", "job_overrides must be a JSON object"),
+        ("nosuchkey", "3", "unknown setting 'nosuchkey'; known settings: variant, preset,"),
+    ],
+)
+def test_settings_that_do_not_parse_are_named(key: str, text: str, message: str) -> None:
+    from backend.pipeline.config import parse_setting
+
+    with pytest.raises(ValueError) as caught:
+        parse_setting(key, text)
+    assert message in str(caught.value)
 
 
 def test_every_pipeline_setting_is_documented() -> None:

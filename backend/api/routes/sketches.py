@@ -14,13 +14,13 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Annotated, Any
 
-from fastapi import APIRouter, BackgroundTasks, Depends
+from fastapi import APIRouter, BackgroundTasks, Depends, Request
 from fastapi.responses import FileResponse, Response, StreamingResponse
 from sqlalchemy import Select, func, select
 
 from backend import crud
 from backend.api.deps import Pagination, SessionDep, StoreDep, require
-from backend.api.files import binary_response
+from backend.api.files import binary_response, file_sha256
 from backend.api.schemas import IdListQuery, IdPath, Out, Page, UtcDatetime
 from backend.core.errors import NotFound
 from backend.core.permissions import Permission
@@ -182,8 +182,12 @@ def export_csv(session: SessionDep, query: Filtered) -> StreamingResponse:
     responses=binary_response("application/octet-stream", "frames, values, sketch_ids"),
 )
 def export_npz(
-    session: SessionDep, store: StoreDep, query: Filtered, background: BackgroundTasks
-) -> FileResponse:
+    request: Request,
+    session: SessionDep,
+    store: StoreDep,
+    query: Filtered,
+    background: BackgroundTasks,
+) -> Response:
     """Every matching sketched timestep with its frame, for reward-model training."""
     rows = [(s, c) for s, c, _ in session.execute(query).all()]
     (store.root / "tmp").mkdir(parents=True, exist_ok=True)
@@ -192,8 +196,17 @@ def export_npz(
     path = Path(name)
     write_sketches_npz(store, rows, path)
     background.add_task(path.unlink, missing_ok=True)
+    # Rebuilt per request (new sketches arrive), so the validator is the content's hash, not
+    # the temporary file's time: the same sketches give the same ETag, and a 304.
+    headers = {"ETag": f'"{file_sha256(path)}"', "Cache-Control": "private, no-cache"}
+    if request.headers.get("if-none-match", "") in (headers["ETag"], "*"):
+        return Response(status_code=304, headers=headers, background=background)
     return FileResponse(
-        path, media_type="application/octet-stream", filename="sketches.npz", background=background
+        path,
+        media_type="application/octet-stream",
+        filename="sketches.npz",
+        headers=headers,
+        background=background,
     )
 
 

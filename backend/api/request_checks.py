@@ -1,0 +1,114 @@
+"""Checks of every API request against what its route declares, in the one error shape.
+
+- :func:`strict_query`: query strings are checked like bodies. Unknown parameters and
+  repeated single values are 422: without it a misspelt filter (``?knd=reward``) is
+  silently ignored and the caller gets the unfiltered list, and ``?kind=dynamics&kind=reward``
+  on a single-valued filter silently keeps the last value.
+- :func:`json_body`: a body sent to a route that reads JSON must say it is JSON; any other
+  ``Content-Type`` is 415 (FastAPI would try to read it and answer a puzzling 422).
+
+Both are router-level dependencies reading the matched route's declared parameters (its
+own and its dependencies', pagination included).
+"""
+
+from __future__ import annotations
+
+import types
+import typing
+from typing import Any
+
+from fastapi import Request
+from fastapi.exceptions import RequestValidationError
+
+from backend.core.errors import ApiError
+
+_SEQUENCES = (list, tuple, set, frozenset)
+
+
+def _takes_several(annotation: Any) -> bool:
+    """Whether a parameter of this type takes repeated values (list[...], list[...] | None)."""
+    origin = typing.get_origin(annotation)
+    if origin is typing.Annotated:
+        return _takes_several(typing.get_args(annotation)[0])
+    if origin in (typing.Union, types.UnionType):
+        return any(_takes_several(a) for a in typing.get_args(annotation))
+    return origin in _SEQUENCES or annotation in _SEQUENCES
+
+
+def _walk(dependant: Any, out: dict[str, bool]) -> dict[str, bool]:
+    for field in dependant.query_params:
+        out[field.alias] = _takes_several(field.field_info.annotation)
+    for sub in dependant.dependencies:
+        _walk(sub, out)
+    return out
+
+
+def _reads_body(dependant: Any) -> bool:
+    return bool(dependant.body_params) or any(_reads_body(d) for d in dependant.dependencies)
+
+
+def _declared(route: Any) -> dict[str, bool]:
+    """Query parameter name -> takes several values, for one route (kept on the route)."""
+    declared = getattr(route, "_request3d_query", None)
+    if declared is None:
+        declared = _walk(route.dependant, {})
+        route._request3d_query = declared  # routes are not hashable: no lru_cache
+    return declared
+
+
+def _is_json(content_type: str) -> bool:
+    media = content_type.split(";", 1)[0].strip().lower()
+    return media == "application/json" or (
+        media.startswith("application/") and media.endswith("+json")
+    )
+
+
+async def json_body(request: Request) -> None:
+    """Refuse a body whose Content-Type is not JSON on a route that reads a JSON body."""
+    route = request.scope.get("route")
+    if request.method not in ("POST", "PUT", "PATCH") or route is None:
+        return
+    has_body = request.headers.get("content-length", "0") != "0" or (
+        "transfer-encoding" in request.headers
+    )
+    if not has_body or not _reads_body(route.dependant):
+        return
+    content_type = request.headers.get("content-type", "")
+    if not _is_json(content_type):
+        raise ApiError(
+            f"Send the body as JSON with Content-Type: application/json "
+            f"(got {content_type or 'no Content-Type'}).",
+            status=415,
+            code="unsupported_media_type",
+        )
+
+
+def _error(name: str, value: str, message: str, kind: str) -> dict[str, Any]:
+    return {"loc": ("query", name), "msg": message, "type": kind, "input": value}
+
+
+async def strict_query(request: Request) -> None:
+    """Refuse query parameters the route does not declare, and repeats of single values."""
+    route = request.scope.get("route")
+    if route is None or not getattr(route, "dependant", None) or not request.query_params:
+        return
+    declared = _declared(route)
+    errors = []
+    for name in dict.fromkeys(request.query_params.keys()):
+        values = request.query_params.getlist(name)
+        if name not in declared:
+            known = ", ".join(sorted(declared)) or "none"
+            errors.append(
+                _error(
+                    name,
+                    values[0],
+                    f"Unknown query parameter; this route takes: {known}",
+                    "extra_forbidden",
+                )
+            )
+        elif len(values) > 1 and not declared[name]:
+            errors.append(
+                _error(name, values[-1], "Give this parameter once: it takes one value", "too_long")
+            )
+    if errors:
+        raise RequestValidationError(errors)
