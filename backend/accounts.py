@@ -9,7 +9,7 @@ from datetime import UTC, datetime, timedelta
 
 from argon2 import PasswordHasher
 from argon2.exceptions import InvalidHashError, VerificationError
-from sqlalchemy import select
+from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
 from backend.tables import ApiToken, AuditEntry, Role, User
@@ -64,8 +64,16 @@ def create_user(
         )
     if len(password) < MIN_PASSWORD_LENGTH:
         raise AccountError(f"password too short: at least {MIN_PASSWORD_LENGTH} characters")
-    if session.scalar(select(User.id).where(User.username == username)) is not None:
-        raise AccountError(f"user {username!r} already exists")
+    # Case-insensitively: "rita" and "Rita" would be two accounts one person cannot tell apart.
+    taken = session.scalar(
+        select(User.username).where(func.lower(User.username) == username.lower())
+    )
+    if taken is not None:
+        raise AccountError(
+            f"user {username!r} already exists"
+            if taken == username
+            else f"user {taken!r} already exists (usernames differ by more than case)"
+        )
     user = User(username=username, role=role, password_hash=hash_password(password))
     session.add(user)
     session.flush()

@@ -352,7 +352,8 @@ def cancel(session: Session, job_id: int) -> Job:
         job.updated_at = datetime.now(UTC)
     elif job.status in TERMINAL_JOB_STATUSES:
         raise JobStateConflict(
-            f"Job {job_id} is {job.status.value}; only a queued or running job can be cancelled."
+            f"Job {job_id} has status {job.status.value}; only a queued or running job can be "
+            "cancelled."
         )
     session.flush()
     return job
@@ -367,7 +368,8 @@ def retry(session: Session, job_id: int, *, extra_attempts: int) -> Job:
     job = _locked_job(session, job_id)
     if job.status not in (JobStatus.failed, JobStatus.cancelled):
         raise JobStateConflict(
-            f"Job {job_id} is {job.status.value}; only a failed or cancelled job can be retried."
+            f"Job {job_id} has status {job.status.value}; only a failed or cancelled job can be "
+            "retried."
         )
     now = datetime.now(UTC)
     job.status = JobStatus.queued

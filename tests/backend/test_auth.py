@@ -279,6 +279,9 @@ def test_admins_manage_users_and_make_login_links(api: Api) -> None:
         == 200
     )
     assert_error(admin.post("/api/v1/users", json={"username": "cy", "role": "admin"}), 409)
+    # Names that differ only in case are one name: "CY" is refused, naming the account.
+    clash = assert_error(admin.post("/api/v1/users", json={"username": "CY", "role": "admin"}), 409)
+    assert "'cy' already exists" in clash["message"]
     changed = admin.patch(f"/api/v1/users/{user_id}", json={"role": "operator"})
     assert changed.json()["role"] == "operator"
     link = admin.post(f"/api/v1/users/{user_id}/login-link").json()["url"]

@@ -230,6 +230,9 @@ def test_cancel_and_retry(api: Api) -> None:
     r = api("POST", f"/jobs/{job_id}/retry", json={"from_scratch": True})
     assert r.status_code == 200 and not out.exists()
     assert api("POST", f"/jobs/{job_id}/retry", json={"bogus": 1}).status_code == 422
+    # The flag that deletes the folder must be a real boolean, not "yes" or 1.
+    for loose in ("yes", 1, "true"):
+        assert api("POST", f"/jobs/{job_id}/retry", json={"from_scratch": loose}).status_code == 422
     # A running job is cancelled through its worker.
     with transaction(api.app.state.sessionmaker) as s:
         queue.claim(s, worker_id="w", lease_seconds=30)

@@ -159,5 +159,5 @@ def download_trajectory(
         path,
         etag=path.name,
         media_type="application/octet-stream",
-        filename=f"{demo.id}.npz",
+        filename=f"demonstration-{demo.id}.npz",
     )

@@ -6,7 +6,7 @@ import shutil
 from typing import Annotated, Any
 
 from fastapi import APIRouter, Depends, Path, Query, status
-from pydantic import Field
+from pydantic import Field, StrictBool
 from sqlalchemy import select
 
 from backend import crud
@@ -65,7 +65,7 @@ class JobCreate(Body):
 class JobRetry(Body):
     """How to retry a failed or cancelled job."""
 
-    from_scratch: bool = Field(
+    from_scratch: StrictBool = Field(  # it deletes things: "yes" or 1 is not a yes
         False,
         description="Delete the job's working folder (checkpoints included) first; by default "
         "the job resumes from its last checkpoint.",
