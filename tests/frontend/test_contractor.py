@@ -184,17 +184,17 @@ def test_contractor_records_a_demonstration_by_holding_keys(site: Site, pages) -
     assert stats["n"] >= len(masks) - 1
     # Leaving cuts episode 2 short: stored, flagged incomplete, and not counted as recorded.
     page.goto("/")
-    with site.db() as session:
-        deadline = time.monotonic() + 10
-        while time.monotonic() < deadline:
+    deadline = time.monotonic() + 30
+    while True:  # a fresh session each time: one read transaction would keep its snapshot
+        with site.db() as session:
             demos = session.scalars(
                 select(Demonstration).where(Demonstration.contractor_id == site.users["dave"])
             ).all()
-            if len(demos) == 2:
-                break
-            time.sleep(0.2)
-            session.expire_all()
-        assert sorted(d.incomplete for d in demos) == [False, True]
+            incomplete = sorted(d.incomplete for d in demos)
+        if len(demos) == 2 or time.monotonic() > deadline:
+            break
+        time.sleep(0.2)
+    assert incomplete == [False, True]
     page.reload()
     assert page.inner_text(S["today_demonstrations"]) == "1"
     page.goto("/record/blocks-small?debug")
