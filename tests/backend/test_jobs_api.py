@@ -138,6 +138,32 @@ def test_invalid_launch_is_422_in_the_error_shape_and_stores_nothing(api: Api) -
     assert _jobs_count(api) == 0
 
 
+def test_evaluating_a_reward_member_the_ensemble_lacks_is_refused_at_launch(api: Api) -> None:
+    from backend import crud
+
+    with transaction(api.app.state.sessionmaker) as s:
+        dyn = crud.register_model(s, kind="dynamics", checkpoint_artifact="0" * 64).id
+        two = {"members": [{"losses/test": 0.1}, {"losses/test": 0.2}]}
+        rew = crud.register_model(s, kind="reward", checkpoint_artifact="1" * 64, metrics=two).id
+    config = {"agent": "mpc", "dynamics_model_id": dyn, "reward_model_id": rew, "preset": "tiny"}
+    refused = api(
+        "POST",
+        "/jobs",
+        json={"kind": "evaluate_agent", "config": {**config, "reward_members": [1, 2]}},
+    )
+    assert refused.status_code == 422, refused.text
+    error = refused.json()["error"]
+    assert error["details"][0]["loc"] == ["body", "config", "reward_members"]
+    assert "has 2 members (0 to 1); no member 2" in error["message"]
+    assert _jobs_count(api) == 0
+    ok = api(
+        "POST",
+        "/jobs",
+        json={"kind": "evaluate_agent", "config": {**config, "reward_members": [1]}},
+    )
+    assert ok.status_code == 201, ok.text
+
+
 def test_permissions(api: Api) -> None:
     body = {"kind": "test_counter", "config": {}}
     assert api("POST", "/jobs", None, json=body).status_code == 401

@@ -123,6 +123,25 @@ class EvaluateAgent(JobKind):
             check_model(session, config.dynamics_model_id, ("dynamics",), "dynamics_model_id")
             kinds = ("reward",) if config.agent == "mpc" else ("sparse_reward",)
             check_model(session, config.reward_model_id, kinds, "reward_model_id")
+        if config.agent == "mpc" and config.reward_members:
+            self._check_members(session, config.reward_model_id, config.reward_members)
+
+    @staticmethod
+    def _check_members(session: Session, model_id: int | None, members: list[int]) -> None:
+        """Every named member exists in the ensemble (its training recorded how many)."""
+        from backend.tables import TrainedModel
+
+        model = session.get(TrainedModel, model_id)
+        recorded = (model.metrics or {}).get("members") if model is not None else None
+        if not isinstance(recorded, list):
+            return  # registered without per-member metrics: the run itself checks
+        missing = sorted(m for m in members if not 0 <= m < len(recorded))
+        if missing:
+            raise invalid(
+                "reward_members",
+                f"reward model {model_id} has {len(recorded)} members (0 to "
+                f"{len(recorded) - 1}); no member {', '.join(map(str, missing))}",
+            )
 
     def _evaluation_config(self, config: EvaluateAgentConfig) -> Any:
         from models.evaluation import EvaluationConfig
