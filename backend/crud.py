@@ -646,12 +646,13 @@ def prepare_sketch(
     ).first()
     if assignment is None:
         raise NotFound(f"No clip {clip_id}.")
-    clean = check_sketch_values(values, assignment.length)
+    # The lease first: a clip one was not given says nothing about itself (not its length).
     if assignment.id is None:
         raise Conflict(
             f"You hold no lease on clip {clip_id}; take clips from GET /api/v1/sketch-queue/next.",
             code="no_lease",
         )
+    clean = check_sketch_values(values, assignment.length)
     if assignment.completed_at is not None:
         raise Conflict(f"You sketched clip {clip_id} already.", code="already_sketched")
     if _aware(assignment.expires_at) <= _now():

@@ -228,6 +228,9 @@ def test_sketches_need_a_live_lease_of_ones_own(api: Api) -> None:
     # Bob holds no lease on ann's clip (nor on any clip yet).
     assert_error(_submit(bob, clip_a), 409, "no_lease")
     assert_error(_submit(ann, clip_b), 409, "no_lease")
+    # Without a lease, bad values say nothing of the clip either (not its length).
+    probe = assert_error(_submit(bob, clip_a, values=[0.0]), 409, "no_lease")
+    assert "frames" not in probe["message"]
     assert_error(_submit(ann, 999_999), 404, "not_found")
     assert _sketch_count(api) == 0
     # Operators do not sketch.
