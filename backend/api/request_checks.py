@@ -71,7 +71,12 @@ async def json_body(request: Request) -> None:
     has_body = request.headers.get("content-length", "0") != "0" or (
         "transfer-encoding" in request.headers
     )
-    if not has_body or not _reads_body(route.dependant):
+    if not has_body:
+        return
+    reads_body = getattr(route, "_request3d_reads_body", None)
+    if reads_body is None:  # worked out once per route, not on every request
+        reads_body = route._request3d_reads_body = _reads_body(route.dependant)
+    if not reads_body:
         return
     content_type = request.headers.get("content-type", "")
     if not _is_json(content_type):
