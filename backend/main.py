@@ -137,6 +137,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         title="request3d",
         version=__version__,
         summary="ReQueST in 3D: safe RL from demonstrations and reward sketches.",
+        # operationIds are the handlers' names (`list_models`), not FastAPI's default of name,
+        # path and method (`list_models_api_v1_models_get`); tests/backend pins them unique.
+        generate_unique_id_function=lambda route: route.name,
         docs_url=None,  # install_api_docs: the same pages without a CDN
         redoc_url=None,
         openapi_url="/openapi.json",
