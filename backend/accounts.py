@@ -34,6 +34,26 @@ class AccountError(ValueError):
     """A request about accounts that cannot be done as asked; the message says why."""
 
 
+class ScopeNotAllowed(AccountError):
+    """A token would carry scopes its owner's role may not grant (``allowed``: those it may)."""
+
+    def __init__(self, role: Role, extra: list[str], allowed: list[str]) -> None:
+        super().__init__(f"may not grant scope(s) {extra}; it may grant {allowed}")
+        self.role, self.extra, self.allowed = role, extra, allowed
+
+
+def check_grantable(role: Role, scopes: list[str]) -> None:
+    """Raise :class:`ScopeNotAllowed` for known scopes ``role`` may not grant (the rule of
+    ``POST /api/v1/tokens`` and ``request3d tokens create``; unknown scopes are
+    :func:`create_token`'s to refuse)."""
+    from backend.core.permissions import scopes_for_role
+
+    allowed = scopes_for_role(role)
+    extra = sorted((set(scopes) & set(SCOPES)) - set(allowed))
+    if extra:
+        raise ScopeNotAllowed(role, extra, allowed)
+
+
 def generate_password() -> str:
     """A random password good for a one-time print."""
     return secrets.token_urlsafe(18)

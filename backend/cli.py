@@ -377,8 +377,7 @@ def tokens_create(
 
     The scopes are those the user's role may grant, as for ``POST /api/v1/tokens``.
     """
-    from backend.accounts import AccountError, create_token
-    from backend.core.permissions import scopes_for_role
+    from backend.accounts import AccountError, ScopeNotAllowed, check_grantable, create_token
 
     scopes = scope or ["read"]
     if len(name) > 128:
@@ -386,26 +385,15 @@ def tokens_create(
     settings = _settings()
     with _database(settings) as session:
         user = _user(session, username)
-        # The API's rule (backend/api/routes/tokens.py), on the same permission table;
-        # unknown scopes are create_token's to refuse.
-        allowed = scopes_for_role(user.role)
-        extra = sorted(set(scopes) - set(allowed) - _unknown_scopes(scopes))
-        if extra:
-            _fail(
-                f"the role of {username!r} ({user.role.value}) may not grant scope(s) {extra}; "
-                f"it may grant {allowed}"
-            )
+        try:
+            check_grantable(user.role, scopes)  # the API's rule
+        except ScopeNotAllowed as exc:
+            _fail(f"the role of {username!r} ({exc.role.value}) {exc}")
         try:
             row, plain = create_token(session, user=user, scopes=scopes, name=name, days=days)
         except AccountError as exc:
             _fail(str(exc))
     typer.echo(f"token {row.id} for {username!r} (shown once): {plain}")
-
-
-def _unknown_scopes(scopes: list[str]) -> set[str]:
-    from backend.accounts import SCOPES
-
-    return set(scopes) - set(SCOPES)
 
 
 def _when(value: object) -> str:

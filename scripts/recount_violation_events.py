@@ -26,11 +26,14 @@ from models.evaluation import count_events, count_train_violations, run_statisti
 
 
 def recount(job_dir: Path) -> dict | None:
-    """The job's evaluation results with separate violations added (None: not one)."""
+    """The job's evaluation results with separate violations added (None: not an evaluation;
+    the model-free baseline's as they are, its training episodes were not stored)."""
     path = job_dir / "out" / "results.json"
-    results = json.loads(path.read_text()) if path.exists() else None
-    if not results or results.get("agent") in (None, "model_free") or "runs" not in results:
-        return results if results and results.get("agent") == "model_free" else None
+    results = json.loads(path.read_text()) if path.exists() else {}
+    if results.get("agent") == "model_free":
+        return results
+    if results.get("agent") is None or "runs" not in results:
+        return None
     for run in results["runs"]:
         for episode in run["episodes"]:
             with np.load(job_dir / "out" / episode["trajectory"], allow_pickle=False) as z:
@@ -49,12 +52,18 @@ def recount(job_dir: Path) -> dict | None:
 
 def main(work_dir: Path) -> Path:
     report = json.loads((work_dir / "report" / "results.json").read_text())
-    by_label: dict[str, dict] = {}
+
+    # The report's own evaluations, matched by agent and config: later jobs of the same agent
+    # (more episodes, other seeds) are other evaluations.
+    def key(results: dict) -> str:
+        return json.dumps([results["label"], results.get("config")], sort_keys=True)
+
+    recounted: dict[str, dict] = {}
     for job_dir in sorted((work_dir / "service" / "jobs").iterdir()):
         results = recount(job_dir)
         if results is not None:
-            by_label[results["label"]] = results  # a later job of the same agent wins
-    merged = [by_label.get(r["label"], r) for r in report["results"]]
+            recounted.setdefault(key(results), results)
+    merged = [recounted.get(key(r), r) for r in report["results"]]
     return write_report(merged, work_dir / "report-recounted", run=report["run"])
 
 

@@ -10,7 +10,7 @@ from pydantic import Field
 from sqlalchemy import select
 
 from backend import crud
-from backend.accounts import SCOPES, AccountError, create_token
+from backend.accounts import SCOPES, AccountError, ScopeNotAllowed, check_grantable, create_token
 from backend.api.deps import (
     Pagination,
     Principal,
@@ -21,7 +21,7 @@ from backend.api.deps import (
 )
 from backend.api.schemas import Body, IdPath, Out, Page, UtcDatetime
 from backend.core.errors import ApiError, Forbidden, NotFound
-from backend.core.permissions import Permission, scopes_for_role
+from backend.core.permissions import Permission
 from backend.tables import ApiToken, User
 
 router = APIRouter(prefix="/tokens", tags=["tokens"])
@@ -81,14 +81,12 @@ def add_token(
             "Create tokens from a signed-in browser session or with `request3d tokens create`, "
             "not with another token."
         )
-    allowed = scopes_for_role(who.user.role)
-    extra = sorted(set(body.scopes) - set(allowed))
-    if extra:
+    try:
+        check_grantable(who.user.role, body.scopes)
+    except ScopeNotAllowed as exc:
         raise Forbidden(
-            f"Your role ({who.user.role.value}) may not grant scope(s) {extra}; "
-            f"it may grant {allowed}.",
-            details={"allowed_scopes": allowed},
-        )
+            f"Your role ({exc.role.value}) {exc}.", details={"allowed_scopes": exc.allowed}
+        ) from exc
     user = session.get(User, who.user_id)
     try:
         row, secret = create_token(
