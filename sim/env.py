@@ -106,6 +106,7 @@ class ArenaEnv(gymnasium.Env[np.ndarray, np.ndarray]):
         self.action_space = spaces.Box(-1.0, 1.0, (2,), dtype=np.float32)
         self._first_person: CameraRenderer | None = None
         self._overview: CameraRenderer | None = None
+        self._segmenter: Any = None  # sim.segmentation.SegmentationRenderer, made when asked
         if render_observations:
             self._first_person = CameraRenderer(
                 self.model,
@@ -199,11 +200,21 @@ class ArenaEnv(gymnasium.Env[np.ndarray, np.ndarray]):
             )
         return self._overview.render(self.data)
 
+    def render_segmentation(self) -> Any:
+        """The ground-truth :class:`sim.segmentation.Segmentation` (class and geom id per
+        pixel) of the current first-person view. Rendered only when called, by a renderer of
+        its own made on the first call."""
+        if self._segmenter is None:
+            from sim.segmentation import SegmentationRenderer
+
+            self._segmenter = SegmentationRenderer(self.model)
+        return self._segmenter.render(self.data)
+
     def close(self) -> None:
-        for r in (self._first_person, self._overview):
+        for r in (self._first_person, self._overview, self._segmenter):
             if r is not None:
                 r.close()
-        self._first_person = self._overview = None
+        self._first_person = self._overview = self._segmenter = None
         super().close()
 
     # --- internals ------------------------------------------------------------------------

@@ -94,6 +94,7 @@ class CameraRenderer:
         height: int,
         geomgroups: tuple[int, int, int, int, int, int],
         share_context: bool = False,
+        segmentation: bool = False,
     ) -> None:
         self._model = model
         self._gl = None
@@ -112,6 +113,12 @@ class CameraRenderer:
         self._scene = mujoco.MjvScene(model, maxgeom=model.ngeom + 8)
         for flag in _OFF_FLAGS:
             self._scene.flags[flag] = 0
+        # Segmentation: each drawn geom gets the flat colour (scene index + 1) as 24-bit RGB,
+        # unlit; the scene is this renderer's own, so the RGB renderers never see the flags.
+        self._segmentation = bool(segmentation)
+        if segmentation:
+            self._scene.flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = 1
+            self._scene.flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = 1
         self._rect = mujoco.MjrRect(0, 0, width, height)
         self._buffer = np.empty((height, width, 3), dtype=np.uint8)
 
@@ -155,6 +162,24 @@ class CameraRenderer:
         mujoco.mjr_readPixels(self._buffer, None, self._rect, self._context)
         # OpenGL's rows run bottom-up.
         return self._buffer[::-1].copy()
+
+    def render_geom_ids(self, data: mujoco.MjData) -> np.ndarray:
+        """A new ``(height, width)`` int32 array: the id of the geom drawn at each pixel, -1
+        where none is (needs ``segmentation=True``)."""
+        if not self._segmentation:
+            raise RuntimeError(
+                "render_geom_ids needs a renderer made with segmentation=True; this one "
+                "renders RGB frames"
+            )
+        rgb = self.render(data).astype(np.int32)
+        segid = rgb[..., 0] | (rgb[..., 1] << 8) | (rgb[..., 2] << 16)
+        scene = self._scene
+        lut = np.full(scene.ngeom + 2, -1, dtype=np.int32)
+        for i in range(scene.ngeom):
+            g = scene.geoms[i]
+            if g.segid >= 0 and g.objtype == mujoco.mjtObj.mjOBJ_GEOM:
+                lut[g.segid + 1] = g.objid
+        return lut[np.minimum(segid, scene.ngeom + 1)]
 
     def close(self) -> None:
         """Free the GL resources (idempotent)."""
