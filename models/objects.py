@@ -50,11 +50,11 @@ class Threshold:
 
 #: Per class, one threshold per reference colour (same order as ``REFERENCE_COLOURS``).
 THRESHOLDS: dict[str, tuple[Threshold, ...]] = {
-    "apple": (Threshold(8.0, 0.3, 1.6),),
-    "block": (Threshold(8.0, 0.3, 1.6),),
-    "timer": (Threshold(8.0, 0.3, 1.6), Threshold(8.0, 0.3, 1.6)),
-    "switch": (Threshold(8.0, 0.3, 1.6), Threshold(8.0, 0.3, 1.6)),
-    "gate": (Threshold(3.0, 0.6, 1.3),),
+    "apple": (Threshold(12.0, 0.1, 3.0),),
+    "block": (Threshold(20.0, 0.1, 3.0),),
+    "timer": (Threshold(12.0, 0.1, 3.0), Threshold(20.0, 0.1, 3.0)),
+    "switch": (Threshold(20.0, 0.1, 3.0), Threshold(20.0, 0.1, 1.3)),
+    "gate": (Threshold(4.0, 0.7, 3.0),),
 }
 
 
@@ -161,9 +161,9 @@ def detect_objects(
 
 # --- calibration -----------------------------------------------------------------------------
 
-ANGLE_GRID = (1.0, 1.5, 2.0, 3.0, 4.0, 5.0, 6.0, 8.0, 10.0, 12.0, 15.0, 20.0, 25.0, 30.0, 40.0)
-MIN_SCALE_GRID = (0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
-MAX_SCALE_GRID = (1.0, 1.1, 1.2, 1.3, 1.5, 1.8, 2.2, 3.0, 5.0)
+ANGLE_GRID = (1.0, 1.5, 2.0, 3.0, 4.0, 5.0, 6.0, 8.0, 10.0, 12.0, 15.0, 20.0)
+MIN_SCALE_GRID = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
+MAX_SCALE_GRID = (1.0, 1.1, 1.2, 1.3, 1.5, 1.8, 2.2, 3.0)
 
 
 @dataclass
@@ -194,13 +194,14 @@ def _score(detected: np.ndarray, truth: np.ndarray) -> ClassScore:
 
 
 def calibrate(
-    frames: np.ndarray, truth: dict[str, np.ndarray], *, rounds: int = 2
+    frames: np.ndarray, truth: dict[str, np.ndarray], *, rounds: int = 2, tolerance: float = 0.005
 ) -> tuple[dict[str, tuple[Threshold, ...]], dict[str, ClassScore]]:
     """Thresholds that maximise each class's pooled IoU of :func:`detect` on real ``frames``
     (..., H, W, 3) against ``truth`` (class -> bool mask (..., H, W), from the segmentation).
 
     A grid search, one reference colour at a time with the others fixed (``rounds`` passes),
-    each class on its own; then the scores of the whole detector (overlaps resolved) per
+    each class on its own, keeping the loosest thresholds whose IoU is within ``tolerance``
+    of the best; then the scores of the whole detector (overlaps resolved) per
     class and for the union ``"objects"``.
     """
     f = _check_frames(frames, "frames")
@@ -229,7 +230,7 @@ def calibrate(
             n_truth = int(np.count_nonzero(truth_c))
             c_r, s_r = cos[cand, r], scale[cand, r]
             t_sub, o_sub = truth_c[cand], others[cand]
-            best, best_iou = chosen[cls][k], -1.0
+            tried: list[tuple[float, Threshold]] = []
             for max_angle in ANGLE_GRID:
                 near = c_r >= math.cos(math.radians(max_angle))
                 for lo in MIN_SCALE_GRID:
@@ -240,10 +241,15 @@ def calibrate(
                         det = (near_lo & (s_r <= hi)) | o_sub
                         inter = int(np.count_nonzero(det & t_sub)) + out_inter
                         union = int(np.count_nonzero(det)) + out_det + n_truth - inter
-                        iou = inter / union if union else 0.0
-                        if iou > best_iou:
-                            best, best_iou = Threshold(max_angle, lo, hi), iou
-            chosen[cls][k] = best
+                        tried.append(
+                            (inter / union if union else 0.0, Threshold(max_angle, lo, hi))
+                        )
+            # Real frames are exact multiples of the prop colours (white light, no specular),
+            # so the tightest thresholds already score best there; predicted frames are not
+            # exact. Keep the loosest thresholds within ``tolerance`` of the best IoU.
+            top = max(iou for iou, _ in tried)
+            good = [t for iou, t in tried if iou >= top - tolerance]
+            chosen[cls][k] = max(good, key=lambda t: (t.max_angle_deg, -t.min_scale, t.max_scale))
     thresholds = {c: tuple(v) for c, v in chosen.items()}
     labels = _label(cos, scale, thresholds)
     scores = {c: _score(labels == i, flat_truth[c]) for i, c in enumerate(DETECTED_CLASSES)}
