@@ -1,7 +1,8 @@
 """Export files of the research API, in the schemas of ``models/data.py``.
 
 - Trajectory (one demonstration): ``.npz`` with ``frames`` uint8 (T+1, 72, 96, 3),
-  ``actions`` float32 (T, 2), ``infos_json`` 0-d str (the sim's per-step infos).
+  ``actions`` float32 (T, 2), ``infos_json`` 0-d str (the sim's per-step infos), ``variant``
+  0-d str and ``seed`` 0-d int64 (with the actions they replay the arena).
 - Dataset bundle: a ``.zip`` (stored, not recompressed) with ``manifest.json`` and one
   trajectory file per demonstration under ``train/`` or ``test/``, named ``<id>.npz`` (the
   file stem is the demonstration id). ``models.data.TrajectorySource(glob("train/*.npz"))``
@@ -29,7 +30,7 @@ import numpy as np
 from backend.artifacts import ArtifactStore, write_npz, zip_member
 from backend.tables import Clip, Dataset, Demonstration, Sketch, TrainedModel
 
-TRAJECTORY_VERSION = "traj-v1"
+TRAJECTORY_VERSION = "traj-v2"  # v2: variant and seed
 DATASET_VERSION = "dataset-v1"
 CHECKPOINT_VERSION = "ckpt-v1"
 
@@ -46,6 +47,8 @@ def trajectory_bytes(store: ArtifactStore, demo: Demonstration) -> bytes:
     }
     if demo.infos_artifact:
         arrays["infos_json"] = np.array(store.get_bytes(demo.infos_artifact).decode())
+    arrays["variant"] = np.array(demo.variant)
+    arrays["seed"] = np.array(int(demo.seed), dtype=np.int64)
     return write_npz(arrays)
 
 
@@ -78,6 +81,8 @@ def dataset_path(
             "frames": "uint8 (T+1, 72, 96, 3)",
             "actions": "float32 (T, 2) in [-1, 1]",
             "infos_json": "0-d str: JSON list of per-step info dicts",
+            "variant": "0-d str: the arena variant",
+            "seed": "0-d int64: the reset seed (variant + seed + actions replay the arena)",
         },
         "demonstrations": [
             {

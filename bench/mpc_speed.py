@@ -159,7 +159,7 @@ def bench_synthesis(
     def step() -> None:
         with autocast(device, precision):
             feats, _ = dynamics.rollout(latent, torch.tanh(u))
-            value = reward(dynamics.decode(feats).flatten(0, 1)).float().mean()
+            value = reward(dynamics.decode(feats, latent.frame).flatten(0, 1)).float().mean()
         torch.autograd.grad(value, u)
 
     step()

@@ -29,6 +29,46 @@ Threads = Annotated[int, typer.Option(help="CPU threads per process (0 = default
 Progress = Annotated[bool, typer.Option("--progress/--no-progress", help="tqdm progress bar.")]
 Resume = Annotated[bool, typer.Option("--resume/--no-resume", help="Continue from --out.")]
 DataVersion = Annotated[str | None, typer.Option(help="Data version to record (default: a hash).")]
+Sets = Annotated[
+    list[str] | None,
+    typer.Option(
+        "--set",
+        help="Override a training setting, dotted for nested ones (repeat the option), e.g. "
+        "--set model.frame_skip=warp --set loss.rarity_weight=0.5; values are JSON or text.",
+    ),
+]
+
+
+def apply_sets(config, pairs: list[str] | None):  # noqa: ANN001, ANN201
+    """``config`` with the ``--set KEY=VALUE`` pairs applied and type-checked; a bad pair is an
+    ``error:`` line and exit code 2, before anything is written."""
+    from models.configs import from_dict, to_dict
+
+    if not pairs:
+        return config
+    data = to_dict(config)
+    try:
+        for pair in pairs:
+            key, sep, text = pair.partition("=")
+            if not sep or not key:
+                raise ValueError(f"--set takes KEY=VALUE, got {pair!r}")
+            try:
+                value = json.loads(text)
+            except json.JSONDecodeError:
+                value = text
+            *parents, leaf = key.split(".")
+            node = data
+            for name in parents:
+                if not isinstance(node.get(name), dict):
+                    raise ValueError(f"--set {key}: {name!r} is not a nested setting")
+                node = node[name]
+            if leaf not in node:
+                raise ValueError(f"--set {key}: no such setting; known here: {sorted(node)}")
+            node[leaf] = value
+        return from_dict(type(config), data)
+    except (TypeError, ValueError) as exc:
+        typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
+        raise typer.Exit(code=2) from None
 
 
 def _preset(name: str) -> Preset:
@@ -91,6 +131,7 @@ def train_dynamics_cmd(
     progress: Progress = True,
     resume: Resume = True,
     data_version: DataVersion = None,
+    sets: Sets = None,
 ) -> None:
     """Train the dynamics model on the trajectory files in --data."""
     from models import train_dynamics
@@ -98,8 +139,6 @@ def train_dynamics_cmd(
     from models.data import TrajectorySource
 
     chosen = _preset(preset)
-    source = TrajectorySource.from_dir(data)
-    train, test = source.split(test_fraction, seed)
     config = replace(
         chosen.dynamics_train,
         **_overrides(
@@ -114,6 +153,9 @@ def train_dynamics_cmd(
             decoder_warmup_steps=decoder_warmup_steps,
         ),
     )
+    config = apply_sets(config, sets)
+    source = TrajectorySource.from_dir(data)
+    train, test = source.split(test_fraction, seed)
     _print_metrics(train_dynamics.train(config, train=train, test=test, out_dir=out, resume=resume))
 
 
@@ -187,13 +229,24 @@ def rollouts(
     data: DataDir,
     out: OutDir,
     horizon: Annotated[int, typer.Option(help="Predicted steps per rollout.")] = 50,
-    context: Annotated[int, typer.Option(help="Observed frames before predicting.")] = 1,
-    count: Annotated[int, typer.Option(help="Number of trajectories to roll out.")] = 4,
+    context: Annotated[int, typer.Option(help="Observed frames before predicting.")] = 10,
+    count: Annotated[int, typer.Option(help="Number of rollouts (windows).")] = 16,
     every: Annotated[int, typer.Option(help="Strip shows every n-th step.")] = 5,
+    from_start: Annotated[
+        bool,
+        typer.Option(
+            "--from-start/--random-offsets",
+            help="Start every rollout at its trajectory's reset frame, or at seeded random "
+            "offsets (one trajectory after another).",
+        ),
+    ] = False,
+    strip_rows: Annotated[int, typer.Option(help="Rollouts shown in strip.png.")] = 4,
     test_fraction: TestFraction = 0.1,
     seed: Seed = 0,
 ) -> None:
-    """Open-loop rollouts on held-out trajectories: strip.png, rollout.mp4, mse.json/png."""
+    """Open-loop rollouts on held-out trajectories: the object metric beside the
+    copy-last-frame baseline (objects.json, objects.md), rollouts.npz, strip.png,
+    rollout.mp4, mse.json/png."""
     from models import diagnostics
     from models.checkpoint import load_dynamics
     from models.data import TrajectorySource
@@ -202,12 +255,31 @@ def rollouts(
     source = TrajectorySource.from_dir(data)
     _, test = source.split(test_fraction, seed)
     held = test if len(test) else source
-    trajs = [held[i] for i in range(min(count, len(held)))]
-    r = diagnostics.open_loop_rollouts(model, trajs, horizon, context)
-    diagnostics.save_rollout_strip(r, out / "strip.png", every)
-    diagnostics.save_rollout_video(r, out / "rollout.mp4")
-    data_ = diagnostics.save_mse_curve(r, out / "mse.json", out / "mse.png")
-    typer.echo(json.dumps({"mse_per_pixel_last": data_["mse_per_pixel"][-1], "out": str(out)}))
+    trajs = [held[i] for i in range(len(held))]
+    try:
+        if from_start:
+            chosen = [(t, 0) for t in trajs[:count]]
+        else:
+            chosen = diagnostics.rollout_windows(trajs, count, context, horizon, seed)
+        r = diagnostics.open_loop_rollouts(
+            model, [t for t, _ in chosen], horizon, context, offsets=[o for _, o in chosen]
+        )
+    except ValueError as exc:
+        typer.secho(f"error: {exc}", fg=typer.colors.RED, err=True)
+        raise typer.Exit(code=2) from None
+    report = diagnostics.object_report(r, trajs)
+    out.mkdir(parents=True, exist_ok=True)
+    r.save_npz(out / "rollouts.npz")
+    (out / "objects.json").write_text(json.dumps(report.to_dict(), indent=2))
+    (out / "objects.md").write_text(report.to_table() + "\n")
+    shown = diagnostics.Rollouts(
+        r.ground_truth[:strip_rows], r.predicted[:strip_rows], r.mse_per_step, r.trajectory_ids
+    )
+    diagnostics.save_rollout_strip(shown, out / "strip.png", every)
+    diagnostics.save_rollout_video(shown, out / "rollout.mp4")
+    diagnostics.save_mse_curve(r, out / "mse.json", out / "mse.png")
+    typer.echo(report.to_table())
+    typer.echo(json.dumps({"rollouts": len(r.trajectory_ids), "out": str(out)}))
 
 
 @app.command("reward-report")

@@ -9,6 +9,10 @@ Trajectory file (``.npz``, one trajectory per file; the file stem is its id)::
     actions     float32 (T, 2)            in [-1, 1]; actions[t] takes frames[t] to frames[t+1]
     infos_json  str, 0-d (optional)       JSON list of info dicts from the sim (sim.replay
                                           gives T+1: infos[0] from reset); not checked
+    variant     str, 0-d (optional)       the arena variant, e.g. "cliff-small"
+    seed        int64, 0-d (optional)     the reset seed: with the variant and the actions
+                                          the arena replays the trajectory (sim.replay), e.g.
+                                          for ground-truth object masks (sim.segmentation)
 
 Sketch file (``.npz``, any number of sketched timesteps, e.g. one sketch or a whole export)::
 
@@ -78,6 +82,10 @@ class Trajectory:
     """Identifier (the file stem for files)."""
     infos: list | None = None
     """Per-step info dicts, if stored."""
+    variant: str | None = None
+    """Arena variant it was recorded in, if stored."""
+    seed: int | None = None
+    """The arena's reset seed, if stored."""
 
     def __post_init__(self) -> None:
         self.actions = np.asarray(self.actions, dtype=np.float32)
@@ -95,13 +103,23 @@ class Trajectory:
 
 
 def save_trajectory(
-    path: str | Path, frames: np.ndarray, actions: np.ndarray, infos: list | None = None
+    path: str | Path,
+    frames: np.ndarray,
+    actions: np.ndarray,
+    infos: list | None = None,
+    *,
+    variant: str | None = None,
+    seed: int | None = None,
 ) -> Path:
     """Write one trajectory file in the schema above (compressed)."""
     traj = Trajectory(np.asarray(frames), actions, Path(path).stem, infos)
     arrays = {"frames": traj.frames, "actions": traj.actions}
     if infos is not None:
         arrays["infos_json"] = np.array(json.dumps(infos))
+    if variant is not None:
+        arrays["variant"] = np.array(variant)
+    if seed is not None:
+        arrays["seed"] = np.array(int(seed), dtype=np.int64)
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(path, **arrays)
@@ -113,7 +131,9 @@ def load_trajectory(path: str | Path) -> Trajectory:
     path = Path(path)
     with np.load(path, allow_pickle=False) as z:
         infos = json.loads(str(z["infos_json"])) if "infos_json" in z.files else None
-        return Trajectory(z["frames"], z["actions"], path.stem, infos)
+        variant = str(z["variant"]) if "variant" in z.files else None
+        seed = int(z["seed"]) if "seed" in z.files else None
+        return Trajectory(z["frames"], z["actions"], path.stem, infos, variant, seed)
 
 
 def _nbytes(traj: Trajectory) -> int:

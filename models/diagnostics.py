@@ -8,9 +8,9 @@ by training loss to find mis-sketched clips).
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
@@ -18,6 +18,9 @@ import torch
 from models.data import GROUPS, SketchSource, Trajectory
 from models.dynamics import DynamicsModel
 from models.frames import HEIGHT, WIDTH, to_tensor, to_uint8
+
+if TYPE_CHECKING:
+    from models.objects import ObjectMetrics
 
 # -- dynamics ------------------------------------------------------------------------------
 
@@ -34,11 +37,54 @@ class Rollouts:
     """(K,) per-pixel MSE (frames in [0, 1]) after 1..K actions, mean over rollouts."""
     trajectory_ids: list[str]
     """Which trajectory each rollout came from."""
+    observed: np.ndarray | None = None
+    """uint8 (N, C, 72, 96, 3): the C context frames the model was given."""
+    actions: np.ndarray | None = None
+    """float32 (N, K, 2): the recorded actions the prediction followed."""
+    offsets: list[int] = field(default_factory=list)
+    """Frame index in its trajectory of each rollout's first context frame."""
 
     @property
     def sse_per_step(self) -> np.ndarray:
         """(K,) squared error summed over pixels (the training loss's unit)."""
         return self.mse_per_step * 3 * HEIGHT * WIDTH
+
+    def save_npz(self, path: str | Path) -> Path:
+        """``rollouts.npz`` for anyone's own metric: ``observed`` (N, C, 72, 96, 3) uint8,
+        ``real`` and ``predicted`` (N, K, 72, 96, 3) uint8, ``actions`` (N, K, 2) float32,
+        ``trajectory_ids`` and ``offsets`` (N,)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.savez_compressed(
+            path,
+            observed=self.observed,
+            real=self.ground_truth[:, 1:],
+            predicted=self.predicted[:, 1:],
+            actions=self.actions.astype(np.float32),
+            trajectory_ids=np.array(self.trajectory_ids),
+            offsets=np.array(self.offsets, dtype=np.int64),
+        )
+        return path
+
+
+def rollout_windows(
+    trajectories: list[Trajectory], count: int, context: int, horizon: int, seed: int = 0
+) -> list[tuple[Trajectory, int]]:
+    """``count`` windows of ``context`` frames plus ``horizon`` steps, spread over the
+    trajectories long enough for one: round-robin over them, each window at a random offset
+    (seeded), so that rollouts start in every kind of situation, not only at the reset."""
+    need = context - 1 + horizon
+    usable = [t for t in trajectories if t.steps >= need]
+    if not usable:
+        raise ValueError(
+            f"no trajectory has the {need} steps a {horizon}-step rollout after {context} "
+            "context frames needs; shorten the horizon"
+        )
+    rng = np.random.default_rng([seed, 31337])
+    return [
+        (t, int(rng.integers(0, t.steps - need + 1)))
+        for t in (usable[i % len(usable)] for i in range(count))
+    ]
 
 
 def open_loop_rollouts(
@@ -47,34 +93,128 @@ def open_loop_rollouts(
     horizon: int,
     context: int = 1,
     device: torch.device | str = "cpu",
+    offsets: list[int] | None = None,
+    batch: int = 16,
 ) -> Rollouts:
-    """Condition on the first ``context`` frames (and the actions between them) of each
-    trajectory, then predict ``horizon`` frames from its recorded actions alone."""
-    usable = [t for t in trajectories if t.steps >= context - 1 + horizon]
-    if not usable:
+    """Condition on ``context`` frames (and the actions between them) of each trajectory,
+    from frame ``offsets[i]`` (default 0, the reset), then predict ``horizon`` frames from
+    its recorded actions alone. ``batch`` rollouts are imagined at a time."""
+    offsets = [0] * len(trajectories) if offsets is None else list(offsets)
+    if len(offsets) != len(trajectories):
+        raise ValueError(f"{len(offsets)} offsets for {len(trajectories)} trajectories")
+    need = context - 1 + horizon
+    pairs = [(t, o) for t, o in zip(trajectories, offsets, strict=True) if t.steps - o >= need]
+    if not pairs:
         raise ValueError(
-            f"no trajectory has the {context - 1 + horizon} steps a {horizon}-step rollout after "
+            f"no trajectory has the {need} steps a {horizon}-step rollout after "
             f"{context} context frames needs; shorten the horizon"
         )
-    obs = to_tensor(np.stack([t.frames[:context] for t in usable]), device)
-    past = torch.as_tensor(np.stack([t.actions[: context - 1] for t in usable]), device=device)
-    future = torch.as_tensor(
-        np.stack([t.actions[context - 1 : context - 1 + horizon] for t in usable]), device=device
-    )
+    observed = np.stack([t.frames[o : o + context] for t, o in pairs])
+    past = np.stack([t.actions[o : o + context - 1] for t, o in pairs])
+    future = np.stack([t.actions[o + context - 1 : o + need] for t, o in pairs])
+    real = np.stack([t.frames[o + context : o + context + horizon] for t, o in pairs])
     model = model.to(device)
     was = model.training
     model.eval()
+    predicted = np.empty_like(real)
     with torch.no_grad():
-        pred = model.imagine(obs, past, future)  # (N, K, 3, H, W)
+        for i in range(0, len(pairs), batch):
+            pred = model.imagine(
+                to_tensor(observed[i : i + batch], device),
+                torch.as_tensor(past[i : i + batch], device=device),
+                torch.as_tensor(future[i : i + batch], device=device),
+            )
+            predicted[i : i + batch] = to_uint8(pred.float())
     model.train(was)
-    truth = to_tensor(np.stack([t.frames[context : context + horizon] for t in usable]), device)
-    mse = (pred.float() - truth).pow(2).mean(dim=(0, 2, 3, 4)).cpu().numpy()
-    last = np.stack([t.frames[context - 1] for t in usable])[:, None]
+    err = (predicted.astype(np.float32) - real.astype(np.float32)) / 255.0
+    last = observed[:, -1:]
     return Rollouts(
-        ground_truth=np.concatenate([last, to_uint8(truth)], axis=1),
-        predicted=np.concatenate([last, to_uint8(pred)], axis=1),
-        mse_per_step=mse,
-        trajectory_ids=[t.id for t in usable],
+        ground_truth=np.concatenate([last, real], axis=1),
+        predicted=np.concatenate([last, predicted], axis=1),
+        mse_per_step=np.square(err).mean(axis=(0, 2, 3, 4)),
+        trajectory_ids=[t.id for t, _ in pairs],
+        observed=observed,
+        actions=future.astype(np.float32),
+        offsets=[o for _, o in pairs],
+    )
+
+
+def segment_rollouts(
+    rollouts: Rollouts, trajectories: dict[str, Trajectory]
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+    """Ground-truth object masks of the rollouts' frames, from the arena itself: each
+    trajectory is replayed from its variant and seed (``sim.segmentation``) and segmented at
+    the last observed frame and at every true future frame.
+
+    Returns (real classes (N, K, 72, 96), observed classes (N, 72, 96), real instances,
+    observed instances), or None when a trajectory does not store its variant and seed, or
+    its replay does not give back its stored frames (another renderer or arena version).
+    """
+    from sim.variants import make
+
+    c = rollouts.observed.shape[1]
+    k = rollouts.ground_truth.shape[1] - 1
+    real_cls = np.empty((len(rollouts.offsets), k, HEIGHT, WIDTH), np.uint8)
+    real_ins = np.empty(real_cls.shape, np.int32)
+    obs_cls = np.empty((len(rollouts.offsets), HEIGHT, WIDTH), np.uint8)
+    obs_ins = np.empty(obs_cls.shape, np.int32)
+    envs: dict[str, Any] = {}
+    try:
+        for i, (tid, offset) in enumerate(
+            zip(rollouts.trajectory_ids, rollouts.offsets, strict=True)
+        ):
+            traj = trajectories[tid]
+            if traj.variant is None or traj.seed is None:
+                return None
+            env = envs.get(traj.variant) or envs.setdefault(traj.variant, make(traj.variant))
+            frame, _ = env.reset(seed=int(traj.seed))
+            last_observed = offset + c - 1
+            for t in range(last_observed + k + 1):
+                if t > 0:
+                    frame, *_ = env.step(traj.actions[t - 1])
+                if t < last_observed:
+                    continue
+                if not np.array_equal(frame, traj.frames[t]):
+                    return None
+                seg = env.unwrapped.render_segmentation()
+                if t == last_observed:
+                    obs_cls[i], obs_ins[i] = seg.classes, seg.instances
+                else:
+                    real_cls[i, t - last_observed - 1] = seg.classes
+                    real_ins[i, t - last_observed - 1] = seg.instances
+    finally:
+        for env in envs.values():
+            env.close()
+    return real_cls, obs_cls, real_ins, obs_ins
+
+
+def object_report(
+    rollouts: Rollouts,
+    trajectories: list[Trajectory],
+    horizons=None,  # noqa: ANN001
+) -> ObjectMetrics:
+    """The object metric (``models.objects``) of the rollouts beside the copy-last-frame
+    baseline: ground truth from the arena's segmentation where the trajectories replay, else
+    the colour detector on the real frames (the result says which)."""
+    from models.objects import DEFAULT_HORIZONS, object_metrics
+
+    by_id = {t.id: t for t in trajectories}
+    masks = segment_rollouts(rollouts, by_id)
+    kwargs: dict[str, Any] = {}
+    if masks is not None:
+        real_cls, obs_cls, real_ins, obs_ins = masks
+        kwargs = dict(
+            real_masks=real_cls,
+            observed_masks=obs_cls,
+            real_instances=real_ins,
+            observed_instances=obs_ins,
+        )
+    return object_metrics(
+        rollouts.ground_truth[:, 0],
+        rollouts.ground_truth[:, 1:],
+        rollouts.predicted[:, 1:],
+        horizons=DEFAULT_HORIZONS if horizons is None else horizons,
+        **kwargs,
     )
 
 

@@ -26,6 +26,7 @@ trained on latents produced by :meth:`DynamicsModel.next` / :meth:`DynamicsModel
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import torch
@@ -37,6 +38,8 @@ from models.layers import ResNetTrunk
 
 ACTION_SIZE = 2
 """Actions are (forward, turn) in [-1, 1]."""
+FRAME_SKIPS = ("none", "warp")
+"""Choices of :attr:`DynamicsConfig.frame_skip`."""
 
 
 @dataclass(frozen=True)
@@ -57,48 +60,74 @@ class DynamicsConfig:
     """Size of one action vector."""
     leaky_relu_slope: float = 0.01
     """Negative slope of the decoder's leaky ReLUs (JAX/Haiku and PyTorch default)."""
+    frame_skip: str = "none"
+    """Path from the last observed frame to every predicted one. "none": the paper's (the
+    latent is the only path); "warp": the frame warped by affine transforms predicted from
+    ``h``, blended with the decoded image by masks the decoder outputs (Finn et al. 2016's
+    STP predictor; see :class:`FrameWarp`). A change of structure for CPU budgets, where the
+    paper's pure-latent design draws no objects (docs/architecture.md, "The learned
+    simulator")."""
+    warp_transforms: int = 1
+    """With ``frame_skip="warp"``: how many affine transforms (each with its own mask)."""
 
 
 @dataclass(frozen=True)
 class Latent:
-    """The dynamics model's latent state: the LSTM state ``(h, c)``, each ``(B, latent_size)``.
+    """The dynamics model's latent state: the LSTM state ``(h, c)``, each ``(B, latent_size)``,
+    and, for a model with a frame skip path, the last observed frame it warps.
 
     Planners treat it as opaque: fan one start state out with :meth:`repeat`, pick rows with
-    ``latent[idx]``, cut the graph with :meth:`detach`.
+    ``latent[idx]``, cut the graph with :meth:`detach`; every operation keeps the parts
+    together, so the frame travels with the state through the planner, query synthesis and
+    the loss.
     """
 
     h: torch.Tensor
     """LSTM hidden state (B, latent_size); the decoder's input."""
     c: torch.Tensor
     """LSTM cell state (B, latent_size)."""
+    frame: torch.Tensor | None = None
+    """The last observed frame (B, 3, 72, 96) in [0, 1] (``frame_skip="warp"``), else None.
+    :meth:`DynamicsModel.next` keeps it: every prediction warps the same observed frame."""
 
     @property
     def batch_size(self) -> int:
         """Number of states B."""
         return self.h.shape[0]
 
+    def _map(self, fn) -> Latent:  # noqa: ANN001
+        frame = None if self.frame is None else fn(self.frame)
+        return Latent(fn(self.h), fn(self.c), frame)
+
     def repeat(self, n: int) -> Latent:
         """Each state repeated ``n`` times consecutively: (B, D) -> (B * n, D)."""
-        return Latent(self.h.repeat_interleave(n, dim=0), self.c.repeat_interleave(n, dim=0))
+        return self._map(lambda t: t.repeat_interleave(n, dim=0))
 
     def detach(self) -> Latent:
         """The same state, cut from the autograd graph."""
-        return Latent(self.h.detach(), self.c.detach())
+        return self._map(torch.Tensor.detach)
 
     def to(self, *args, **kwargs) -> Latent:
-        """``Tensor.to`` on both parts."""
-        return Latent(self.h.to(*args, **kwargs), self.c.to(*args, **kwargs))
+        """``Tensor.to`` on every part."""
+        return self._map(lambda t: t.to(*args, **kwargs))
 
     def __getitem__(self, index) -> Latent:
         """Rows along the batch dimension; an integer index keeps the batch dimension."""
         if isinstance(index, int):
             index = slice(index, index + 1 if index != -1 else None)
-        return Latent(self.h[index], self.c[index])
+        return self._map(lambda t: t[index])
 
     @staticmethod
     def cat(latents: list[Latent]) -> Latent:
         """Concatenate along the batch dimension."""
-        return Latent(torch.cat([x.h for x in latents]), torch.cat([x.c for x in latents]))
+        frames = [x.frame for x in latents]
+        if any(f is None for f in frames) and not all(f is None for f in frames):
+            raise ValueError("cannot concatenate latents with and without an observed frame")
+        return Latent(
+            torch.cat([x.h for x in latents]),
+            torch.cat([x.c for x in latents]),
+            None if frames[0] is None else torch.cat(frames),
+        )
 
     def _lstm_state(self) -> tuple[torch.Tensor, torch.Tensor]:
         return self.h.unsqueeze(0).contiguous(), self.c.unsqueeze(0).contiguous()
@@ -112,7 +141,7 @@ class FiLMDecoder(nn.Module):
     strides = (3, 2, 2, 2, 1)
     kernels = (4, 4, 4, 4, 3)
 
-    def __init__(self, config: DynamicsConfig) -> None:
+    def __init__(self, config: DynamicsConfig, extra_channels: int = 0) -> None:
         super().__init__()
         if len(config.decoder_channels) != 4:
             raise ValueError(
@@ -129,7 +158,7 @@ class FiLMDecoder(nn.Module):
         h, w = self.first_shape
         self.linear = nn.Linear(config.latent_size, config.decoder_first_channels * h * w)
         in_channels = (config.decoder_first_channels, *config.decoder_channels)
-        out_channels = (*config.decoder_channels, CHANNELS)
+        out_channels = (*config.decoder_channels, CHANNELS + extra_channels)
         self.in_channels = in_channels
         # One linear for every layer's scale and offset: the same parameters as ten separate
         # linears (the pseudocode's), in one matmul.
@@ -152,6 +181,10 @@ class FiLMDecoder(nn.Module):
 
     def forward(self, h: torch.Tensor) -> torch.Tensor:
         """(N, latent_size) -> (N, 3, 72, 96) in [0, 1]"""
+        return torch.sigmoid(self.logits(h))
+
+    def logits(self, h: torch.Tensor) -> torch.Tensor:
+        """(N, latent_size) -> (N, 3 + extra_channels, 72, 96) before the sigmoid."""
         fh, fw = self.first_shape
         x = self.linear(h).view(-1, self.first_channels, fh, fw)
         film = self.film(h)
@@ -175,7 +208,67 @@ class FiLMDecoder(nn.Module):
                     x, deconv.weight, None, deconv.stride, deconv.padding, deconv.output_padding
                 )
             bias = deconv.bias
-        return torch.sigmoid(add_channel_bias(x, bias.to(x.dtype)))
+        return add_channel_bias(x, bias.to(x.dtype))
+
+
+class FrameWarp(nn.Module):
+    """The frame skip path: the last observed frame, warped and blended into the prediction.
+
+    ``pred = w_0 * sigmoid(rgb(h)) + sum_k w_k * warp(frame; theta_k(h))`` where each
+    ``theta_k`` is an affine scale and x/y shift (a linear layer on ``h``; zero-initialised,
+    so every transform starts as the identity) and ``w = softmax(mask logits)`` over K + 1
+    channels that the decoder's last layer outputs beside RGB. The mask logits of the warps
+    start at ``WARP_BIAS``, so an untrained model predicts the last observed frame (at
+    least 98% of each pixel's weight). Scale and shift cover turning (a horizontal shift)
+    and walking (a zoom about the horizon); several transforms with their own masks let
+    near and far parts of the image move differently (Finn et al. 2016, STP).
+    """
+
+    WARP_BIAS = 4.0
+    """Initial mask logit of each warped frame (the decoded image's starts at 0)."""
+
+    def __init__(self, latent_size: int, transforms: int) -> None:
+        super().__init__()
+        if transforms < 1:
+            raise ValueError(f"warp_transforms must be at least 1, got {transforms}")
+        self.transforms = transforms
+        self.theta = nn.Linear(latent_size, 3 * transforms)
+        nn.init.zeros_(self.theta.weight)
+        nn.init.zeros_(self.theta.bias)
+
+    def init_mask_bias(self, bias: torch.Tensor) -> None:
+        """Set the decoder's last-layer bias of the K + 1 mask channels (after RGB)."""
+        with torch.no_grad():
+            bias[CHANNELS] = 0.0
+            bias[CHANNELS + 1 :] = self.WARP_BIAS + math.log(self.transforms)
+
+    def affine(self, h: torch.Tensor) -> torch.Tensor:
+        """(N, latent_size) -> (N, K, 2, 3) affine matrices in ``F.affine_grid``'s units."""
+        p = self.theta(h.float()).view(-1, self.transforms, 3)
+        scale = torch.exp(p[..., 0])
+        zero = torch.zeros_like(scale)
+        rows = (
+            torch.stack([scale, zero, p[..., 1]], -1),
+            torch.stack([zero, scale, p[..., 2]], -1),
+        )
+        return torch.stack(rows, dim=-2)
+
+    def forward(self, h: torch.Tensor, frame: torch.Tensor, logits: torch.Tensor) -> torch.Tensor:
+        """h (N, D), frame (N, 3, 72, 96), decoder logits (N, 3 + K + 1, 72, 96) -> frames
+        (N, 3, 72, 96) float32 in [0, 1]."""
+        n, k = h.shape[0], self.transforms
+        logits = logits.float()
+        grid = F.affine_grid(
+            self.affine(h).reshape(n * k, 2, 3), [n * k, CHANNELS, HEIGHT, WIDTH], False
+        )
+        source = frame.float().expand(n, -1, -1, -1)
+        if k > 1:
+            source = source.repeat_interleave(k, dim=0)
+        warped = F.grid_sample(source, grid, padding_mode="border", align_corners=False)
+        weights = torch.softmax(logits[:, CHANNELS:], dim=1)
+        pred = weights[:, :1] * torch.sigmoid(logits[:, :CHANNELS])
+        warped = warped.view(n, k, CHANNELS, HEIGHT, WIDTH)
+        return pred + (weights[:, 1:, None] * warped).sum(dim=1)
 
 
 def conv_transpose_by_matmul(
@@ -295,7 +388,17 @@ class DynamicsModel(nn.Module):
             batch_first=True,
         )
         self.next_state_lstm = nn.LSTM(config.action_size, config.latent_size, batch_first=True)
-        self.decoder = FiLMDecoder(config)
+        if config.frame_skip not in FRAME_SKIPS:
+            raise ValueError(
+                f"frame_skip must be one of {list(FRAME_SKIPS)}, got {config.frame_skip!r}"
+            )
+        self.warp: FrameWarp | None = None
+        if config.frame_skip == "warp":
+            self.warp = FrameWarp(config.latent_size, config.warp_transforms)
+            self.decoder = FiLMDecoder(config, extra_channels=config.warp_transforms + 1)
+            self.warp.init_mask_bias(self.decoder.deconvs[-1].bias)
+        else:
+            self.decoder = FiLMDecoder(config)
         self.channels_last = False
         self.encoder_unrolled: bool | None = None
         """How :meth:`encode_at` runs the encoder LSTM: True = unrolled in Python with one
@@ -350,7 +453,7 @@ class DynamicsModel(nn.Module):
         """
         x = self._encoder_inputs(observations, actions)
         _, (h, c) = self.encoder_lstm(x)
-        return Latent(h[0], c[0])
+        return Latent(h[0], c[0], observations[:, -1] if self.warp is not None else None)
 
     def encode_at(
         self, observations: torch.Tensor, actions: torch.Tensor | None, steps: torch.Tensor
@@ -358,8 +461,9 @@ class DynamicsModel(nn.Module):
         """Latent states after several prefixes of the same histories (one encoder pass).
 
         observations (B, T, 3, 72, 96), actions (B, T-1, 2), steps (B, N) integers in
-        [1, T] = number of observed frames -> Latent with h, c of shape (B, N, D);
-        entry [b, n] equals ``encode(observations[b:b+1, :steps[b, n]], ...)``.
+        [1, T] = number of observed frames -> Latent with h, c of shape (B, N, D) (and frame
+        (B, N, 3, 72, 96) with a frame skip path); entry [b, n] equals
+        ``encode(observations[b:b+1, :steps[b, n]], ...)``.
         """
         b, n = steps.shape
         s_max = int(steps.max())
@@ -373,7 +477,8 @@ class DynamicsModel(nn.Module):
             h_all, c_all, bounds = self._encoder_segments(x, steps)  # (U, B, D)
             where = torch.searchsorted(torch.tensor(bounds, device=steps.device), steps)
         rows = torch.arange(b, device=steps.device)[:, None].expand(b, n)
-        return Latent(h_all[where, rows], c_all[where, rows])
+        frame = observations[rows, steps - 1] if self.warp is not None else None
+        return Latent(h_all[where, rows], c_all[where, rows], frame)
 
     def _encoder_segments(
         self, x: torch.Tensor, steps: torch.Tensor
@@ -413,26 +518,51 @@ class DynamicsModel(nn.Module):
     def next(self, latent: Latent, action: torch.Tensor) -> Latent:
         """One step of the next-state model: Latent (B, D), action (B, 2) -> Latent (B, D)."""
         _, (h, c) = self.next_state_lstm(action[:, None].to(latent.h.dtype), latent._lstm_state())
-        return Latent(h[0], c[0])
+        return Latent(h[0], c[0], latent.frame)
 
     def rollout(self, latent: Latent, actions: torch.Tensor) -> tuple[torch.Tensor, Latent]:
         """Several steps of the next-state model at once.
 
         latent (B, D), actions (B, K, 2) -> (features (B, K, D): ``h`` after each action, to
-        pass to :meth:`decode`; final Latent (B, D)).
+        pass to :meth:`decode` with ``frame=latent.frame``; final Latent (B, D)).
         """
         out, (h, c) = self.next_state_lstm(actions.to(latent.h.dtype), latent._lstm_state())
-        return out, Latent(h[0], c[0])
+        return out, Latent(h[0], c[0], latent.frame)
 
-    def decode(self, latent: Latent | torch.Tensor) -> torch.Tensor:
+    def decode(
+        self, latent: Latent | torch.Tensor, frame: torch.Tensor | None = None
+    ) -> torch.Tensor:
         """Predicted frame of a latent state.
 
         Latent (B, D) -> (B, 3, 72, 96) in [0, 1]; a tensor of features ``h`` (..., D) (e.g.
-        from :meth:`rollout`) -> (..., 3, 72, 96).
+        from :meth:`rollout`) -> (..., 3, 72, 96). A model with a frame skip path also needs
+        the last observed frame: a Latent carries it; with features pass ``frame`` (L..., 3,
+        72, 96) whose leading dimensions L are the first of the features' (one frame per
+        rollout is shared by all its steps).
         """
-        h = latent.h if isinstance(latent, Latent) else latent
+        if isinstance(latent, Latent):
+            h, frame = latent.h, latent.frame if frame is None else frame
+        else:
+            h = latent
         lead = h.shape[:-1]
-        out = self.decoder(h.reshape(-1, h.shape[-1]))
+        flat = h.reshape(-1, h.shape[-1])
+        if self.warp is None:
+            out = self.decoder(flat)
+        else:
+            if frame is None:
+                raise ValueError(
+                    "this dynamics model warps the last observed frame (frame_skip='warp'): "
+                    "decode a Latent from encode/next, or pass frame= with the features"
+                )
+            extra = len(lead) - (frame.dim() - 3)
+            if extra < 0 or tuple(frame.shape[:-3]) != tuple(lead[: frame.dim() - 3]):
+                raise ValueError(
+                    f"frame {tuple(frame.shape)} does not match features {tuple(h.shape)}: its "
+                    f"leading dimensions must be the first of the features'"
+                )
+            frame = frame.reshape(*frame.shape[:-3], *([1] * extra), *frame.shape[-3:])
+            frame = frame.expand(*lead, *frame.shape[-3:]).reshape(-1, *frame.shape[-3:])
+            out = self.warp(flat, frame, self.decoder.logits(flat))
         return out.reshape(*lead, *out.shape[1:])
 
     def imagine(
@@ -448,7 +578,7 @@ class DynamicsModel(nn.Module):
         """
         latent = self.encode(observations, actions)
         feats, _ = self.rollout(latent, future_actions)
-        return self.decode(feats)
+        return self.decode(feats, latent.frame)
 
     # -- parameter bookkeeping -----------------------------------------------------------------
 
@@ -458,12 +588,15 @@ class DynamicsModel(nn.Module):
         def count(m: nn.Module) -> int:
             return sum(p.numel() for p in m.parameters())
 
-        return {
+        counts = {
             "encoder_resnet": count(self.encoder_resnet),
             "encoder_lstm": count(self.encoder_lstm),
             "next_state_lstm": count(self.next_state_lstm),
             "decoder": count(self.decoder),
         }
+        if self.warp is not None:
+            counts["frame_warp"] = count(self.warp)
+        return counts
 
 
 @dataclass(frozen=True)
@@ -476,6 +609,9 @@ class OvershootingConfig:
     """Steps rolled forward from each start point."""
     num_prediction_steps_sampled: int = 10
     """Of those, how many predicted latents are decoded and compared with the real frame."""
+    rarity_weight: float = 0.0
+    """Share of each pixel's squared error weighted by how rare its colour is in its target
+    frame (:func:`rarity_weights`); 0 = the paper's plain sum of squared errors."""
 
 
 def sample_overshooting(
@@ -515,6 +651,34 @@ def sample_overshooting(
     return starts.to(device), offsets.to(device)
 
 
+RARITY_LEVELS = 8
+"""Colour levels per channel of :func:`rarity_weights`' histogram (8^3 bins)."""
+RARITY_MIN_SHARE = 1e-3
+"""Shares below this count as this (caps one stray pixel's weight)."""
+
+
+def rarity_weights(target: torch.Tensor, strength: float) -> torch.Tensor:
+    """Per-pixel loss weights (M, 1, H, W) for target frames (M, 3, H, W) in [0, 1].
+
+    A pixel's rarity is ``share ** -0.5`` where ``share`` is the fraction of its frame's pixels
+    in the same colour bin (``RARITY_LEVELS`` per channel), normalised to a mean of 1 in each
+    frame; the weight is ``1 - strength + strength * rarity``, so the mean weight stays 1.
+    Objects are 0.8-5.5% of a frame (docs/architecture.md): plain squared error fits sky and
+    floor first, and this weight moves the fit towards the small things a person must see.
+    """
+    with torch.no_grad():
+        m = target.shape[0]
+        q = (target.float().clamp(0, 1) * (RARITY_LEVELS - 1)).round().long()
+        bins = ((q[:, 0] * RARITY_LEVELS + q[:, 1]) * RARITY_LEVELS + q[:, 2]).reshape(m, -1)
+        counts = torch.zeros(m, RARITY_LEVELS**3, device=target.device)
+        counts.scatter_add_(1, bins, torch.ones_like(bins, dtype=counts.dtype))
+        share = counts.gather(1, bins) / bins.shape[1]
+        rarity = share.clamp(min=RARITY_MIN_SHARE).rsqrt()
+        rarity = rarity / rarity.mean(dim=1, keepdim=True)
+        weights = (1.0 - strength) + strength * rarity
+        return weights.view(m, 1, *target.shape[-2:])
+
+
 def overshooting_loss(
     model: DynamicsModel,
     frames: torch.Tensor,
@@ -522,6 +686,7 @@ def overshooting_loss(
     starts: torch.Tensor,
     offsets: torch.Tensor,
     predictions_length: int,
+    rarity_weight: float = 0.0,
 ) -> torch.Tensor:
     """The appendix's loss: squared error summed over pixels, averaged over decoded frames.
 
@@ -531,20 +696,28 @@ def overshooting_loss(
     ``actions[s-1 : s-1+L]`` forward, and the S sampled predictions are decoded against
     ``frames[s + k]``. (The pseudocode sums; averaging over the B*N*S decoded frames keeps the
     value comparable across batch sizes and gives the paper's scale: a loss of ~15 is
-    ~15 / 20736 per pixel.)
+    ~15 / 20736 per pixel.) With ``rarity_weight`` > 0 each pixel's error is weighted by
+    :func:`rarity_weights` (mean weight 1).
     """
     b, n = starts.shape
     s = offsets.shape[-1]
     length = predictions_length
     dev = frames.device
     latents = model.encode_at(frames[:, :-1], actions, starts)  # h, c: (B, N, D)
-    start_latent = Latent(latents.h.reshape(b * n, -1), latents.c.reshape(b * n, -1))
+    frame = None if latents.frame is None else latents.frame.reshape(b * n, *frames.shape[2:])
+    start_latent = Latent(latents.h.reshape(b * n, -1), latents.c.reshape(b * n, -1), frame)
     rows = torch.arange(b, device=dev)[:, None, None]
     act_idx = (starts - 1)[:, :, None] + torch.arange(length, device=dev)  # (B, N, L)
     future = actions[rows, act_idx].reshape(b * n, length, -1)
     feats, _ = model.rollout(start_latent, future)  # (B*N, L, D)
     picked = feats.gather(1, offsets.reshape(b * n, s, 1).expand(-1, -1, feats.shape[-1]))
-    predicted = model.decode(picked).float()  # (B*N, S, 3, H, W)
+    predicted = model.decode(picked, frame).float()  # (B*N, S, 3, H, W)
     target_idx = (starts[:, :, None] + offsets).reshape(b, n * s)  # (B, N*S)
     target = frames[torch.arange(b, device=dev)[:, None], target_idx].reshape(predicted.shape)
-    return (predicted - target.float()).pow(2).sum(dim=(-3, -2, -1)).mean()
+    error = (predicted - target.float()).pow(2)
+    if rarity_weight > 0:
+        flat = target.reshape(-1, *target.shape[-3:])
+        error = error * rarity_weights(flat, rarity_weight).view(
+            *target.shape[:-3], 1, *target.shape[-2:]
+        )
+    return error.sum(dim=(-3, -2, -1)).mean()

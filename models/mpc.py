@@ -99,7 +99,8 @@ class MPCConfig:
 
 class Dynamics(Protocol):
     """The part of ``models.dynamics.DynamicsModel`` the planner uses. Its latent must support
-    ``latent[rows]`` with a LongTensor of rows (``models.dynamics.Latent`` does)."""
+    ``latent[rows]`` with a LongTensor of rows (``models.dynamics.Latent`` does, keeping the
+    last observed frame of a model with a frame skip path beside the LSTM state)."""
 
     def encode(self, observations: torch.Tensor, actions: torch.Tensor) -> Any:
         """(B, T, 3, 72, 96), (B, T-1, 2) -> latent for the last observation."""

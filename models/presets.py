@@ -100,19 +100,21 @@ def _small() -> Preset:
         name="small",
         dynamics_train=DynamicsTrainConfig(
             model=DynamicsConfig(
-                latent_size=256, decoder_first_channels=256, decoder_channels=(128, 64, 32, 16)
+                latent_size=256,
+                decoder_first_channels=256,
+                decoder_channels=(128, 64, 32, 16),
+                frame_skip="warp",
             ),
             loss=OvershootingConfig(
-                num_prediction_sequences=4, predictions_length=24, num_prediction_steps_sampled=4
+                num_prediction_sequences=4, predictions_length=24, num_prediction_steps_sampled=2
             ),
             preset="small",
-            # ~106 GFLOP per step: 0.54 s (bf16) to 1.2 s (float32) on the AMX Xeon VMs under
-            # the kept allocator (models/allocator.py), 3.5 s on an AVX2-only one
-            # (docs/benchmarks.md), so 4000 steps is 36 min to 4 hours.
+            # Step times per machine: docs/benchmarks.md ("train_speed").
             total_steps=4000,
             batch_size=8,
-            sequence_length=48,
+            sequence_length=32,
             lr=5e-4,
+            decoder_warmup_steps=30,
             eval_every=250,
             eval_windows=16,
             log_every=25,

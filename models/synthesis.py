@@ -267,7 +267,7 @@ def _imagine(dynamics: Any, latent: Any, actions: torch.Tensor) -> torch.Tensor:
     """Frames (B, K, 3, 72, 96) after each action of (B, K, 2), differentiable in the actions."""
     if hasattr(dynamics, "rollout"):
         feats, _ = dynamics.rollout(latent, actions)
-        return dynamics.decode(feats)
+        return dynamics.decode(feats, getattr(latent, "frame", None))
     frames = []
     for k in range(actions.shape[1]):  # a loop over time; the whole batch advances together
         latent = dynamics.next(latent, actions[:, k])

@@ -112,22 +112,31 @@ class DynamicsTrainConfig:
 class _LossModule(nn.Module):
     """Wraps the model so DistributedDataParallel sees the whole loss as one forward."""
 
-    def __init__(self, model: DynamicsModel, predictions_length: int) -> None:
+    def __init__(self, model: DynamicsModel, loss: OvershootingConfig) -> None:
         super().__init__()
         self.model = model
-        self.length = predictions_length
+        self.loss = loss
 
     def forward(self, frames, actions, starts, offsets) -> torch.Tensor:
-        return overshooting_loss(self.model, frames, actions, starts, offsets, self.length)
+        return overshooting_loss(
+            self.model,
+            frames,
+            actions,
+            starts,
+            offsets,
+            self.loss.predictions_length,
+            self.loss.rarity_weight,
+        )
 
 
 def hold_latent_models(model: DynamicsModel) -> None:
-    """Drop the gradients of everything but the decoder, so that this step changes only the
-    decoder (Adam skips parameters without a gradient, its moments and step count included).
-    Gradients are dropped after the backward pass, so DistributedDataParallel still reduces
-    every parameter as usual."""
+    """Drop the gradients of the encoder and the next-state model, so that this step changes
+    only how latents are drawn: the decoder and the frame skip path's warp (Adam skips
+    parameters without a gradient, its moments and step count included). Gradients are
+    dropped after the backward pass, so DistributedDataParallel still reduces every parameter
+    as usual."""
     for name, param in model.named_parameters():
-        if not name.startswith("decoder."):
+        if not name.startswith(("decoder.", "warp.")):
             param.grad = None
 
 
@@ -190,6 +199,7 @@ def evaluate(
                 starts.to(dev),
                 offsets.to(dev),
                 config.loss.predictions_length,
+                config.loss.rarity_weight,
             )
             total[0] += float(loss) * len(frames)
             total[1] += len(frames)
@@ -235,7 +245,7 @@ def train(
         else:  # this rank's RNG file is from another step: reseed deterministically
             np_rng = np.random.default_rng([config.seed, runtime.rank, step])
             gen.manual_seed(config.seed * 1000 + runtime.rank + 7 * step)
-    loss_module = wrap_ddp(_LossModule(model, config.loss.predictions_length), runtime)
+    loss_module = wrap_ddp(_LossModule(model, config.loss), runtime)
     local_batch = rank_batch(config.batch_size, runtime)
     test_batches = _test_set(config, test, runtime) if test is not None and len(test) else None
 

@@ -10,7 +10,7 @@ from typer.testing import CliRunner
 
 from models import checkpoint, diagnostics, presets
 from models.cli import app
-from models.data import save_sketches
+from models.data import TrajectorySource, save_sketches
 from models.dynamics import DynamicsModel
 
 
@@ -55,7 +55,7 @@ def test_cli_rollouts_and_reward_report(tmp_path, traj_dir, sketches):
     res = runner.invoke(
         app,
         ["rollouts", "--checkpoint", str(tmp_path / "dyn"), "--data", str(traj_dir),
-         "--out", str(tmp_path / "ro"), "--horizon", "8", "--count", "2",
+         "--out", str(tmp_path / "ro"), "--horizon", "8", "--count", "5", "--context", "4",
          "--test-fraction", "0.25"],
     )  # fmt: skip
     assert res.exit_code == 0, res.output
@@ -64,7 +64,27 @@ def test_cli_rollouts_and_reward_report(tmp_path, traj_dir, sketches):
         "rollout.mp4",
         "mse.json",
         "mse.png",
+        "rollouts.npz",
+        "objects.json",
+        "objects.md",
     }
+    with np.load(tmp_path / "ro" / "rollouts.npz") as z:
+        assert (z["observed"].shape, z["observed"].dtype) == ((5, 4, 72, 96, 3), np.uint8)
+        assert (z["real"].shape, z["real"].dtype) == ((5, 8, 72, 96, 3), np.uint8)
+        assert (z["predicted"].shape, z["predicted"].dtype) == ((5, 8, 72, 96, 3), np.uint8)
+        assert (z["actions"].shape, z["actions"].dtype) == ((5, 8, 2), np.float32)
+        # The documented alignment: real[:, k] is the recorded frame k+1 steps after the
+        # last observed one, reached by actions[:, k].
+        source = {t.id: t for t in (TrajectorySource.from_dir(traj_dir)[i] for i in range(12))}
+        for i, (tid, offset) in enumerate(zip(z["trajectory_ids"], z["offsets"], strict=True)):
+            t = source[str(tid)]
+            np.testing.assert_array_equal(z["observed"][i], t.frames[offset : offset + 4])
+            np.testing.assert_array_equal(z["real"][i], t.frames[offset + 4 : offset + 12])
+            np.testing.assert_array_equal(z["actions"][i], t.actions[offset + 3 : offset + 11])
+    objects = json.loads((tmp_path / "ro" / "objects.json").read_text())
+    # Synthetic trajectories name no arena: the detector stands in for the segmentation.
+    assert objects["ground_truth"] == "detector" and objects["horizons"] == [1, 5]
+    assert "object IoU" in (tmp_path / "ro" / "objects.md").read_text()
 
     save_sketches(
         tmp_path / "sk" / "all.npz", sketches.frames, sketches.values, sketches.sketch_ids
