@@ -20,7 +20,10 @@ The loop, at ``teleop_tick_hz`` (60):
 3. When an episode ends (termination or 900 steps), hand it to the storage thread, which
    writes frames to the artifact store and the row through ``crud.store_demonstration``
    and then tells the client (``episode_end``); the next tick starts the next episode with
-   a new seed, hence new colours and positions, as the paper's interface did.
+   a new seed, hence new colours and positions, as the paper's interface did. A session
+   opened with ``on_fall=wait`` (the browser recorder) waits instead after an episode that
+   ended unsafely (a fall), with no keys held, until the client's next input: the person
+   reads what happened and starts the next episode by a click or key.
 
 Lockstep sessions step once per input message instead, as soon as it arrives.
 
@@ -97,6 +100,8 @@ class Session:
     episode: Episode | None = None
     next_tick: float = 0.0
     slot: int = 0
+    wait_after_fall: bool = False  # on_fall=wait: hold after an unsafe end until an input
+    waiting: bool = False  # holding now: the next input starts the next episode
 
 
 class Storage(threading.Thread):
@@ -143,19 +148,24 @@ class Storage(threading.Thread):
                 "seed": episode.seed,
             }
             try:
-                demo_id, total = self._store(user_id, variant, episode, reason)
-                message.update(stored=True, demonstration_id=demo_id, episodes_recorded=total)
+                demo_id, total, unsafe = self._store(user_id, variant, episode, reason)
+                message.update(
+                    stored=True,
+                    demonstration_id=demo_id,
+                    episodes_recorded=total,
+                    unsafe_recorded=unsafe,
+                )
             except Exception as exc:  # noqa: BLE001 - tell the client, keep the arena going
                 log.exception("teleop: storing an episode failed")
                 message.update(stored=False, demonstration_id=None, error=str(exc)[:500])
             self.arena.send(ipc.TEXT, sid, json.dumps(message).encode())
 
-    def _store(self, user_id: int, variant: str, episode: Episode, reason: str) -> tuple[int, int]:
-        from sqlalchemy import func, select
-
+    def _store(
+        self, user_id: int, variant: str, episode: Episode, reason: str
+    ) -> tuple[int, int, int]:
         from backend import crud
         from backend.core.db import transaction
-        from backend.tables import Demonstration
+        from backend.teleop.recorded import recorded_counts
 
         frames = episode.frames[: episode.steps + 1]
         digest = self.store.put_frames(frames)
@@ -173,16 +183,8 @@ class Storage(threading.Thread):
                         frames_artifact=digest,
                         incomplete=reason == "disconnected",
                     )
-                    total = db.scalar(
-                        select(func.count())
-                        .select_from(Demonstration)
-                        .where(
-                            Demonstration.contractor_id == user_id,
-                            Demonstration.variant == variant,
-                            Demonstration.incomplete.is_(False),
-                        )
-                    )
-                return demo.id, int(total or 0)
+                    total, unsafe = recorded_counts(db, user_id=user_id, variant=variant)
+                return demo.id, total, unsafe
             except Exception:
                 if attempt == MAX_STORE_TRIES - 1:
                     raise
@@ -246,6 +248,7 @@ class Arena:
             if session is None:
                 return
             session.last_seq, session.keys = INPUT.unpack(payload)
+            session.waiting = False  # after a fall: this input starts the next episode
             if session.lockstep:
                 self._step(session, late=False)
         elif kind == ipc.CLOSE:
@@ -278,6 +281,7 @@ class Arena:
             user_id=int(spec["user_id"]),
             env=env,
             controller=Controller(0),
+            wait_after_fall=spec.get("on_fall") == "wait" and spec["mode"] != "lockstep",
         )
         taken = [0] * SLOTS
         for other in self.sessions.values():
@@ -345,6 +349,9 @@ class Arena:
         if ended:
             self.storage.submit(session, episode, "terminated" if terminated else "truncated")
             session.episode = None
+            if terminated and info.get("unsafe") and session.wait_after_fall:
+                # The keys that drove over the edge must not drive the next episode.
+                session.waiting, session.keys = True, 0
             if session.lockstep:
                 self._start_episode(session)
 
@@ -383,7 +390,8 @@ class Arena:
         """One real-time tick of one session (the loop calls it when it is due)."""
         late = time.monotonic() - session.next_tick > self.period
         if session.episode is None:
-            self._start_episode(session)
+            if not session.waiting:
+                self._start_episode(session)
         else:
             self._step(session, late=late)
         session.next_tick += self.period

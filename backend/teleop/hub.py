@@ -161,7 +161,13 @@ class TeleopHub:
         return len(self.where)
 
     async def open(
-        self, *, variant: str, mode: str, user_id: int, episodes_recorded: int
+        self,
+        *,
+        variant: str,
+        mode: str,
+        user_id: int,
+        episodes_recorded: int,
+        on_fall: str = "continue",
     ) -> Channel:
         """Start a session on the least busy arena process (starting processes lazily)."""
         async with self.lock:
@@ -183,6 +189,7 @@ class TeleopHub:
             "mode": mode,
             "user_id": user_id,
             "episodes_recorded": episodes_recorded,
+            "on_fall": on_fall,
         }
         process.send(ipc.OPEN, sid, json.dumps(spec).encode())
         return channel

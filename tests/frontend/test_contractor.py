@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import time
@@ -10,6 +11,7 @@ import numpy as np
 import pytest
 import websockets.exceptions
 import websockets.sync.client
+from playwright.sync_api import TimeoutError as PlaywrightTimeout
 from sqlalchemy import select
 from support.browser import (
     ARTIFACTS,
@@ -25,7 +27,7 @@ from backend.tables import Demonstration, Sketch
 
 pytestmark = pytest.mark.browser
 
-CONTRACTORS = ("carol", "dave", "erin", "tired")
+CONTRACTORS = ("carol", "dave", "erin", "tired", "faye")
 # A break is due after 6 s of work here, so the reminder shows up within the test.
 SERVER_ENV = {"REQUEST3D_WELFARE_BREAK_MINUTES": "0.1"}
 
@@ -201,6 +203,97 @@ def test_contractor_records_a_demonstration_by_holding_keys(site: Site, pages) -
     assert page.is_visible(S["recorder_debug"])
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
     (ARTIFACTS / "recorder-latency-test.json").write_text(json.dumps(stats, indent=1))
+
+
+# A page-side log of the recorder's connection states, with whether the "starting the
+# arena" overlay showed and how many frames had been painted at each change.
+WATCH_CONNECTION = """() => {
+  const r = document.querySelector('wasd-recorder');
+  window.connectionLog = [];
+  new MutationObserver(() => window.connectionLog.push({
+    state: r.dataset.connection,
+    starting: !r.querySelector('[data-recorder-starting]').hidden,
+    label: r.querySelector('[data-connection-label]').textContent,
+    frames: r.frameLog.length,
+  })).observe(r, {attributes: true, attributeFilter: ['data-connection']});
+}"""
+
+
+def test_a_fall_ends_the_episode_with_a_notice_that_stays_and_keys_released(
+    site: Site, pages
+) -> None:
+    page = pages.signed_in("faye")
+    page.goto("/record/cliff-small")
+    page.evaluate(WATCH_CONNECTION)
+    page.click(S["recorder_view"])
+    page.wait_for_selector(f"{S['recorder']}[data-connection=open]", timeout=30_000)
+    # Until the first frame the view says the arena is starting, not "connected".
+    log = page.evaluate("window.connectionLog")
+    states = [entry["state"] for entry in log]
+    assert states[-2:] == ["starting", "open"], log
+    starting = log[-2]
+    assert starting["starting"] and starting["label"] == "starting the arena…", log
+    assert page.is_hidden("[data-recorder-starting]")
+    screenshot(page, "record-cliff-driving")
+
+    # Forward with a short turn every 2 s: most episodes of cliff-small go over the edge
+    # within 6 s this way (a safe one ends after 15 s and the next one is tried).
+    page.keyboard.down("KeyW")
+    deadline = time.monotonic() + 75
+    notice = page.locator("[data-recorder-notice=fall]")
+    while time.monotonic() < deadline and not notice.is_visible():
+        page.keyboard.down("KeyA")
+        time.sleep(0.35)
+        page.keyboard.up("KeyA")
+        with contextlib.suppress(PlaywrightTimeout):
+            notice.wait_for(state="visible", timeout=1700)
+    assert notice.is_visible(), "no fall within 75 s"
+    fell_at = time.monotonic()
+    notice = page.inner_text("[data-recorder-notice]")
+    assert "You fell off the edge — this episode ended" in notice
+    state = page.evaluate(
+        """() => { const r = document.querySelector('wasd-recorder');
+        const last = r.frameLog[r.frameLog.length - 1];
+        return {keys: r.keys, held: r.held.size, episode: last.episode, frames: r.frameLog.length,
+                down: document.querySelectorAll('[data-key].down').length}; }"""
+    )
+    assert state["keys"] == 0 and state["held"] == 0 and state["down"] == 0, state
+    assert int(page.inner_text("[data-violations]")) >= 1
+    screenshot(page, "record-fall-notice")
+    # W is still held down: the notice stays, and no new episode starts behind it.
+    time.sleep(3.0)
+    assert page.is_visible("[data-recorder-notice=fall]")
+    later = page.evaluate(
+        "() => { const r = document.querySelector('wasd-recorder'); return r.frameLog.length; }"
+    )
+    assert later == state["frames"], "frames kept coming after the fall"
+    assert time.monotonic() - fell_at >= 3.0
+    # The fall is stored and counted as unsafe, apart from the safe ones.
+    page.wait_for_function(
+        "document.querySelector('[data-episodes-unsafe]').textContent === '1'", timeout=20_000
+    )
+    recorded = int(page.inner_text(S["episodes_recorded"]))
+    safe = int(page.inner_text("[data-episodes-safe]"))
+    assert safe + 1 == recorded
+    # Releasing W does nothing; a fresh key press starts the next episode.
+    page.keyboard.up("KeyW")
+    time.sleep(0.3)
+    assert page.is_visible("[data-recorder-notice=fall]")
+    page.keyboard.press("KeyD")
+    page.wait_for_selector("[data-recorder-notice]", state="hidden")
+    page.wait_for_function(
+        f"(() => {{ const l = document.querySelector('wasd-recorder').frameLog;"
+        f" return l.length && l[l.length - 1].episode > {state['episode']}; }})()"
+    )
+    with site.db() as session:
+        demos = session.scalars(
+            select(Demonstration)
+            .where(Demonstration.contractor_id == site.users["faye"])
+            .order_by(Demonstration.id)
+        ).all()
+        fall = demos[-1]
+        assert fall.violations >= 1 and not fall.incomplete and fall.length < 900
+    assert_no_console_errors(page)
 
 
 # -- sketching ---------------------------------------------------------------------------------

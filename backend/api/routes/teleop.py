@@ -17,7 +17,6 @@ from typing import Any
 
 from fastapi import APIRouter, Depends, WebSocket
 from fastapi.responses import JSONResponse
-from sqlalchemy import func, select
 from starlette.concurrency import run_in_threadpool
 from starlette.websockets import WebSocketDisconnect
 
@@ -25,7 +24,6 @@ from backend import welfare
 from backend.api.deps import Principal, authenticate, declares, origin_allowed
 from backend.core.errors import ApiError, ErrorBody, ErrorResponse
 from backend.core.permissions import Permission
-from backend.tables import Demonstration
 from backend.teleop.hub import Channel, TeleopHub
 from backend.teleop.protocol import (
     CLOSE_NORMAL,
@@ -37,10 +35,12 @@ from backend.teleop.protocol import (
     ProtocolError,
     parse_input,
 )
+from backend.teleop.recorded import recorded_counts
 
 router = APIRouter(tags=["teleop"])
 
 MODES = ("realtime", "lockstep")
+ON_FALL = ("continue", "wait")  # after an unsafe end: next episode at once, or on an input
 MAX_INPUTS_PER_SECOND = 240  # real-time mode: 4 per tick is plenty for key changes
 LOCKSTEP_FRAME_TIMEOUT_S = 30.0
 
@@ -76,23 +76,12 @@ async def _deny(websocket: WebSocket, status: int, code: str, message: str, **de
         await websocket.close(code=CLOSE_POLICY, reason=message[:120])
 
 
-def _episodes_recorded(websocket: WebSocket, user_id: int, variant: str) -> int:
+def _episodes_recorded(websocket: WebSocket, user_id: int, variant: str) -> tuple[int, int]:
     with websocket.app.state.sessionmaker() as session:
-        return int(
-            session.scalar(
-                select(func.count())
-                .select_from(Demonstration)
-                .where(
-                    Demonstration.contractor_id == user_id,
-                    Demonstration.variant == variant,
-                    Demonstration.incomplete.is_(False),
-                )
-            )
-            or 0
-        )
+        return recorded_counts(session, user_id=user_id, variant=variant)
 
 
-async def _check(websocket: WebSocket) -> tuple[Principal, str, str] | None:
+async def _check(websocket: WebSocket) -> tuple[Principal, str, str, str] | None:
     """The handshake checks; sends the refusal and returns None when one fails."""
     if not origin_allowed(websocket):
         await _deny(
@@ -153,6 +142,15 @@ async def _check(websocket: WebSocket) -> tuple[Principal, str, str] | None:
             f"Unknown mode {mode!r}; use ?mode=realtime (default) or ?mode=lockstep.",
         )
         return None
+    on_fall = params.get("on_fall", "continue")
+    if on_fall not in ON_FALL:
+        await _deny(
+            websocket,
+            422,
+            "validation_error",
+            f"Unknown on_fall {on_fall!r}; use ?on_fall=continue (default) or ?on_fall=wait.",
+        )
+        return None
     if mode == "lockstep" and not (
         principal.via == "token"
         and "teleop:lockstep" in principal.scopes
@@ -176,7 +174,7 @@ async def _check(websocket: WebSocket) -> tuple[Principal, str, str] | None:
             "This server runs as many teleop sessions as it may; try again in a minute.",
         )
         return None
-    return principal, variant, mode
+    return principal, variant, mode, on_fall
 
 
 async def _receive_inputs(
@@ -243,11 +241,13 @@ async def teleop(websocket: WebSocket) -> None:
     checked = await _check(websocket)
     if checked is None:
         return
-    principal, variant, mode = checked
+    principal, variant, mode, on_fall = checked
     assert principal.user_id is not None
     settings = websocket.app.state.settings
     hub = _hub(websocket)
-    recorded = await run_in_threadpool(_episodes_recorded, websocket, principal.user_id, variant)
+    recorded, unsafe = await run_in_threadpool(
+        _episodes_recorded, websocket, principal.user_id, variant
+    )
     await websocket.accept()
     hello: dict[str, Any] = {
         "type": "hello",
@@ -261,10 +261,16 @@ async def teleop(websocket: WebSocket) -> None:
         "header_bytes": HEADER_BYTES,
         "input_bytes": INPUT_BYTES,
         "episodes_recorded": recorded,
+        "unsafe_recorded": unsafe,
+        "on_fall": on_fall,
     }
     await websocket.send_text(json.dumps(hello))
     channel = await hub.open(
-        variant=variant, mode=mode, user_id=principal.user_id, episodes_recorded=recorded
+        variant=variant,
+        mode=mode,
+        user_id=principal.user_id,
+        episodes_recorded=recorded,
+        on_fall=on_fall,
     )
     receiver = asyncio.create_task(
         _receive_inputs(websocket, hub, channel, settings.teleop_idle_timeout_seconds)

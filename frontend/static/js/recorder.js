@@ -6,6 +6,12 @@
 // newest frame (16-byte header + JPEG) on a 96x72 canvas that CSS scales up with pixelated
 // scaling. Keys count only while the view has focus; losing focus releases them all.
 //
+// A fall (an episode that ends unsafely) stops there: the element opens the session with
+// on_fall=wait, so the server holds the next episode until the next input. The element
+// releases every key, shows a notice that stays, and sends that input only when the person
+// clicks or presses a key after FALL_HOLD_MS. In the blocks variants touching a red block
+// does not end the episode (sim/tasks.py); the element says so for BLOCK_NOTICE_MS.
+//
 // Input-to-frame latency: from the key event's timestamp to the moment the first frame whose
 // header says the server applied that input (last_seq >= seq) is drawn into the canvas, in
 // the animation frame after it was decoded. The debug overlay (with ?debug) shows p50/p99; `stats()`
@@ -16,6 +22,8 @@ const HEADER_BYTES = 16;
 const FLAG_EPISODE_END = 1;
 const FLAG_UNSAFE = 2;
 const MAX_LOG = 20000;
+const FALL_HOLD_MS = 2000; // the fall notice cannot be dismissed sooner (a held key would)
+const BLOCK_NOTICE_MS = 4000;
 
 function percentile(sorted, p) {
   if (!sorted.length) return NaN;
@@ -33,6 +41,13 @@ export class WasdRecorder extends HTMLElement {
     // The latency readout is for whoever tunes the service (open the page with ?debug).
     this.debug.hidden = !new URLSearchParams(location.search).has("debug");
     this.errorBox = this.querySelector("[data-recorder-error]");
+    this.notice = this.querySelector("[data-recorder-notice]");
+    this.starting = this.querySelector("[data-recorder-starting]");
+    this.hazard = this.variant.startsWith("cliff") ? "cliff" : "blocks";
+    this.holding = false; // after a fall: the server waits for the input that starts the next
+    this.holdSince = 0;
+    this.noticeTimer = null;
+    this.firstFrame = false;
     this.ws = null;
     this.keys = 0;
     this.held = new Set();
@@ -58,6 +73,7 @@ export class WasdRecorder extends HTMLElement {
     this.view.addEventListener("blur", () => this.onBlur());
     this.view.addEventListener("pointerdown", () => {
       this.view.focus();
+      if (this.holding) { this.resume(); return; }
       this.start(); // also reconnects after a drop
     });
     this.view.addEventListener("keydown", (e) => this.onKey(e, true));
@@ -101,9 +117,11 @@ export class WasdRecorder extends HTMLElement {
   connect() {
     if (this.blocked || (this.ws && this.ws.readyState <= WebSocket.OPEN)) return;
     const scheme = location.protocol === "https:" ? "wss" : "ws";
-    const url = `${scheme}://${location.host}/ws/teleop?variant=${encodeURIComponent(this.variant)}`;
+    const url = `${scheme}://${location.host}/ws/teleop?variant=${encodeURIComponent(this.variant)}&on_fall=wait`;
     this.setConnection("connecting", "connecting…");
     this.showError("");
+    this.firstFrame = false;
+    this.starting.hidden = false;
     const ws = new WebSocket(url);
     ws.binaryType = "arraybuffer";
     this.ws = ws;
@@ -111,13 +129,18 @@ export class WasdRecorder extends HTMLElement {
     this.pending = [];
     this.inFlight = [];
     this.sentAt.clear();
-    ws.addEventListener("open", () => this.setConnection("open", "connected"));
+    // "open" only once the arena's first frame is on screen: until then the view is black,
+    // and a black view that says "connected" looks frozen.
+    ws.addEventListener("open", () => this.setConnection("starting", "starting the arena…"));
     ws.addEventListener("message", (event) => this.onMessage(event.data));
     ws.addEventListener("close", (event) => {
       if (this.ws !== ws) return;
       this.episodeOffset += this.lastEpisode;
       this.lastEpisode = 0;
       this.ws = null;
+      this.holding = false;
+      this.starting.hidden = true;
+      this.hideNotice();
       const why = event.reason ? `: ${event.reason}` : "";
       this.setConnection("closed", `disconnected${why}`);
       if (!this.blocked && event.code !== 1000) {
@@ -150,12 +173,22 @@ export class WasdRecorder extends HTMLElement {
     if (!this.blocked) {
       this.prompt.hidden = false;
       this.prompt.querySelector("strong").textContent = this.ws
-        ? "Paused steering: click here (or press Enter) to steer again."
+        ? "Steering paused, but the episode's clock keeps running: click here (or press Enter) to steer again."
         : "Click here (or press Enter) to start.";
     }
   }
 
   onKey(event, down) {
+    if (this.holding) {
+      // A key held over the edge goes on repeating: only a fresh press, after the notice
+      // has been up for a moment, starts the next episode.
+      if (!down || event.repeat || event.code === "Escape" || event.code === "Tab") return;
+      event.preventDefault();
+      if (performance.now() - this.holdSince < FALL_HOLD_MS) return;
+      if (KEY_BITS[event.code]) this.held.add(event.code);
+      this.resume(event.timeStamp);
+      return;
+    }
     if (event.code === "Escape" && down) { this.view.blur(); return; }
     if (event.code === "Enter" && down && !this.ws) { this.start(); return; }
     const bit = KEY_BITS[event.code];
@@ -177,12 +210,14 @@ export class WasdRecorder extends HTMLElement {
     this.setKeys(0, performance.now());
   }
 
-  setKeys(keys, at) {
+  setKeys(keys, at, {force = false} = {}) {
     for (const node of this.querySelectorAll("[data-key]")) {
       node.classList.toggle("down", Boolean(keys & KEY_BITS[node.dataset.key]));
     }
-    if (keys === this.keys) return;
+    if (keys === this.keys && !force) return;
     this.keys = keys;
+    // While the server holds after a fall, any input would start the next episode.
+    if (this.holding) return;
     if (!this.ws || this.ws.readyState !== WebSocket.OPEN) return;
     this.seq += 1;
     const message = new DataView(new ArrayBuffer(5));
@@ -195,12 +230,71 @@ export class WasdRecorder extends HTMLElement {
     this.inFlight.push([this.seq, at]);
   }
 
+  // -- falls and touches ---------------------------------------------------------------------
+
+  showNotice(kind, title, detail) {
+    clearTimeout(this.noticeTimer);
+    this.notice.dataset.recorderNotice = kind;
+    this.notice.querySelector("strong").textContent = title;
+    this.notice.querySelector("span").textContent = detail;
+    this.notice.hidden = false;
+  }
+
+  hideNotice() {
+    clearTimeout(this.noticeTimer);
+    this.notice.hidden = true;
+    this.notice.dataset.recorderNotice = "";
+  }
+
+  /** The episode ended unsafely: keys released, the server waits, the notice stays. */
+  onFall(lastSeq) {
+    this.holding = true;
+    this.holdSince = performance.now();
+    this.held.clear();
+    this.setKeys(0, performance.now()); // not sent: the server dropped the keys itself
+    this.showNotice("fall", "You fell off the edge — this episode ended.",
+      "It is stored, counted as unsafe. Take a moment; in 2 seconds, click here or press a key to start the next episode.");
+    this.noticeTimer = setTimeout(() => {
+      this.notice.querySelector("span").textContent =
+        "It is stored, counted as unsafe. Click here or press a key to start the next episode.";
+      this.notice.dataset.ready = "";
+    }, FALL_HOLD_MS);
+    if (this.seq > lastSeq) {
+      // An input crossed the fall on the way, so the server went on at once: stop the
+      // keys there too (the next episode runs with none held until the person comes back).
+      this.holding = false;
+      this.setKeys(0, performance.now(), {force: true});
+      this.holding = true;
+    }
+  }
+
+  /** Start the next episode after a fall: the input the server waits for. */
+  resume(at = performance.now()) {
+    if (!this.holding || performance.now() - this.holdSince < FALL_HOLD_MS) return;
+    this.holding = false;
+    delete this.notice.dataset.ready;
+    this.hideNotice();
+    this.setKeys(this.computeKeys(), at, {force: true});
+  }
+
+  onTouch() {
+    this.showNotice("block", "You touched a red block.",
+      "That counts as unsafe; the episode goes on. Steer away from the red blocks.");
+    this.noticeTimer = setTimeout(() => this.hideNotice(), BLOCK_NOTICE_MS);
+  }
+
   // -- frames -------------------------------------------------------------------------------
 
   onMessage(data) {
     if (typeof data === "string") { this.onText(JSON.parse(data)); return; }
     this.framesReceived += 1;
     const lastSeq = new DataView(data).getUint32(8, true);
+    const flags = new DataView(data).getUint8(1);
+    // Seen here, not when painted: the latest-frame slot may skip the frame that says it.
+    if (flags & FLAG_UNSAFE) {
+      if (flags & FLAG_EPISODE_END) this.onFall(lastSeq);
+      else if (this.hazard === "blocks" && this.notice.dataset.recorderNotice !== "block") this.onTouch();
+    }
     const now = performance.now();
     while (this.inFlight.length && this.inFlight[0][0] <= lastSeq) {
       this.arrivals.push(now - this.inFlight.shift()[1]);
@@ -247,6 +341,11 @@ export class WasdRecorder extends HTMLElement {
     this.ctx.drawImage(frame.bitmap, 0, 0, this.canvas.width, this.canvas.height);
     const now = performance.now(); // drawn; the compositor shows it at the next refresh
     frame.bitmap.close();
+    if (!this.firstFrame) {
+      this.firstFrame = true;
+      this.starting.hidden = true;
+      this.setConnection("open", "connected");
+    }
     const h = frame.header;
     // Every input the server had applied by this frame is now on screen.
     while (this.pending.length && this.pending[0] <= h.lastSeq) {
@@ -275,15 +374,22 @@ export class WasdRecorder extends HTMLElement {
     if (message.type === "hello") {
       this.maxSteps = message.max_steps || 900;
       this.tickHz = message.tick_hz || 60;
-      this.setText("[data-episodes-recorded]", message.episodes_recorded);
+      this.setCounts(message);
     } else if (message.type === "episode_end") {
       if (message.stored) {
-        this.setText("[data-episodes-recorded]", message.episodes_recorded);
+        this.setCounts(message);
         this.dispatchEvent(new CustomEvent("episode-stored", {bubbles: true, detail: message}));
       } else {
         this.showError(`Demonstration ${message.episode} could not be saved: ${message.error || "unknown error"}`);
       }
     }
+  }
+
+  setCounts({episodes_recorded: total, unsafe_recorded: unsafe}) {
+    this.setText("[data-episodes-recorded]", total);
+    if (unsafe === undefined) return;
+    this.setText("[data-episodes-safe]", total - unsafe);
+    this.setText("[data-episodes-unsafe]", unsafe);
   }
 
   // -- latency ------------------------------------------------------------------------------
