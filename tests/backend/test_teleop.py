@@ -177,6 +177,7 @@ def test_realtime_stream_records_exactly_the_steps_it_played(fresh: Teleop) -> N
         hello = _recv(ws, 30)
         assert hello["type"] == "hello" and hello["mode"] == "realtime"
         assert (hello["tick_hz"], hello["max_steps"], hello["episodes_recorded"]) == (60, 900, 0)
+        assert (hello["unsafe_recorded"], hello["on_fall"]) == (0, "continue")
         header, jpeg = _recv(ws, 30)
         assert (header.episode, header.step, header.episode_start) == (1, 0, True)
         seen[0] = (header, jpeg)
@@ -317,6 +318,8 @@ def test_handshake_refusals_use_the_error_shape(teleop: Teleop) -> None:
     status, error = _refused(teleop, "contractor", "variant=nope")
     assert (status, error["code"]) == (422, "validation_error") and VARIANT in error["message"]
     assert _refused(teleop, "contractor", f"variant={VARIANT}&mode=fast")[0] == 422
+    status, error = _refused(teleop, "contractor", f"variant={VARIANT}&on_fall=stop")
+    assert (status, error["code"]) == (422, "validation_error") and "on_fall" in error["message"]
 
 
 def test_lockstep_needs_a_service_token_with_its_scope(teleop: Teleop) -> None:
