@@ -181,3 +181,51 @@ def test_api_reference_pages_render_without_internet(site: Site, pages) -> None:
     assert [u for kind, u in elsewhere if kind != "image"] == [], elsewhere
     assert all("redoc.ly" in u for _, u in elsewhere), elsewhere
     assert_no_console_errors(page, allow=lambda m: "ERR_NAME_NOT_RESOLVED" in m)
+
+
+def test_the_hand_over_panel_shows_only_the_account_just_made(site: Site, pages) -> None:
+    site.user("hana", "admin")
+    page = pages.signed_in("hana")
+    page.context.grant_permissions(["clipboard-read", "clipboard-write"])
+    page.goto("/admin/users")
+    box = "[data-user-secret-box]"
+    # A generated password: shown once, for that account, with a copy button.
+    page.fill("[data-user-name]", "gen.one")
+    page.click("[data-user-create]")
+    page.wait_for_selector("[data-user-row='gen.one']")
+    assert page.get_attribute(box, "data-user-secret-for") == "gen.one"
+    assert "gen.one" in page.inner_text("[data-user-secret-label]")
+    secret = page.inner_text("[data-user-secret]").strip()
+    assert len(secret) >= 10
+    page.click("[data-user-secret-copy]")
+    page.wait_for_selector("[data-user-secret-copied]:not([hidden])")
+    assert page.evaluate("navigator.clipboard.readText()") == secret
+    # A typed password: the panel confirms that account, and shows no password at all.
+    page.fill("[data-user-name]", "typed-two")
+    page.fill("[data-user-form] input[name=password]", "a typed password 42")
+    page.click("[data-user-create]")
+    page.wait_for_selector("[data-user-row='typed-two']")
+    assert page.get_attribute(box, "data-user-secret-for") == "typed-two"
+    assert "typed-two" in page.inner_text("[data-user-secret-label]")
+    assert "password you typed" in page.inner_text(box)
+    assert secret not in page.inner_text(box) and page.is_hidden("[data-user-secret]")
+    assert page.is_hidden("[data-user-secret-copy]")
+    # A refusal (the name is taken) clears the panel and says why.
+    page.fill("[data-user-name]", "gen.one")
+    page.click("[data-user-create]")
+    page.wait_for_selector("[data-user-error]:not([hidden])")
+    assert page.is_hidden(box)
+    assert secret not in page.inner_text("body")
+    # A name the pattern refuses is explained in words before anything is sent.
+    page.fill("[data-user-name]", "ann smith@example")
+    posts: list[str] = []
+    page.on("request", lambda r: posts.append(r.url) if r.method == "POST" else None)
+    page.click("[data-user-create]")
+    message = page.eval_on_selector("[data-user-name]", "i => i.validationMessage")
+    assert "letters, digits" in message and posts == []
+    assert_no_console_errors(page, allow=lambda m: "409 (Conflict)" in m)
+    # On a phone the table's actions are off to the right: the page says so.
+    assert page.is_hidden("[data-scroll-hint]")
+    page.set_viewport_size({"width": 390, "height": 844})
+    assert page.is_visible("[data-scroll-hint]")
+    screenshot(page, "admin-users-phone")

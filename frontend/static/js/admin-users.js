@@ -5,13 +5,48 @@ const form = document.querySelector("[data-user-form]");
 const errorBox = document.querySelector("[data-user-error]");
 const roles = pageData().roles || [];
 
-function reveal(label, secret) {
-  document.querySelector("[data-user-secret-label]").textContent = label;
-  document.querySelector("[data-user-secret]").textContent = secret;
-  document.querySelector("[data-user-secret-box]").hidden = false;
+const handover = {
+  box: document.querySelector("[data-user-secret-box]"),
+  label: document.querySelector("[data-user-secret-label]"),
+  secret: document.querySelector("[data-user-secret]"),
+  copy: document.querySelector("[data-user-secret-copy]"),
+  copied: document.querySelector("[data-user-secret-copied]"),
+};
+
+// The hand-over panel shows what the last action gave, and only that: a new action or any
+// error clears it first, so a password is never shown beside the wrong account.
+function reveal(label, secret = null, who = "") {
+  handover.label.textContent = label;
+  handover.secret.textContent = secret || "";
+  handover.secret.parentElement.hidden = !secret;
+  handover.copy.hidden = !secret;
+  handover.copied.hidden = true;
+  handover.box.dataset.userSecretFor = who;
+  handover.box.hidden = false;
 }
 
+function clearHandover() {
+  handover.box.hidden = true;
+  handover.label.textContent = "";
+  handover.secret.textContent = "";
+  handover.box.dataset.userSecretFor = "";
+}
+
+handover.copy.addEventListener("click", async () => {
+  const text = handover.secret.textContent;
+  try {
+    await navigator.clipboard.writeText(text);
+  } catch {
+    // No clipboard permission (an http:// address that is not localhost): select the text
+    // and let the older copy command try, so Ctrl+C is one key away at worst.
+    getSelection().selectAllChildren(handover.secret);
+    document.execCommand("copy");
+  }
+  handover.copied.hidden = false;
+});
+
 async function change(user, body, rowError) {
+  clearHandover();
   showError(errorBox, null);
   showError(rowError, null);
   try {
@@ -25,11 +60,12 @@ async function change(user, body, rowError) {
 }
 
 async function link(user, rowError) {
+  clearHandover();
   showError(errorBox, null);
   showError(rowError, null);
   try {
     const out = await api(`/api/v1/users/${user.id}/login-link`, {method: "POST"});
-    reveal(`One-time sign-in link for ${user.username} (works once, for ${out.expires_in_hours} h):`, out.url);
+    reveal(`One-time sign-in link for ${user.username} (works once, for ${out.expires_in_hours} h):`, out.url, user.username);
   } catch (error) { showError(rowError, error); }
 }
 
@@ -72,14 +108,25 @@ async function list() {
 
 form.addEventListener("submit", async (event) => {
   event.preventDefault();
+  clearHandover();
   showError(errorBox, null);
   const body = {username: form.username.value, role: form.role.value};
   if (form.password.value) body.password = form.password.value;
   try {
     const created = await api("/api/v1/users", {method: "POST", body});
-    if (created.password) reveal(`Password of ${created.user.username} (shown once):`, created.password);
+    const name = created.user.username;
+    if (created.password) reveal(`Created ${name}. Their password (shown once):`, created.password, name);
+    else reveal(`Created ${name} with the password you typed; hand it over yourself.`, null, name);
     form.reset();
     await list();
   } catch (error) { showError(errorBox, error); }
+});
+// Say what a username may contain instead of the browser's bare "match the requested format".
+const nameInput = form.username;
+nameInput.addEventListener("input", () => nameInput.setCustomValidity(""));
+nameInput.addEventListener("invalid", () => {
+  if (nameInput.validity.patternMismatch) {
+    nameInput.setCustomValidity("Use only letters, digits, dots (.), underscores (_) and hyphens (-): no spaces or @.");
+  }
 });
 list().catch((error) => showError(errorBox, error));
