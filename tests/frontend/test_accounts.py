@@ -153,6 +153,15 @@ def test_an_empty_sketch_queue_is_not_time_on_task(site: Site, pages) -> None:
     page.goto("/sketch")
     page.wait_for_selector("[data-sketch-empty]:not([hidden])")
     assert page.get_attribute("welfare-meter", "data-paused") is not None
+    # An empty state instead of a widget that looks usable: no video, drawing area or
+    # buttons; where to go meanwhile, and when to come back.
+    assert page.is_hidden("[data-sketch-work]")
+    for hook in ("sketch_area", "sketch_video", "sketch_undo", "sketch_submit"):
+        assert page.is_hidden(S[hook]), hook
+    empty = page.inner_text("[data-sketch-empty]")
+    assert "Nothing to sketch right now" in empty and "every 10 seconds" in empty
+    assert page.get_attribute("[data-sketch-empty-record]", "href") == "/record"
+    screenshot(page, "sketch-empty-queue")
     # Heartbeats come every 2 s here while someone works; moving the mouse over a page with
     # nothing to sketch for 5 s sends none, and credits nothing.
     for i in range(10):

@@ -397,6 +397,31 @@ def test_contractor_sketches_a_clip_with_the_mouse(site: Site, pages) -> None:
     assert values == [0.5] * n
 
 
+def test_the_sketch_page_says_why_submit_is_disabled(pages) -> None:
+    page = pages.signed_in("faye")
+    page.goto("/sketch")
+    _wait_clip(page)
+    why = S["sketch_submit_why"]
+    assert "every frame" in page.inner_text(why)
+    page.focus(S["sketch_area"])
+    # Shift+Right with no value to carry draws nothing, and says so.
+    page.keyboard.press("Shift+ArrowRight")
+    assert page.get_attribute(S["sketcher"], "data-filled") == "0"
+    assert "set one with ↑ or ↓ first" in page.inner_text(why)
+    page.keyboard.press("ArrowUp")
+    page.keyboard.press("Shift+ArrowRight")
+    assert page.get_attribute(S["sketcher"], "data-filled") == "2"
+    assert "48 of 50 frames have none yet" in page.inner_text(why)
+    # Enter on an unfinished sketch sends nothing and points at the reason.
+    posts: list[str] = []
+    page.on("request", lambda r: posts.append(r.url) if r.method == "POST" else None)
+    page.keyboard.press("Enter")
+    page.wait_for_selector(f"{why}.flash")
+    assert page.get_attribute(S["sketch_submit"], "disabled") is not None
+    assert not [u for u in posts if u.endswith("/sketches")]
+    assert_no_console_errors(page)
+
+
 def test_a_sketch_drawn_while_the_server_is_down_arrives_exactly_once(site: Site, pages) -> None:
     page = pages.signed_in("erin")
     context = page.context

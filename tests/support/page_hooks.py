@@ -36,6 +36,7 @@ S = {
     "sketch_undo": "[data-sketch-undo]",
     "sketch_clear": "[data-sketch-clear]",
     "sketch_empty": "[data-sketch-empty]",
+    "sketch_submit_why": "[data-sketch-submit-why]",
     "sketch_timer": "[data-sketch-timer]",
     "outbox": "[data-outbox]",
     # welfare

@@ -26,6 +26,9 @@ export class RewardSketch extends HTMLElement {
     this.ctx = this.area.getContext("2d");
     this.errorBox = this.querySelector("[data-sketch-error]");
     this.submitButton = this.querySelector("[data-sketch-submit]");
+    this.work = this.querySelector("[data-sketch-work]");
+    this.why = this.querySelector("[data-sketch-submit-why]");
+    this.hint = null; // a one-off explanation of a key that did nothing, until the next edit
     this.clip = null;
     this.values = new Float64Array(0);
     this.undoStack = [];
@@ -137,6 +140,9 @@ export class RewardSketch extends HTMLElement {
     document.querySelector("welfare-meter")?.toggleAttribute("data-paused", !clip);
     const empty = this.querySelector("[data-sketch-empty]");
     empty.hidden = Boolean(clip) || this.blocked;
+    // No clip: no drawing area, video or buttons that look usable and do nothing.
+    this.work.hidden = !clip;
+    this.hint = null;
     this.dataset.clipId = clip ? clip.id : "";
     this.values = new Float64Array(clip ? clip.length : 0).fill(NaN);
     this.undoStack = [];
@@ -228,10 +234,14 @@ export class RewardSketch extends HTMLElement {
       if (event.shiftKey && Number.isFinite(carry)) {
         this.pushUndo();
         this.values[next] = carry; // Shift+arrow: carry the value along
+        this.hint = null;
+      } else if (event.shiftKey) {
+        this.hint = "Shift+arrow carries this frame's value along, and this frame has none yet: set one with ↑ or ↓ first.";
       }
       this.drawFrame(next);
     } else if (event.code === "ArrowUp" || event.code === "ArrowDown") {
       this.pushUndo();
+      this.hint = null;
       const current = Number.isFinite(this.values[this.frame]) ? this.values[this.frame] : 0;
       const step = event.code === "ArrowUp" ? KEY_STEP : -KEY_STEP;
       // The paper: nothing between 0 and -10, so one step down from 0 is -10.
@@ -263,6 +273,7 @@ export class RewardSketch extends HTMLElement {
   // -- editing ------------------------------------------------------------------------------
 
   pushUndo() {
+    this.hint = null; // an edit answers the hint
     this.undoStack.push(Float64Array.from(this.values));
     if (this.undoStack.length > 200) this.undoStack.shift();
   }
@@ -284,7 +295,13 @@ export class RewardSketch extends HTMLElement {
   }
 
   async submit() {
-    if (!this.clip || !this.complete) return;
+    if (!this.clip) return;
+    if (!this.complete) {
+      // Enter on an unfinished sketch: say why nothing happened, where the eye is.
+      this.why.classList.add("flash");
+      setTimeout(() => this.why.classList.remove("flash"), 1200);
+      return;
+    }
     const clip = this.clip;
     const item = {
       key: crypto.randomUUID(),
@@ -397,6 +414,16 @@ export class RewardSketch extends HTMLElement {
     this.dataset.filled = String(filled);
     this.querySelector("[data-sketch-coverage]").textContent = `${filled} of ${n} frames sketched`;
     this.submitButton.disabled = !this.complete;
+    const missing = n - filled;
+    let why = "";
+    if (this.hint) why = this.hint;
+    else if (n && missing) {
+      why = filled
+        ? `Submit needs a value on every frame: ${missing} of ${n} frames have none yet (the gaps in the line).`
+        : `Submit needs a value on every frame: draw across the whole clip, or set values with ↑ and ↓.`;
+    }
+    this.why.textContent = why;
+    this.why.dataset.complete = String(this.complete);
     const v = this.values[this.frame];
     this.area.setAttribute("aria-valuetext", n
       ? `frame ${this.frame + 1} of ${n}: ${Number.isFinite(v) ? (v * 10).toFixed(1) : "no value"}` : "no clip");
