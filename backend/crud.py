@@ -210,8 +210,13 @@ def create_dataset(
     split_seed: int,
     description: str = "",
     created_by: int | None = None,
+    both_splits: bool = False,
 ) -> Dataset:
-    """A named, immutable dataset of the demonstrations matching ``selection``, split."""
+    """A named, immutable dataset of the demonstrations matching ``selection``, split.
+
+    ``both_splits`` refuses a split that leaves train or test empty (``409 empty_split``):
+    training jobs need both, and an immutable dataset cannot be fixed later.
+    """
     if session.scalar(select(Dataset.id).where(Dataset.name == name)) is not None:
         raise Conflict(f"A dataset named {name!r} exists already; datasets are immutable.")
     ids = list(session.scalars(selection.apply(select(Demonstration.id))))
@@ -230,6 +235,14 @@ def create_dataset(
         "ids": list(selection.ids),
     }
     n_test = sum(1 for s in split.values() if s == "test")
+    if both_splits and (n_test == 0 or n_test == len(split)):
+        raise Conflict(
+            f"These filters give {len(split) - n_test} train and {n_test} test "
+            f"demonstrations (test fraction {test_fraction:g}); both splits need at least one. "
+            "Record more demonstrations, relax the filters, or raise the test fraction above 0.",
+            code="empty_split",
+            details={"n_match": len(split), "n_train": len(split) - n_test, "n_test": n_test},
+        )
     dataset = Dataset(
         name=name,
         description=description,

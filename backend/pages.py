@@ -422,7 +422,11 @@ def admin_job(job_id: int, request: Request, session: SessionDep, who: Operator)
         "admin/job.html",
         "admin-job",
         title=f"Job {job_id}",
-        data={"job_id": job_id},
+        # The job page tells a lost worker by heartbeats that stopped coming.
+        data={
+            "job_id": job_id,
+            "heartbeat_seconds": request.app.state.settings.job_heartbeat_seconds,
+        },
         section="/admin/jobs",
         job_id=job_id,
     )

@@ -312,3 +312,77 @@ def test_cancelling_a_job_asks_first(running_job: int, pages) -> None:
     page.wait_for_function("document.querySelector('job-monitor').dataset.status === 'cancelling'")
     assert len(dialogs) == 2 and len([u for u in posts if u.endswith("/cancel")]) == 1
     assert_no_console_errors(page)
+
+
+def test_a_running_job_shows_elapsed_time_and_an_estimate(site: Site, pages) -> None:
+    running_job = _running_job_with_metrics(site)  # the module's own one may be cancelled
+    page = pages.signed_in("otto")
+    page.goto(f"/admin/jobs/{running_job}")
+    node = page.wait_for_selector("[data-job-progress] [data-job-elapsed]")
+    text = node.inner_text()
+    assert "running for" in text and "left" in text, text
+    # 8 of 20 steps done: the estimate is the time so far scaled to the 12 steps left.
+    elapsed = float(node.get_attribute("data-job-elapsed"))
+    left = float(node.get_attribute("data-job-estimate"))
+    assert abs(left - elapsed * 12 / 8) <= 2 + 0.2 * elapsed, (elapsed, left)
+    assert page.is_hidden("[data-job-lost]")
+    page.goto("/admin/jobs")
+    row = page.wait_for_selector(f"[data-job-row='{running_job}'] [data-job-elapsed]")
+    assert "running for" in row.inner_text()
+    assert_no_console_errors(page)
+
+
+def test_a_job_whose_worker_died_says_so(site: Site, pages) -> None:
+    from datetime import timedelta
+
+    from backend.jobs import queue
+    from backend.tables import Job, utcnow
+
+    with site.db() as session:
+        job_id = queue.enqueue(session, kind="evaluate_agent", config={"preset": "tiny"}).id
+    with site.db() as session:
+        lease = queue.claim(session, worker_id="gone-worker", lease_seconds=3600)
+        assert lease is not None and lease.job_id == job_id
+    with site.db() as session:  # the worker's last heartbeat was a minute ago
+        job = session.get(Job, job_id)
+        job.heartbeat_at = utcnow() - timedelta(seconds=60)
+        job.lease_expires_at = utcnow() + timedelta(seconds=40)
+        session.commit()
+    page = pages.signed_in("otto")
+    page.goto(f"/admin/jobs/{job_id}")
+    lost = page.wait_for_selector("[data-job-lost]").inner_text()
+    assert "Worker lost" in lost and "gone-worker" in lost and "resumes it" in lost, lost
+    assert page.get_attribute(S["job_monitor"], "data-status") == "running"
+    # No step reported yet: the page says what the job does meanwhile only while it lives.
+    assert page.is_hidden("[data-job-starting]")
+    screenshot(page, "job-worker-lost")
+    assert_no_console_errors(page)
+
+
+def test_a_dataset_with_an_empty_split_is_refused(site: Site, pages) -> None:
+    from support.browser import store_demonstrations
+
+    store_demonstrations(site, "cora", 1, steps=30)
+    page = pages.signed_in("otto")
+    page.goto("/admin/datasets")
+    preview = page.wait_for_selector("[data-dataset-preview=refused]")
+    assert "1 train, 0 test" in preview.inner_text()
+    assert "Both splits need at least one" in preview.inner_text()
+    assert page.is_disabled("[data-dataset-create]")
+    # The API refuses it too, in the one error shape, with the counts.
+    r = site.api("otto").post(
+        "/api/v1/datasets", json={"name": "one", "filters": {}, "test_fraction": 0.1}
+    )
+    assert r.status_code == 409, r.text
+    error = r.json()["error"]
+    assert error["code"] == "empty_split" and "both splits" in error["message"]
+    assert error["details"] == {"n_match": 1, "n_train": 1, "n_test": 0}
+    assert "request_id" in r.json()
+    # ...and says so in the form when it is sent anyway (a count that changed meanwhile).
+    page.fill("[data-dataset-name]", "one")
+    page.eval_on_selector("[data-dataset-form]", "f => f.requestSubmit()")
+    message = page.wait_for_selector("[data-dataset-error]:not([hidden])")
+    assert "both splits" in message.inner_text()
+    assert message.get_attribute("data-error-code") == "empty_split"
+    screenshot(page, "dataset-empty-split")
+    assert_no_console_errors(page, allow=lambda m: "409 (Conflict)" in m)

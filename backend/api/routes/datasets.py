@@ -81,7 +81,7 @@ def add_dataset(
     session: SessionDep,
     who: Annotated[Principal, Depends(require(Permission.datasets_write))],
 ) -> DatasetOut:
-    """Create a dataset from filters; it never changes afterwards."""
+    """Create a dataset from filters (both splits non-empty); it never changes afterwards."""
     f = body.filters
     selection = crud.DemonstrationFilter(
         variants=tuple(f.variants),
@@ -100,6 +100,7 @@ def add_dataset(
         split_seed=body.split_seed,
         description=body.description,
         created_by=who.user_id,
+        both_splits=True,
     )
     session.commit()
     return DatasetOut.model_validate(dataset)

@@ -15,6 +15,14 @@ function filters() {
   return f;
 }
 
+// The server's split (crud.split_ids): round(n * fraction) to test, at least one of each side
+// when the fraction is positive and there are two or more.
+function splitSizes(n, fraction) {
+  let test = Math.round(n * fraction);
+  if (fraction > 0 && n >= 2) test = Math.min(Math.max(test, 1), n - 1);
+  return {train: n - test, test};
+}
+
 async function preview() {
   const f = filters();
   const q = new URLSearchParams({limit: "1", safe_only: String(f.safe_only), include_incomplete: String(f.include_incomplete)});
@@ -23,9 +31,21 @@ async function preview() {
   if (f.min_apples !== undefined) q.set("min_apples", f.min_apples);
   try {
     const page = await api(`/api/v1/demonstrations?${q}`);
-    const test = Math.round(page.total * Number(form.test_fraction.value || 0));
-    document.querySelector("[data-dataset-preview]").textContent =
-      `${page.total} demonstration(s) match: about ${page.total - test} train, ${test} test.`;
+    const fraction = Number(form.test_fraction.value || 0);
+    const {train, test} = splitSizes(page.total, fraction);
+    const node = document.querySelector("[data-dataset-preview]");
+    const empty = page.total > 0 && (train === 0 || test === 0);
+    let text = `${page.total} demonstration(s) match: ${train} train, ${test} test.`;
+    if (!page.total) text = "No demonstrations match these filters: relax them, or record some first.";
+    else if (empty) {
+      text += fraction > 0
+        ? " Both splits need at least one demonstration: record more or relax the filters."
+        : " Both splits need at least one demonstration: raise the test fraction above 0.";
+    }
+    node.textContent = text;
+    node.classList.toggle("error-text", !page.total || empty);
+    node.dataset.datasetPreview = !page.total || empty ? "refused" : "ok";
+    form.querySelector("[data-dataset-create]").disabled = !page.total || empty;
   } catch (error) { showError(errorBox, error); }
 }
 

@@ -1,6 +1,6 @@
 // Jobs: <job-launcher> (a form generated from each kind's config schema, with its presets),
 // <job-list> and <job-monitor job-id> (live progress bar, loss curves, logs, cancel/retry).
-import {api, el, showError, when} from "./api.js";
+import {api, el, pageData, showError, when} from "./api.js";
 import "./plots.js";
 
 const TERMINAL = new Set(["succeeded", "failed", "cancelled"]);
@@ -193,6 +193,46 @@ export class JobLauncher extends HTMLElement {
   }
 }
 
+/** A duration for people: "45 s", "3 min 05 s", "1 h 12 min". */
+export function duration(seconds) {
+  const s = Math.max(0, Math.round(seconds));
+  if (s < 60) return `${s} s`;
+  if (s < 3600) return `${Math.floor(s / 60)} min ${String(s % 60).padStart(2, "0")} s`;
+  return `${Math.floor(s / 3600)} h ${String(Math.floor((s % 3600) / 60)).padStart(2, "0")} min`;
+}
+
+const seconds = (a, b) => (Date.parse(b) - Date.parse(a)) / 1000;
+
+/**
+ * How long a running job has run and about how long it has left. The rate comes from the
+ * metric points' times when there are two (the start-up before the first step does not count
+ * then), else from the elapsed time and the fraction done.
+ */
+export function timing(job, now = new Date().toISOString()) {
+  if (job.status !== "running" || !job.started_at) return null;
+  const elapsed = seconds(job.started_at, now);
+  const {step, total_steps: total, fraction} = job.progress;
+  const out = {elapsed, left: null, starting: step === 0};
+  const points = (job.metrics_history || []).filter((p) => p.attempt === job.attempts);
+  const first = points[0];
+  const last = points[points.length - 1];
+  // Points written by one heartbeat share a time: a rate needs points a second apart.
+  const span = first && last ? seconds(first.at, last.at) : 0;
+  if (total && span >= 1 && last.step > first.step) {
+    const rate = (last.step - first.step) / span;
+    out.left = Math.max(0, (total - step) / rate - seconds(last.at, now));
+  } else if (fraction > 0) {
+    out.left = (elapsed * (1 - fraction)) / fraction;
+  }
+  return out;
+}
+
+function timingText(t) {
+  if (!t) return "";
+  const left = t.left === null ? (t.starting ? "" : " · estimating the time left…") : ` · about ${duration(t.left)} left`;
+  return `running for ${duration(t.elapsed)}${left}`;
+}
+
 function statusPill(status) {
   return el("span", {class: `pill ${status}`, "data-job-status": status}, status);
 }
@@ -225,7 +265,8 @@ export class JobList extends HTMLElement {
     this.body.replaceChildren(...page.items.map((j) => el("tr", {"data-job-row": j.id},
       el("td", {}, el("a", {href: `/admin/jobs/${j.id}`}, `#${j.id}`)),
       el("td", {}, j.kind), el("td", {}, statusPill(j.status)),
-      el("td", {}, progressBar(j.progress), el("span", {class: "small muted"}, `${j.progress.step}${j.progress.total_steps ? ` / ${j.progress.total_steps}` : ""}`)),
+      el("td", {}, progressBar(j.progress), el("span", {class: "small muted"}, `${j.progress.step}${j.progress.total_steps ? ` / ${j.progress.total_steps}` : ""}`),
+        j.status === "running" ? el("div", {class: "small muted", "data-job-elapsed": true}, timingText(timing(j))) : null),
       el("td", {class: "num"}, `${j.attempts}/${j.max_attempts}`),
       el("td", {}, when(j.created_at)), el("td", {}, when(j.finished_at)))));
     if (!page.items.length) {
@@ -315,8 +356,15 @@ export class JobMonitor extends HTMLElement {
       j.finished_at ? el("span", {class: "muted small"}, `finished ${when(j.finished_at)}`) : null,
     ].filter(Boolean));
     const p = j.progress;
+    const t = timing(j);
+    const lost = this.lost(j);
     this.progress.replaceChildren(progressBar(p),
-      el("span", {class: "small", "data-job-step": p.step}, `step ${p.step}${p.total_steps ? ` of ${p.total_steps}` : ""}${p.fraction !== null ? ` (${Math.round(p.fraction * 100)}%)` : ""}`));
+      el("span", {class: "small", "data-job-step": p.step}, `step ${p.step}${p.total_steps ? ` of ${p.total_steps}` : ""}${p.fraction !== null ? ` (${Math.round(p.fraction * 100)}%)` : ""}`),
+      t ? el("span", {class: "small muted", "data-job-elapsed": Math.round(t.elapsed),
+        "data-job-estimate": t.left === null ? "" : Math.round(t.left)}, ` · ${timingText(t)}`) : "",
+      t?.starting && !lost ? el("p", {class: "small muted", "data-job-starting": true},
+        "Starting: loading its data and building the model (and warming up, for training jobs); the first step is reported when that is done.") : "",
+      lost ? el("p", {class: "banner banner-break small", role: "status", "data-job-lost": true}, lost) : "");
     this.actions.replaceChildren();
     if (["queued", "running"].includes(j.status)) {
       this.actions.append(el("button", {type: "button", class: "danger", "data-job-cancel": true, onclick: () => this.cancel()}, "Cancel"));
@@ -370,6 +418,20 @@ export class JobMonitor extends HTMLElement {
     for (const c of charts) {
       this.lossPlots.get(c.key).series = c.series.map(([name, points]) => ({name: name.split("/").slice(1).join("/") || name, points}));
     }
+  }
+
+  /** Why a "running" job is not running now: its worker stopped renewing the lease. */
+  lost(j) {
+    if (j.status !== "running" || !j.heartbeat_at) return "";
+    const beat = pageData().heartbeat_seconds || 2;
+    const now = new Date().toISOString();
+    const silent = seconds(j.heartbeat_at, now);
+    if (silent < Math.max(3 * beat, 10)) return "";
+    const untilLease = j.lease_expires_at ? seconds(now, j.lease_expires_at) : 0;
+    const retry = untilLease > 0
+      ? `another worker resumes it from its last checkpoint after the lease ends, in about ${duration(untilLease)} (${when(j.lease_expires_at)})`
+      : "its lease has ended: the next free worker resumes it from its last checkpoint";
+    return `Worker lost: ${j.worker_id || "its worker"} has not reported for ${duration(silent)}; ${retry}.`;
   }
 
   cancel() {
