@@ -238,3 +238,27 @@ def test_the_hand_over_panel_shows_only_the_account_just_made(site: Site, pages)
     page.set_viewport_size({"width": 390, "height": 844})
     assert page.is_visible("[data-scroll-hint]")
     screenshot(page, "admin-users-phone")
+
+
+def test_sign_in_shows_that_it_is_busy(site: Site, pages) -> None:
+    site.user("wendy", "researcher")
+    page = pages.new()
+    page.goto("/login")
+    page.evaluate(
+        """() => { const b = document.querySelector('[data-login-submit]');
+        window.buttonLog = [];
+        new MutationObserver(() => window.buttonLog.push(
+          {disabled: b.disabled, busy: b.getAttribute('aria-busy'), text: b.textContent}))
+          .observe(b, {attributes: true, childList: true, characterData: true, subtree: true}); }"""
+    )
+    page.fill(S["login_user"], "wendy")
+    page.fill(S["login_password"], "not the password at all")
+    page.click(S["login_submit"])
+    page.wait_for_selector("[data-login-error]:not([hidden])")
+    log = page.evaluate("window.buttonLog")
+    assert {"disabled": True, "busy": "true", "text": "Signing in…"} in log, log
+    # Back to normal for the next try.
+    assert page.is_enabled(S["login_submit"])
+    assert page.inner_text(S["login_submit"]) == "Sign in"
+    assert page.get_attribute(S["login_submit"], "aria-busy") == "false"
+    assert_no_console_errors(page, allow=lambda m: "401" in m)
