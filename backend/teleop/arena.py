@@ -252,7 +252,7 @@ class Arena:
             if session.lockstep:
                 self._step(session, late=False)
         elif kind == ipc.CLOSE:
-            self._close(sid, "disconnected")
+            self._close(sid, "discarded" if payload == b"discard" else "disconnected")
 
     # -- sessions -----------------------------------------------------------------------
 
@@ -296,8 +296,9 @@ class Arena:
         if session is None:
             return
         episode = session.episode
-        # An episode with no step has nothing worth keeping (just the reset frame).
-        if episode is not None and episode.steps > 0:
+        # An episode with no step has nothing worth keeping (just the reset frame); one the
+        # person discarded on finishing is not kept either.
+        if episode is not None and episode.steps > 0 and reason != "discarded":
             self.storage.submit(session, episode, reason)
         session.episode = None
         self.idle_envs.setdefault(session.variant, []).append(session.env)

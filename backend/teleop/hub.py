@@ -43,6 +43,7 @@ class Channel:
         self.wakeup = asyncio.Event()
         self.sent = asyncio.Event()
         self.sent_seq = 0
+        self.discard = False  # the client closed with CLOSE_DISCARD: do not store the episode
 
     def put_frame(self, data: bytes) -> None:
         frames = self.frames
@@ -201,10 +202,11 @@ class TeleopHub:
             process.send(ipc.INPUT, channel.sid, data)
 
     def close(self, channel: Channel) -> None:
-        """The client left: the arena stores what was recorded, flagged incomplete."""
+        """The client left: the arena stores what was recorded, flagged incomplete (unless
+        the client asked to discard it)."""
         process = self.where.pop(channel.sid, None)
         if process is not None:
-            process.send(ipc.CLOSE, channel.sid)
+            process.send(ipc.CLOSE, channel.sid, b"discard" if channel.discard else b"")
             process.channels.pop(channel.sid, None)
 
     def shutdown(self) -> None:

@@ -51,6 +51,7 @@ CLOSE_POLICY = 1008  # too many messages per second, or idle for too long
 CLOSE_TOO_BIG = 1009  # a message larger than MAX_MESSAGE_BYTES
 CLOSE_INTERNAL = 1011  # the arena failed
 CLOSE_TRY_AGAIN = 1013  # the server has no room for another teleop session right now
+CLOSE_DISCARD = 4000  # from the client: finished, and the episode in progress is not kept
 
 
 class ProtocolError(ValueError):

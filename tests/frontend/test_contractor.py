@@ -296,6 +296,45 @@ def test_a_fall_ends_the_episode_with_a_notice_that_stays_and_keys_released(
     assert_no_console_errors(page)
 
 
+def test_finish_keeps_or_discards_the_episode_in_progress(site: Site, pages) -> None:
+    def demos() -> list[Demonstration]:
+        with site.db() as session:
+            return session.scalars(
+                select(Demonstration).where(
+                    Demonstration.contractor_id == site.users["faye"],
+                    Demonstration.variant == "blocks-small",
+                )
+            ).all()
+
+    page = pages.signed_in("faye")
+    page.goto("/record/blocks-small")
+    assert page.is_hidden("[data-recorder-finish]")  # nothing to finish yet
+    for choice, hook in (
+        ("discarded", "[data-recorder-discard]"),
+        ("kept", "[data-recorder-keep]"),
+    ):
+        page.click(S["recorder_view"])
+        page.wait_for_selector(f"{S['recorder']}[data-connection=open]", timeout=30_000)
+        page.keyboard.down("KeyW")
+        time.sleep(0.6)
+        page.keyboard.up("KeyW")
+        page.click("[data-recorder-finish]")
+        assert page.is_visible("[data-recorder-finish-panel]")
+        page.click(hook)
+        page.wait_for_selector(f"{S['recorder']}[data-finished={choice}]")
+        assert page.get_attribute(S["recorder"], "data-connection") == "closed"
+        assert "Finished" in page.inner_text(S["recorder_prompt"])
+        assert page.is_hidden("[data-recorder-error]")
+    # Only the kept one is stored, flagged incomplete.
+    deadline = time.monotonic() + 20
+    while not demos() and time.monotonic() < deadline:
+        time.sleep(0.2)
+    time.sleep(1.0)  # a discarded one would have been stored by now too
+    stored = demos()
+    assert len(stored) == 1 and stored[0].incomplete and stored[0].length > 10
+    assert_no_console_errors(page)
+
+
 # -- sketching ---------------------------------------------------------------------------------
 
 

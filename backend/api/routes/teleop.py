@@ -26,6 +26,7 @@ from backend.core.errors import ApiError, ErrorBody, ErrorResponse
 from backend.core.permissions import Permission
 from backend.teleop.hub import Channel, TeleopHub
 from backend.teleop.protocol import (
+    CLOSE_DISCARD,
     CLOSE_NORMAL,
     CLOSE_POLICY,
     CLOSE_UNSUPPORTED,
@@ -188,6 +189,8 @@ async def _receive_inputs(
         except TimeoutError:
             return CLOSE_POLICY, f"no input for {idle_s:g} s"
         if message["type"] == "websocket.disconnect":
+            # The person finished and chose not to keep the episode in progress.
+            channel.discard = message.get("code") == CLOSE_DISCARD
             return None
         if message.get("text") is not None:
             return CLOSE_UNSUPPORTED, "inputs are binary messages (u32 seq, u8 keys)"

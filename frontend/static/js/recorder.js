@@ -48,6 +48,16 @@ export class WasdRecorder extends HTMLElement {
     this.holdSince = 0;
     this.noticeTimer = null;
     this.firstFrame = false;
+    this.finished = null; // "kept" or "discarded" while finishing
+    this.finishButton = this.querySelector("[data-recorder-finish]");
+    this.finishPanel = this.querySelector("[data-recorder-finish-panel]");
+    this.finishButton.addEventListener("click", () => { this.finishPanel.hidden = false; });
+    this.querySelector("[data-recorder-finish-cancel]").addEventListener("click", () => {
+      this.finishPanel.hidden = true;
+      this.view.focus();
+    });
+    this.querySelector("[data-recorder-keep]").addEventListener("click", () => this.finish(false));
+    this.querySelector("[data-recorder-discard]").addEventListener("click", () => this.finish(true));
     this.ws = null;
     this.keys = 0;
     this.held = new Set();
@@ -138,16 +148,35 @@ export class WasdRecorder extends HTMLElement {
       this.episodeOffset += this.lastEpisode;
       this.lastEpisode = 0;
       this.ws = null;
+      this.finishButton.hidden = true;
+      this.finishPanel.hidden = true;
       this.holding = false;
       this.starting.hidden = true;
       this.hideNotice();
       const why = event.reason ? `: ${event.reason}` : "";
+      if (this.finished) {
+        const what = this.finished === "discarded" ? "the last episode was discarded" : "the last episode was kept, marked incomplete";
+        this.setConnection("closed", `finished: ${what}`);
+        this.dataset.finished = this.finished;
+        this.finished = null;
+        this.prompt.hidden = false;
+        this.prompt.querySelector("strong").textContent = "Finished. Click here (or press Enter) to record more.";
+        return;
+      }
       this.setConnection("closed", `disconnected${why}`);
       if (!this.blocked && event.code !== 1000) {
         this.showError(`The connection closed (${event.code}${why}). Click the view to reconnect.`);
       }
       this.prompt.hidden = false;
     });
+  }
+
+  /** Stop recording: the server keeps the episode in progress as incomplete, or drops it. */
+  finish(discard) {
+    this.finishPanel.hidden = true;
+    if (!this.ws) return;
+    this.finished = discard ? "discarded" : "kept";
+    this.ws.close(discard ? 4000 : 1000, discard ? "finished, discard" : "finished, keep");
   }
 
   // -- keys ---------------------------------------------------------------------------------
@@ -344,6 +373,8 @@ export class WasdRecorder extends HTMLElement {
     if (!this.firstFrame) {
       this.firstFrame = true;
       this.starting.hidden = true;
+      this.finishButton.hidden = false;
+      delete this.dataset.finished;
       this.setConnection("open", "connected");
     }
     const h = frame.header;
