@@ -547,3 +547,25 @@ def test_time_on_task_break_reminder_and_daily_cap(site: Site, pages) -> None:
     rows = {row["username"]: row for row in olga.get("/api/v1/welfare/contractors").json()}
     assert rows["tired"]["seconds_today"] >= 7.2 and rows["tired"]["own_cap"]
     assert rows["carol"]["by_activity_today"]["sketch"] >= 0
+
+
+def test_a_phone_is_told_that_recording_needs_a_keyboard(site: Site, pages) -> None:
+    from support.browser import login
+
+    page = pages.signed_in("carol")
+    page.goto("/record/cliff-small")
+    assert page.is_hidden("[data-recorder-needs-keyboard]")  # a desktop with a mouse
+    phone = pages.browser.new_context(
+        viewport={"width": 390, "height": 844},
+        is_mobile=True,
+        has_touch=True,
+        base_url=site.url,
+    )
+    pages.contexts.append(phone)
+    touch = phone.new_page()
+    login(touch, "carol", "/record/cliff-small")
+    touch.goto("/record/cliff-small")
+    notice = touch.wait_for_selector("[data-recorder-needs-keyboard]", state="visible")
+    assert "needs a keyboard" in notice.inner_text()
+    assert_fits_width(touch)
+    screenshot(touch, "record-phone")

@@ -4,6 +4,11 @@ import "./recorder.js";
 import {pageData} from "./api.js";
 
 const data = pageData();
+
+// A phone or tablet without a mouse (coarse pointer only, no hover) most likely has no
+// keyboard either; say so before someone taps the view and wonders why nothing moves.
+const touchOnly = matchMedia("(pointer: coarse)").matches && !matchMedia("(any-pointer: fine)").matches;
+document.querySelector("[data-recorder-needs-keyboard]").hidden = !touchOnly;
 if (data.welfare?.over_cap) {
   customElements.whenDefined("wasd-recorder").then(() => {
     document.querySelector("wasd-recorder").block(
