@@ -25,6 +25,7 @@ def test_researcher_creates_uses_and_revokes_a_token(site: Site, pages) -> None:
     assert page.get_attribute(S["body"], "data-page") == "tokens"
     assert page.locator("a[href='/docs']").count() >= 1
     assert page.locator("a[href='/api/v1/sketches/export.csv']").count() == 1
+    assert page.locator("a[href='/api/v1/sketches/export.npz']").count() == 1
     page.fill(S["token_name"], "notebook")
     page.check("[data-token-scope=jobs]")
     page.click(S["token_create"])

@@ -386,3 +386,13 @@ def test_a_dataset_with_an_empty_split_is_refused(site: Site, pages) -> None:
     assert message.get_attribute("data-error-code") == "empty_split"
     screenshot(page, "dataset-empty-split")
     assert_no_console_errors(page, allow=lambda m: "409 (Conflict)" in m)
+
+
+def test_durations_under_a_minute_show_seconds(pages) -> None:
+    page = pages.signed_in("otto")
+    page.goto("/admin/contractors")
+    shown = page.evaluate(
+        """async () => { const {duration} = await import('/static/js/api.js');
+        return [0, 40, 59.4, 60, 3 * 3600 + 300].map(duration); }"""
+    )
+    assert shown == ["0 min", "40 s", "59 s", "1 min", "3 h 05 min"], shown

@@ -90,8 +90,9 @@ export function clock(seconds) {
   return `${Math.floor(s / 60)}:${String(s % 60).padStart(2, "0")}`;
 }
 
-/** "2 h 05 min" / "12 min" from seconds. */
+/** "2 h 05 min" / "12 min" / "40 s" from seconds (under a minute, "0 min" would hide work). */
 export function duration(seconds) {
+  if (seconds > 0 && seconds < 59.5) return `${Math.round(seconds)} s`;
   const m = Math.round(Math.max(0, seconds) / 60);
   if (m < 60) return `${m} min`;
   return `${Math.floor(m / 60)} h ${String(m % 60).padStart(2, "0")} min`;
