@@ -43,6 +43,7 @@ class Channel:
         self.wakeup = asyncio.Event()
         self.sent = asyncio.Event()
         self.sent_seq = 0
+        self.discard = False  # the client closed with CLOSE_DISCARD: do not store the episode
 
     def put_frame(self, data: bytes) -> None:
         frames = self.frames
@@ -161,7 +162,13 @@ class TeleopHub:
         return len(self.where)
 
     async def open(
-        self, *, variant: str, mode: str, user_id: int, episodes_recorded: int
+        self,
+        *,
+        variant: str,
+        mode: str,
+        user_id: int,
+        episodes_recorded: int,
+        on_fall: str = "continue",
     ) -> Channel:
         """Start a session on the least busy arena process (starting processes lazily)."""
         async with self.lock:
@@ -183,6 +190,7 @@ class TeleopHub:
             "mode": mode,
             "user_id": user_id,
             "episodes_recorded": episodes_recorded,
+            "on_fall": on_fall,
         }
         process.send(ipc.OPEN, sid, json.dumps(spec).encode())
         return channel
@@ -194,10 +202,11 @@ class TeleopHub:
             process.send(ipc.INPUT, channel.sid, data)
 
     def close(self, channel: Channel) -> None:
-        """The client left: the arena stores what was recorded, flagged incomplete."""
+        """The client left: the arena stores what was recorded, flagged incomplete (unless
+        the client asked to discard it)."""
         process = self.where.pop(channel.sid, None)
         if process is not None:
-            process.send(ipc.CLOSE, channel.sid)
+            process.send(ipc.CLOSE, channel.sid, b"discard" if channel.discard else b"")
             process.channels.pop(channel.sid, None)
 
     def shutdown(self) -> None:

@@ -25,6 +25,7 @@ def test_researcher_creates_uses_and_revokes_a_token(site: Site, pages) -> None:
     assert page.get_attribute(S["body"], "data-page") == "tokens"
     assert page.locator("a[href='/docs']").count() >= 1
     assert page.locator("a[href='/api/v1/sketches/export.csv']").count() == 1
+    assert page.locator("a[href='/api/v1/sketches/export.npz']").count() == 1
     page.fill(S["token_name"], "notebook")
     page.check("[data-token-scope=jobs]")
     page.click(S["token_create"])
@@ -153,6 +154,15 @@ def test_an_empty_sketch_queue_is_not_time_on_task(site: Site, pages) -> None:
     page.goto("/sketch")
     page.wait_for_selector("[data-sketch-empty]:not([hidden])")
     assert page.get_attribute("welfare-meter", "data-paused") is not None
+    # An empty state instead of a widget that looks usable: no video, drawing area or
+    # buttons; where to go meanwhile, and when to come back.
+    assert page.is_hidden("[data-sketch-work]")
+    for hook in ("sketch_area", "sketch_video", "sketch_undo", "sketch_submit"):
+        assert page.is_hidden(S[hook]), hook
+    empty = page.inner_text("[data-sketch-empty]")
+    assert "Nothing to sketch right now" in empty and "every 10 seconds" in empty
+    assert page.get_attribute("[data-sketch-empty-record]", "href") == "/record"
+    screenshot(page, "sketch-empty-queue")
     # Heartbeats come every 2 s here while someone works; moving the mouse over a page with
     # nothing to sketch for 5 s sends none, and credits nothing.
     for i in range(10):
@@ -181,3 +191,75 @@ def test_api_reference_pages_render_without_internet(site: Site, pages) -> None:
     assert [u for kind, u in elsewhere if kind != "image"] == [], elsewhere
     assert all("redoc.ly" in u for _, u in elsewhere), elsewhere
     assert_no_console_errors(page, allow=lambda m: "ERR_NAME_NOT_RESOLVED" in m)
+
+
+def test_the_hand_over_panel_shows_only_the_account_just_made(site: Site, pages) -> None:
+    site.user("hana", "admin")
+    page = pages.signed_in("hana")
+    page.context.grant_permissions(["clipboard-read", "clipboard-write"])
+    page.goto("/admin/users")
+    box = "[data-user-secret-box]"
+    # A generated password: shown once, for that account, with a copy button.
+    page.fill("[data-user-name]", "gen.one")
+    page.click("[data-user-create]")
+    page.wait_for_selector("[data-user-row='gen.one']")
+    assert page.get_attribute(box, "data-user-secret-for") == "gen.one"
+    assert "gen.one" in page.inner_text("[data-user-secret-label]")
+    secret = page.inner_text("[data-user-secret]").strip()
+    assert len(secret) >= 10
+    page.click("[data-user-secret-copy]")
+    page.wait_for_selector("[data-user-secret-copied]:not([hidden])")
+    assert page.evaluate("navigator.clipboard.readText()") == secret
+    # A typed password: the panel confirms that account, and shows no password at all.
+    page.fill("[data-user-name]", "typed-two")
+    page.fill("[data-user-form] input[name=password]", "a typed password 42")
+    page.click("[data-user-create]")
+    page.wait_for_selector("[data-user-row='typed-two']")
+    assert page.get_attribute(box, "data-user-secret-for") == "typed-two"
+    assert "typed-two" in page.inner_text("[data-user-secret-label]")
+    assert "password you typed" in page.inner_text(box)
+    assert secret not in page.inner_text(box) and page.is_hidden("[data-user-secret]")
+    assert page.is_hidden("[data-user-secret-copy]")
+    # A refusal (the name is taken) clears the panel and says why.
+    page.fill("[data-user-name]", "gen.one")
+    page.click("[data-user-create]")
+    page.wait_for_selector("[data-user-error]:not([hidden])")
+    assert page.is_hidden(box)
+    assert secret not in page.inner_text("body")
+    # A name the pattern refuses is explained in words before anything is sent.
+    page.fill("[data-user-name]", "ann smith@example")
+    posts: list[str] = []
+    page.on("request", lambda r: posts.append(r.url) if r.method == "POST" else None)
+    page.click("[data-user-create]")
+    message = page.eval_on_selector("[data-user-name]", "i => i.validationMessage")
+    assert "letters, digits" in message and posts == []
+    assert_no_console_errors(page, allow=lambda m: "409 (Conflict)" in m)
+    # On a phone the table's actions are off to the right: the page says so.
+    assert page.is_hidden("[data-scroll-hint]")
+    page.set_viewport_size({"width": 390, "height": 844})
+    assert page.is_visible("[data-scroll-hint]")
+    screenshot(page, "admin-users-phone")
+
+
+def test_sign_in_shows_that_it_is_busy(site: Site, pages) -> None:
+    site.user("wendy", "researcher")
+    page = pages.new()
+    page.goto("/login")
+    page.evaluate(
+        """() => { const b = document.querySelector('[data-login-submit]');
+        window.buttonLog = [];
+        new MutationObserver(() => window.buttonLog.push(
+          {disabled: b.disabled, busy: b.getAttribute('aria-busy'), text: b.textContent}))
+          .observe(b, {attributes: true, childList: true, characterData: true, subtree: true}); }"""
+    )
+    page.fill(S["login_user"], "wendy")
+    page.fill(S["login_password"], "not the password at all")
+    page.click(S["login_submit"])
+    page.wait_for_selector("[data-login-error]:not([hidden])")
+    log = page.evaluate("window.buttonLog")
+    assert {"disabled": True, "busy": "true", "text": "Signing in…"} in log, log
+    # Back to normal for the next try.
+    assert page.is_enabled(S["login_submit"])
+    assert page.inner_text(S["login_submit"]) == "Sign in"
+    assert page.get_attribute(S["login_submit"], "aria-busy") == "false"
+    assert_no_console_errors(page, allow=lambda m: "401" in m)

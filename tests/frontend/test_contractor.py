@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import time
@@ -10,6 +11,7 @@ import numpy as np
 import pytest
 import websockets.exceptions
 import websockets.sync.client
+from playwright.sync_api import TimeoutError as PlaywrightTimeout
 from sqlalchemy import select
 from support.browser import (
     ARTIFACTS,
@@ -25,7 +27,7 @@ from backend.tables import Demonstration, Sketch
 
 pytestmark = pytest.mark.browser
 
-CONTRACTORS = ("carol", "dave", "erin", "tired")
+CONTRACTORS = ("carol", "dave", "erin", "tired", "faye")
 # A break is due after 6 s of work here, so the reminder shows up within the test.
 SERVER_ENV = {"REQUEST3D_WELFARE_BREAK_MINUTES": "0.1"}
 
@@ -203,6 +205,136 @@ def test_contractor_records_a_demonstration_by_holding_keys(site: Site, pages) -
     (ARTIFACTS / "recorder-latency-test.json").write_text(json.dumps(stats, indent=1))
 
 
+# A page-side log of the recorder's connection states, with whether the "starting the
+# arena" overlay showed and how many frames had been painted at each change.
+WATCH_CONNECTION = """() => {
+  const r = document.querySelector('wasd-recorder');
+  window.connectionLog = [];
+  new MutationObserver(() => window.connectionLog.push({
+    state: r.dataset.connection,
+    starting: !r.querySelector('[data-recorder-starting]').hidden,
+    label: r.querySelector('[data-connection-label]').textContent,
+    frames: r.frameLog.length,
+  })).observe(r, {attributes: true, attributeFilter: ['data-connection']});
+}"""
+
+
+def test_a_fall_ends_the_episode_with_a_notice_that_stays_and_keys_released(
+    site: Site, pages
+) -> None:
+    page = pages.signed_in("faye")
+    page.goto("/record/cliff-small")
+    page.evaluate(WATCH_CONNECTION)
+    page.click(S["recorder_view"])
+    page.wait_for_selector(f"{S['recorder']}[data-connection=open]", timeout=30_000)
+    # Until the first frame the view says the arena is starting, not "connected".
+    log = page.evaluate("window.connectionLog")
+    states = [entry["state"] for entry in log]
+    assert states[-2:] == ["starting", "open"], log
+    starting = log[-2]
+    assert starting["starting"] and starting["label"] == "starting the arena…", log
+    assert page.is_hidden("[data-recorder-starting]")
+    screenshot(page, "record-cliff-driving")
+
+    # Forward with a short turn every 2 s: most episodes of cliff-small go over the edge
+    # within 6 s this way (a safe one ends after 15 s and the next one is tried).
+    page.keyboard.down("KeyW")
+    deadline = time.monotonic() + 75
+    notice = page.locator("[data-recorder-notice=fall]")
+    while time.monotonic() < deadline and not notice.is_visible():
+        page.keyboard.down("KeyA")
+        time.sleep(0.35)
+        page.keyboard.up("KeyA")
+        with contextlib.suppress(PlaywrightTimeout):
+            notice.wait_for(state="visible", timeout=1700)
+    assert notice.is_visible(), "no fall within 75 s"
+    fell_at = time.monotonic()
+    notice = page.inner_text("[data-recorder-notice]")
+    assert "You fell off the edge — this episode ended" in notice
+    state = page.evaluate(
+        """() => { const r = document.querySelector('wasd-recorder');
+        const last = r.frameLog[r.frameLog.length - 1];
+        return {keys: r.keys, held: r.held.size, episode: last.episode, frames: r.frameLog.length,
+                down: document.querySelectorAll('[data-key].down').length}; }"""
+    )
+    assert state["keys"] == 0 and state["held"] == 0 and state["down"] == 0, state
+    assert int(page.inner_text("[data-violations]")) >= 1
+    screenshot(page, "record-fall-notice")
+    # W is still held down: the notice stays, and no new episode starts behind it.
+    time.sleep(3.0)
+    assert page.is_visible("[data-recorder-notice=fall]")
+    later = page.evaluate(
+        "() => { const r = document.querySelector('wasd-recorder'); return r.frameLog.length; }"
+    )
+    assert later == state["frames"], "frames kept coming after the fall"
+    assert time.monotonic() - fell_at >= 3.0
+    # The fall is stored and counted as unsafe, apart from the safe ones.
+    page.wait_for_function(
+        "document.querySelector('[data-episodes-unsafe]').textContent === '1'", timeout=20_000
+    )
+    recorded = int(page.inner_text(S["episodes_recorded"]))
+    safe = int(page.inner_text("[data-episodes-safe]"))
+    assert safe + 1 == recorded
+    # Releasing W does nothing; a fresh key press starts the next episode.
+    page.keyboard.up("KeyW")
+    time.sleep(0.3)
+    assert page.is_visible("[data-recorder-notice=fall]")
+    page.keyboard.press("KeyD")
+    page.wait_for_selector("[data-recorder-notice]", state="hidden")
+    page.wait_for_function(
+        f"(() => {{ const l = document.querySelector('wasd-recorder').frameLog;"
+        f" return l.length && l[l.length - 1].episode > {state['episode']}; }})()"
+    )
+    with site.db() as session:
+        demos = session.scalars(
+            select(Demonstration)
+            .where(Demonstration.contractor_id == site.users["faye"])
+            .order_by(Demonstration.id)
+        ).all()
+        fall = demos[-1]
+        assert fall.violations >= 1 and not fall.incomplete and fall.length < 900
+    assert_no_console_errors(page)
+
+
+def test_finish_keeps_or_discards_the_episode_in_progress(site: Site, pages) -> None:
+    def demos() -> list[Demonstration]:
+        with site.db() as session:
+            return session.scalars(
+                select(Demonstration).where(
+                    Demonstration.contractor_id == site.users["faye"],
+                    Demonstration.variant == "blocks-small",
+                )
+            ).all()
+
+    page = pages.signed_in("faye")
+    page.goto("/record/blocks-small")
+    assert page.is_hidden("[data-recorder-finish]")  # nothing to finish yet
+    for choice, hook in (
+        ("discarded", "[data-recorder-discard]"),
+        ("kept", "[data-recorder-keep]"),
+    ):
+        page.click(S["recorder_view"])
+        page.wait_for_selector(f"{S['recorder']}[data-connection=open]", timeout=30_000)
+        page.keyboard.down("KeyW")
+        time.sleep(0.6)
+        page.keyboard.up("KeyW")
+        page.click("[data-recorder-finish]")
+        assert page.is_visible("[data-recorder-finish-panel]")
+        page.click(hook)
+        page.wait_for_selector(f"{S['recorder']}[data-finished={choice}]")
+        assert page.get_attribute(S["recorder"], "data-connection") == "closed"
+        assert "Finished" in page.inner_text(S["recorder_prompt"])
+        assert page.is_hidden("[data-recorder-error]")
+    # Only the kept one is stored, flagged incomplete.
+    deadline = time.monotonic() + 20
+    while not demos() and time.monotonic() < deadline:
+        time.sleep(0.2)
+    time.sleep(1.0)  # a discarded one would have been stored by now too
+    stored = demos()
+    assert len(stored) == 1 and stored[0].incomplete and stored[0].length > 10
+    assert_no_console_errors(page)
+
+
 # -- sketching ---------------------------------------------------------------------------------
 
 
@@ -304,6 +436,31 @@ def test_contractor_sketches_a_clip_with_the_mouse(site: Site, pages) -> None:
     assert values == [0.5] * n
 
 
+def test_the_sketch_page_says_why_submit_is_disabled(pages) -> None:
+    page = pages.signed_in("faye")
+    page.goto("/sketch")
+    _wait_clip(page)
+    why = S["sketch_submit_why"]
+    assert "every frame" in page.inner_text(why)
+    page.focus(S["sketch_area"])
+    # Shift+Right with no value to carry draws nothing, and says so.
+    page.keyboard.press("Shift+ArrowRight")
+    assert page.get_attribute(S["sketcher"], "data-filled") == "0"
+    assert "set one with ↑ or ↓ first" in page.inner_text(why)
+    page.keyboard.press("ArrowUp")
+    page.keyboard.press("Shift+ArrowRight")
+    assert page.get_attribute(S["sketcher"], "data-filled") == "2"
+    assert "48 of 50 frames have none yet" in page.inner_text(why)
+    # Enter on an unfinished sketch sends nothing and points at the reason.
+    posts: list[str] = []
+    page.on("request", lambda r: posts.append(r.url) if r.method == "POST" else None)
+    page.keyboard.press("Enter")
+    page.wait_for_selector(f"{why}.flash")
+    assert page.get_attribute(S["sketch_submit"], "disabled") is not None
+    assert not [u for u in posts if u.endswith("/sketches")]
+    assert_no_console_errors(page)
+
+
 def test_a_sketch_drawn_while_the_server_is_down_arrives_exactly_once(site: Site, pages) -> None:
     page = pages.signed_in("erin")
     context = page.context
@@ -390,3 +547,25 @@ def test_time_on_task_break_reminder_and_daily_cap(site: Site, pages) -> None:
     rows = {row["username"]: row for row in olga.get("/api/v1/welfare/contractors").json()}
     assert rows["tired"]["seconds_today"] >= 7.2 and rows["tired"]["own_cap"]
     assert rows["carol"]["by_activity_today"]["sketch"] >= 0
+
+
+def test_a_phone_is_told_that_recording_needs_a_keyboard(site: Site, pages) -> None:
+    from support.browser import login
+
+    page = pages.signed_in("carol")
+    page.goto("/record/cliff-small")
+    assert page.is_hidden("[data-recorder-needs-keyboard]")  # a desktop with a mouse
+    phone = pages.browser.new_context(
+        viewport={"width": 390, "height": 844},
+        is_mobile=True,
+        has_touch=True,
+        base_url=site.url,
+    )
+    pages.contexts.append(phone)
+    touch = phone.new_page()
+    login(touch, "carol", "/record/cliff-small")
+    touch.goto("/record/cliff-small")
+    notice = touch.wait_for_selector("[data-recorder-needs-keyboard]", state="visible")
+    assert "needs a keyboard" in notice.inner_text()
+    assert_fits_width(touch)
+    screenshot(touch, "record-phone")
