@@ -5,7 +5,14 @@
   silently ignored and the caller gets the unfiltered list, and ``?kind=dynamics&kind=reward``
   on a single-valued filter silently keeps the last value.
 - :func:`json_body`: a body sent to a route that reads JSON must say it is JSON; any other
-  ``Content-Type`` is 415 (FastAPI would try to read it and answer a puzzling 422).
+  ``Content-Type`` is 415 (FastAPI would try to read it and answer a puzzling 422). A JSON
+  object that repeats a key is 400 ``duplicate_key``: Python keeps the last value, other
+  parsers (a proxy, an audit tap) the first, so they would see another request than the one
+  stored.
+- Both refuse a NUL character (U+0000) anywhere in the path, the query string or a JSON
+  body with 400 ``nul_character``: PostgreSQL cannot store it in text, SQLite can, and the
+  answer must not depend on the database (the database layer refuses it too, for the doors
+  without these checks: :class:`backend.core.db.TextWithNul`).
 
 Both are router-level dependencies reading the matched route's declared parameters (its
 own and its dependencies', pagination included).
@@ -13,6 +20,7 @@ own and its dependencies', pagination included).
 
 from __future__ import annotations
 
+import json
 import types
 import typing
 from typing import Any
@@ -20,6 +28,7 @@ from typing import Any
 from fastapi import Request
 from fastapi.exceptions import RequestValidationError
 
+from backend.core.db import TextWithNul
 from backend.core.errors import ApiError
 
 _SEQUENCES = (list, tuple, set, frozenset)
@@ -63,8 +72,58 @@ def _is_json(content_type: str) -> bool:
     )
 
 
+class _DuplicateKey(Exception):
+    pass
+
+
+def _unique_pairs(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    out = dict(pairs)
+    if len(out) != len(pairs):
+        seen: set[str] = set()
+        for key, _ in pairs:
+            if key in seen:
+                raise _DuplicateKey(key)
+            seen.add(key)
+    return out
+
+
+def _has_nul(value: Any) -> bool:
+    if isinstance(value, str):
+        return "\x00" in value
+    if isinstance(value, dict):
+        return any(_has_nul(k) or _has_nul(v) for k, v in value.items())
+    if isinstance(value, list):
+        return any(_has_nul(v) for v in value)
+    return False
+
+
+def _nul_error(where: str) -> TextWithNul:
+    return TextWithNul(
+        f"The {where} contains a NUL character (U+0000), which no field accepts; remove it.",
+        details={"where": where},
+    )
+
+
+async def _check_json(request: Request) -> None:
+    body = await request.body()  # read and cached by FastAPI already
+    try:
+        parsed = json.loads(body, object_pairs_hook=_unique_pairs)
+    except _DuplicateKey as exc:
+        raise ApiError(
+            f"The JSON body repeats the key {exc.args[0]!r}; give each key once.",
+            status=400,
+            code="duplicate_key",
+            details={"key": exc.args[0]},
+        ) from None
+    except ValueError:
+        return  # not JSON: FastAPI answers 422 json_invalid
+    if _has_nul(parsed):
+        raise _nul_error("JSON body")
+
+
 async def json_body(request: Request) -> None:
-    """Refuse a body whose Content-Type is not JSON on a route that reads a JSON body."""
+    """Refuse a body whose Content-Type is not JSON on a route that reads a JSON body, and
+    JSON bodies with a repeated key or a NUL character."""
     route = request.scope.get("route")
     if request.method not in ("POST", "PUT", "PATCH") or route is None:
         return
@@ -86,6 +145,7 @@ async def json_body(request: Request) -> None:
             status=415,
             code="unsupported_media_type",
         )
+    await _check_json(request)
 
 
 def _error(name: str, value: str, message: str, kind: str) -> dict[str, Any]:
@@ -93,7 +153,14 @@ def _error(name: str, value: str, message: str, kind: str) -> dict[str, Any]:
 
 
 async def strict_query(request: Request) -> None:
-    """Refuse query parameters the route does not declare, and repeats of single values."""
+    """Refuse query parameters the route does not declare, repeats of single values, and NUL
+    characters in the path or the query string."""
+    if "\x00" in request.scope.get("path", ""):
+        raise _nul_error("path")
+    if request.query_params and any(
+        "\x00" in key or "\x00" in value for key, value in request.query_params.multi_items()
+    ):
+        raise _nul_error("query string")
     route = request.scope.get("route")
     if route is None or not getattr(route, "dependant", None) or not request.query_params:
         return

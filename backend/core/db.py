@@ -13,6 +13,8 @@ from sqlalchemy import Engine, create_engine, event
 from sqlalchemy.engine import make_url
 from sqlalchemy.orm import Session, sessionmaker
 
+from backend.core.errors import ApiError
+
 SQLITE_BUSY_TIMEOUT_MS = 10_000
 WAL_CHECKPOINT_INTERVAL_S = 1.0
 log = logging.getLogger("request3d.db")
@@ -74,6 +76,31 @@ class _SqliteWriterGate:
             self._lock.release()
 
 
+class TextWithNul(ApiError):
+    """Text with a NUL character (U+0000) cannot be stored: PostgreSQL refuses it in any
+    text column, so the service refuses it on both databases."""
+
+    status = 400
+    code = "nul_character"
+
+
+def _refuse_nul(conn, cursor, statement, parameters, context, executemany) -> None:  # noqa: ANN001
+    # The last line of defence behind the request checks (backend.api.request_checks): any
+    # door without one (the CLI, WebSocket fields, a future route) gets the same clean error
+    # on both databases instead of psycopg's DataError (a 500) on PostgreSQL only.
+    # One row (a tuple or a dict), a list of rows (executemany), or one flattened row of a
+    # batch (insertmanyvalues, which reports executemany too).
+    rows = parameters if executemany and isinstance(parameters, list) else (parameters,)
+    for row in rows:
+        if not row:
+            continue
+        for value in row.values() if isinstance(row, dict) else row:
+            if type(value) is str and "\x00" in value:
+                raise TextWithNul(
+                    "Text may not contain a NUL character (U+0000); remove it and send again."
+                )
+
+
 def make_engine(url: str, *, read_only: bool = False, **kwargs) -> Engine:  # noqa: ANN003
     """Create an engine; SQLite gets WAL, synchronous=FULL, foreign keys and busy_timeout.
 
@@ -94,8 +121,10 @@ def make_engine(url: str, *, read_only: bool = False, **kwargs) -> Engine:  # no
         event.listen(engine, "begin", gate.begin)
         event.listen(engine, "commit", gate.end)
         event.listen(engine, "rollback", gate.end)
-        return engine
-    return create_engine(url, pool_pre_ping=True, **kwargs)
+    else:
+        engine = create_engine(url, pool_pre_ping=True, **kwargs)
+    event.listen(engine, "before_cursor_execute", _refuse_nul)
+    return engine
 
 
 def make_sessionmaker(engine: Engine) -> sessionmaker[Session]:
