@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 from sqlalchemy import Select, and_, bindparam, exists, func, insert, or_, select, update
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from backend.artifacts import HASH_PATTERN, ArtifactStore
@@ -463,24 +464,27 @@ def next_assignment(
     SQLite's ``BEGIN IMMEDIATE`` serialises the whole transaction instead.
     """
     now = _now()
-    held = session.scalar(
-        select(SketchAssignment)
+    held = _held_assignment(session, contractor_id, now)
+    if held is not None:
+        return held
+    # The contractor's expired leases make way: the table allows one open lease per
+    # contractor (a partial unique index), so that concurrent requests cannot take several.
+    session.execute(
+        update(SketchAssignment)
         .where(
             SketchAssignment.contractor_id == contractor_id,
             SketchAssignment.completed_at.is_(None),
-            SketchAssignment.expires_at > now,
+            SketchAssignment.released_at.is_(None),
+            SketchAssignment.expires_at <= now,
         )
-        .order_by(SketchAssignment.id)
-        .limit(1)
+        .values(released_at=now)
     )
-    if held is not None:
-        return held
     mine = exists().where(
         SketchAssignment.clip_id == Clip.id, SketchAssignment.contractor_id == contractor_id
     )
     candidates = select(Clip.id).where(~mine, _slots_left(Clip.id, now, default_wanted) > 0)
     postgres = session.get_bind().dialect.name == "postgresql"
-    for clip_id in session.scalars(candidates.order_by(Clip.id).limit(20)):
+    for clip_id in session.scalars(candidates.order_by(Clip.id).limit(20)).all():
         if postgres:
             locked = session.scalar(
                 select(Clip.id).where(Clip.id == clip_id).with_for_update(skip_locked=True)
@@ -498,8 +502,17 @@ def next_assignment(
             leased_at=now,
             expires_at=now + timedelta(minutes=lease_minutes),
         )
-        session.add(assignment)
-        session.flush()
+        try:
+            with session.begin_nested():
+                session.add(assignment)
+                session.flush()
+        except IntegrityError:
+            # A request of the same contractor committed a lease meanwhile (PostgreSQL waits
+            # for it at the unique index, then refuses this one): answer with that lease.
+            held = _held_assignment(session, contractor_id, _now())
+            if held is not None:
+                return held
+            continue
         audit(
             session,
             actor_id=contractor_id,
@@ -509,6 +522,22 @@ def next_assignment(
         )
         return assignment
     return None
+
+
+def _held_assignment(
+    session: Session, contractor_id: int, now: datetime
+) -> SketchAssignment | None:
+    return session.scalar(
+        select(SketchAssignment)
+        .where(
+            SketchAssignment.contractor_id == contractor_id,
+            SketchAssignment.completed_at.is_(None),
+            SketchAssignment.released_at.is_(None),
+            SketchAssignment.expires_at > now,
+        )
+        .order_by(SketchAssignment.id)
+        .limit(1)
+    )
 
 
 def renew_assignment(

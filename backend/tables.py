@@ -25,6 +25,7 @@ from sqlalchemy import (
     Text,
     UniqueConstraint,
     event,
+    text,
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, ORMExecuteState, Session, mapped_column
 
@@ -344,10 +345,25 @@ class Clip(Base):
 
 
 class SketchAssignment(Base):
-    """A lease on a clip for one contractor; at most one per (clip, contractor), ever."""
+    """A lease on a clip for one contractor; at most one per (clip, contractor), ever, and at
+    most one open (neither sketched nor released) per contractor at a time.
+
+    The second rule is the database's, not only a check before the insert: concurrent
+    requests of one contractor each saw no lease and took one each on PostgreSQL (issue 26).
+    An expired lease is released (``released_at``) when its contractor takes the next one.
+    """
 
     __tablename__ = "sketch_assignments"
-    __table_args__ = (UniqueConstraint("clip_id", "contractor_id"),)
+    __table_args__ = (
+        UniqueConstraint("clip_id", "contractor_id"),
+        Index(
+            "uq_sketch_assignments_open_per_contractor",
+            "contractor_id",
+            unique=True,
+            sqlite_where=text("completed_at IS NULL AND released_at IS NULL"),
+            postgresql_where=text("completed_at IS NULL AND released_at IS NULL"),
+        ),
+    )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     clip_id: Mapped[int] = mapped_column(ForeignKey("clips.id"), index=True)
@@ -355,6 +371,7 @@ class SketchAssignment(Base):
     leased_at: Mapped[datetime] = mapped_column(default=utcnow)
     expires_at: Mapped[datetime] = mapped_column(index=True)
     completed_at: Mapped[datetime | None] = mapped_column()
+    released_at: Mapped[datetime | None] = mapped_column()  # expired, replaced by the next
 
 
 class Sketch(Base):

@@ -21,17 +21,21 @@ VALUES = [round(math.cos(i / 7), 4) for i in range(50)]
 
 def _leases(api: Api, clips: int) -> tuple[int, list[int], list[SketchAssignment]]:
     """Ann, ``clips`` clips and a live lease of hers on each (the queue hands out one at a
-    time; the writer does not care how they were leased)."""
+    time; the writer does not care how they were leased). The table allows one open lease
+    per contractor, so all but the first are marked released: the writer reads only expiry
+    and completion."""
     clip_ids = api.clips(clips)
     ann = api.user("ann", "contractor")
+    now = datetime.now(UTC)
     with api.db() as session:
         leases = [
             SketchAssignment(
                 clip_id=clip_id,
                 contractor_id=ann.id,
-                expires_at=datetime.now(UTC) + timedelta(minutes=10),
+                expires_at=now + timedelta(minutes=10),
+                released_at=now if i else None,
             )
-            for clip_id in clip_ids
+            for i, clip_id in enumerate(clip_ids)
         ]
         session.add_all(leases)
     return ann.id, clip_ids, leases

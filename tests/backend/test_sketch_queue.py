@@ -318,3 +318,79 @@ def test_racing_contractors_never_overfill_a_clip(api: Api) -> None:
     with api.db() as session:
         assert session.scalar(select(func.count()).select_from(SketchAssignment)) == 1
         assert session.scalar(select(func.count()).select_from(User)) == 10
+
+
+def test_one_contractor_racing_itself_holds_one_live_lease(api: Api) -> None:
+    """Ten requests for the next clip at once with one contractor's token (a double-firing
+    client, a hoarder): all get the same lease, and the database holds one live lease.
+
+    Issue 26: on PostgreSQL each request saw no lease yet and took its own clip (6, 3 and 4
+    live leases in three tries); the database now refuses a second live lease itself.
+    """
+    import threading
+
+    api.clips(30)
+    for attempt in range(3):
+        user = api.user(f"racer{attempt}", "contractor")
+        token = api.token(user.username, ["read", "write"])
+        barrier = threading.Barrier(10)
+
+        def take(_: int, token: str = token, barrier: threading.Barrier = barrier) -> int:
+            client = api.client()
+            client.headers["Authorization"] = f"Bearer {token}"
+            barrier.wait()
+            response = client.get("/api/v1/sketch-queue/next")
+            assert response.status_code == 200, response.text
+            return response.json()["id"]
+
+        with ThreadPoolExecutor(max_workers=10) as pool:
+            got = set(pool.map(take, range(10)))
+        assert len(got) == 1, f"try {attempt}: {len(got)} distinct leases {sorted(got)}"
+        with api.db() as session:
+            live = session.scalar(
+                select(func.count())
+                .select_from(SketchAssignment)
+                .where(
+                    SketchAssignment.contractor_id == user.id,
+                    SketchAssignment.completed_at.is_(None),
+                    SketchAssignment.expires_at > datetime.now(UTC),
+                )
+            )
+        assert live == 1
+
+
+def test_a_second_live_lease_is_refused_by_the_database(api: Api) -> None:
+    """Not only a check before the insert: the table itself refuses two open leases."""
+    from sqlalchemy.exc import IntegrityError
+
+    clip_a, clip_b = api.clips(2)
+    user = api.user("ann", "contractor")
+    now = datetime.now(UTC)
+    with api.db() as session:
+        session.add(
+            SketchAssignment(
+                clip_id=clip_a, contractor_id=user.id, expires_at=now + timedelta(minutes=5)
+            )
+        )
+    with pytest.raises(IntegrityError):
+        with api.db() as session:
+            session.add(
+                SketchAssignment(
+                    clip_id=clip_b, contractor_id=user.id, expires_at=now + timedelta(minutes=5)
+                )
+            )
+
+
+def test_an_expired_lease_gives_way_to_the_next_clip(api: Api) -> None:
+    clip_a, clip_b = api.clips(2)
+    ann = api.login("ann", "contractor")
+    first = ann.get("/api/v1/sketch-queue/next").json()
+    assert first["clip_id"] == clip_a
+    with api.db() as session:
+        session.execute(
+            update(SketchAssignment).values(expires_at=datetime.now(UTC) - timedelta(seconds=1))
+        )
+    second = ann.get("/api/v1/sketch-queue/next")
+    assert second.status_code == 200, second.text
+    assert second.json()["clip_id"] == clip_b
+    assert_error(ann.post(f"/api/v1/sketch-queue/{first['id']}/renew"), 409, "lease_expired")
