@@ -159,6 +159,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.state.sessionmaker,
         per_user=settings.login_failures_per_user,
         per_ip=settings.login_failures_per_ip,
+        per_account=settings.login_failures_per_account,
         window_s=settings.login_window_s,
     )
 

@@ -74,7 +74,15 @@ class Settings(BaseSettings):
     login_failures_per_user: int = Field(
         5,
         ge=1,
-        description="Failed logins allowed per username within login_window_s before 429.",
+        description="Failed logins allowed per username from one client address within "
+        "login_window_s before 429 (other addresses can still sign in to the account).",
+    )
+    login_failures_per_account: int = Field(
+        100,
+        ge=1,
+        description="Failed logins allowed per username from all addresses together within "
+        "login_window_s; over it only addresses without failed logins get through, so "
+        "guessing from many addresses stays slow and the owner is not locked out.",
     )
     login_failures_per_ip: int = Field(
         20,

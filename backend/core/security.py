@@ -6,8 +6,9 @@
   tied to one session, useless after logout. Every state-changing request authenticated by
   the cookie must send it in ``X-CSRF-Token`` (bearer-token requests need none: browsers do
   not attach them by themselves).
-- Failed logins are counted per username and per client address in a sliding window; over
-  the limit, login answers 429 with ``Retry-After`` before checking the password. The counts
+- Failed logins are counted per (username, client address), per address and per username in
+  a sliding window; over a limit, login answers 429 with ``Retry-After`` before checking the
+  password (:class:`LoginRateLimiter` says which limit applies when). The counts
   are rows in the database (``login_attempts``), so a restart forgets nothing and every
   server of a scaled deployment counts the same attempts (:class:`LoginRateLimiter`).
 """
@@ -158,19 +159,30 @@ def consume_login_link(session: Session, plain: str) -> User | None:
 class LoginAttemptRecord:
     """An attempt the limiter let through: forget it with :meth:`LoginRateLimiter.succeeded`."""
 
-    username_key: str
+    pair_key: str
     row_ids: tuple[int, ...]
 
 
 class LoginRateLimiter:
-    """Sign-in attempts per username and per client address in a sliding window.
+    """Sign-in attempts counted in a sliding window, so that brute force stays slow and a
+    stranger cannot lock anyone out (issue 26: five wrong guesses used to lock the real user
+    out for the window, from anywhere).
+
+    Three counts, each with its limit:
+
+    - per (username, client address), ``per_user`` (5): one address guessing one account;
+    - per client address, ``per_ip`` (20): one address guessing many accounts;
+    - per username, ``per_account`` (100): many addresses guessing one account. Over it,
+      an address with no attempts in the window still gets through (the real user, at
+      home), so a distributed guesser gets one guess per fresh address and the owner is
+      not locked out.
 
     The attempts are rows of ``login_attempts``, so every server process of a deployment
     (and a restarted one) counts the same attempts. :meth:`attempt` counts an attempt
     before the password is checked, in one write transaction with the check of the limits,
-    so that concurrent guesses count against each other; a success forgets the username's
-    attempts and this attempt's address row, so only failures stay counted. On SQLite write
-    transactions run one at a time and the limits are exact; on PostgreSQL concurrent
+    so that concurrent guesses count against each other; a success forgets the (username,
+    address) attempts and this attempt's own rows, so only failures stay counted. On SQLite
+    write transactions run one at a time and the limits are exact; on PostgreSQL concurrent
     attempts can each pass the check before they see each other, at most one per
     concurrent request over a limit.
     """
@@ -181,46 +193,55 @@ class LoginRateLimiter:
         *,
         per_user: int,
         per_ip: int,
+        per_account: int | None = None,
         window_s: float,
         clock: Callable[[], datetime] = lambda: datetime.now(UTC),
     ) -> None:
         self.sessions = sessions
         self.per_user = per_user
         self.per_ip = per_ip
+        self.per_account = per_account if per_account is not None else 20 * per_user
         self.window = timedelta(seconds=window_s)
         self.clock = clock
 
     def attempt(self, username: str, ip: str) -> LoginAttemptRecord:
         """Count one attempt, or raise :class:`LoginThrottled` (counting nothing) when the
-        username or the address used up its attempts within the window."""
+        (username, address) pair, the address or the username used up its attempts within
+        the window (the username's only for addresses with attempts of their own)."""
         now = self.clock()
         since = now - self.window
-        keys = ((f"u:{username.lower()}", self.per_user), (f"ip:{ip}", self.per_ip))
+        name = username.lower()
+        pair = (f"ua:{name}|{ip}"[:200], self.per_user)
+        address = (f"ip:{ip}"[:200], self.per_ip)
+        account = (f"u:{name}"[:200], self.per_account)
         with self.sessions() as session, session.begin():
             session.execute(delete(LoginAttempt).where(LoginAttempt.at <= since))
             waits = []
-            for key, limit in keys:
+            fresh_address = False
+            for key, limit in (pair, address, account):
                 times = session.scalars(
                     select(LoginAttempt.at)
                     .where(LoginAttempt.key == key, LoginAttempt.at > since)
                     .order_by(LoginAttempt.at)
                 ).all()
-                if len(times) >= limit:
+                if key == address[0]:
+                    fresh_address = not times
+                if len(times) >= limit and not (key == account[0] and fresh_address):
                     oldest_that_counts = _aware(times[len(times) - limit])
                     waits.append((oldest_that_counts + self.window - now).total_seconds())
             if waits:
                 raise LoginThrottled(max(max(waits), 0.0))
-            rows = [LoginAttempt(key=key, at=now) for key, _ in keys]
+            rows = [LoginAttempt(key=key, at=now) for key, _ in (pair, address, account)]
             session.add_all(rows)
             session.flush()
-            return LoginAttemptRecord(keys[0][0], tuple(row.id for row in rows))
+            return LoginAttemptRecord(pair[0], tuple(row.id for row in rows))
 
     def succeeded(self, record: LoginAttemptRecord) -> None:
-        """Forget the username's attempts and this attempt's own address row."""
+        """Forget the (username, address) attempts and this attempt's own rows."""
         with self.sessions() as session, session.begin():
             session.execute(
                 delete(LoginAttempt).where(
-                    (LoginAttempt.key == record.username_key) | LoginAttempt.id.in_(record.row_ids)
+                    (LoginAttempt.key == record.pair_key) | LoginAttempt.id.in_(record.row_ids)
                 )
             )
 

@@ -85,7 +85,7 @@ def test_deactivated_users_cannot_sign_in_or_use_sessions(api: Api) -> None:
     assert_error(again, 401, "bad_credentials")
 
 
-def test_login_is_rate_limited_per_username(sqlite_api: Api) -> None:
+def test_login_is_rate_limited_per_username_and_address(sqlite_api: Api) -> None:
     api = sqlite_api
     api.user("ann", "contractor")
     client = api.client()
@@ -98,9 +98,12 @@ def test_login_is_rate_limited_per_username(sqlite_api: Api) -> None:
     error = assert_error(blocked, 429, "too_many_requests")
     assert int(blocked.headers["retry-after"]) >= 1
     assert error["details"]["retry_after_s"] == int(blocked.headers["retry-after"])
-    # Another username from the same address is not blocked yet.
+    # Another username from the same address is not blocked yet, nor ann elsewhere.
     api.user("bob", "contractor")
     ok = client.post("/api/v1/auth/login", json={"username": "bob", "password": PASSWORD})
+    assert ok.status_code == 200
+    elsewhere = TestClient(api.app, client=("192.0.2.44", 50000))
+    ok = elsewhere.post("/api/v1/auth/login", json={"username": "ann", "password": PASSWORD})
     assert ok.status_code == 200
 
 
@@ -130,19 +133,82 @@ def test_rate_limiter_window_slides_and_success_forgets(database_url: str) -> No
         now[0] += timedelta(seconds=30)
         limiter.attempt("Ann", "1.2.3.4")  # usernames count case-insensitively
         with pytest.raises(LoginThrottled) as throttled:
-            limiter.attempt("ann", "5.6.7.8")
+            limiter.attempt("ann", "1.2.3.4")
         assert throttled.value.retry_after == 30  # until the first attempt leaves the window
+        limiter.attempt("ann", "5.6.7.8")  # another address is not locked out
         now[0] += timedelta(seconds=31)
         ok = limiter.attempt("ann", "1.2.3.4")  # the first left the window
-        limiter.succeeded(ok)  # forgets ann's attempts and this one's address row
+        limiter.succeeded(ok)  # forgets ann's attempts from here and this one's rows
         limiter.attempt("ann", "1.2.3.4")
-        limiter.attempt("ann", "1.2.3.4")
-        # The address has 1 + 2 failures left in the window now (its 3 allowed), the
-        # successful attempt's row forgotten: a fourth is refused for any username.
+        # The address has 1 + 1 failures left in the window now, the successful attempt's
+        # row forgotten; a third is its last, a fourth is refused for any username.
+        limiter.attempt("cy", "1.2.3.4")
         with pytest.raises(LoginThrottled):
             limiter.attempt("bob", "1.2.3.4")
     finally:
         engine.dispose()
+
+
+def test_a_stranger_cannot_lock_an_account_out(tmp_path: Path, sqlite_url: str) -> None:
+    """Issue 26: five wrong sign-ins from anywhere locked the real user out."""
+    api = build_api(tmp_path, sqlite_url)
+    api.user("root", "admin")
+    stranger = TestClient(api.app, client=("203.0.113.9", 40000))
+    for _ in range(api.settings.login_failures_per_user):
+        bad = stranger.post("/api/v1/auth/login", json={"username": "root", "password": "x" * 12})
+        assert bad.status_code == 401
+    good = {"username": "root", "password": PASSWORD}
+    assert_error(stranger.post("/api/v1/auth/login", json=good), 429, "too_many_requests")
+    owner = TestClient(api.app, client=("198.51.100.7", 40000))
+    assert owner.post("/api/v1/auth/login", json=good).status_code == 200
+
+
+def test_many_addresses_meet_the_account_ceiling_but_a_fresh_one_gets_through(
+    database_url: str,
+) -> None:
+    from backend.core.db import make_engine, make_sessionmaker
+    from backend.core.security import LoginRateLimiter, LoginThrottled
+    from backend.migrate import upgrade
+
+    upgrade(database_url)
+    engine = make_engine(database_url)
+    limiter = LoginRateLimiter(
+        make_sessionmaker(engine), per_user=5, per_ip=20, per_account=4, window_s=60
+    )
+    try:
+        for i in range(4):  # four addresses, one guess each: the account's ceiling
+            limiter.attempt("root", f"10.0.0.{i}")
+        for known in ("10.0.0.0", "10.0.0.1"):  # these failed before: the ceiling holds
+            with pytest.raises(LoginThrottled):
+                limiter.attempt("root", known)
+        # An address with no failures gets its one try (the owner, or one guess per address
+        # for a distributed guesser), and is counted like any other.
+        limiter.attempt("root", "192.0.2.1")
+        with pytest.raises(LoginThrottled):
+            limiter.attempt("root", "192.0.2.1")
+    finally:
+        engine.dispose()
+
+
+def test_password_changes_are_counted_like_sign_ins(api: Api) -> None:
+    """Issue 26: POST /me/password was an unlimited password oracle."""
+    client = api.login("ann", "contractor")
+    limit = api.settings.login_failures_per_user
+    wrong = {"current_password": "not my password", "new_password": "a new long password"}
+    for _ in range(limit - 1):  # the sign-in that made the session was a success
+        assert_error(client.post("/api/v1/me/password", json=wrong), 403, "bad_credentials")
+    assert_error(client.post("/api/v1/me/password", json=wrong), 403, "bad_credentials")
+    right = {"current_password": PASSWORD, "new_password": "a new long password"}
+    assert_error(client.post("/api/v1/me/password", json=right), 429, "too_many_requests")
+
+
+def test_password_changes_need_a_browser_session(api: Api) -> None:
+    api.user("ann", "contractor")
+    client = api.bearer("ann", ["read", "write"])
+    right = {"current_password": PASSWORD, "new_password": "a new long password"}
+    assert_error(client.post("/api/v1/me/password", json=right), 403, "session_required")
+    session_client = api.login("ann")
+    assert session_client.post("/api/v1/me/password", json=right).status_code == 200
 
 
 def test_login_attempts_are_counted_across_server_processes(

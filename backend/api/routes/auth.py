@@ -67,14 +67,15 @@ class LogoutResult(Body):
     ok: bool = True
 
 
-def _client_ip(request: Request) -> str:
+def client_ip(request: Request) -> str:
+    """The client address sign-in attempts are counted under."""
     return request.client.host if request.client else "unknown"
 
 
 def _too_many(retry_after: float) -> ApiError:
     seconds = max(1, int(retry_after + 0.999))
     return ApiError(
-        f"Too many failed sign-ins; try again in {seconds} s.",
+        f"Too many failed password checks; try again in {seconds} s.",
         status=429,
         code="too_many_requests",
         details={"retry_after_s": seconds},
@@ -82,8 +83,9 @@ def _too_many(retry_after: float) -> ApiError:
     )
 
 
-def _counted(limiter: LoginRateLimiter, username: str, ip: str) -> LoginAttemptRecord:
-    """Count a sign-in attempt, or answer 429 when there were too many."""
+def count_sign_in(limiter: LoginRateLimiter, username: str, ip: str) -> LoginAttemptRecord:
+    """Count a sign-in attempt (or a password check elsewhere: ``POST /me/password``), or
+    answer 429 when there were too many."""
     try:
         return limiter.attempt(username, ip)
     except LoginThrottled as exc:
@@ -94,7 +96,7 @@ def _start_session(
     request: Request, response: Response, session: SessionDep, settings: SettingsDep, user: User
 ) -> LoginResult:
     _, token = create_session(
-        session, user=user, hours=settings.session_hours, ip=_client_ip(request)
+        session, user=user, hours=settings.session_hours, ip=client_ip(request)
     )
     crud.audit(session, actor_id=user.id, action="auth.login", target=f"user:{user.id}")
     session.commit()
@@ -122,8 +124,8 @@ def login(
 ) -> LoginResult:
     """Sign in with username and password; sets the session cookie, returns the CSRF token."""
     limiter = request.app.state.login_limiter
-    ip = _client_ip(request)
-    attempt = _counted(limiter, body.username, ip)
+    ip = client_ip(request)
+    attempt = count_sign_in(limiter, body.username, ip)
     user = active_user_by_username(session, body.username)
     ok = verify_password(user.password_hash if user else _DUMMY_HASH, body.password)
     if not ok or user is None or not user.is_active:
@@ -147,8 +149,8 @@ def login_with_link(
 ) -> LoginResult:
     """Sign in with a one-time login link's token (it works once)."""
     limiter = request.app.state.login_limiter
-    ip = _client_ip(request)
-    attempt = _counted(limiter, "(login-link)", ip)
+    ip = client_ip(request)
+    attempt = count_sign_in(limiter, "(login-link)", ip)
     user = consume_login_link(session, body.token)
     if user is None:
         session.rollback()

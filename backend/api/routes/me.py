@@ -12,6 +12,7 @@ from sqlalchemy import update
 from backend import crud
 from backend.accounts import MIN_PASSWORD_LENGTH, hash_password, verify_password
 from backend.api.deps import Principal, SessionDep, credentials_changed, require
+from backend.api.routes.auth import client_ip, count_sign_in
 from backend.api.schemas import Body, Out, UserOut
 from backend.core.errors import ApiError
 from backend.core.permissions import ROLE_PERMISSIONS, Permission
@@ -62,7 +63,20 @@ def change_password(
     session: SessionDep,
     who: Annotated[Principal, Depends(require(Permission.account))],
 ) -> UserOut:
-    """Set your password; ends your other browser sessions."""
+    """Set your password (in a browser session); ends your other browser sessions."""
+    assert who.user is not None
+    if who.via != "session":
+        # A leaked token must not be able to take over the account (or, with the limiter
+        # below, lock its owner's address out): passwords change where people sign in.
+        raise ApiError(
+            "Change your password in a browser session (sign in at /login), not with an API token.",
+            status=403,
+            code="session_required",
+        )
+    # Counted like a sign-in, before the password is checked and before this request's own
+    # transaction starts (on SQLite the limiter's write would wait for it).
+    limiter = request.app.state.login_limiter
+    attempt = count_sign_in(limiter, who.user.username, client_ip(request))
     user = session.get(User, who.user_id)
     assert user is not None
     if user.password_hash and not verify_password(user.password_hash, body.current_password or ""):
@@ -82,5 +96,6 @@ def change_password(
     )
     crud.audit(session, actor_id=user.id, action="user.password", target=f"user:{user.id}")
     session.commit()
+    limiter.succeeded(attempt)
     credentials_changed(request)
     return UserOut.model_validate(user)
