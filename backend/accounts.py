@@ -15,6 +15,7 @@ from sqlalchemy.orm import Session
 from backend.tables import ApiToken, AuditEntry, Role, User
 
 USERNAME_PATTERN = re.compile(r"^[A-Za-z0-9._-]{1,64}$")
+"""Usernames; check with ``fullmatch`` (``match`` lets ``$`` accept a trailing newline)."""
 MIN_PASSWORD_LENGTH = 10
 TOKEN_PREFIX = "r3d"
 DEFAULT_TOKEN_DAYS = 90
@@ -78,7 +79,7 @@ def create_user(
     session: Session, *, username: str, role: Role, password: str, actor_id: int | None = None
 ) -> User:
     """Create a user with a hashed password and write it to the audit log."""
-    if not USERNAME_PATTERN.match(username):
+    if not USERNAME_PATTERN.fullmatch(username):
         raise AccountError(
             f"invalid username {username!r}: use 1-64 letters, digits, '.', '_' or '-'"
         )

@@ -96,13 +96,13 @@ class ArtifactStore:
 
     def path_for(self, digest: str) -> Path:
         """Where the blob with this hash lives (whether or not it exists)."""
-        if not HASH_PATTERN.match(digest):
+        if not HASH_PATTERN.fullmatch(digest):
             raise ValueError(f"not a SHA-256 hex digest: {digest!r}")
         return self.root / "sha256" / digest[:2] / digest
 
     def exists(self, digest: str) -> bool:
         """True if the blob is in the store."""
-        return HASH_PATTERN.match(digest) is not None and self.path_for(digest).is_file()
+        return HASH_PATTERN.fullmatch(digest) is not None and self.path_for(digest).is_file()
 
     def _tmp_dir(self) -> Path:
         tmp = self.root / "tmp"

@@ -62,7 +62,7 @@ def audit(
 
 
 def _check_hash(value: str, what: str) -> None:
-    if not isinstance(value, str) or not HASH_PATTERN.match(value):
+    if not isinstance(value, str) or not HASH_PATTERN.fullmatch(value):
         raise ValueError(f"{what} must be a SHA-256 hex digest from the artifact store: {value!r}")
 
 

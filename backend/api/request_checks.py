@@ -152,22 +152,13 @@ def _error(name: str, value: str, message: str, kind: str) -> dict[str, Any]:
     return {"loc": ("query", name), "msg": message, "type": kind, "input": value}
 
 
-async def strict_query(request: Request) -> None:
-    """Refuse query parameters the route does not declare, repeats of single values, and NUL
-    characters in the path or the query string."""
-    if "\x00" in request.scope.get("path", ""):
-        raise _nul_error("path")
-    if request.query_params and any(
-        "\x00" in key or "\x00" in value for key, value in request.query_params.multi_items()
-    ):
-        raise _nul_error("query string")
-    route = request.scope.get("route")
-    if route is None or not getattr(route, "dependant", None) or not request.query_params:
-        return
-    declared = _declared(route)
+def query_errors(params: Any, declared: dict[str, bool]) -> list[dict[str, Any]]:
+    """The validation errors of a query string (``params``: Starlette's ``QueryParams``)
+    against the parameters a route takes (name -> takes several values); the REST routes'
+    rule, and the teleop WebSocket's."""
     errors = []
-    for name in dict.fromkeys(request.query_params.keys()):
-        values = request.query_params.getlist(name)
+    for name in dict.fromkeys(params.keys()):
+        values = params.getlist(name)
         if name not in declared:
             known = ", ".join(sorted(declared)) or "none"
             errors.append(
@@ -182,5 +173,23 @@ async def strict_query(request: Request) -> None:
             errors.append(
                 _error(name, values[-1], "Give this parameter once: it takes one value", "too_long")
             )
+        elif any("\x00" in value for value in values):
+            errors.append(_error(name, values[0], "NUL characters are not allowed", "nul"))
+    return errors
+
+
+async def strict_query(request: Request) -> None:
+    """Refuse query parameters the route does not declare, repeats of single values, and NUL
+    characters in the path or the query string."""
+    if "\x00" in request.scope.get("path", ""):
+        raise _nul_error("path")
+    if request.query_params and any(
+        "\x00" in key or "\x00" in value for key, value in request.query_params.multi_items()
+    ):
+        raise _nul_error("query string")
+    route = request.scope.get("route")
+    if route is None or not getattr(route, "dependant", None) or not request.query_params:
+        return
+    errors = query_errors(request.query_params, _declared(route))
     if errors:
         raise RequestValidationError(errors)

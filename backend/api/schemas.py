@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import re
 from datetime import UTC, datetime
 from typing import Annotated, Any, Generic, TypeVar
 
 from fastapi import Path, Query
-from pydantic import BaseModel, ConfigDict, Field, PlainSerializer
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, PlainSerializer
 
 from backend.core.errors import ErrorResponse
 from backend.tables import Role
@@ -25,9 +26,22 @@ MAX_ID = 2**31 - 1
 """Largest row id (32-bit INTEGER on PostgreSQL); larger ids in requests are a 422, not a 500."""
 DbId = Annotated[int, Field(ge=1, le=MAX_ID)]
 """A row id in a request body."""
-IdPath = Annotated[int, Path(ge=1, le=MAX_ID, description="Row id.")]
+_DIGITS = re.compile(r"[0-9]{1,10}")
+
+
+def _whole_number(value: Any) -> Any:
+    # Pydantic's lax mode reads "1.0" and "1e0" as 1: then /clips/1.0 would be clip 1 to the
+    # API and something else to a cache or a log reader. Ids in URLs are digits only.
+    if isinstance(value, str) and not _DIGITS.fullmatch(value):
+        raise ValueError("must be a whole number written in digits, like 7")
+    return value
+
+
+IdPath = Annotated[
+    int, BeforeValidator(_whole_number), Path(ge=1, le=MAX_ID, description="Row id.")
+]
 """A row id in the URL path."""
-IdQuery = Annotated[int | None, Query(ge=1, le=MAX_ID)]
+IdQuery = Annotated[int | None, BeforeValidator(_whole_number), Query(ge=1, le=MAX_ID)]
 """An optional row id filter in the query string."""
 IdListQuery = Annotated[list[DbId] | None, Query(max_length=1000)]
 """An optional list of row ids in the query string (repeat the parameter)."""

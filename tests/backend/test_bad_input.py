@@ -94,6 +94,7 @@ def test_path_ids_must_be_integers(sqlite_api: Api, raw: str) -> None:
     api = sqlite_api
     api.clips(1, length=50)
     ann = api.login("ann", "contractor")
+    assert ann.get("/api/v1/sketch-queue/next").json()["clip_id"] == 1
     response = ann.post(
         f"/api/v1/clips/{raw}/sketches",
         json={"values": [0.0] * 50},

@@ -105,6 +105,9 @@ def test_db_upgrade_and_users_create(tmp_path: Path) -> None:
 
     duplicate = request3d("users", "create", "--username", "ann", "--role", "admin", env=env)
     assert duplicate.returncode == 1 and "already exists" in duplicate.stderr
+    # One validation for the CLI and the API: a trailing newline is not part of a name.
+    newline = request3d("users", "create", "--username", "nl\n", "--role", "admin", env=env)
+    assert newline.returncode == 1 and "invalid username" in newline.stderr
     bad_role = request3d("users", "create", "--username", "cy", "--role", "boss", env=env)
     assert bad_role.returncode == 1 and "contractor, operator, researcher, admin" in bad_role.stderr
 

@@ -319,6 +319,21 @@ def test_handshake_refusals_use_the_error_shape(teleop: Teleop) -> None:
     assert _refused(teleop, "contractor", f"variant={VARIANT}&mode=fast")[0] == 422
 
 
+@pytest.mark.parametrize(
+    "query",
+    [
+        f"variant={VARIANT}&mode=realtime&mode=lockstep",  # ran lockstep (issue 26)
+        f"variant={VARIANT}&variant={VARIANT}",
+        f"variant={VARIANT}&speed=fast",
+        f"variant={VARIANT}%00",
+    ],
+)
+def test_the_handshake_query_follows_the_rest_rules(teleop: Teleop, query: str) -> None:
+    """Unknown parameters and repeats of single values are refused, as on every REST route."""
+    status, error = _refused(teleop, "service", query)
+    assert (status, error["code"]) == (422, "validation_error"), error
+
+
 def test_lockstep_needs_a_service_token_with_its_scope(teleop: Teleop) -> None:
     lockstep = f"variant={VARIANT}&mode=lockstep"
     status, error = _refused(teleop, "contractor", lockstep)

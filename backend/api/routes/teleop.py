@@ -23,6 +23,7 @@ from starlette.websockets import WebSocketDisconnect
 
 from backend import welfare
 from backend.api.deps import Principal, authenticate, declares, origin_allowed
+from backend.api.request_checks import query_errors
 from backend.core.errors import ApiError, ErrorBody, ErrorResponse
 from backend.core.permissions import Permission
 from backend.tables import Demonstration
@@ -133,6 +134,19 @@ async def _check(websocket: WebSocket) -> tuple[Principal, str, str] | None:
         await _deny(websocket, refusal.status, refusal.code, refusal.message)
         return None
     params = websocket.query_params
+    # The REST routes' rule (backend.api.request_checks): an unknown parameter or a repeat is
+    # refused, not ignored (?mode=realtime&mode=lockstep used to run lockstep).
+    errors = query_errors(params, {"variant": False, "mode": False})
+    if errors:
+        first = errors[0]
+        await _deny(
+            websocket,
+            422,
+            "validation_error",
+            f"Invalid request: query.{first['loc'][1]}: {first['msg']}",
+            errors=[{**e, "loc": list(e["loc"])} for e in errors],
+        )
+        return None
     variant = params.get("variant", "")
     variants = await run_in_threadpool(_variants)
     if variant not in variants:
