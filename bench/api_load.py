@@ -51,7 +51,7 @@ from backend.core.db import make_engine, make_sessionmaker, transaction  # noqa:
 from backend.migrate import upgrade  # noqa: E402
 from backend.tables import Role, SketchAssignment  # noqa: E402
 
-SECRET = "bench-secret-key-" + "y" * 32
+SECRET = "bench-hT2q9ZkVd0xLw7NfR3mBc8YpGs5JaE1uQ6oIiK4tWzXe"
 
 
 def seed(url: str, data_dir: Path, *, contractors: int, clips: int) -> list[tuple[str, list[int]]]:

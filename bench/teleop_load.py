@@ -255,7 +255,7 @@ def main() -> None:
         settings = Settings(
             data_dir=data / "data",
             database_url=args.database_url,
-            secret_key="bench-secret-key-" + "x" * 32,
+            secret_key="bench-hT2q9ZkVd0xLw7NfR3mBc8YpGs5JaE1uQ6oIiK4tWzXe",
         )
         engine = make_engine(settings.resolved_database_url)
         tokens = []

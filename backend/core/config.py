@@ -9,7 +9,10 @@ one worker started beside the server. Setting ``REQUEST3D_DATABASE_URL`` to a
 
 from __future__ import annotations
 
+import math
 import secrets
+import zlib
+from collections import Counter
 from functools import cached_property
 from pathlib import Path
 
@@ -17,6 +20,25 @@ from pydantic import Field, SecretStr, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 PLACEHOLDER_SECRETS = frozenset({"changethis", "changeme", "secret", "password", ""})
+MIN_SECRET_BITS = 80
+"""Least estimated strength of REQUEST3D_SECRET_KEY (32 random hex characters score 95-125,
+``changeme-changeme-changeme-changeme`` 35)."""
+
+
+def secret_strength_bits(raw: str) -> float:
+    """A rough upper bound on the randomness of a key, in bits: the Shannon entropy of its
+    characters times its length, cut down to what zlib leaves of it (a repeated word such as
+    ``changeme-changeme-...`` scores high on the first and low on the second). Generated keys
+    score far above :data:`MIN_SECRET_BITS`; this catches typed and patterned ones, not
+    every weak key."""
+    n = len(raw)
+    if n == 0:
+        return 0.0
+    counts = Counter(raw)
+    shannon = -sum(c / n * math.log2(c / n) for c in counts.values()) * n
+    # zlib's header and checksum take about 8 bytes; a random string barely compresses.
+    compressed = max(len(zlib.compress(raw.encode(), 9)) - 8, 0)
+    return shannon * min(1.0, compressed / n)
 
 
 class Settings(BaseSettings):
@@ -250,11 +272,17 @@ class Settings(BaseSettings):
         if value is None:
             return None
         raw = value.get_secret_value()
+        how = "generate one with: python -c 'import secrets; print(secrets.token_urlsafe(48))'"
         if raw.lower() in PLACEHOLDER_SECRETS or len(raw) < 32:
             raise ValueError(
                 "REQUEST3D_SECRET_KEY must be a random string of at least 32 characters, "
-                "not a placeholder; generate one with: python -c 'import secrets; "
-                "print(secrets.token_urlsafe(48))'"
+                f"not a placeholder; {how}"
+            )
+        bits = secret_strength_bits(raw)
+        if bits < MIN_SECRET_BITS:
+            raise ValueError(
+                f"REQUEST3D_SECRET_KEY looks guessable (about {bits:.0f} bits: repeated "
+                f"characters or a repeated pattern; at least {MIN_SECRET_BITS} needed); {how}"
             )
         return value
 

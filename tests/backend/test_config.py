@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import secrets
 from pathlib import Path
 
 import pytest
@@ -47,7 +48,7 @@ def test_environment_prefix(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> 
 
 def test_postgres_url_switches_to_scaled_mode(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.setenv("REQUEST3D_DATABASE_URL", "postgresql+psycopg://u@db:5432/request3d")
-    monkeypatch.setenv("REQUEST3D_SECRET_KEY", "k" * 40)
+    monkeypatch.setenv("REQUEST3D_SECRET_KEY", secrets.token_urlsafe(32))
     settings = Settings()
     assert not settings.is_embedded
     assert not settings.run_embedded_worker
@@ -62,6 +63,38 @@ def test_scaled_mode_requires_a_real_secret(monkeypatch: pytest.MonkeyPatch) -> 
     monkeypatch.setenv("REQUEST3D_SECRET_KEY", "changethis")
     with pytest.raises(ValidationError, match="not a placeholder"):
         Settings()
+
+
+@pytest.mark.parametrize(
+    "key",
+    [
+        "a" * 32,  # issue 26: 32 identical characters passed
+        "changeme-changeme-changeme-changeme",  # issue 26: passed
+        "test-secret-key-" + "x" * 32,
+        "0123456789abcdef" * 3,
+        "password" * 8,
+    ],
+)
+def test_low_entropy_secret_keys_are_refused(monkeypatch: pytest.MonkeyPatch, key: str) -> None:
+    monkeypatch.setenv("REQUEST3D_DATABASE_URL", "postgresql+psycopg://u@db:5432/request3d")
+    monkeypatch.setenv("REQUEST3D_SECRET_KEY", key)
+    with pytest.raises(ValidationError, match="secrets.token_urlsafe"):
+        Settings()
+
+
+@pytest.mark.parametrize(
+    "key",
+    [
+        secrets.token_urlsafe(24),
+        secrets.token_urlsafe(48),
+        secrets.token_hex(16),
+        secrets.token_hex(32),
+    ],
+)
+def test_generated_secret_keys_pass(monkeypatch: pytest.MonkeyPatch, key: str) -> None:
+    monkeypatch.setenv("REQUEST3D_DATABASE_URL", "postgresql+psycopg://u@db:5432/request3d")
+    monkeypatch.setenv("REQUEST3D_SECRET_KEY", key)
+    assert Settings().secret_key.get_secret_value() == key
 
 
 def test_embedded_secret_is_generated_once(tmp_path: Path) -> None:

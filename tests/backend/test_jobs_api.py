@@ -11,6 +11,7 @@ import httpx
 import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import func, select
+from support import SECRET_KEY
 from support.server import start_server, stop_server
 
 from backend.accounts import create_token, create_user
@@ -57,7 +58,7 @@ def api(database_url: str, tmp_path: Path) -> Iterator[Api]:
     settings = Settings(
         data_dir=tmp_path / "data",
         database_url=database_url,
-        secret_key="test-secret-key-" + "x" * 32,
+        secret_key=SECRET_KEY,
         extra_job_kinds=["jobkinds_testing"],
     )
     app = create_app(settings)

@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import select
+from support import SECRET_KEY
 
 import sim
 from backend import crud
@@ -33,7 +34,7 @@ from backend.migrate import upgrade
 from backend.tables import Clip, Evaluation, Job, JobMetric, JobStatus, Role, TrainedModel, User
 
 pytestmark = pytest.mark.slow
-SECRET = "test-secret-key-" + "x" * 32
+SECRET = SECRET_KEY
 DEMO_STEPS = 40
 
 

@@ -20,6 +20,7 @@ import httpx
 import numpy as np
 import pytest
 from sqlalchemy import select
+from support import SECRET_KEY
 from support.server import start_server, stop_server
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import ClientConnection, connect
@@ -108,7 +109,7 @@ def _serve(data_dir: Path, database_url: str | None = None) -> Iterator[Teleop]:
         settings = Settings(
             data_dir=data_dir,
             database_url=database_url,
-            secret_key="test-secret-key-" + "x" * 32,
+            secret_key=SECRET_KEY,
         )
         engine = make_engine(settings.resolved_database_url)
         tokens = {}

@@ -20,6 +20,7 @@ from pathlib import Path
 import pytest
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
+from support import SECRET_KEY
 
 from backend.core.db import make_engine, make_sessionmaker, transaction
 from backend.jobs import queue
@@ -54,7 +55,7 @@ def workers(database_url: str, tmp_path: Path) -> Iterator[Callable[..., subproc
             "REQUEST3D_DATABASE_URL": database_url,
             "REQUEST3D_DATA_DIR": str(tmp_path / "data"),
             "REQUEST3D_JOBS_DIR": str(tmp_path / "data" / "jobs"),
-            "REQUEST3D_SECRET_KEY": "test-secret-key-" + "x" * 32,
+            "REQUEST3D_SECRET_KEY": SECRET_KEY,
             "REQUEST3D_EXTRA_JOB_KINDS": '["jobkinds_testing"]',
             "REQUEST3D_JOB_LEASE_SECONDS": str(LEASE_S),
             "REQUEST3D_JOB_HEARTBEAT_SECONDS": "0.2",

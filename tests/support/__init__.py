@@ -12,3 +12,6 @@ conftest`` finds depends on which folders a run collects).
 
 PASSWORD = "correct horse battery staple"
 """The password of every account the tests and benchmarks make."""
+
+SECRET_KEY = "test-81FTBjhMFtIa6biJoAcPgHgWXJE0DPQ3ctPw6sR3WbeCr0XT"
+"""REQUEST3D_SECRET_KEY of every test server (random enough for the key check: issue 26)."""

@@ -17,9 +17,9 @@ from backend.core.config import Settings
 from backend.core.db import make_engine, transaction
 from backend.main import create_app
 from backend.tables import Base, Role, User
-from support import PASSWORD
+from support import PASSWORD, SECRET_KEY
 
-TEST_SECRET = "test-secret-key-" + "x" * 32
+TEST_SECRET = SECRET_KEY
 
 
 def make_settings(data_dir: Path, database_url: str, **overrides: Any) -> Settings:

@@ -12,6 +12,8 @@ from pathlib import Path
 
 import httpx
 
+from support import SECRET_KEY
+
 REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
@@ -67,7 +69,7 @@ def start_server(
     if database_url:
         env["REQUEST3D_DATABASE_URL"] = database_url
         if not database_url.startswith("sqlite"):
-            env.setdefault("REQUEST3D_SECRET_KEY", "test-secret-key-" + "x" * 32)
+            env.setdefault("REQUEST3D_SECRET_KEY", SECRET_KEY)
     env.update(extra_env or {})
     data_dir.mkdir(parents=True, exist_ok=True)
     log_path = data_dir / "server.log"
