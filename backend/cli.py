@@ -199,6 +199,21 @@ def _check_port_free(host: str, port: int) -> None:
 
 
 @app.command()
+def _check_store_or_fail(settings: Settings) -> None:
+    """Refuse to start on a database that belongs to another artifact store."""
+    from backend.artifacts import ArtifactStore
+    from backend.core.db import make_engine, make_sessionmaker
+    from backend.deployment import StoreMismatch, check_store
+
+    engine = make_engine(settings.resolved_database_url)
+    try:
+        check_store(make_sessionmaker(engine), ArtifactStore.from_settings(settings))
+    except StoreMismatch as exc:
+        _fail(str(exc))
+    finally:
+        engine.dispose()
+
+
 def serve(
     host: Annotated[str | None, typer.Option(help="Interface to listen on.")] = None,
     port: Annotated[int | None, typer.Option(help="TCP port to listen on.")] = None,
@@ -236,6 +251,7 @@ def serve(
     from backend.bootstrap import first_run
 
     first_run(settings)
+    _check_store_or_fail(settings)
 
     worker_process: subprocess.Popen[bytes] | None = None
     if run_worker:

@@ -22,6 +22,7 @@ from backend.core.config import Settings, get_settings
 from backend.core.db import WalCheckpointer, is_sqlite, make_engine, make_sessionmaker
 from backend.core.errors import error_response, install_error_handlers
 from backend.core.security import LoginRateLimiter
+from backend.deployment import check_store
 from backend.group_commit import SketchGroupCommit
 from backend.jobs.code_stamp import CodeWatch, package_roots
 
@@ -149,6 +150,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.sessionmaker = make_sessionmaker(app.state.engine)
     app.state.templates = Jinja2Templates(directory=FRONTEND_DIR / "templates")
     app.state.artifacts = ArtifactStore.from_settings(settings)
+    # Refuses a database that belongs to another artifact store (StoreMismatch, issue 26).
+    check_store(app.state.sessionmaker, app.state.artifacts)
     app.state.signing_key = settings.signing_key()
     app.state.principals = PrincipalCache(settings.auth_cache_seconds)
     app.state.sketch_writer = SketchGroupCommit(app.state.sessionmaker)

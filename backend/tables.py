@@ -374,6 +374,17 @@ class SketchAssignment(Base):
     released_at: Mapped[datetime | None] = mapped_column()  # expired, replaced by the next
 
 
+class DeploymentFact(Base):
+    """A fact about the deployment this database belongs to (``backend.deployment``): the id
+    and path of its artifact store."""
+
+    __tablename__ = "deployment_facts"
+
+    key: Mapped[str] = mapped_column(String(64), primary_key=True)
+    value: Mapped[str] = mapped_column(String(1000))
+    created_at: Mapped[datetime] = mapped_column(default=utcnow)
+
+
 class Sketch(Base):
     """A reward sketch: one value in [-1, 1] per clip frame. Immutable."""
 

@@ -26,8 +26,10 @@ import threading
 
 from sqlalchemy.exc import SQLAlchemyError
 
+from backend.artifacts import ArtifactStore
 from backend.core.config import Settings
 from backend.core.db import make_engine, make_sessionmaker, transaction
+from backend.deployment import check_store
 from backend.jobs import queue
 from backend.jobs.code_stamp import CodeWatch, package_roots
 from backend.jobs.kinds import load_kinds
@@ -93,6 +95,9 @@ def run_worker(
     kinds = sorted(kinds) if kinds else sorted(registry)
     engine = make_engine(settings.resolved_database_url)
     sessions = make_sessionmaker(engine)
+    # A worker with another artifact folder than the servers' would train on blobs it cannot
+    # find: refused at start-up, like a mismatched server (backend.deployment).
+    check_store(sessions, ArtifactStore.from_settings(settings))
     worker_id = make_worker_id()
     code_changed = CodeWatch(package_roots(settings.extra_job_kinds)).changed
     outcomes: list[Outcome] = []

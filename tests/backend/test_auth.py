@@ -216,8 +216,9 @@ def test_login_attempts_are_counted_across_server_processes(
 ) -> None:
     # Two apps on one database stand for two server processes of a scaled deployment (or
     # one server before and after a restart): failures at one count at the other.
-    first = build_api(tmp_path / "a", sqlite_url, login_failures_per_user=3)
-    second = build_api(tmp_path / "b", sqlite_url, login_failures_per_user=3)
+    store = tmp_path / "artifacts"  # one deployment: one artifact store
+    first = build_api(tmp_path / "a", sqlite_url, login_failures_per_user=3, artifacts_dir=store)
+    second = build_api(tmp_path / "b", sqlite_url, login_failures_per_user=3, artifacts_dir=store)
     first.user("ann", "contractor")
     bad = {"username": "ann", "password": "x" * 12}
     assert first.client().post("/api/v1/auth/login", json=bad).status_code == 401

@@ -98,7 +98,12 @@ def _token_queries(app, client: TestClient) -> int:  # noqa: ANN001
 
 def test_a_recently_checked_token_is_not_looked_up_again(tmp_path: Path, database_url: str) -> None:
     for ttl, lookups in ((1.0, 0), (0.0, 1)):
-        api = build_api(tmp_path / str(ttl), database_url, auth_cache_seconds=ttl)
+        api = build_api(
+            tmp_path / str(ttl),
+            database_url,
+            auth_cache_seconds=ttl,
+            artifacts_dir=tmp_path / "artifacts",  # one database, one artifact store
+        )
         api.user(f"rita{ttl:.0f}", "researcher")
         client = api.bearer(f"rita{ttl:.0f}", ["read"])
         assert _token_queries(api.app, client) == 1  # first sight: checked in the database
