@@ -198,7 +198,6 @@ def _check_port_free(host: str, port: int) -> None:
             _fail(f"cannot listen on {host!r} port {port}: {exc}")
 
 
-@app.command()
 def _check_store_or_fail(settings: Settings) -> None:
     """Refuse to start on a database that belongs to another artifact store."""
     from backend.artifacts import ArtifactStore
@@ -214,6 +213,7 @@ def _check_store_or_fail(settings: Settings) -> None:
         engine.dispose()
 
 
+@app.command()
 def serve(
     host: Annotated[str | None, typer.Option(help="Interface to listen on.")] = None,
     port: Annotated[int | None, typer.Option(help="TCP port to listen on.")] = None,
