@@ -20,6 +20,7 @@ import httpx
 import numpy as np
 import pytest
 from sqlalchemy import select
+from support import SECRET_KEY
 from support.server import start_server, stop_server
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import ClientConnection, connect
@@ -108,7 +109,7 @@ def _serve(data_dir: Path, database_url: str | None = None) -> Iterator[Teleop]:
         settings = Settings(
             data_dir=data_dir,
             database_url=database_url,
-            secret_key="test-secret-key-" + "x" * 32,
+            secret_key=SECRET_KEY,
         )
         engine = make_engine(settings.resolved_database_url)
         tokens = {}
@@ -320,6 +321,21 @@ def test_handshake_refusals_use_the_error_shape(teleop: Teleop) -> None:
     assert _refused(teleop, "contractor", f"variant={VARIANT}&mode=fast")[0] == 422
     status, error = _refused(teleop, "contractor", f"variant={VARIANT}&on_fall=stop")
     assert (status, error["code"]) == (422, "validation_error") and "on_fall" in error["message"]
+
+
+@pytest.mark.parametrize(
+    "query",
+    [
+        f"variant={VARIANT}&mode=realtime&mode=lockstep",  # ran lockstep (issue 26)
+        f"variant={VARIANT}&variant={VARIANT}",
+        f"variant={VARIANT}&speed=fast",
+        f"variant={VARIANT}%00",
+    ],
+)
+def test_the_handshake_query_follows_the_rest_rules(teleop: Teleop, query: str) -> None:
+    """Unknown parameters and repeats of single values are refused, as on every REST route."""
+    status, error = _refused(teleop, "service", query)
+    assert (status, error["code"]) == (422, "validation_error"), error
 
 
 def test_lockstep_needs_a_service_token_with_its_scope(teleop: Teleop) -> None:
