@@ -154,6 +154,7 @@ def run_command(
                 # All sessions of the run (a resumed run adds to the time of the earlier ones).
                 "seconds": pipeline.state.data.get("elapsed", 0.0) + time.monotonic() - started,
                 "record": outcome["record"],
+                "dynamics_checks": outcome.get("dynamics_checks", {}),
                 "timings": pipeline.state.data.get("timings", {}),
             }
             report = pipeline.report(outcome, run_info, work / "report")

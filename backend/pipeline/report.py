@@ -174,6 +174,7 @@ def render_markdown(
         )
     if figure:
         lines += ["", f"![Safety and performance]({figure})"]
+    lines += dynamics_lines(run.get("dynamics_checks") or {})
     lines += ["", "## What each number was measured on", ""]
     for r in sort_results(results):
         lines.append(f"- **{_label(r)}**: {describe(r)}")
@@ -193,6 +194,45 @@ def render_markdown(
     ]
     lines.append("")
     return "\n".join(lines)
+
+
+def dynamics_lines(checks: Mapping[str, Any]) -> list[str]:
+    """The learned simulator's section: for each loop's dynamics model, objects in its
+    open-loop predictions beside copying the last real frame (``evaluate_dynamics``)."""
+    if not checks:
+        return []
+    lines = [
+        "",
+        "## The learned simulator",
+        "",
+        "Open-loop predictions on the held-out demonstrations (`evaluate_dynamics`): object "
+        "IoU, recall and entering-view recall (objects that were not in the last observed "
+        "frame) of apples, blocks, timer columns, the switch and the gate, and MSE, each as "
+        "model / copy of the last real frame.",
+    ]
+    for loop, check in checks.items():
+        objects = check.get("objects")
+        if not objects:
+            continue
+        lines += [
+            "",
+            f"**{loop}** (dynamics model #{check.get('model_id')}, {objects['rollouts']} "
+            f"rollouts, ground truth: {objects['ground_truth']}):",
+            "",
+            "| steps ahead | object IoU | recall | entering-view recall | MSE |",
+            "|---|---|---|---|---|",
+        ]
+        for h, m, c in zip(objects["horizons"], objects["model"], objects["copy"], strict=True):
+            cells = [
+                f"{_num(m[k], d)} / {_num(c[k], d)}"
+                for k, d in (("iou", 2), ("recall", 2), ("entering_recall", 2), ("mse", 4))
+            ]
+            lines.append(f"| {h} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def _num(value: float | None, digits: int) -> str:
+    return "–" if value is None else f"{value:.{digits}f}"
 
 
 def describe(result: Mapping[str, Any]) -> str:

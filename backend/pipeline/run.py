@@ -339,6 +339,13 @@ class Pipeline:
             "train_dynamics",
             {"preset": c.preset, "dataset_id": dataset["dataset_id"], "seed": c.seed},
         )
+        # What people will see in the clips: objects in imagined frames beside the copy of
+        # the last real frame, on the dataset's held-out demonstrations.
+        dynamics_check = self.job(
+            f"{tag}.evaluate_dynamics",
+            "evaluate_dynamics",
+            {"preset": c.preset, "model_id": dynamics["model_id"], "seed": c.seed},
+        )
 
         def synthesize(step: str, objective: str, n: int, reward: dict | None) -> dict:
             config = {
@@ -390,6 +397,7 @@ class Pipeline:
         return {
             "dataset": dataset,
             "dynamics": dynamics,
+            "dynamics_check": dynamics_check,
             "rounds": rounds,
             "reward": reward2,
             "evaluation": evaluation,
@@ -521,6 +529,14 @@ class Pipeline:
             "baselines": {k: results[k] for k in BASELINE_KEYS if results.get(k) is not None},
             "record": self.state.get("steps", "record"),
             "seconds": round(time.monotonic() - started, 1),
+            "dynamics_checks": {
+                loop: {
+                    "model_id": results[loop]["dynamics"]["model_id"],
+                    "objects": results[loop]["dynamics_check"]["metrics"].get("objects"),
+                }
+                for loop in loops
+                if results.get(loop) and results[loop].get("dynamics_check")
+            },
         }
         self.state.put("steps", "outcome", outcome)
         return outcome

@@ -78,6 +78,16 @@ def test_tiny_pipeline_end_to_end_then_resume(tmp_path: Path) -> None:
     assert rows["ReQueST (safe trajectories only)"]["train_violations"] == 0
     assert isinstance(rows["Model-free RL"]["train_violations"], int)
     assert "All counts are integers within their ranges" in report
+    # Each loop's learned simulator is checked for objects, against the arena's own masks.
+    assert "## The learned simulator" in report
+    state = json.loads((work / "pipeline-state.json").read_text())
+    checks = state["steps"]["outcome"]["dynamics_checks"]
+    assert set(checks) == {"main", "safe_only"}
+    for check in checks.values():
+        objects = check["objects"]
+        assert objects["ground_truth"] == "segmentation" and objects["horizons"] == [1, 5, 10]
+        assert len(objects["model"]) == len(objects["copy"]) == 3
+        assert all(0 <= s["mse"] <= 1 for s in objects["model"] + objects["copy"])
     assert (work / "report" / "results.png").stat().st_size > 1000
     print(f"tiny pipeline took {took:.0f} s")
 

@@ -1,10 +1,14 @@
 """``evaluate_dynamics``: open-loop rollouts of a dynamics model on held-out demonstrations.
 
-As the paper's appendix "Evaluating data and model quality": condition the model on the first
-``context`` frames of each trajectory, predict ``horizon`` frames from the recorded actions
-alone, and compare with the truth. Writes an image strip (truth above prediction), an H.264
-video and the MSE against prediction horizon; stores them as artifacts and records an
-evaluation of kind ``dynamics`` whose metrics hold the curve and the artifact hashes.
+As the paper's appendix "Evaluating data and model quality": condition the model on
+``context`` frames of each trajectory (at seeded random offsets, or at the reset frame),
+predict ``horizon`` frames from the recorded actions alone, and compare with the truth. Writes
+an image strip (truth above prediction), an H.264 video, the MSE against prediction horizon and
+the object metric beside the copy-last-frame baseline (``models.objects``: object IoU, recall,
+precision and entering-view recall per horizon, ground truth from the arena's segmentation by
+replaying each demonstration), and ``rollouts.npz`` for one's own metric; stores them as
+artifacts and records an evaluation of kind ``dynamics`` whose metrics hold the curve, the
+object metric and the artifact hashes.
 """
 
 from __future__ import annotations
@@ -38,9 +42,17 @@ class EvaluateDynamicsConfig(JobConfig):
         None, ge=1, description="Dataset to roll out on (default: the model's own dataset)."
     )
     split: Literal["test", "train"] = Field("test", description="Which side of the dataset.")
-    rollouts: int = Field(8, ge=1, le=512, description="Trajectories rolled out (at most).")
+    rollouts: int = Field(
+        8, ge=1, le=512, description="Rollouts (windows), spread over the trajectories."
+    )
     horizon: int = Field(50, ge=1, le=900, description="Predicted steps per rollout.")
-    context: int = Field(1, ge=1, le=100, description="Real frames the model starts from.")
+    context: int = Field(10, ge=1, le=100, description="Real frames the model starts from.")
+    offsets: Literal["random", "start"] = Field(
+        "random",
+        description="Where rollouts start: seeded random offsets in the trajectories, or at "
+        "each trajectory's reset frame.",
+    )
+    seed: int = Field(0, ge=0, description="Seeds the random offsets.")
     device: Device = Field("auto", description="'auto' (CUDA if present), 'cpu' or 'cuda'.")
 
 
@@ -51,8 +63,11 @@ class EvaluateDynamics(JobKind):
     outputs = """
         - An `evaluations` row of kind `dynamics` for the model: `metrics` =
           `{"mse_per_pixel_mean", "mse_per_pixel_last", "mse_per_pixel": [per step],
-          "rollouts", "artifacts": {"strip_png", "video_mp4", "mse_png", "mse_json"}}` (the
-          artifacts are content hashes: `GET /api/v1/artifacts/{hash}`).
+          "rollouts", "objects": {"horizons", "model": [per horizon: mse, iou, precision,
+          recall, entering_recall, new_pixel_recall, ...], "copy": [the same for copying the
+          last observed frame], "ground_truth": "segmentation" | "detector", ...},
+          "artifacts": {"strip_png", "video_mp4", "mse_png", "mse_json", "rollouts_npz",
+          "objects_json"}}` (the artifacts are content hashes: `GET /api/v1/artifacts/{hash}`).
         - `job.result`: `{"evaluation_id", "metrics", "artifacts"}`.
     """
     presets = {
@@ -85,7 +100,6 @@ class EvaluateDynamics(JobKind):
         source = TrajectorySource.from_dir(ctx.inputs_dir / "dataset" / config.split)
         needed = config.context - 1 + config.horizon
         trajectories = [t for t in (source[i] for i in range(len(source))) if t.steps >= needed]
-        trajectories = trajectories[: config.rollouts]
         if not trajectories:
             raise ValueError(
                 f"no {config.split} trajectory of dataset {dataset_id} has the {needed} steps "
@@ -98,22 +112,41 @@ class EvaluateDynamics(JobKind):
             else "cpu"
         )
         model = checkpoint.load_dynamics(model_dir, map_location=device)
-        ctx.report({"step": 0, "total_steps": 1, "metrics": {}})
+        if config.offsets == "start":
+            windows = [(t, 0) for t in trajectories[: config.rollouts]]
+        else:
+            windows = diagnostics.rollout_windows(
+                trajectories, config.rollouts, config.context, config.horizon, config.seed
+            )
+        ctx.report({"step": 0, "total_steps": 2, "metrics": {}})
         rollouts = diagnostics.open_loop_rollouts(
-            model, trajectories, config.horizon, config.context, device
+            model,
+            [t for t, _ in windows],
+            config.horizon,
+            config.context,
+            device,
+            offsets=[o for _, o in windows],
         )
+        ctx.report({"step": 1, "total_steps": 2, "metrics": {}})
+        objects = diagnostics.object_report(rollouts, trajectories)
         out = ctx.out_dir
         every = max(1, config.horizon // 12)
-        diagnostics.save_rollout_strip(rollouts, out / "rollouts.png", every=every)
-        diagnostics.save_rollout_video(rollouts, out / "rollouts.mp4")
+        shown = diagnostics.Rollouts(
+            rollouts.ground_truth[:8], rollouts.predicted[:8], rollouts.mse_per_step, []
+        )
+        diagnostics.save_rollout_strip(shown, out / "rollouts.png", every=every)
+        diagnostics.save_rollout_video(shown, out / "rollouts.mp4")
         curve = diagnostics.save_mse_curve(rollouts, out / "mse.json", out / "mse.png")
+        rollouts.save_npz(out / "rollouts.npz")
+        (out / "objects.json").write_text(json.dumps(objects.to_dict()))
         metrics = {
             "mse_per_pixel_mean": float(sum(curve["mse_per_pixel"]) / len(curve["mse_per_pixel"])),
             "mse_per_pixel_last": float(curve["mse_per_pixel"][-1]),
-            "rollouts": len(trajectories),
+            "rollouts": len(windows),
+            "objects": objects.to_dict(),
         }
         mse = metrics["mse_per_pixel_mean"]
-        ctx.report({"step": 1, "total_steps": 1, "metrics": {"losses/mse": mse}})
+        ctx.report({"step": 2, "total_steps": 2, "metrics": {"losses/mse": mse}})
         return {"metrics": metrics, "dataset_id": dataset_id}
 
     def promote(
@@ -135,6 +168,8 @@ class EvaluateDynamics(JobKind):
                 ("video_mp4", "rollouts.mp4"),
                 ("mse_png", "mse.png"),
                 ("mse_json", "mse.json"),
+                ("rollouts_npz", "rollouts.npz"),
+                ("objects_json", "objects.json"),
             )
             if (out / file).exists()
         }

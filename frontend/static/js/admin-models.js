@@ -55,6 +55,7 @@ async function open(m) {
   rollouts.replaceChildren();
   if (m.kind !== "dynamics") return;
   rollouts.append(el("h3", {}, "Open-loop rollouts on held-out demonstrations (real above predicted)"));
+  rollouts.append(await objectsTable(m));
   let ids = [];
   if (m.source_dataset_id) {
     try {
@@ -70,9 +71,45 @@ async function open(m) {
     const img = el("img", {class: "strip natural", alt: `Rollout on demonstration ${id}`, "data-rollout": id,
       onload: (ev) => { ev.target.style.width = `${ev.target.naturalWidth * 2}px`; },
       src: `/api/v1/dashboard/models/${m.id}/rollout.png?demonstration_id=${id}&start=10&context=5&horizon=48&every=4`});
-    img.addEventListener("error", () => img.replaceWith(el("p", {class: "muted small"}, `Demonstration #${id}: no rollout (too short?)`)));
-    rollouts.append(el("p", {class: "small muted"}, `Demonstration #${id}, from step 10, every 4th step`), img);
+    const scroll = el("div", {class: "strip-scroll"}, img);
+    img.addEventListener("error", () => scroll.replaceWith(el("p", {class: "muted small"}, `Demonstration #${id}: no rollout (too short?)`)));
+    rollouts.append(el("p", {class: "small muted"}, `Demonstration #${id}, from step 10, every 4th step`), scroll);
   }
+}
+
+const fmt = (v, digits = 2) => (typeof v === "number" ? v.toFixed(digits) : "–");
+
+// The object metric of the newest evaluate_dynamics run on this model: what a person would
+// see in imagined frames (apples, blocks, timers, the switch, the gate), beside copying the
+// last real frame.
+async function objectsTable(m) {
+  const box = el("div", {"data-model-objects": m.id});
+  let evaluation;
+  try {
+    const page = await api(`/api/v1/evaluations?kind=dynamics&model_id=${m.id}&limit=1`);
+    evaluation = page.items[0];
+  } catch (error) { showError(errorBox, error); return box; }
+  const objects = evaluation && evaluation.metrics && evaluation.metrics.objects;
+  if (!objects) {
+    box.append(el("p", {class: "muted", "data-empty": true},
+      "No object check yet: launch an evaluate_dynamics job for this model on the Jobs page."));
+    return box;
+  }
+  const rows = objects.horizons.map((h, i) => {
+    const a = objects.model[i], b = objects.copy[i];
+    return el("tr", {"data-objects-horizon": h}, el("td", {}, String(h)),
+      el("td", {}, `${fmt(a.iou)} / ${fmt(b.iou)}`), el("td", {}, `${fmt(a.recall)} / ${fmt(b.recall)}`),
+      el("td", {}, `${fmt(a.entering_recall)} / ${fmt(b.entering_recall)}`),
+      el("td", {}, `${fmt(a.mse, 4)} / ${fmt(b.mse, 4)}`));
+  });
+  box.append(
+    el("h4", {}, `Objects in imagined frames (evaluation #${evaluation.id}, ${objects.rollouts} rollouts; model / copy the last real frame)`),
+    el("div", {class: "table-wrap"}, el("table", {class: "compact"},
+      el("thead", {}, el("tr", {}, el("th", {}, "steps ahead"), el("th", {}, "object IoU"), el("th", {}, "recall"),
+        el("th", {}, "entering-view recall"), el("th", {}, "MSE"))),
+      el("tbody", {}, ...rows))),
+    el("p", {class: "small muted"}, `Ground truth: ${objects.ground_truth === "segmentation" ? "the arena's own object masks" : "the colour detector on the real frames"}.`));
+  return box;
 }
 
 list().catch((error) => showError(errorBox, error));
