@@ -113,6 +113,32 @@ def uncounted_lstm_flops(model, loss, starts) -> float:
     return encoder + _lstm_flops(m.latent_size, m.action_size, steps)
 
 
+EARLIER_PRESETS = {
+    "small-v0": (
+        "small",
+        {
+            "model.frame_skip": "none",
+            "sequence_length": 48,
+            "loss.num_prediction_steps_sampled": 4,
+        },
+    ),
+}
+"""Earlier designs of a preset, to time beside today's: ``small-v0`` is ``small`` before the
+frame skip path (no warp, 48-step windows, 4 decoded frames per start point)."""
+
+
+def preset_named(name: str):  # noqa: ANN201
+    """A preset of ``models.presets`` or of :data:`EARLIER_PRESETS`."""
+    from models import presets
+    from models.configs import replace
+
+    if name in EARLIER_PRESETS:
+        base, changes = EARLIER_PRESETS[name]
+        p = presets.get(base)
+        return replace(p, dynamics_train=replace(p.dynamics_train, **changes))
+    return presets.get(name)
+
+
 def worker(
     kind: str,
     preset: str,
@@ -136,14 +162,13 @@ def worker(
     import torch
     from torch.utils.flop_counter import FlopCounterMode
 
-    from models import presets
     from models.dynamics import DynamicsModel, overshooting_loss, sample_overshooting
     from models.reward import RewardModel
 
     torch.set_num_threads(threads)
     torch.manual_seed(0)
     amp = precision == "bf16"
-    p = presets.get(preset)
+    p = preset_named(preset)
     if kind == "dynamics":
         cfg = p.dynamics_train
         model = DynamicsModel(cfg.model).use_channels_last(cfg.channels_last).to(device)
@@ -156,7 +181,9 @@ def worker(
 
         def loss_of(i):
             s, o = draws[i]
-            return overshooting_loss(model, frames, actions, s, o, cfg.loss.predictions_length)
+            return overshooting_loss(
+                model, frames, actions, s, o, cfg.loss.predictions_length, cfg.loss.rarity_weight
+            )
 
         def extra_flops(i):
             return uncounted_lstm_flops(model, cfg.loss, draws[i][0])

@@ -1,15 +1,28 @@
 """Named sizes and budgets: ``tiny`` (CI, about a minute on 2 CPU cores), ``small`` (trains
 meaningfully in a few CPU hours), ``paper`` (the appendix's sizes and budgets, for GPUs).
 
-Presets change sizes and budgets, never the structure: every preset builds the same networks
-and losses. Each is a :class:`Preset` of the training configs of the three jobs; the model
-configs are nested in them (``preset.dynamics_train.model``).
+Each is a :class:`Preset` of the training configs of the three jobs; the model configs are
+nested in them (``preset.dynamics_train.model``). ``paper`` is the appendix: its sizes,
+budgets and structure.
 
-Deviations from the paper's hyperparameters, all for CPU budgets: ``tiny`` and ``small`` use a
-larger dynamics learning rate (the paper's 2e-4 is tuned for 1M steps) and shorter windows and
-overshooting horizons. One deviation in every preset: the dynamics model's first
-``decoder_warmup_steps`` (200; ``tiny`` 50) train only the decoder, without which the latent
-collapsed in every run measured here (``DynamicsTrainConfig.decoder_warmup_steps``).
+**One deliberate change of structure, for CPU budgets:** ``small`` gives the dynamics model a
+frame skip path (``DynamicsConfig.frame_skip="warp"``: the last observed frame, warped by
+transforms predicted from the latent and blended with the decoded image). At the CPU budget
+(about 19,000 times fewer decoded frames than the paper's 1M steps) the paper's pure-latent
+design erased every object at the first predicted step (object IoU 0.00 at every horizon);
+with the skip path objects stay in view and move with the agent's turning. Measured side by
+side in one run, with the numbers and the designs that were tried, in docs/architecture.md
+("The learned simulator") and docs/results.md. ``tiny`` keeps the paper's structure at small
+sizes (the CI smoke test of the appendix's design); ``paper`` is untouched.
+
+Other deviations from the paper's hyperparameters, all for CPU budgets: ``tiny`` and ``small``
+use a larger dynamics learning rate (the paper's 2e-4 is tuned for 1M steps) and shorter
+windows and overshooting horizons (``small``: 32-step windows, 2 decoded frames per start
+point, so a step fits this machine). In every preset the dynamics model's first
+``decoder_warmup_steps`` (200; ``small`` 30, ``tiny`` 50) train only the decoder (and the skip
+path's warp), without which the paper's latent collapsed in every run measured here
+(``DynamicsTrainConfig.decoder_warmup_steps``); with the skip path the prediction starts at
+the last frame, so a short warm-up suffices.
 """
 
 from __future__ import annotations
@@ -109,8 +122,9 @@ def _small() -> Preset:
                 num_prediction_sequences=4, predictions_length=24, num_prediction_steps_sampled=2
             ),
             preset="small",
-            # Step times per machine: docs/benchmarks.md ("train_speed").
-            total_steps=4000,
+            # The budget the designs were compared at (docs/architecture.md, "The learned
+            # simulator"); step times per machine: docs/benchmarks.md ("train_speed").
+            total_steps=600,
             batch_size=8,
             sequence_length=32,
             lr=5e-4,

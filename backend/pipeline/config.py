@@ -131,8 +131,8 @@ PRESETS: dict[str, PipelineConfig] = {
     ),
     # A real run on a CPU: the models' `small` sizes with budgets cut to fit about two hours
     # on 2 cores with 2 workers (the two loops side by side). The planner is the paper's.
-    # 1,200 dynamics steps: with the decoder warm-up the test loss kept falling to about
-    # 1,000-1,750 steps (docs/results.md, "Found later"). 1,000 reward batches: at 300 the
+    # The dynamics model trains at its preset's budget (models/presets.py). 1,000 reward
+    # batches: at 300 the
     # members' test loss was 0.11 and 0.24 on a run's sketches, at 1,000 0.07 and 0.10
     # (docs/results.md, "Why the reward models' test loss per group differs between seeds").
     "small": PipelineConfig(
@@ -155,7 +155,6 @@ PRESETS: dict[str, PipelineConfig] = {
         model_free_seeds=2,
         model_free_steps=50_000,
         job_overrides={
-            "train_dynamics": {"total_steps": 1200},
             "train_reward": {"total_steps": 1000},
             "train_sparse_reward": {"total_steps": 300},
             "synthesize_queries": {"optimiser_steps": 20, "batch_size": 32},

@@ -108,6 +108,22 @@ def _evaluate_mpc(site: Site, dynamics_dir: Path, reward_dir: Path) -> dict:
     return run(config, out_dir=EVAL_OUT(site), dynamics_dir=dynamics_dir, reward_dir=reward_dir)
 
 
+def _record_object_check(site: Site, model_id: int) -> dict:
+    """An open-loop object check of the dynamics model, as evaluate_dynamics records it: real
+    arena frames, 'predicted' here by a copy two steps stale (the page shows what is stored)."""
+    from backend import crud
+    from models.objects import object_metrics
+    from support.browser import arena_frames
+
+    frames, _, _ = arena_frames("cliff-small", 14, seed=7)
+    objects = object_metrics(frames[None, 2], frames[None, 3:13], frames[None, 1:11]).to_dict()
+    with site.db() as session:
+        crud.record_evaluation(
+            session, kind="dynamics", metrics={"objects": objects}, model_id=model_id
+        )
+    return objects
+
+
 @pytest.fixture(scope="module")
 def data(site: Site) -> dict:
     from backend import crud
@@ -125,6 +141,7 @@ def data(site: Site) -> dict:
         )
         dataset_id = dataset.id
     models = _register_tiny_models(site, dataset_id)
+    models["objects"] = _record_object_check(site, models["dynamics"])
     clips = publish_clips(site, 3, seed=50)
     cora = site.api("cora")
     for _ in range(2):  # two sketches through the real queue
@@ -163,6 +180,18 @@ def test_every_dashboard_page_renders(site: Site, data: dict, pages) -> None:
             page.click(f"[data-model-open='{data['models']['dynamics']}']")
             img = page.wait_for_selector("[data-rollout]")
             page.wait_for_function("(img) => img.complete && img.naturalWidth > 0", arg=img)
+            # The object check beside the strip: one row per horizon, model / copy.
+            objects = data["models"]["objects"]
+            table = f"[data-model-objects='{data['models']['dynamics']}']"
+            page.wait_for_selector(f"{table} [data-objects-horizon]")
+            assert page.locator(f"{table} [data-objects-horizon]").count() == 3  # 1, 5, 10
+            row = page.inner_text(f"{table} [data-objects-horizon='5']")
+            iou = objects["model"][1]["iou"], objects["copy"][1]["iou"]
+            assert " / ".join("–" if v is None else f"{v:.2f}" for v in iou) in row
+            # The strip scrolls sideways rather than being cut off.
+            assert page.evaluate(
+                "getComputedStyle(document.querySelector('.strip-scroll')).overflowX"
+            ) == "auto"
         elif name == "admin-sketches":
             page.wait_for_selector("[data-sketch-grid] figure")
             assert page.locator("[data-sketch-grid] figure").count() == 2
