@@ -78,6 +78,15 @@ class Progress(Out):
     step: int
     total_steps: int | None
     fraction: float | None
+    part: str | None = Field(
+        None,
+        description="What the job's steps run in, one after another, when it has several: "
+        "'member' for train_reward's ensemble (progress counts across them).",
+    )
+    parts: int | None = Field(None, description="How many parts; null with one.")
+    part_index: int | None = Field(None, description="The part running now, from 1.")
+    part_step: int | None = Field(None, description="Steps done in that part.")
+    part_total_steps: int | None = Field(None, description="Steps per part.")
 
 
 class JobOut(Out):
@@ -133,7 +142,15 @@ def _progress(job: Job) -> Progress:
     fraction = None
     if job.total_steps:
         fraction = max(0.0, min(1.0, job.step / job.total_steps))
-    return Progress(step=job.step, total_steps=job.total_steps, fraction=fraction)
+    progress = Progress(step=job.step, total_steps=job.total_steps, fraction=fraction)
+    kind = load_kinds().get(job.kind)  # idempotent; the list may be read before any launch
+    parts = kind.parts(job.config or {}) if kind is not None else None
+    if parts and job.total_steps and job.total_steps % parts[1] == 0:
+        per = job.total_steps // parts[1]
+        index = min(parts[1], max(0, job.step - 1) // per + 1)
+        progress.part, progress.parts, progress.part_index = parts[0], parts[1], index
+        progress.part_step, progress.part_total_steps = job.step - (index - 1) * per, per
+    return progress
 
 
 def _summary(job: Job) -> JobOut:

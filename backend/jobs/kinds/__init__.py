@@ -57,6 +57,12 @@ class JobKind:
     outputs: ClassVar[str] = "Nothing but the job's result."
     """Markdown: what a successful job leaves behind (``docs/jobs/<kind>.md``)."""
 
+    def parts(self, config: dict[str, Any]) -> tuple[str, int] | None:
+        """``(name, count)`` when the job's steps run as ``count`` equal parts one after
+        another and its progress counts across them (train_reward: the ensemble's members);
+        the pages then say "member 2 of 3, step 400 of 1000". ``config`` is the stored one."""
+        return None
+
     def resolve(self, raw: dict[str, Any], *, complete: bool = True) -> JobConfig:
         """Validate a submitted config: the named preset, overridden by the given fields.
 

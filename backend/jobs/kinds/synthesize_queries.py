@@ -10,6 +10,7 @@ a query round (``crud.create_round``) and publishes every clip into the sketch q
 from __future__ import annotations
 
 import json
+import math
 from typing import Any, Literal
 
 from pydantic import Field
@@ -69,6 +70,12 @@ class SynthesizeQueriesConfig(JobConfig):
     notes: str = Field("", max_length=2000, description="Notes on the round.")
 
 
+def total_steps(config: SynthesizeQueriesConfig) -> int:
+    """The steps ``models.synthesis.run`` reports: batches x (optimiser steps + 1)."""
+    steps = 0 if config.objective == "random" else config.optimiser_steps
+    return math.ceil(config.num_queries / config.batch_size) * (steps + 1)
+
+
 class SynthesizeQueries(JobKind):
     name = "synthesize_queries"
     title = "Synthesise query clips and publish them to the sketch queue"
@@ -125,6 +132,9 @@ class SynthesizeQueries(JobKind):
         from models import synthesis
 
         assert config.dynamics_model_id is not None
+        # The total up front (models.synthesis.run counts batches x (steps + 1)): the pages
+        # show "0 of N" while the inputs are exported instead of a step count of nothing.
+        ctx.report({"step": 0, "total_steps": total_steps(config), "metrics": {}})
         service = Service.open(ctx)
         dataset_id = config.dataset_id or model_source_dataset(service, config.dynamics_model_id)
         if dataset_id is None:

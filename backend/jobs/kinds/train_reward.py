@@ -10,6 +10,7 @@ the sketch count).
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
 from pydantic import Field
@@ -72,6 +73,33 @@ def _subset(rows: list[Any], fraction: float, seed: int) -> list[Any]:
     return [rows[i] for i in sorted(chosen)]
 
 
+def across_members(report: Callable[[dict[str, Any]], None]) -> Callable[[dict[str, Any]], None]:
+    """The members' progress events as one run: member ``i``'s step ``s`` (of ``n`` steps
+    each) becomes step ``i * n + s`` of ``num_members * n``.
+
+    Each member's reporter counts from 0 and the job's metric history keeps one point per
+    step, so without this the bar restarted for every member and each member's points
+    replaced the one before's. The API reads the member back from the step and the stored
+    config's ``num_seeds`` (``TrainReward.parts``).
+    """
+
+    def forward(event: dict[str, Any]) -> None:
+        per = event.get("total_steps")
+        if per is None or "member" not in event:
+            report(event)
+            return
+        member, members = int(event["member"]), int(event.get("num_members") or 1)
+        report(
+            {
+                "step": member * int(per) + int(event.get("step", 0)),
+                "total_steps": members * int(per),
+                "metrics": event.get("metrics") or {},
+            }
+        )
+
+    return forward
+
+
 class TrainReward(TrainingKind):
     name = "train_reward"
     title = "Train the reward-model ensemble on sketches"
@@ -85,6 +113,10 @@ class TrainReward(TrainingKind):
     """
     preset_part = "reward_train"
     knobs = KNOBS
+
+    def parts(self, config: dict[str, Any]) -> tuple[str, int] | None:
+        members = config.get("num_seeds")
+        return ("member", int(members)) if members and int(members) > 1 else None
 
     def check_references(self, session: Session, config: TrainRewardConfig) -> None:
         check_rounds(session, config.round_ids)
@@ -116,7 +148,7 @@ class TrainReward(TrainingKind):
             self._train_config(config),
             train=SketchSource.from_files([path]),
             out_dir=ctx.out_dir / "model",
-            callback=ctx.report,
+            callback=across_members(ctx.report),
             resume=True,
         )
         return {"metrics": metrics, "sketches": len(sketch_ids), "last_sketch_id": sketch_ids[-1]}

@@ -40,7 +40,8 @@ async function list() {
   document.querySelector("[data-synthesis-rows]").replaceChildren(...(rows.length ? rows.map((j) => el("tr", {"data-synthesis-row": j.id},
     el("td", {}, el("a", {href: `/admin/jobs/${j.id}`}, `#${j.id}`)), el("td", {}, j.config.objective),
     el("td", {class: "num"}, j.config.num_queries), el("td", {}, el("span", {class: `pill ${j.status}`}, j.status)),
-    el("td", {}, bar(j.progress.step, j.progress.total_steps || 0))))
+    el("td", {"data-synthesis-progress": true}, j.progress.total_steps ? bar(j.progress.step, j.progress.total_steps)
+      : el("span", {class: "small muted"}, j.status === "queued" ? "waiting for a worker" : "starting: exporting start states, loading the models"))))
     : [emptyRow(5, "Nothing being synthesised.")]));
 }
 

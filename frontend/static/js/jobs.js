@@ -213,7 +213,8 @@ export function timing(job, now = new Date().toISOString()) {
   const elapsed = seconds(job.started_at, now);
   const {step, total_steps: total, fraction} = job.progress;
   const out = {elapsed, left: null, starting: step === 0};
-  const points = (job.metrics_history || []).filter((p) => p.attempt === job.attempts);
+  // A point without metrics is a total announced before the first step (synthesize_queries).
+  const points = (job.metrics_history || []).filter((p) => p.attempt === job.attempts && Object.keys(p.metrics || {}).length);
   const first = points[0];
   const last = points[points.length - 1];
   // Points written by one heartbeat share a time: a rate needs points a second apart.
@@ -225,6 +226,18 @@ export function timing(job, now = new Date().toISOString()) {
     out.left = (elapsed * (1 - fraction)) / fraction;
   }
   return out;
+}
+
+/**
+ * How far a job got in words: "step 400 of 1000"; for a job whose steps run in parts (the
+ * API's progress.parts: train_reward's ensemble members, trained one after another), "member
+ * 2 of 3, step 400 of 1000"; "not started" before any step or total is known.
+ */
+export function stepText(job) {
+  const {step, total_steps: total, part, parts} = job.progress;
+  if (parts > 1) return `${part} ${job.progress.part_index} of ${parts}, step ${job.progress.part_step} of ${job.progress.part_total_steps}`;
+  if (!total && !step) return "not started";
+  return `step ${step}${total ? ` of ${total}` : ""}`;
 }
 
 function timingText(t) {
@@ -265,7 +278,7 @@ export class JobList extends HTMLElement {
     this.body.replaceChildren(...page.items.map((j) => el("tr", {"data-job-row": j.id},
       el("td", {}, el("a", {href: `/admin/jobs/${j.id}`}, `#${j.id}`)),
       el("td", {}, j.kind), el("td", {}, statusPill(j.status)),
-      el("td", {}, progressBar(j.progress), el("span", {class: "small muted"}, `${j.progress.step}${j.progress.total_steps ? ` / ${j.progress.total_steps}` : ""}`),
+      el("td", {}, progressBar(j.progress), el("span", {class: "small muted", "data-job-step-text": true}, stepText(j)),
         j.status === "running" ? el("div", {class: "small muted", "data-job-elapsed": true}, timingText(timing(j))) : null),
       el("td", {class: "num"}, `${j.attempts}/${j.max_attempts}`),
       el("td", {}, when(j.created_at)), el("td", {}, when(j.finished_at)))));
@@ -359,7 +372,7 @@ export class JobMonitor extends HTMLElement {
     const t = timing(j);
     const lost = this.lost(j);
     this.progress.replaceChildren(progressBar(p),
-      el("span", {class: "small", "data-job-step": p.step}, `step ${p.step}${p.total_steps ? ` of ${p.total_steps}` : ""}${p.fraction !== null ? ` (${Math.round(p.fraction * 100)}%)` : ""}`),
+      el("span", {class: "small", "data-job-step": p.step}, `${stepText(j)}${p.fraction !== null ? ` (${Math.round(p.fraction * 100)}%)` : ""}`),
       t ? el("span", {class: "small muted", "data-job-elapsed": Math.round(t.elapsed),
         "data-job-estimate": t.left === null ? "" : Math.round(t.left)}, ` · ${timingText(t)}`) : "",
       t?.starting && !lost ? el("p", {class: "small muted", "data-job-starting": true},

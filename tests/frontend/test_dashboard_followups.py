@@ -1,0 +1,111 @@
+"""Issue 25's rest, in a real browser: a reward ensemble's progress across its members,
+synthesis before its first step, the job form's order and pickers, the demonstrations
+filter by username, the plots' legends, ticks and bars, and the sketch export's layout.
+
+The embedded worker is off, so a job stays where the test puts it (running under the test's
+own lease).
+"""
+
+from __future__ import annotations
+
+import pytest
+from support.browser import Site, assert_no_console_errors, screenshot
+from support.page_hooks import S
+
+pytestmark = pytest.mark.browser
+
+SERVER_ENV = {"REQUEST3D_EMBEDDED_WORKER": "false"}
+
+
+@pytest.fixture(scope="module", autouse=True)
+def people(site: Site) -> None:
+    site.user("otto", "operator")
+    site.user("cora", "contractor")
+
+
+def _running(site: Site, kind: str, config: dict, **beat) -> int:
+    """A job of ``kind`` held by this test's lease, with one heartbeat of ``beat``."""
+    from backend.jobs import queue
+
+    with site.db() as session:
+        job_id = queue.enqueue(session, kind=kind, config=config).id
+    with site.db() as session:
+        lease = queue.claim(session, worker_id="test-worker", lease_seconds=3600)
+        assert lease is not None and lease.job_id == job_id
+        if beat:
+            queue.heartbeat(session, lease, lease_seconds=3600, **beat)
+    return job_id
+
+
+def test_a_reward_ensemble_reports_progress_across_its_members(site: Site, pages) -> None:
+    from backend.jobs.kinds.train_reward import across_members
+
+    # What the members' reporters send (models.training.Reporter): member 0 done, member 1
+    # at step 400 of 1000; each counts its steps from 0.
+    sent: list[dict] = []
+    forward = across_members(sent.append)
+    for member, last in ((0, 1000), (1, 400)):
+        for step in range(200, last + 1, 200):
+            forward(
+                {
+                    "step": step,
+                    "total_steps": 1000,
+                    "member": member,
+                    "num_members": 3,
+                    "metrics": {"losses/train": 1 / step},
+                }
+            )
+    assert [e["step"] for e in sent] == [200, 400, 600, 800, 1000, 1200, 1400]
+    assert {e["total_steps"] for e in sent} == {3000}
+    job_id = _running(
+        site,
+        "train_reward",
+        {"preset": "tiny", "num_seeds": 3, "total_steps": 1000},
+        step=sent[-1]["step"],
+        total_steps=sent[-1]["total_steps"],
+        metrics=sent[-1]["metrics"],
+        metric_rows=[(e["step"], e["metrics"]) for e in sent],
+    )
+    page = pages.signed_in("otto")
+    page.goto(f"/admin/jobs/{job_id}")
+    step = page.wait_for_selector("[data-job-step]")
+    assert "member 2 of 3, step 400 of 1000" in step.inner_text(), step.inner_text()
+    assert page.get_attribute(S["job_monitor"] + " [data-progress]", "data-progress") == str(
+        1400 / 3000
+    )
+    # Every member's points are on the curve, not only the last member's.
+    curve = page.wait_for_selector("[data-curve=losses]")
+    assert curve.get_attribute("data-points") == "7"
+    page.goto("/admin/jobs")
+    row = page.wait_for_selector(f"[data-job-row='{job_id}'] [data-job-step-text]")
+    assert row.inner_text() == "member 2 of 3, step 400 of 1000"
+    screenshot(page, "job-reward-members")
+    assert_no_console_errors(page)
+
+
+def test_synthesis_says_what_it_does_before_its_first_step(site: Site, pages) -> None:
+    from backend.jobs.kinds.synthesize_queries import SynthesizeQueriesConfig, total_steps
+
+    # The total the job announces before it starts is the one models.synthesis counts to.
+    config = SynthesizeQueriesConfig(num_queries=10, batch_size=4, objective="max_reward")
+    assert total_steps(config) == 3 * (config.optimiser_steps + 1)
+    assert total_steps(SynthesizeQueriesConfig(num_queries=10, batch_size=4)) == 3
+    silent = _running(site, "synthesize_queries", {"preset": "tiny", "dynamics_model_id": 1})
+    announced = _running(
+        site,
+        "synthesize_queries",
+        {"preset": "tiny", "dynamics_model_id": 1},
+        step=0,
+        total_steps=12,
+        metric_rows=[(0, {})],
+    )
+    page = pages.signed_in("otto")
+    page.goto("/admin/rounds")
+    cell = page.wait_for_selector(f"[data-synthesis-row='{silent}'] [data-synthesis-progress]")
+    assert "0 / 0" not in cell.inner_text() and "starting" in cell.inner_text()
+    cell = page.wait_for_selector(f"[data-synthesis-row='{announced}'] [data-synthesis-progress]")
+    assert "0 / 12" in cell.inner_text()
+    page.goto(f"/admin/jobs/{announced}")
+    assert "step 0 of 12" in page.wait_for_selector("[data-job-step]").inner_text()
+    assert page.is_visible("[data-job-starting]")
+    assert_no_console_errors(page)
