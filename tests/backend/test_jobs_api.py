@@ -111,7 +111,7 @@ def test_launch_stores_the_resolved_config_and_audits(api: Api) -> None:
     assert job["status"] == "queued" and job["attempts"] == 0 and job["max_attempts"] == 3
     assert job["config"]["steps"] == 3 and job["config"]["step_seconds"] == 0.5
     assert job["config"]["preset"] == "tiny" and job["created_by"] == api.users["researcher"]
-    assert job["progress"] == {"step": 0, "total_steps": None, "fraction": None}
+    assert job["progress"] == {"step": 0, "total_steps": None, "fraction": None, "part": None}
     with api.app.state.sessionmaker() as s:
         entry = s.scalar(select(AuditEntry).where(AuditEntry.action == "job.create"))
     assert entry.target == f"job:{job['id']}" and entry.user_id == api.users["researcher"]
@@ -223,7 +223,7 @@ def test_detail_shows_progress_metrics_history_and_log_tail(api: Api) -> None:
     assert r.status_code == 200
     job = r.json()
     assert job["status"] == "running" and job["worker_id"] == "w" and job["attempts"] == 1
-    assert job["progress"] == {"step": 2, "total_steps": 8, "fraction": 0.25}
+    assert job["progress"] == {"step": 2, "total_steps": 8, "fraction": 0.25, "part": None}
     assert job["metrics"] == {"losses/train": 0.5}
     assert [(p["step"], p["metrics"]["losses/train"]) for p in job["metrics_history"]] == [
         (1, 0.9),

@@ -72,21 +72,27 @@ class JobRetry(Body):
     )
 
 
+class PartProgress(Out):
+    """Where a job whose steps run in equal parts, one after another, is in them."""
+
+    name: str = Field(description="What a part is: 'member' for train_reward's ensemble.")
+    index: int = Field(description="The part running now, from 1.")
+    count: int = Field(description="How many parts.")
+    step: int = Field(description="Steps done in this part.")
+    total_steps: int = Field(description="Steps per part.")
+
+
 class Progress(Out):
     """How far the job got."""
 
     step: int
     total_steps: int | None
     fraction: float | None
-    part: str | None = Field(
+    part: PartProgress | None = Field(
         None,
-        description="What the job's steps run in, one after another, when it has several: "
-        "'member' for train_reward's ensemble (progress counts across them).",
+        description="For a job whose steps run in several parts (train_reward's members): "
+        "step and total_steps count across them, this says where it is in them.",
     )
-    parts: int | None = Field(None, description="How many parts; null with one.")
-    part_index: int | None = Field(None, description="The part running now, from 1.")
-    part_step: int | None = Field(None, description="Steps done in that part.")
-    part_total_steps: int | None = Field(None, description="Steps per part.")
 
 
 class JobOut(Out):
@@ -148,8 +154,13 @@ def _progress(job: Job) -> Progress:
     if parts and job.total_steps and job.total_steps % parts[1] == 0:
         per = job.total_steps // parts[1]
         index = min(parts[1], max(0, job.step - 1) // per + 1)
-        progress.part, progress.parts, progress.part_index = parts[0], parts[1], index
-        progress.part_step, progress.part_total_steps = job.step - (index - 1) * per, per
+        progress.part = PartProgress(
+            name=parts[0],
+            index=index,
+            count=parts[1],
+            step=job.step - (index - 1) * per,
+            total_steps=per,
+        )
     return progress
 
 

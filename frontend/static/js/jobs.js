@@ -230,12 +230,12 @@ export function timing(job, now = new Date().toISOString()) {
 
 /**
  * How far a job got in words: "step 400 of 1000"; for a job whose steps run in parts (the
- * API's progress.parts: train_reward's ensemble members, trained one after another), "member
+ * API's progress.part: train_reward's ensemble members, trained one after another), "member
  * 2 of 3, step 400 of 1000"; "not started" before any step or total is known.
  */
 export function stepText(job) {
-  const {step, total_steps: total, part, parts} = job.progress;
-  if (parts > 1) return `${part} ${job.progress.part_index} of ${parts}, step ${job.progress.part_step} of ${job.progress.part_total_steps}`;
+  const {step, total_steps: total, part} = job.progress;
+  if (part) return `${part.name} ${part.index} of ${part.count}, step ${part.step} of ${part.total_steps}`;
   if (!total && !step) return "not started";
   return `step ${step}${total ? ` of ${total}` : ""}`;
 }
