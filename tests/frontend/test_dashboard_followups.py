@@ -109,3 +109,45 @@ def test_synthesis_says_what_it_does_before_its_first_step(site: Site, pages) ->
     assert "step 0 of 12" in page.wait_for_selector("[data-job-step]").inner_text()
     assert page.is_visible("[data-job-starting]")
     assert_no_console_errors(page)
+
+
+def test_the_job_form_runs_in_pipeline_order_with_pickers(site: Site, pages) -> None:
+    from backend.tables import Dataset
+
+    with site.db() as session:  # a row is enough for the picker (no demonstrations needed)
+        dataset = Dataset(name="picked", test_fraction=0.1, split_seed=0, n_train=0, n_test=0)
+        session.add(dataset)
+        session.commit()
+        dataset_id = dataset.id
+    page = pages.signed_in("otto")
+    page.goto("/admin/jobs")
+    page.wait_for_selector(S["launch_field"].format(name="dataset_id"))
+    kinds = page.eval_on_selector_all(S["launch_kind"] + " option", "os => os.map(o => o.value)")
+    assert kinds[:7] == [
+        "train_dynamics",
+        "evaluate_dynamics",
+        "synthesize_queries",
+        "train_reward",
+        "train_sparse_reward",
+        "evaluate_agent",
+        "pipeline_report",
+    ], kinds
+    assert page.input_value(S["launch_kind"]) == "train_dynamics"
+    # Ids are chosen from what exists, as on the query-rounds form.
+    picker = S["launch_field"].format(name="dataset_id")
+    assert page.eval_on_selector(picker, "n => n.tagName") == "SELECT"
+    options = page.eval_on_selector_all(picker + " option", "os => os.map(o => o.textContent)")
+    assert f"#{dataset_id} picked" in options, options
+    page.select_option(picker, str(dataset_id))
+    sent: list[dict] = []
+    page.on(
+        "request",
+        lambda r: sent.append(r.post_data_json) if r.url.endswith("/api/v1/jobs") else None,
+    )
+    page.click(S["launch_submit"])
+    page.wait_for_url("**/admin/jobs/*")
+    assert sent and sent[0]["config"]["dataset_id"] == dataset_id, sent
+    page.goto("/admin/jobs?kind=evaluate_agent")
+    reward = page.wait_for_selector(S["launch_field"].format(name="reward_model_id"))
+    assert reward.evaluate("n => n.tagName") == "SELECT"
+    assert_no_console_errors(page)

@@ -53,13 +53,38 @@ function fieldKind(s) {
   return "string";
 }
 
+// The kinds in the order the pipeline runs them (docs/pipeline.md), so the form opens on the
+// first step; a kind not named here follows, in the API's order.
+const PIPELINE_ORDER = ["train_dynamics", "evaluate_dynamics", "synthesize_queries", "train_reward",
+  "train_sparse_reward", "evaluate_agent", "pipeline_report"];
+
+// Fields that name a dataset or a model: a select of what exists (as the query-rounds form
+// has), not a number to look up elsewhere. Each names the list routes its choices come from.
+const PICKERS = {
+  dataset_id: ["/api/v1/datasets?limit=200"],
+  dynamics_model_id: ["/api/v1/models?kind=dynamics&limit=200"],
+  model_id: ["/api/v1/models?kind=dynamics&limit=200"],  // evaluate_dynamics
+  reward_model_id: ["/api/v1/models?kind=reward&limit=200", "/api/v1/models?kind=sparse_reward&limit=200"],
+};
+
+async function pickerChoices() {
+  const routes = [...new Set(Object.values(PICKERS).flat())];
+  const pages = await Promise.all(routes.map((r) => api(r).then((p) => p.items, () => [])));
+  const byRoute = new Map(routes.map((r, i) => [r, pages[i]]));
+  return Object.fromEntries(Object.entries(PICKERS).map(([name, list]) => [name, list.flatMap((r) => byRoute.get(r))]));
+}
+
+const choiceLabel = (item) => `#${item.id} ${item.name || item.preset || ""}${item.kind && item.kind !== "dynamics" ? ` (${item.kind})` : ""}`.trim();
+
 export class JobLauncher extends HTMLElement {
   async connectedCallback() {
     this.errorBox = el("p", {class: "error-text", role: "alert", "data-launch-error": true, hidden: true});
     this.form = el("form", {"data-launch-form": true, class: "stack"});
     this.replaceChildren(this.form, this.errorBox);
     try {
-      this.kinds = await api("/api/v1/jobs/kinds");
+      [this.kinds, this.choices] = await Promise.all([api("/api/v1/jobs/kinds"), pickerChoices()]);
+      const rank = (k) => (PIPELINE_ORDER.includes(k.kind) ? PIPELINE_ORDER.indexOf(k.kind) : PIPELINE_ORDER.length);
+      this.kinds = [...this.kinds].sort((a, b) => rank(a) - rank(b));
     } catch (error) {
       showError(this.errorBox, error);
       return;
@@ -115,6 +140,11 @@ export class JobLauncher extends HTMLElement {
         input = el("select", {id}, (nullable ? [""] : []).concat(f.enum).map((v) => el("option", {value: v}, v === "" ? "(none)" : v)));
       } else if (kind === "boolean") {
         input = el("input", {id, type: "checkbox"});
+      } else if (kind === "number" && PICKERS[name] && path.length === 0) {
+        const items = this.choices[name] || [];
+        input = el("select", {id, "data-launch-picker": name},
+          el("option", {value: ""}, items.length ? "(none)" : "(none yet)"),
+          items.map((item) => el("option", {value: item.id}, choiceLabel(item))));
       } else if (kind === "number") {
         input = el("input", {id, type: "number", step: f.type === "integer" ? 1 : "any",
           min: f.minimum ?? f.exclusiveMinimum, max: f.maximum ?? f.exclusiveMaximum});
@@ -137,7 +167,14 @@ export class JobLauncher extends HTMLElement {
       if (field.kind === "boolean") field.input.checked = Boolean(value);
       else if (field.kind === "array") field.input.value = Array.isArray(value) ? value.join(", ") : "";
       else if (field.kind === "json") field.input.value = value === null || value === undefined ? "" : JSON.stringify(value);
-      else field.input.value = value === null || value === undefined ? "" : String(value);
+      else {
+        const text = value === null || value === undefined ? "" : String(value);
+        // A preset may name an id the picker does not list (beyond its first 200): keep it.
+        if (field.input.tagName === "SELECT" && text && ![...field.input.options].some((o) => o.value === text)) {
+          field.input.append(el("option", {value: text}, `#${text}`));
+        }
+        field.input.value = text;
+      }
     }
   }
 
