@@ -151,3 +151,33 @@ def test_the_job_form_runs_in_pipeline_order_with_pickers(site: Site, pages) -> 
     reward = page.wait_for_selector(S["launch_field"].format(name="reward_model_id"))
     assert reward.evaluate("n => n.tagName") == "SELECT"
     assert_no_console_errors(page)
+
+
+def test_the_demonstrations_filter_takes_a_username(site: Site, pages) -> None:
+    from support.browser import store_demonstrations
+
+    site.user("cleo", "contractor")
+    cora = store_demonstrations(site, "cora", 2, steps=20)
+    store_demonstrations(site, "cleo", 1, steps=20)
+    page = pages.signed_in("otto")
+    page.goto("/admin/demonstrations")
+    page.wait_for_selector("[data-demo]")
+    field = "[data-filter-contractor]"
+    for typed in ("cora", "CORA", str(site.users["cora"])):
+        page.fill(field, typed)
+        page.click("[data-demo-filters] button[type=submit]")
+        page.wait_for_function("document.querySelectorAll('[data-demo]').length === 2")
+        shown = page.eval_on_selector_all("[data-demo]", "fs => fs.map(f => +f.dataset.demo)")
+        assert sorted(shown) == sorted(cora), (typed, shown)
+        assert "cora" in page.inner_text("[data-demo] figcaption")
+    page.fill(field, "nobody")
+    page.click("[data-demo-filters] button[type=submit]")
+    error = page.wait_for_selector("[data-page-error]:not([hidden])")
+    assert "nobody" in error.inner_text() and error.get_attribute("data-error-code") == (
+        "unknown_contractor"
+    )
+    names = page.eval_on_selector_all(
+        "[data-contractor-names] option", "os => os.map(o => o.value)"
+    )
+    assert {"cora", "cleo"} <= set(names)
+    assert_no_console_errors(page)

@@ -9,11 +9,37 @@ const errorBox = document.querySelector("[data-page-error]");
 /** A short line saying what is missing (in a grid it spans every column). */
 const emptyNote = (text) => el("p", {class: "empty-state", "data-empty": true}, text);
 
+// username -> id of everyone who records or sketches (the contractor filter takes either).
+let people = null;
+async function contractors() {
+  if (!people) {
+    const list = await api("/api/v1/welfare/contractors").catch(() => []);
+    people = new Map(list.map((c) => [c.username.toLowerCase(), c]));
+    document.querySelector("[data-contractor-names]").replaceChildren(...list.map((c) => el("option", {value: c.username})));
+  }
+  return people;
+}
+
+/** The contractor filter's id: a number is an id, anything else a username. */
+function contractorId() {
+  const text = form.contractor.value.trim();
+  if (!text) return null;
+  if (/^\d+$/.test(text)) return text;
+  const person = people?.get(text.toLowerCase());
+  if (!person) {
+    const error = new Error(`No contractor is called “${text}”: type a username from the list or an id.`);
+    error.code = "unknown_contractor";
+    throw error;
+  }
+  return String(person.user_id);
+}
+
 function query() {
   const q = new URLSearchParams();
   const variant = form.variant.value;
   if (variant) q.append("variant", variant);
-  if (form.contractor_id.value) q.append("contractor_id", form.contractor_id.value);
+  const contractor = contractorId();
+  if (contractor) q.append("contractor_id", contractor);
   if (form.safe.checked) q.set("safe_only", "true");
   return q;
 }
@@ -44,7 +70,7 @@ async function grid() {
     video.muted = true;
     video.addEventListener("loadedmetadata", () => { video.playbackRate = rate; video.play().catch(() => {}); });
     return el("figure", {class: d.violations ? "unsafe" : "", "data-demo": d.id}, video,
-      el("figcaption", {}, `#${d.id} ${d.variant} · c${d.contractor_id} · ${d.length} steps · ${d.apples} apples`
+      el("figcaption", {}, `#${d.id} ${d.variant} · ${[...(people?.values() || [])].find((c) => c.user_id === d.contractor_id)?.username || `c${d.contractor_id}`} · ${d.length} steps · ${d.apples} apples`
         + `${d.violations ? ` · ${d.violations} unsafe` : ""}${d.incomplete ? " · incomplete" : ""}`));
   }));
 }
@@ -74,6 +100,8 @@ async function coverage() {
 async function refresh() {
   showError(errorBox, null);
   try {
+    await contractors();
+    query();  // an unknown username says so once, before any request
     await Promise.all([grid(), histograms(), coverage()]);
   } catch (error) {
     showError(errorBox, error);
