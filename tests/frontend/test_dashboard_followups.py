@@ -181,3 +181,68 @@ def test_the_demonstrations_filter_takes_a_username(site: Site, pages) -> None:
     )
     assert {"cora", "cleo"} <= set(names)
     assert_no_console_errors(page)
+
+
+PLOTS = """async () => {
+  await import('/static/js/plots.js');
+  const line = document.createElement('line-plot');
+  line.setAttribute('x-label', 'step');
+  document.body.prepend(line);
+  line.style.display = 'block'; line.style.width = '420px';
+  line.series = [{name: 'train', points: [[0, 3], [250, 2], [500, 1.5], [750, 1.2], [1000, 1]]},
+    {name: 'test_mean_frame', points: [[1000, 1.1]]}, {name: 'nothing', points: []}];
+  const bars = document.createElement('bar-plot');
+  document.body.prepend(bars);
+  bars.style.display = 'block'; bars.style.width = '420px';
+  const counts = [...Array(100)].map((_, i) => (i === 0 ? 500 : i % 7 === 0 ? 1 : 0));
+  bars.histogram = {counts, edges: [...Array(101).keys()]};
+  const small = document.createElement('bar-plot');
+  document.body.prepend(small);
+  small.style.display = 'block'; small.style.width = '420px';
+  small.histogram = {counts: [1, 3, 0, 2], edges: [0, 1, 2, 3, 4]};
+  const box = (n) => n.getBoundingClientRect();
+  const xTicks = [...line.querySelectorAll('[data-tick=x]')];
+  const ticksOf = (p) => [...p.querySelectorAll('[data-tick=y]')].map((t) => ({text: t.textContent, y: box(t).y + box(t).height / 2}));
+  const barsOf = (p) => [...p.querySelectorAll('rect[data-bar]')].map((r) => ({value: +r.dataset.bar, ...box(r).toJSON()}));
+  return {
+    legend: [...line.querySelectorAll('[data-legend]')].map((t) => t.dataset.legend),
+    dots: line.querySelectorAll('[data-series-dot]').length,
+    lastTickRight: box(xTicks[xTicks.length - 1]).right, plotRight: box(line.querySelector('svg')).right,
+    small: {ticks: ticksOf(small), bars: barsOf(small)},
+    many: {ticks: ticksOf(bars), bars: barsOf(bars)},
+  };
+}"""
+
+
+def test_plots_draw_what_they_list_and_fit_their_ticks(site: Site, pages) -> None:
+    page = pages.signed_in("otto")
+    page.goto("/admin/contractors")
+    got = page.evaluate(PLOTS)
+    # The one-point series is drawn (a dot) and listed; the empty one is neither.
+    assert got["legend"] == ["train", "test_mean_frame"] and got["dots"] == 1, got["legend"]
+    assert got["lastTickRight"] <= got["plotRight"] + 0.5, got
+    for name in ("small", "many"):
+        ticks, bars = got[name]["ticks"], got[name]["bars"]
+        assert all(t["text"].isdigit() for t in ticks), (name, ticks)
+        top = min(t["y"] for t in ticks)  # the top tick's line (screen y grows downwards)
+        for bar in bars:
+            assert bar["width"] >= 1.9, (name, bar)
+            if bar["value"]:
+                assert bar["height"] >= 1.9 and bar["y"] >= top - 0.5, (name, bar, top)
+    assert [t["text"] for t in got["small"]["ticks"]] == ["0", "1", "2", "3"]
+    screenshot(page, "plots-legend-ticks-bars")
+    assert_no_console_errors(page)
+
+
+def test_the_contractors_week_chart_is_visible(site: Site, pages) -> None:
+    page = pages.signed_in("otto")
+    page.goto("/admin/contractors")
+    chart = page.wait_for_selector("[data-week]")
+    assert chart.is_visible()
+    size = chart.bounding_box()
+    assert size and size["height"] >= 20 and size["width"] >= 7 * 8, size
+    assert len(chart.query_selector_all("[data-week-day]")) == 7
+    for day in chart.query_selector_all("[data-week-day]"):
+        assert day.bounding_box()["height"] >= 2
+    screenshot(page, "contractors-week-chart")
+    assert_no_console_errors(page)

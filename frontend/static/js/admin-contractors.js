@@ -5,12 +5,25 @@ const errorBox = document.querySelector("[data-page-error]");
 const defaultCap = pageData().default_cap_hours || null;
 let editing = false;
 
-function week(byDay) {
-  const days = Object.keys(byDay).sort();
-  const max = Math.max(3600, ...Object.values(byDay));
-  return el("span", {class: "row", style: "gap:2px;align-items:end;height:24px"}, days.map((d) => el("span", {
-    title: `${d}: ${duration(byDay[d])}`,
-    style: `display:inline-block;width:8px;height:${Math.max(1, Math.round((byDay[d] / max) * 24))}px;background:#2f6fdf;opacity:${byDay[d] ? 1 : 0.2}`,
+/**
+ * The last 7 days' time on task as a mini bar chart on a visible track: a day without work is
+ * a grey stub, a day with work at least 3 px tall (a few minutes beside an hour's scale
+ * would otherwise be a 1 px line). A row the API answered without days (a cap change) still
+ * gets the 7 days, empty.
+ */
+function week(byDay = {}) {
+  let days = Object.keys(byDay).sort();
+  if (!days.length) {
+    const today = Date.now();
+    days = [...Array(7)].map((_, i) => new Date(today - (6 - i) * 86400e3).toISOString().slice(0, 10));
+  }
+  const max = Math.max(3600, ...days.map((d) => byDay[d] || 0));
+  return el("span", {class: "week-chart", role: "img", "data-week": true,
+    "aria-label": `last ${days.length} days: ${days.map((d) => duration(byDay[d] || 0)).join(", ")}`,
+    style: "display:inline-flex;gap:2px;align-items:flex-end;height:26px;padding:1px 2px;background:#f1f3f7;border-bottom:1px solid #b9c0cc"},
+  days.map((d) => el("span", {
+    title: `${d}: ${duration(byDay[d] || 0)}`, "data-week-day": d,
+    style: `display:inline-block;width:8px;height:${byDay[d] ? Math.max(3, Math.round((byDay[d] / max) * 24)) : 2}px;background:${byDay[d] ? "#2f6fdf" : "#c3c9d4"}`,
   })));
 }
 

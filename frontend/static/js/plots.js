@@ -115,8 +115,15 @@ class Plot extends HTMLElement {
       root.append(svg("line", {x1: x0, y1: y, x2: x1, y2: y, stroke: "#eef0f4"}));
       root.append(svg("text", {x: x0 - 4, y: y + 3, "text-anchor": "end", "data-tick": "y"}, yFormat(t)));
     }
+    const width = Number(root.getAttribute("viewBox").split(" ")[2]);
     for (const t of xs) {
-      root.append(svg("text", {x: sx(t), y: y1 + 13, "text-anchor": "middle", "data-tick": "x"}, xFormat(t)));
+      // Centred under its value unless that would cut it off at an edge (the last tick was).
+      const label = xFormat(t);
+      const half = (String(label).length * 6.2) / 2;
+      const x = sx(t);
+      const anchor = x + half > width - 2 ? "end" : x - half < 2 ? "start" : "middle";
+      const at = anchor === "end" ? Math.min(x + half, width - 2) : anchor === "start" ? Math.max(x - half, 2) : x;
+      root.append(svg("text", {x: at, y: y1 + 13, "text-anchor": anchor, "data-tick": "x"}, label));
     }
     const xl = this.getAttribute("x-label");
     const yl = this.getAttribute("y-label");
@@ -137,7 +144,9 @@ export class LinePlot extends Plot {
 
   draw() {
     const W = this.plotWidth;
-    const series = this.series.filter((s) => s.points?.length);
+    // Only drawn series (with a finite point) get a legend entry.
+    const series = this.series.map((s) => ({...s, points: (s.points || []).filter((p) => Number.isFinite(p[0]) && Number.isFinite(p[1]))}))
+      .filter((s) => s.points.length);
     const named = series.length > 1 || series.some((s) => s.name);
     const legend = legendLayout(named ? series.map((s) => s.name || "") : [], W);
     const H = Number(this.getAttribute("height") || 220) + legend.rows * LEGEND_ROW;
@@ -159,6 +168,10 @@ export class LinePlot extends Plot {
     series.forEach((s, i) => {
       const d = s.points.map((p, k) => `${k ? "L" : "M"}${box.sx(p[0]).toFixed(1)},${box.sy(p[1]).toFixed(1)}`).join("");
       root.append(svg("path", {d, fill: "none", stroke: colorOf(i), "stroke-width": s.width || 1.8, "stroke-dasharray": s.dash || "none", "data-series": s.name}));
+      // A path of one point draws nothing: a dot, so the series its legend names is visible.
+      if (s.points.length === 1) {
+        root.append(svg("circle", {cx: box.sx(s.points[0][0]), cy: box.sy(s.points[0][1]), r: 3.5, fill: colorOf(i), "data-series-dot": s.name}));
+      }
     });
     this.legend(root, legend, colorOf);
   }
@@ -181,8 +194,15 @@ export class BarPlot extends Plot {
     this.dataset.total = String(total);
     // All-zero counts are no data too: empty axes would look like a broken chart.
     if (!bars?.length || !total) { this.empty(root, W, H); return; }
-    const ymax = Math.max(1, ...bars.map((b) => b.value));
-    const ys = ticks(0, ymax, 4).filter((t) => Number.isInteger(t) || ymax < 5);
+    const top = Math.max(1, ...bars.map((b) => b.value));
+    const counts = bars.every((b) => Number.isInteger(b.value));
+    // Counts get whole-number ticks (no "0.5 demonstrations"), and the scale ends at the top
+    // tick, at or above the tallest bar, so no bar rises past the last labelled value.
+    let ys = counts && top < 4 ? [...Array(top + 1).keys()] : ticks(0, top, 4);
+    if (counts) ys = ys.filter((t) => Number.isInteger(t));
+    const step = ys.length > 1 ? ys[1] - ys[0] : 1;
+    while (ys[ys.length - 1] < top) ys.push(+(ys[ys.length - 1] + step).toPrecision(12));
+    const ymax = ys[ys.length - 1];
     const box = {x0: this.leftMargin(ys.map(fmt), 40), x1: W - 8, y0: 22, y1: H - 28};
     const bw = (box.x1 - box.x0) / bars.length;
     box.sx = (i) => box.x0 + (i + 0.5) * bw;
@@ -191,8 +211,10 @@ export class BarPlot extends Plot {
     const xs = bars.map((_, i) => i).filter((i) => i % every === 0);
     this.axes(root, box, xs, ys, {xFormat: (i) => bars[i].label});
     bars.forEach((b, i) => {
-      const y = box.sy(b.value);
-      const rect = svg("rect", {x: box.x0 + i * bw + 1, y, width: Math.max(1, bw - 2), height: box.y1 - y, fill: b.color || COLORS[0]});
+      // At least 2 px wide (gaps only where bars are wide) and 2 px tall when not zero.
+      const gap = bw >= 6 ? 2 : 0;
+      const height = b.value ? Math.max(2, box.y1 - box.sy(b.value)) : 0;
+      const rect = svg("rect", {x: box.x0 + i * bw + gap / 2, y: box.y1 - height, width: Math.max(2, bw - gap), height, fill: b.color || COLORS[0], "data-bar": b.value});
       rect.append(svg("title", {}, `${b.lo !== undefined ? `${fmt(b.lo)}–${fmt(b.hi)}` : b.label}: ${b.value}`));
       root.append(rect);
     });
