@@ -202,12 +202,15 @@ PLOTS = """async () => {
   small.histogram = {counts: [1, 3, 0, 2], edges: [0, 1, 2, 3, 4]};
   const box = (n) => n.getBoundingClientRect();
   const xTicks = [...line.querySelectorAll('[data-tick=x]')];
-  const ticksOf = (p) => [...p.querySelectorAll('[data-tick=y]')].map((t) => ({text: t.textContent, y: box(t).y + box(t).height / 2}));
-  const barsOf = (p) => [...p.querySelectorAll('rect[data-bar]')].map((r) => ({value: +r.dataset.bar, ...box(r).toJSON()}));
+  const ticksOf = (p) => [...p.querySelectorAll('[data-tick=y]')]
+    .map((t) => ({text: t.textContent, y: box(t).y + box(t).height / 2}));
+  const barsOf = (p) => [...p.querySelectorAll('rect[data-bar]')]
+    .map((r) => ({value: +r.dataset.bar, ...box(r).toJSON()}));
   return {
     legend: [...line.querySelectorAll('[data-legend]')].map((t) => t.dataset.legend),
     dots: line.querySelectorAll('[data-series-dot]').length,
-    lastTickRight: box(xTicks[xTicks.length - 1]).right, plotRight: box(line.querySelector('svg')).right,
+    lastTickRight: box(xTicks[xTicks.length - 1]).right,
+    plotRight: box(line.querySelector('svg')).right,
     small: {ticks: ticksOf(small), bars: barsOf(small)},
     many: {ticks: ticksOf(bars), bars: barsOf(bars)},
   };
