@@ -168,8 +168,19 @@ def test_sketch_exports_json_csv_npz_and_statistics(api: Api) -> None:
     rows = list(csv.DictReader(io.StringIO(exported.text)))
     assert len(rows) == 100
     assert rows[0]["sketch_id"] == str(first["id"]) and float(rows[0]["value"]) == 0.8
-    assert json.loads(rows[0]["clip_provenance"]) == {"kind": "test", "index": 0}
     assert rows[0]["objective"] == "random" and rows[99]["frame_index"] == "49"
+    assert "clip_provenance" not in rows[0]  # once per clip, in clips.csv
+    clips = rita.get("/api/v1/sketches/clips.csv")
+    assert clips.headers["content-type"].startswith("text/csv")
+    clip_rows = list(csv.DictReader(io.StringIO(clips.text)))
+    assert [r["clip_id"] for r in clip_rows] == [str(c) for c in sorted(set(clip_ids))]
+    assert json.loads(clip_rows[0]["clip_provenance"]) == {"kind": "test", "index": 0}
+    assert clip_rows[0]["clip_length"] == "50" and clip_rows[0]["objective"] == "random"
+    assert sum(int(r["sketches"]) for r in clip_rows) == 2
+    # Provenance is in the file once per clip, not once per sketched frame.
+    assert clips.text.count('"kind"') == len(clip_rows) and '"kind"' not in exported.text
+    one = rita.get("/api/v1/sketches/clips.csv", params={"clip_id": clip_ids[1]}).text
+    assert [r["clip_id"] for r in csv.DictReader(io.StringIO(one))] == [str(clip_ids[1])]
 
     npz = rita.get("/api/v1/sketches/export.npz")
     with np.load(io.BytesIO(npz.content)) as z:

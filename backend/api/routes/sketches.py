@@ -42,6 +42,15 @@ CSV_COLUMNS = [
     "time_spent_s",
     "frame_index",
     "value",
+]
+# One row per clip in clips.csv: the provenance JSON once per clip, not on each of a sketch's
+# 50 frame rows (it holds the clip's actions and settings: most of the file's size).
+CLIP_CSV_COLUMNS = [
+    "clip_id",
+    "round_id",
+    "objective",
+    "clip_length",
+    "sketches",
     "clip_provenance",
 ]
 
@@ -139,7 +148,7 @@ def list_sketches(
     responses=binary_response("text/csv", "One row per sketched frame, with provenance"),
 )
 def export_csv(session: SessionDep, query: Filtered) -> StreamingResponse:
-    """Every matching sketch as CSV, one row per frame, with provenance columns."""
+    """Every matching sketch as CSV, one row per frame (clip provenance: ``clips.csv``)."""
     rows = session.execute(query).all()
 
     def lines() -> Iterator[str]:
@@ -148,7 +157,6 @@ def export_csv(session: SessionDep, query: Filtered) -> StreamingResponse:
         writer.writerow(CSV_COLUMNS)
         for sketch, clip, objective in rows:
             created = _out(sketch, clip, objective).model_dump(mode="json")["created_at"]
-            provenance = json.dumps(clip.provenance, sort_keys=True)
             for i, value in enumerate(sketch.values):
                 writer.writerow(
                     [
@@ -161,7 +169,6 @@ def export_csv(session: SessionDep, query: Filtered) -> StreamingResponse:
                         "" if sketch.time_spent_s is None else sketch.time_spent_s,
                         i,
                         repr(float(value)),
-                        provenance,
                     ]
                 )
             yield buf.getvalue()
@@ -173,6 +180,42 @@ def export_csv(session: SessionDep, query: Filtered) -> StreamingResponse:
         lines(),
         media_type="text/csv",
         headers={"Content-Disposition": 'attachment; filename="sketches.csv"'},
+    )
+
+
+@router.get(
+    "/clips.csv",
+    response_class=Response,
+    responses=binary_response("text/csv", "One row per clip of the matching sketches"),
+)
+def export_clips_csv(session: SessionDep, query: Filtered) -> StreamingResponse:
+    """The clips of the matching sketches as CSV, one row each, with their provenance."""
+    clips: dict[int, list] = {}
+    for _sketch, clip, objective in session.execute(query).all():
+        if clip.id in clips:
+            clips[clip.id][4] += 1
+            continue
+        clips[clip.id] = [
+            clip.id,
+            clip.round_id if clip.round_id is not None else "",
+            objective or "",
+            clip.length,
+            1,
+            json.dumps(clip.provenance, sort_keys=True),
+        ]
+
+    def lines() -> Iterator[str]:
+        buf = io.StringIO()
+        writer = csv.writer(buf)
+        writer.writerow(CLIP_CSV_COLUMNS)
+        for clip_id in sorted(clips):
+            writer.writerow(clips[clip_id])
+        yield buf.getvalue()
+
+    return StreamingResponse(
+        lines(),
+        media_type="text/csv",
+        headers={"Content-Disposition": 'attachment; filename="clips.csv"'},
     )
 
 
