@@ -249,3 +249,31 @@ def test_the_contractors_week_chart_is_visible(site: Site, pages) -> None:
         assert day.bounding_box()["height"] >= 2
     screenshot(page, "contractors-week-chart")
     assert_no_console_errors(page)
+
+
+def test_a_running_jobs_log_streams_onto_the_page(site: Site, pages) -> None:
+    from backend.jobs import queue
+
+    with site.db() as session:
+        job_id = queue.enqueue(session, kind="evaluate_agent", config={"preset": "tiny"}).id
+    with site.db() as session:
+        lease = queue.claim(session, worker_id="test-worker", lease_seconds=3600)
+        assert lease is not None and lease.job_id == job_id
+    early = "\n".join(f"early line {i}" for i in range(400))
+    with site.db() as session:
+        queue.heartbeat(session, lease, lease_seconds=3600, log_text=early)
+    page = pages.signed_in("otto")
+    page.goto(f"/admin/jobs/{job_id}")
+    page.wait_for_function(
+        "document.querySelector('[data-job-logs]').textContent.includes('early line 399')"
+    )
+    # More than the 300 lines the job detail's tail holds: the whole log so far.
+    assert "early line 0\n" in page.inner_text("[data-job-logs]")
+    with site.db() as session:
+        queue.heartbeat(session, lease, lease_seconds=3600, log_text="a new line")
+    page.wait_for_function(
+        "document.querySelector('[data-job-logs]').textContent.endsWith('a new line')",
+        timeout=10_000,
+    )
+    assert page.inner_text("[data-job-logs]").count("early line 399") == 1
+    assert_no_console_errors(page)

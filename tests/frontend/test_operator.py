@@ -235,7 +235,7 @@ def test_operator_launches_a_tiny_training_job_and_watches_it(
     presets = page.eval_on_selector_all(f"{S['launch_preset']} option", "o => o.map(x => x.value)")
     assert "tiny" in presets, presets
     page.select_option(S["launch_preset"], "tiny")
-    page.fill(S["launch_field"].format(name="dataset_id"), str(data["dataset_id"]))
+    page.select_option(S["launch_field"].format(name="dataset_id"), str(data["dataset_id"]))
     # Report every 2 steps (the tiny preset says 10) so the curve moves within seconds.
     page.fill(S["launch_field"].format(name="log_every"), "2")
     assert_fits_width(page)

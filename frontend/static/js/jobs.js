@@ -4,6 +4,7 @@ import {api, el, pageData, showError, when} from "./api.js";
 import "./plots.js";
 
 const TERMINAL = new Set(["succeeded", "failed", "cancelled"]);
+const LOG_KEEP = 5000;  // lines of a job's output the page keeps
 
 /** Follow a local JSON-schema $ref ("#/$defs/X"). */
 function deref(schema, root) {
@@ -385,7 +386,8 @@ export class JobMonitor extends HTMLElement {
 
   async poll() {
     try {
-      this.job = await api(`/api/v1/jobs/${this.jobId}?log_lines=300&metric_points=2000`);
+      this.job = await api(`/api/v1/jobs/${this.jobId}?log_lines=0&metric_points=2000`);
+      await this.streamLogs();
       this.render();
       showError(this.errorBox, this.job.error ? {message: this.job.error} : null);
     } catch (error) {
@@ -393,6 +395,28 @@ export class JobMonitor extends HTMLElement {
     }
     const done = this.job && TERMINAL.has(this.job.status);
     this.timer = setTimeout(() => this.poll(), done ? 10_000 : 1000);
+  }
+
+  /**
+   * New output since the last call, read incrementally (GET /jobs/{id}/logs?after=): a
+   * running job's log grows line by line on the page instead of being fetched whole each
+   * second, and it is not cut to the last 300 lines. The view keeps the last LOG_KEEP lines.
+   */
+  async streamLogs() {
+    this.logAfter ??= 0;
+    this.logLines ??= [];
+    for (let page = 0; page < 20; page++) {  // catch up on a long log over a few polls
+      const chunks = await api(`/api/v1/jobs/${this.jobId}/logs?after=${this.logAfter}&limit=500`);
+      for (const chunk of chunks) {
+        if (this.logAttempt !== undefined && chunk.attempt !== this.logAttempt) this.logLines.push(`--- attempt ${chunk.attempt} ---`);
+        this.logAttempt = chunk.attempt;
+        this.logLines.push(...chunk.text.split("\n"));
+        this.logAfter = chunk.id;
+      }
+      if (this.logLines.length > LOG_KEEP) this.logLines = this.logLines.slice(-LOG_KEEP);
+      if (chunks.length < 500) break;
+    }
+    this.logs.dataset.logAfter = this.logAfter;
   }
 
   render() {
@@ -429,7 +453,8 @@ export class JobMonitor extends HTMLElement {
     this.metricsTable.replaceChildren(latest.length ? el("table", {"data-job-metrics": true},
       el("tbody", {}, latest.map(([k, v]) => el("tr", {}, el("td", {}, k), el("td", {class: "num"}, typeof v === "number" ? +v.toPrecision(5) : JSON.stringify(v)))))) : "");
     const atBottom = this.logs.scrollTop + this.logs.clientHeight >= this.logs.scrollHeight - 4;
-    this.logs.textContent = (j.logs_tail || []).join("\n") || "(no output yet)";
+    const text = this.logLines.join("\n") || "(no output yet)";
+    if (this.logs.textContent !== text) this.logs.textContent = text;  // keeps a selection
     if (atBottom) this.logs.scrollTop = this.logs.scrollHeight;
     this.config.textContent = JSON.stringify({config: j.config, result: j.result}, null, 2);
   }
