@@ -23,6 +23,9 @@ def people(site: Site) -> None:
     site.user("cora", "contractor")
 
 
+LEASES: dict[int, object] = {}  # job id -> this module's lease on it
+
+
 def _running(site: Site, kind: str, config: dict, **beat) -> int:
     """A job of ``kind`` held by this test's lease, with one heartbeat of ``beat``."""
     from backend.jobs import queue
@@ -30,8 +33,13 @@ def _running(site: Site, kind: str, config: dict, **beat) -> int:
     with site.db() as session:
         job_id = queue.enqueue(session, kind=kind, config=config).id
     with site.db() as session:
-        lease = queue.claim(session, worker_id="test-worker", lease_seconds=3600)
+        # Jobs an earlier test launched are queued too (no worker runs here): hold them as well.
+        for _ in range(10):
+            lease = queue.claim(session, worker_id="test-worker", lease_seconds=3600)
+            if lease is None or lease.job_id == job_id:
+                break
         assert lease is not None and lease.job_id == job_id
+        LEASES[job_id] = lease
         if beat:
             queue.heartbeat(session, lease, lease_seconds=3600, **beat)
     return job_id
@@ -254,11 +262,8 @@ def test_the_contractors_week_chart_is_visible(site: Site, pages) -> None:
 def test_a_running_jobs_log_streams_onto_the_page(site: Site, pages) -> None:
     from backend.jobs import queue
 
-    with site.db() as session:
-        job_id = queue.enqueue(session, kind="evaluate_agent", config={"preset": "tiny"}).id
-    with site.db() as session:
-        lease = queue.claim(session, worker_id="test-worker", lease_seconds=3600)
-        assert lease is not None and lease.job_id == job_id
+    job_id = _running(site, "evaluate_agent", {"preset": "tiny"})
+    lease = LEASES[job_id]
     early = "\n".join(f"early line {i}" for i in range(400))
     with site.db() as session:
         queue.heartbeat(session, lease, lease_seconds=3600, log_text=early)
