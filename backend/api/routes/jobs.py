@@ -72,12 +72,27 @@ class JobRetry(Body):
     )
 
 
+class PartProgress(Out):
+    """Where a job whose steps run in equal parts, one after another, is in them."""
+
+    name: str = Field(description="What a part is: 'member' for train_reward's ensemble.")
+    index: int = Field(description="The part running now, from 1.")
+    count: int = Field(description="How many parts.")
+    step: int = Field(description="Steps done in this part.")
+    total_steps: int = Field(description="Steps per part.")
+
+
 class Progress(Out):
     """How far the job got."""
 
     step: int
     total_steps: int | None
     fraction: float | None
+    part: PartProgress | None = Field(
+        None,
+        description="For a job whose steps run in several parts (train_reward's members): "
+        "step and total_steps count across them, this says where it is in them.",
+    )
 
 
 class JobOut(Out):
@@ -133,7 +148,20 @@ def _progress(job: Job) -> Progress:
     fraction = None
     if job.total_steps:
         fraction = max(0.0, min(1.0, job.step / job.total_steps))
-    return Progress(step=job.step, total_steps=job.total_steps, fraction=fraction)
+    progress = Progress(step=job.step, total_steps=job.total_steps, fraction=fraction)
+    kind = load_kinds().get(job.kind)  # idempotent; the list may be read before any launch
+    parts = kind.parts(job.config or {}) if kind is not None else None
+    if parts and job.total_steps and job.total_steps % parts[1] == 0:
+        per = job.total_steps // parts[1]
+        index = min(parts[1], max(0, job.step - 1) // per + 1)
+        progress.part = PartProgress(
+            name=parts[0],
+            index=index,
+            count=parts[1],
+            step=job.step - (index - 1) * per,
+            total_steps=per,
+        )
+    return progress
 
 
 def _summary(job: Job) -> JobOut:

@@ -4,6 +4,7 @@ import {api, el, pageData, showError, when} from "./api.js";
 import "./plots.js";
 
 const TERMINAL = new Set(["succeeded", "failed", "cancelled"]);
+const LOG_KEEP = 5000;  // lines of a job's output the page keeps
 
 /** Follow a local JSON-schema $ref ("#/$defs/X"). */
 function deref(schema, root) {
@@ -53,13 +54,38 @@ function fieldKind(s) {
   return "string";
 }
 
+// The kinds in the order the pipeline runs them (docs/pipeline.md), so the form opens on the
+// first step; a kind not named here follows, in the API's order.
+const PIPELINE_ORDER = ["train_dynamics", "evaluate_dynamics", "synthesize_queries", "train_reward",
+  "train_sparse_reward", "evaluate_agent", "pipeline_report"];
+
+// Fields that name a dataset or a model: a select of what exists (as the query-rounds form
+// has), not a number to look up elsewhere. Each names the list routes its choices come from.
+const PICKERS = {
+  dataset_id: ["/api/v1/datasets?limit=200"],
+  dynamics_model_id: ["/api/v1/models?kind=dynamics&limit=200"],
+  model_id: ["/api/v1/models?kind=dynamics&limit=200"],  // evaluate_dynamics
+  reward_model_id: ["/api/v1/models?kind=reward&limit=200", "/api/v1/models?kind=sparse_reward&limit=200"],
+};
+
+async function pickerChoices() {
+  const routes = [...new Set(Object.values(PICKERS).flat())];
+  const pages = await Promise.all(routes.map((r) => api(r).then((p) => p.items, () => [])));
+  const byRoute = new Map(routes.map((r, i) => [r, pages[i]]));
+  return Object.fromEntries(Object.entries(PICKERS).map(([name, list]) => [name, list.flatMap((r) => byRoute.get(r))]));
+}
+
+const choiceLabel = (item) => `#${item.id} ${item.name || item.preset || ""}${item.kind && item.kind !== "dynamics" ? ` (${item.kind})` : ""}`.trim();
+
 export class JobLauncher extends HTMLElement {
   async connectedCallback() {
     this.errorBox = el("p", {class: "error-text", role: "alert", "data-launch-error": true, hidden: true});
     this.form = el("form", {"data-launch-form": true, class: "stack"});
     this.replaceChildren(this.form, this.errorBox);
     try {
-      this.kinds = await api("/api/v1/jobs/kinds");
+      [this.kinds, this.choices] = await Promise.all([api("/api/v1/jobs/kinds"), pickerChoices()]);
+      const rank = (k) => (PIPELINE_ORDER.includes(k.kind) ? PIPELINE_ORDER.indexOf(k.kind) : PIPELINE_ORDER.length);
+      this.kinds = [...this.kinds].sort((a, b) => rank(a) - rank(b));
     } catch (error) {
       showError(this.errorBox, error);
       return;
@@ -115,6 +141,11 @@ export class JobLauncher extends HTMLElement {
         input = el("select", {id}, (nullable ? [""] : []).concat(f.enum).map((v) => el("option", {value: v}, v === "" ? "(none)" : v)));
       } else if (kind === "boolean") {
         input = el("input", {id, type: "checkbox"});
+      } else if (kind === "number" && PICKERS[name] && path.length === 0) {
+        const items = this.choices[name] || [];
+        input = el("select", {id, "data-launch-picker": name},
+          el("option", {value: ""}, items.length ? "(none)" : "(none yet)"),
+          items.map((item) => el("option", {value: item.id}, choiceLabel(item))));
       } else if (kind === "number") {
         input = el("input", {id, type: "number", step: f.type === "integer" ? 1 : "any",
           min: f.minimum ?? f.exclusiveMinimum, max: f.maximum ?? f.exclusiveMaximum});
@@ -137,7 +168,14 @@ export class JobLauncher extends HTMLElement {
       if (field.kind === "boolean") field.input.checked = Boolean(value);
       else if (field.kind === "array") field.input.value = Array.isArray(value) ? value.join(", ") : "";
       else if (field.kind === "json") field.input.value = value === null || value === undefined ? "" : JSON.stringify(value);
-      else field.input.value = value === null || value === undefined ? "" : String(value);
+      else {
+        const text = value === null || value === undefined ? "" : String(value);
+        // A preset may name an id the picker does not list (beyond its first 200): keep it.
+        if (field.input.tagName === "SELECT" && text && ![...field.input.options].some((o) => o.value === text)) {
+          field.input.append(el("option", {value: text}, `#${text}`));
+        }
+        field.input.value = text;
+      }
     }
   }
 
@@ -213,7 +251,8 @@ export function timing(job, now = new Date().toISOString()) {
   const elapsed = seconds(job.started_at, now);
   const {step, total_steps: total, fraction} = job.progress;
   const out = {elapsed, left: null, starting: step === 0};
-  const points = (job.metrics_history || []).filter((p) => p.attempt === job.attempts);
+  // A point without metrics is a total announced before the first step (synthesize_queries).
+  const points = (job.metrics_history || []).filter((p) => p.attempt === job.attempts && Object.keys(p.metrics || {}).length);
   const first = points[0];
   const last = points[points.length - 1];
   // Points written by one heartbeat share a time: a rate needs points a second apart.
@@ -225,6 +264,18 @@ export function timing(job, now = new Date().toISOString()) {
     out.left = (elapsed * (1 - fraction)) / fraction;
   }
   return out;
+}
+
+/**
+ * How far a job got in words: "step 400 of 1000"; for a job whose steps run in parts (the
+ * API's progress.part: train_reward's ensemble members, trained one after another), "member
+ * 2 of 3, step 400 of 1000"; "not started" before any step or total is known.
+ */
+export function stepText(job) {
+  const {step, total_steps: total, part} = job.progress;
+  if (part) return `${part.name} ${part.index} of ${part.count}, step ${part.step} of ${part.total_steps}`;
+  if (!total && !step) return "not started";
+  return `step ${step}${total ? ` of ${total}` : ""}`;
 }
 
 function timingText(t) {
@@ -265,7 +316,7 @@ export class JobList extends HTMLElement {
     this.body.replaceChildren(...page.items.map((j) => el("tr", {"data-job-row": j.id},
       el("td", {}, el("a", {href: `/admin/jobs/${j.id}`}, `#${j.id}`)),
       el("td", {}, j.kind), el("td", {}, statusPill(j.status)),
-      el("td", {}, progressBar(j.progress), el("span", {class: "small muted"}, `${j.progress.step}${j.progress.total_steps ? ` / ${j.progress.total_steps}` : ""}`),
+      el("td", {}, progressBar(j.progress), el("span", {class: "small muted", "data-job-step-text": true}, stepText(j)),
         j.status === "running" ? el("div", {class: "small muted", "data-job-elapsed": true}, timingText(timing(j))) : null),
       el("td", {class: "num"}, `${j.attempts}/${j.max_attempts}`),
       el("td", {}, when(j.created_at)), el("td", {}, when(j.finished_at)))));
@@ -335,7 +386,8 @@ export class JobMonitor extends HTMLElement {
 
   async poll() {
     try {
-      this.job = await api(`/api/v1/jobs/${this.jobId}?log_lines=300&metric_points=2000`);
+      this.job = await api(`/api/v1/jobs/${this.jobId}?log_lines=0&metric_points=2000`);
+      await this.streamLogs();
       this.render();
       showError(this.errorBox, this.job.error ? {message: this.job.error} : null);
     } catch (error) {
@@ -343,6 +395,28 @@ export class JobMonitor extends HTMLElement {
     }
     const done = this.job && TERMINAL.has(this.job.status);
     this.timer = setTimeout(() => this.poll(), done ? 10_000 : 1000);
+  }
+
+  /**
+   * New output since the last call, read incrementally (GET /jobs/{id}/logs?after=): a
+   * running job's log grows line by line on the page instead of being fetched whole each
+   * second, and it is not cut to the last 300 lines. The view keeps the last LOG_KEEP lines.
+   */
+  async streamLogs() {
+    this.logAfter ??= 0;
+    this.logLines ??= [];
+    for (let page = 0; page < 20; page++) {  // catch up on a long log over a few polls
+      const chunks = await api(`/api/v1/jobs/${this.jobId}/logs?after=${this.logAfter}&limit=500`);
+      for (const chunk of chunks) {
+        if (this.logAttempt !== undefined && chunk.attempt !== this.logAttempt) this.logLines.push(`--- attempt ${chunk.attempt} ---`);
+        this.logAttempt = chunk.attempt;
+        this.logLines.push(...chunk.text.split("\n"));
+        this.logAfter = chunk.id;
+      }
+      if (this.logLines.length > LOG_KEEP) this.logLines = this.logLines.slice(-LOG_KEEP);
+      if (chunks.length < 500) break;
+    }
+    this.logs.dataset.logAfter = this.logAfter;
   }
 
   render() {
@@ -359,7 +433,7 @@ export class JobMonitor extends HTMLElement {
     const t = timing(j);
     const lost = this.lost(j);
     this.progress.replaceChildren(progressBar(p),
-      el("span", {class: "small", "data-job-step": p.step}, `step ${p.step}${p.total_steps ? ` of ${p.total_steps}` : ""}${p.fraction !== null ? ` (${Math.round(p.fraction * 100)}%)` : ""}`),
+      el("span", {class: "small", "data-job-step": p.step}, `${stepText(j)}${p.fraction !== null ? ` (${Math.round(p.fraction * 100)}%)` : ""}`),
       t ? el("span", {class: "small muted", "data-job-elapsed": Math.round(t.elapsed),
         "data-job-estimate": t.left === null ? "" : Math.round(t.left)}, ` · ${timingText(t)}`) : "",
       t?.starting && !lost ? el("p", {class: "small muted", "data-job-starting": true},
@@ -379,7 +453,8 @@ export class JobMonitor extends HTMLElement {
     this.metricsTable.replaceChildren(latest.length ? el("table", {"data-job-metrics": true},
       el("tbody", {}, latest.map(([k, v]) => el("tr", {}, el("td", {}, k), el("td", {class: "num"}, typeof v === "number" ? +v.toPrecision(5) : JSON.stringify(v)))))) : "");
     const atBottom = this.logs.scrollTop + this.logs.clientHeight >= this.logs.scrollHeight - 4;
-    this.logs.textContent = (j.logs_tail || []).join("\n") || "(no output yet)";
+    const text = this.logLines.join("\n") || "(no output yet)";
+    if (this.logs.textContent !== text) this.logs.textContent = text;  // keeps a selection
     if (atBottom) this.logs.scrollTop = this.logs.scrollHeight;
     this.config.textContent = JSON.stringify({config: j.config, result: j.result}, null, 2);
   }
