@@ -37,11 +37,13 @@ def _whole_number(value: Any) -> Any:
     return value
 
 
+# Path/Query first: after a validator, FastAPI publishes the bounds as non-standard "ge"/"le"
+# keys in /openapi.json instead of "minimum"/"maximum" (clients could not see the limit).
 IdPath = Annotated[
-    int, BeforeValidator(_whole_number), Path(ge=1, le=MAX_ID, description="Row id.")
+    int, Path(ge=1, le=MAX_ID, description="Row id."), BeforeValidator(_whole_number)
 ]
 """A row id in the URL path."""
-IdQuery = Annotated[int | None, BeforeValidator(_whole_number), Query(ge=1, le=MAX_ID)]
+IdQuery = Annotated[int | None, Query(ge=1, le=MAX_ID), BeforeValidator(_whole_number)]
 """An optional row id filter in the query string."""
 IdListQuery = Annotated[list[DbId] | None, Query(max_length=1000)]
 """An optional list of row ids in the query string (repeat the parameter)."""

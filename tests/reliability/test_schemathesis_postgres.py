@@ -27,12 +27,6 @@ RUNS = int(os.environ.get("REQUEST3D_RELIABILITY_RUNS", "1"))
 EXAMPLES = 3 if RUNS <= 1 else 10
 
 
-@pytest.mark.xfail(
-    reason="IdPath (backend/api/schemas.py) publishes its bounds as non-standard ge/le keys, "
-    "not minimum/maximum, so schemathesis sends ids > MAX_ID that are rightly a 422 "
-    "(docs/reliability.md)",
-    strict=False,
-)
 def test_api_conforms_to_its_schema_on_postgresql(tmp_path: Path, postgres_url: str) -> None:
     _s.EXAMPLES_PER_OPERATION = EXAMPLES  # read by _s._run at each call
     api = build_api(tmp_path, postgres_url)
@@ -49,7 +43,8 @@ def test_api_conforms_to_its_schema_on_postgresql(tmp_path: Path, postgres_url: 
             try:
                 _s._run(operation, {"Authorization": f"Bearer {token}"}, statuses)
             except Exception as exc:  # noqa: BLE001  # collect every operation's failure
-                failures.append(f"{operation.label}: {exc}")
+                inner = "; ".join(repr(e)[:500] for e in getattr(exc, "exceptions", ()))
+                failures.append(f"{operation.label}: {exc} {inner}")
     finally:
         api.app.state.engine.dispose()
     tried = sum(statuses.values())
