@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import base64
+import random
 import secrets
 from pathlib import Path
 
@@ -83,18 +85,22 @@ def test_low_entropy_secret_keys_are_refused(monkeypatch: pytest.MonkeyPatch, ke
 
 
 @pytest.mark.parametrize(
-    "key",
-    [
-        secrets.token_urlsafe(24),
-        secrets.token_urlsafe(48),
-        secrets.token_hex(16),
-        secrets.token_hex(32),
-    ],
+    ("encoding", "size"), [("urlsafe", 24), ("urlsafe", 48), ("hex", 16), ("hex", 32)]
 )
-def test_generated_secret_keys_pass(monkeypatch: pytest.MonkeyPatch, key: str) -> None:
-    monkeypatch.setenv("REQUEST3D_DATABASE_URL", "postgresql+psycopg://u@db:5432/request3d")
-    monkeypatch.setenv("REQUEST3D_SECRET_KEY", key)
-    assert Settings().secret_key.get_secret_value() == key
+def test_generated_secret_keys_pass(
+    monkeypatch: pytest.MonkeyPatch, encoding: str, size: int
+) -> None:
+    # Keys as `secrets.token_urlsafe` / `token_hex` make them, from fixed random bytes: the
+    # same keys on every run and in every pytest-xdist worker (which must collect the same
+    # test ids), and no rare unlucky draw.
+    for seed in range(5):
+        raw = random.Random(seed).randbytes(size)
+        key = (
+            raw.hex() if encoding == "hex" else base64.urlsafe_b64encode(raw).rstrip(b"=").decode()
+        )
+        monkeypatch.setenv("REQUEST3D_DATABASE_URL", "postgresql+psycopg://u@db:5432/request3d")
+        monkeypatch.setenv("REQUEST3D_SECRET_KEY", key)
+        assert Settings().secret_key.get_secret_value() == key
 
 
 def test_embedded_secret_is_generated_once(tmp_path: Path) -> None:
