@@ -34,14 +34,24 @@ def test_paper_reward_model_count_is_the_pseudocode():
     assert presets.parameter_counts("paper")["reward_model"] == convs + head == 556_737
 
 
-def test_presets_only_change_sizes():
-    kinds = {}
-    for name in presets.PRESETS:
-        from models.dynamics import DynamicsModel
+def test_presets_change_sizes_and_small_adds_only_the_frame_skip_path():
+    import dataclasses
 
-        model = DynamicsModel(presets.get(name).dynamics)
-        kinds[name] = [type(m).__name__ for m in model.modules()]
-    assert kinds["tiny"] == kinds["small"] == kinds["paper"]
+    from models.dynamics import DynamicsModel
+
+    def structure(config) -> list[str]:  # noqa: ANN001
+        return [type(m).__name__ for m in DynamicsModel(config).modules()]
+
+    kinds = {name: structure(presets.get(name).dynamics) for name in presets.PRESETS}
+    assert kinds["tiny"] == kinds["paper"]
+    # `small`'s one change of structure (models/presets.py): the warp, and nothing else.
+    small = presets.get("small").dynamics
+    assert small.frame_skip == "warp"
+    assert structure(dataclasses.replace(small, frame_skip="none")) == kinds["paper"]
+    extra = list(kinds["small"])
+    for name in kinds["paper"]:
+        extra.remove(name)
+    assert sorted(extra) == ["FrameWarp", "Linear"]
 
 
 def test_params_cli_prints_json():

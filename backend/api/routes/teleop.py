@@ -126,7 +126,7 @@ async def _check(websocket: WebSocket) -> tuple[Principal, str, str, str] | None
     params = websocket.query_params
     # The REST routes' rule (backend.api.request_checks): an unknown parameter or a repeat is
     # refused, not ignored (?mode=realtime&mode=lockstep used to run lockstep).
-    errors = query_errors(params, {"variant": False, "mode": False})
+    errors = query_errors(params, {"variant": False, "mode": False, "on_fall": False})
     if errors:
         first = errors[0]
         await _deny(
