@@ -272,9 +272,7 @@ def rollouts(
     r.save_npz(out / "rollouts.npz")
     (out / "objects.json").write_text(json.dumps(report.to_dict(), indent=2))
     (out / "objects.md").write_text(report.to_table() + "\n")
-    shown = diagnostics.Rollouts(
-        r.ground_truth[:strip_rows], r.predicted[:strip_rows], r.mse_per_step, r.trajectory_ids
-    )
+    shown = r.head(strip_rows)
     diagnostics.save_rollout_strip(shown, out / "strip.png", every)
     diagnostics.save_rollout_video(shown, out / "rollout.mp4")
     diagnostics.save_mse_curve(r, out / "mse.json", out / "mse.png")

@@ -8,6 +8,7 @@ by training loss to find mis-sketched clips).
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -48,6 +49,18 @@ class Rollouts:
     def sse_per_step(self) -> np.ndarray:
         """(K,) squared error summed over pixels (the training loss's unit)."""
         return self.mse_per_step * 3 * HEIGHT * WIDTH
+
+    def head(self, n: int) -> Rollouts:
+        """The first ``n`` rollouts (e.g. the few a strip or a video shows)."""
+        return Rollouts(
+            self.ground_truth[:n],
+            self.predicted[:n],
+            self.mse_per_step,
+            self.trajectory_ids[:n],
+            None if self.observed is None else self.observed[:n],
+            None if self.actions is None else self.actions[:n],
+            self.offsets[:n],
+        )
 
     def save_npz(self, path: str | Path) -> Path:
         """``rollouts.npz`` for anyone's own metric: ``observed`` (N, C, 72, 96, 3) uint8,
@@ -191,7 +204,7 @@ def segment_rollouts(
 def object_report(
     rollouts: Rollouts,
     trajectories: list[Trajectory],
-    horizons=None,  # noqa: ANN001
+    horizons: Sequence[int] | None = None,
 ) -> ObjectMetrics:
     """The object metric (``models.objects``) of the rollouts beside the copy-last-frame
     baseline: ground truth from the arena's segmentation where the trajectories replay, else

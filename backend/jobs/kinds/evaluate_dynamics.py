@@ -131,9 +131,7 @@ class EvaluateDynamics(JobKind):
         objects = diagnostics.object_report(rollouts, trajectories)
         out = ctx.out_dir
         every = max(1, config.horizon // 12)
-        shown = diagnostics.Rollouts(
-            rollouts.ground_truth[:8], rollouts.predicted[:8], rollouts.mse_per_step, []
-        )
+        shown = rollouts.head(8)  # the strip and the video show the first few
         diagnostics.save_rollout_strip(shown, out / "rollouts.png", every=every)
         diagnostics.save_rollout_video(shown, out / "rollouts.mp4")
         curve = diagnostics.save_mse_curve(rollouts, out / "mse.json", out / "mse.png")
