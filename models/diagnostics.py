@@ -154,13 +154,14 @@ def open_loop_rollouts(
 
 def segment_rollouts(
     rollouts: Rollouts, trajectories: dict[str, Trajectory]
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None:
     """Ground-truth object masks of the rollouts' frames, from the arena itself: each
     trajectory is replayed from its variant and seed (``sim.segmentation``) and segmented at
     the last observed frame and at every true future frame.
 
     Returns (real classes (N, K, 72, 96), observed classes (N, 72, 96), real instances,
-    observed instances), or None when a trajectory does not store its variant and seed, or
+    observed instances, the object instances of all C context frames (N, C, 72, 96), -1
+    where no object), or None when a trajectory does not store its variant and seed, or
     its replay does not give back its stored frames (another renderer or arena version).
     """
     from sim.variants import make
@@ -171,6 +172,7 @@ def segment_rollouts(
     real_ins = np.empty(real_cls.shape, np.int32)
     obs_cls = np.empty((len(rollouts.offsets), HEIGHT, WIDTH), np.uint8)
     obs_ins = np.empty(obs_cls.shape, np.int32)
+    ctx_ins = np.empty((len(rollouts.offsets), c, HEIGHT, WIDTH), np.int32)
     envs: dict[str, Any] = {}
     try:
         for i, (tid, offset) in enumerate(
@@ -185,11 +187,15 @@ def segment_rollouts(
             for t in range(last_observed + k + 1):
                 if t > 0:
                     frame, *_ = env.step(traj.actions[t - 1])
-                if t < last_observed:
+                if t < offset:
                     continue
                 if not np.array_equal(frame, traj.frames[t]):
                     return None
                 seg = env.unwrapped.render_segmentation()
+                if t <= last_observed:
+                    ctx_ins[i, t - offset] = seg.object_instances()
+                if t < last_observed:
+                    continue
                 if t == last_observed:
                     obs_cls[i], obs_ins[i] = seg.classes, seg.instances
                 else:
@@ -198,7 +204,7 @@ def segment_rollouts(
     finally:
         for env in envs.values():
             env.close()
-    return real_cls, obs_cls, real_ins, obs_ins
+    return real_cls, obs_cls, real_ins, obs_ins, ctx_ins
 
 
 def object_report(
@@ -215,12 +221,13 @@ def object_report(
     masks = segment_rollouts(rollouts, by_id)
     kwargs: dict[str, Any] = {}
     if masks is not None:
-        real_cls, obs_cls, real_ins, obs_ins = masks
+        real_cls, obs_cls, real_ins, obs_ins, ctx_ins = masks
         kwargs = dict(
             real_masks=real_cls,
             observed_masks=obs_cls,
             real_instances=real_ins,
             observed_instances=obs_ins,
+            context_instances=ctx_ins,
         )
     return object_metrics(
         rollouts.ground_truth[:, 0],

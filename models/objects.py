@@ -278,6 +278,11 @@ class Scores:
     truth_pixels: int
     entering_pixels: int | None
     new_pixels: int
+    entering_seen_share: float | None = None
+    """Share of the entering-view pixels whose object was visible in some context frame (the
+    most a model that remembers its whole context could recall; the rest it must infer from
+    the arena's layout). None without the context's instances."""
+    entering_seen_recall: float | None = None  #: recall on those remembered entering pixels
 
 
 @dataclass
@@ -307,6 +312,8 @@ class ObjectMetrics:
             ("recall", "recall", 2),
             ("precision", "precision", 2),
             ("entering-view recall", "entering_recall", 2),
+            ("entering, seen in context: share", "entering_seen_share", 2),
+            ("entering, seen in context: recall", "entering_seen_recall", 2),
             ("new-pixel recall", "new_pixel_recall", 2),
             ("MSE", "mse", 4),
         ]
@@ -348,6 +355,7 @@ def _scores(
     truth: np.ndarray,
     observed_truth: np.ndarray,
     entering: np.ndarray | None,
+    entering_seen: np.ndarray | None = None,
 ) -> Scores:
     diff = predicted.astype(np.float32) - real.astype(np.float32)
     mse = float(np.mean(diff * diff) / (255.0 * 255.0))
@@ -359,6 +367,11 @@ def _scores(
     if entering is not None:
         ent_pixels = int(np.count_nonzero(entering))
         ent_recall = _ratio(np.count_nonzero(pred_mask & entering), ent_pixels)
+    seen_share = seen_recall = None
+    if entering_seen is not None:
+        n_seen = int(np.count_nonzero(entering_seen))
+        seen_share = _ratio(n_seen, ent_pixels or 0)
+        seen_recall = _ratio(np.count_nonzero(pred_mask & entering_seen), n_seen)
     return Scores(
         mse=mse,
         iou=_ratio(inter, p + t - inter),
@@ -369,6 +382,8 @@ def _scores(
         truth_pixels=t,
         entering_pixels=ent_pixels,
         new_pixels=n_new,
+        entering_seen_share=seen_share,
+        entering_seen_recall=seen_recall,
     )
 
 
@@ -381,6 +396,7 @@ def object_metrics(
     observed_masks: np.ndarray | None = None,
     real_instances: np.ndarray | None = None,
     observed_instances: np.ndarray | None = None,
+    context_instances: np.ndarray | None = None,
     horizons: Iterable[int] = DEFAULT_HORIZONS,
     thresholds: dict[str, tuple[Threshold, ...]] | None = None,
 ) -> ObjectMetrics:
@@ -395,6 +411,10 @@ def object_metrics(
             ``detect_objects`` of the frames (``ground_truth="detector"``).
         real_instances, observed_instances: geom ids (-1 none) of the same pixels
             (``Segmentation.instances``), for the entering-view recall; both or neither.
+        context_instances: (N, C, H, W) geom ids of the objects in the C observed context
+            frames (``Segmentation.object_instances``, -1 elsewhere), with the instances: splits
+            the entering-view pixels into objects seen earlier in the context (a memory could
+            recall them) and objects never seen (only the arena's layout tells where they are).
         horizons: steps ahead to score (those > T are dropped).
         thresholds: the detector's (default ``THRESHOLDS``).
 
@@ -412,6 +432,8 @@ def object_metrics(
         )
     if (real_instances is None) != (observed_instances is None):
         raise ValueError("pass both real_instances and observed_instances, or neither")
+    if context_instances is not None and real_instances is None:
+        raise ValueError("context_instances needs real_instances and observed_instances")
     if (real_masks is None) != (observed_masks is None):
         raise ValueError("pass both real_masks and observed_masks, or neither")
     n, t_len = real.shape[:2]
@@ -442,18 +464,33 @@ def object_metrics(
         seen[rows, (np.where(observed_truth, oi, -1) + 1).reshape(-1)] = True
         seen[:, 0] = False
         entering = truth & ~seen[np.arange(n)[:, None, None, None], ri + 1]
+    entering_seen = None
+    if context_instances is not None:
+        ci = np.asarray(context_instances).astype(np.int64).reshape(n, -1)
+        top = max(top, int(ci.max(initial=-1)) + 2)
+        in_context = np.zeros((n, top), dtype=bool)
+        in_context[np.repeat(np.arange(n), ci.shape[1]), ci.reshape(-1) + 1] = True
+        in_context[:, 0] = False
+        entering_seen = entering & in_context[np.arange(n)[:, None, None, None], ri + 1]
     pred_mask = detect_objects(pred[:, idx], thresholds)
     copy_mask = detect_objects(obs, thresholds)
     model_scores, copy_scores = [], []
     for k in range(len(hs)):
         ent = None if entering is None else entering[:, k]
+        ent_seen = None if entering_seen is None else entering_seen[:, k]
         model_scores.append(
             _scores(
-                pred[:, idx[k]], pred_mask[:, k], real[:, idx[k]], truth[:, k], observed_truth, ent
+                pred[:, idx[k]],
+                pred_mask[:, k],
+                real[:, idx[k]],
+                truth[:, k],
+                observed_truth,
+                ent,
+                ent_seen,
             )
         )
         copy_scores.append(
-            _scores(obs, copy_mask, real[:, idx[k]], truth[:, k], observed_truth, ent)
+            _scores(obs, copy_mask, real[:, idx[k]], truth[:, k], observed_truth, ent, ent_seen)
         )
     return ObjectMetrics(
         horizons=hs,

@@ -219,14 +219,17 @@ def dynamics_lines(checks: Mapping[str, Any]) -> list[str]:
             f"**{loop}** (dynamics model #{check.get('model_id')}, {objects['rollouts']} "
             f"rollouts, ground truth: {objects['ground_truth']}):",
             "",
-            "| steps ahead | object IoU | recall | entering-view recall | MSE |",
-            "|---|---|---|---|---|",
+            "| steps ahead | object IoU | recall | entering-view recall | of which seen in "
+            "context | MSE |",
+            "|---|---|---|---|---|---|",
         ]
         for h, m, c in zip(objects["horizons"], objects["model"], objects["copy"], strict=True):
             cells = [
                 f"{_num(m[k], d)} / {_num(c[k], d)}"
-                for k, d in (("iou", 2), ("recall", 2), ("entering_recall", 2), ("mse", 4))
+                for k, d in (("iou", 2), ("recall", 2), ("entering_recall", 2))
             ]
+            cells.append(_num(m.get("entering_seen_share"), 2))
+            cells.append(f"{_num(m['mse'], 4)} / {_num(c['mse'], 4)}")
             lines.append(f"| {h} | " + " | ".join(cells) + " |")
     return lines
 

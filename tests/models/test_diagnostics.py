@@ -108,3 +108,36 @@ def test_cli_rollouts_and_reward_report(tmp_path, traj_dir, sketches):
     points = json.loads((tmp_path / "rep" / "scatter.json").read_text())
     assert points and {"value", "predicted", "std", "group", "sketch_id"} <= set(points[0])
     assert (tmp_path / "rep" / "scatter.png").exists()
+
+
+def test_segment_rollouts_masks_every_context_frame_from_the_arena() -> None:
+    from models.data import Trajectory
+    from sim import explorer
+    from sim.replay import replay
+    from sim.segmentation import segment_trajectory
+
+    episode = explorer.run_episode("cliff-small", 3)
+    rep = replay("cliff-small", 3, episode.actions[:40])
+    traj = Trajectory(
+        id="t", frames=rep.frames, actions=rep.actions, infos=rep.infos,
+        variant="cliff-small", seed=3,
+    )
+    offset, context, k = 5, 4, 6
+    last = offset + context - 1
+    rollouts = diagnostics.Rollouts(
+        ground_truth=rep.frames[None, last : last + k + 1],
+        predicted=rep.frames[None, last : last + k + 1],
+        mse_per_step=np.zeros(k),
+        trajectory_ids=["t"],
+        observed=rep.frames[None, offset : last + 1],
+        actions=rep.actions[None, last : last + k],
+        offsets=[offset],
+    )
+    real_cls, obs_cls, real_ins, obs_ins, ctx_ins = diagnostics.segment_rollouts(
+        rollouts, {"t": traj}
+    )
+    truth = segment_trajectory("cliff-small", 3, episode.actions[:40], frames=False).segmentation
+    assert ctx_ins.shape == (1, context, 72, 96)
+    np.testing.assert_array_equal(ctx_ins[0], truth.object_instances()[offset : last + 1])
+    np.testing.assert_array_equal(obs_ins[0], truth.instances[last])
+    np.testing.assert_array_equal(real_cls[0], truth.classes[last + 1 : last + k + 1])

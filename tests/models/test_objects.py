@@ -137,6 +137,44 @@ def test_entering_view_recall_counts_only_objects_absent_from_the_last_frame() -
     assert m2.model[0].entering_recall == 1.0
 
 
+def test_entering_view_pixels_split_into_seen_in_context_and_never_seen() -> None:
+    # Objects 9 and 11 both enter the view; 9 was visible two frames before the last observed
+    # one (a memory of the context could draw it), 11 never was.
+    n = 3
+    real = np.full((n, 1, 72, 96, 3), (130, 100, 140), np.uint8)
+    truth = np.zeros((n, 1, 72, 96), bool)
+    inst = np.full((n, 1, 72, 96), -1, np.int32)
+    truth[:, 0, 0:10, 0:10] = True
+    inst[:, 0, 0:10, 0:10] = 9
+    truth[:, 0, 20:50, 20:50] = True
+    inst[:, 0, 20:50, 20:50] = 11
+    obs_truth = np.zeros((n, 72, 96), bool)
+    obs_inst = np.full((n, 72, 96), -1, np.int32)
+    context = np.full((n, 3, 72, 96), -1, np.int32)
+    context[:, 0, 60:70, 80:90] = 9  # seen, then out of view by the last context frame
+    pred = real.copy()
+    pred[:, 0, 0:10, 0:10] = _colour(REFERENCE_COLOURS["apple"][0])  # draws the seen one
+    kwargs = dict(
+        real_masks=truth,
+        observed_masks=obs_truth,
+        real_instances=inst,
+        observed_instances=obs_inst,
+        horizons=(1,),
+    )
+    m = object_metrics(real[:, 0], real, pred, context_instances=context, **kwargs)
+    s = m.model[0]
+    assert s.entering_pixels == n * (100 + 900)
+    assert s.entering_seen_share == pytest.approx(100 / 1000)
+    assert s.entering_seen_recall == 1.0
+    assert s.entering_recall == pytest.approx(0.1)
+    assert m.copy[0].entering_seen_recall == 0.0  # the copy shows neither
+    assert "seen in context" in m.to_table()
+    plain = object_metrics(real[:, 0], real, pred, **kwargs).model[0]
+    assert plain.entering_seen_share is None and plain.entering_recall == s.entering_recall
+    with pytest.raises(ValueError, match="context_instances needs"):
+        object_metrics(real[:, 0], real, pred, context_instances=context, horizons=(1,))
+
+
 def test_class_id_masks_from_the_segmentation_are_accepted() -> None:
     from sim.segmentation import CLASS_ID
 

@@ -100,13 +100,16 @@ async function objectsTable(m) {
     return el("tr", {"data-objects-horizon": h}, el("td", {}, String(h)),
       el("td", {}, `${fmt(a.iou)} / ${fmt(b.iou)}`), el("td", {}, `${fmt(a.recall)} / ${fmt(b.recall)}`),
       el("td", {}, `${fmt(a.entering_recall)} / ${fmt(b.entering_recall)}`),
+      el("td", {"data-entering-seen": ""}, fmt(a.entering_seen_share)),
       el("td", {}, `${fmt(a.mse, 4)} / ${fmt(b.mse, 4)}`));
   });
   box.append(
     el("h4", {}, `Objects in imagined frames (evaluation #${evaluation.id}, ${objects.rollouts} rollouts; model / copy the last real frame)`),
     el("div", {class: "table-wrap"}, el("table", {class: "compact"},
       el("thead", {}, el("tr", {}, el("th", {}, "steps ahead"), el("th", {}, "object IoU"), el("th", {}, "recall"),
-        el("th", {}, "entering-view recall"), el("th", {}, "MSE"))),
+        el("th", {}, "entering-view recall"),
+        el("th", {title: "Share of the objects entering the view that were visible in some context frame: the most a model that remembers its context could draw; the rest only the arena's layout tells."}, "of which seen in context"),
+        el("th", {}, "MSE"))),
       el("tbody", {}, ...rows))),
     el("p", {class: "small muted"}, `Ground truth: ${objects.ground_truth === "segmentation" ? "the arena's own object masks" : "the colour detector on the real frames"}.`));
   return box;
