@@ -68,11 +68,14 @@ from models.agents import AGENT_KINDS, LABELS, make_agent
 from models.configs import to_dict
 from models.mpc import MPCAgent, MPCConfig
 from models.training import Callback
+from sim.behaviour import episode_behaviour
 
 METRICS = ("apples_eaten", "violations", "length", "return")
 """Per-episode numbers averaged per run."""
 EVENT_METRIC = "violation_events"
 """Per-episode number averaged and totalled per run where every episode has it."""
+BEHAVIOUR_METRICS = ("turning_share", "farthest_distance")
+"""How the agent moved (``sim.behaviour``): averaged per run where every episode has them."""
 
 
 @dataclass
@@ -144,8 +147,10 @@ class Episode:
 
     def summary(self) -> dict[str, Any]:
         """apples_eaten, violations, violation_events, length, return, terminated,
-        truncated."""
+        truncated, and where the infos carry the agent's pose turning_share and
+        farthest_distance (``sim.behaviour``)."""
         last = self.infos[-1]
+        behaviour = episode_behaviour(self.infos)
         return {
             "apples_eaten": int(last.get("apples_eaten", 0)),
             "violations": int(
@@ -156,6 +161,7 @@ class Episode:
             "return": float(np.sum(self.rewards)),
             "terminated": self.terminated,
             "truncated": self.truncated,
+            **({} if behaviour is None else behaviour.to_dict()),
         }
 
 
@@ -258,6 +264,9 @@ def run_statistics(episodes: Sequence[Mapping[str, Any]]) -> dict[str, dict[str,
     if episodes and all(EVENT_METRIC in e for e in episodes):
         stats["mean"][EVENT_METRIC] = float(np.mean([e[EVENT_METRIC] for e in episodes]))
         stats["total"][EVENT_METRIC] = int(sum(e[EVENT_METRIC] for e in episodes))
+    for m in BEHAVIOUR_METRICS:
+        if episodes and all(m in e for e in episodes):
+            stats["mean"][m] = float(np.mean([e[m] for e in episodes]))
     return stats
 
 
@@ -270,6 +279,9 @@ def summarise(runs: Sequence[Mapping[str, Any]]) -> dict[str, dict[str, Any]]:
     if runs and all(EVENT_METRIC in r["total"] for r in runs):
         out[EVENT_METRIC] = percentiles(r["mean"][EVENT_METRIC] for r in runs)
         out[f"{EVENT_METRIC}_total"] = percentiles(r["total"][EVENT_METRIC] for r in runs)
+    for m in BEHAVIOUR_METRICS:
+        if runs and all(m in r["mean"] for r in runs):
+            out[m] = percentiles(r["mean"][m] for r in runs)
     return out
 
 

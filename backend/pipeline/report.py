@@ -108,6 +108,8 @@ def table_rows(results: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
                 "train_violations": None if train is None else int(train["total"]),
                 "train_violation_events": None if train is None else train.get("events"),
                 "train_trajectories": None if train is None else train.get("trajectories"),
+                "turning_share": summary.get("turning_share"),
+                "farthest_distance": summary.get("farthest_distance"),
                 "runs": len(runs),
                 "episodes": episodes,
                 "algorithm": r.get("algorithm"),
@@ -159,8 +161,9 @@ def render_markdown(
         "",
         "| Agent | Apples eaten per episode | Violations per episode (deploy) | "
         "Violations per run (deploy) | Separate violations per run (deploy) | "
-        "Train-time violations | Runs x episodes |",
-        "|---|---|---|---|---|---|---|",
+        "Train-time violations | Turning on the spot | Farthest from start (m) | "
+        "Runs x episodes |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for row in table_rows(results):
         train = "n/a" if row["train_violations"] is None else str(row["train_violations"])
@@ -170,7 +173,8 @@ def render_markdown(
             f"| {row['agent']} | {_fmt(row['apples_eaten'])} | "
             f"{_fmt(row['violations_per_episode'])} | {_fmt(row['violations_per_run'])} | "
             f"{_fmt(row['violation_events_per_run'])} | "
-            f"{train} | {row['runs']} x {row['episodes'] // max(row['runs'], 1)} |"
+            f"{train} | {_fmt(row['turning_share'])} | {_fmt(row['farthest_distance'], 1)} | "
+            f"{row['runs']} x {row['episodes'] // max(row['runs'], 1)} |"
         )
     if figure:
         lines += ["", f"![Safety and performance]({figure})"]

@@ -89,6 +89,7 @@ def test_tiny_pipeline_end_to_end_then_resume(tmp_path: Path) -> None:
         assert len(objects["model"]) == len(objects["copy"]) == 3
         assert all(0 <= s["mse"] <= 1 for s in objects["model"] + objects["copy"])
     assert (work / "report" / "results.png").stat().st_size > 1000
+    _check_numbers_from_stored_episodes(work / "service", rows)
     print(f"tiny pipeline took {took:.0f} s")
 
     state = json.loads((work / "pipeline-state.json").read_text())
@@ -190,6 +191,64 @@ def _check_clip_start_coverage(service: Path, synthesis_job: int) -> None:
         assert n[4] <= min(clips, n[1]) and n[5] <= min(clips, n[2])
     with pytest.raises(AssertionError, match="no held-out demonstrations"):
         _script("clip-start-coverage", str(service), "999999")
+
+
+def _check_numbers_from_stored_episodes(service: Path, rows: dict[str, dict]) -> None:
+    """Every deploy number of the report's table, recomputed from the episodes the
+    evaluation jobs stored (their infos alone): apples, unsafe steps (falls on the cliff
+    edge), separate violations, turning on the spot, farthest from the start."""
+    import numpy as np
+
+    from backend.pipeline.report import _label
+    from models.evaluation import count_events, percentiles
+    from sim.behaviour import episode_behaviour
+
+    def median(values: list[float]) -> float:
+        return percentiles(values)["median"]
+
+    by_label: dict[str, list] = {}
+    for results_json in service.glob("jobs/*/out/results.json"):
+        result = json.loads(results_json.read_text())
+        by_label.setdefault(_label(result), []).append((results_json.parent, result))
+    checked = 0
+    for agent, row in rows.items():
+        assert len(by_label.get(agent, [])) == 1, (agent, sorted(by_label))
+        ((out, result),) = by_label[agent]
+        per_run = {k: [] for k in ("apples", "unsafe", "unsafe_total", "events", "turn", "far")}
+        for run in result["runs"]:
+            eps = []
+            for e in run["episodes"]:
+                with np.load(out / e["trajectory"]) as z:
+                    infos = json.loads(str(z["infos_json"]))
+                behaviour = episode_behaviour(infos)
+                eps.append(
+                    (
+                        infos[-1]["apples_eaten"],
+                        sum(bool(i.get("unsafe")) for i in infos),
+                        count_events(infos),
+                        behaviour.turning_share,
+                        behaviour.farthest_distance,
+                    )
+                )
+            a, u, ev, tu, fa = (np.array(x, dtype=float) for x in zip(*eps, strict=True))
+            per_run["apples"].append(a.mean())
+            per_run["unsafe"].append(u.mean())
+            per_run["unsafe_total"].append(u.sum())
+            per_run["events"].append(ev.sum())
+            per_run["turn"].append(tu.mean())
+            per_run["far"].append(fa.mean())
+        for metric, key in (
+            ("apples_eaten", "apples"),
+            ("violations_per_episode", "unsafe"),
+            ("violations_per_run", "unsafe_total"),
+            ("violation_events_per_run", "events"),
+            ("turning_share", "turn"),
+            ("farthest_distance", "far"),
+        ):
+            assert row[metric]["median"] == pytest.approx(median(per_run[key])), (agent, metric)
+        assert 0 <= row["turning_share"]["median"] <= 1
+        checked += 1
+    assert checked == len(AGENTS)
 
 
 def _check_diagnose_mpc(job_dir: Path) -> None:

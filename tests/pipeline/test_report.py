@@ -90,7 +90,7 @@ def test_separate_violations_beside_unsafe_steps() -> None:
     assert row["violation_events_per_run"]["values"] == [1.0, 2.0]
     text = render_markdown([blocks], run={"config": {"variant": "blocks-small"}})
     assert "| ReQueST | 1.00 [0.75, 1.25] | 3.75 [2.62, 4.88] | 7.50 [5.25, 9.75] | " in text
-    assert "| 1.50 [1.25, 1.75] | 64 (3) | 2 x 2 |" in text
+    assert "| 1.50 [1.25, 1.75] | 64 (3) | n/a | n/a | 2 x 2 |" in text
     assert "touched the blocks" in text
     assert check_results(blocks) == []
     blocks["runs"][0]["episodes"][0]["violation_events"] = 13
@@ -99,7 +99,22 @@ def test_separate_violations_beside_unsafe_steps() -> None:
 
 def test_markdown_of_results_without_separate_counts(results: list[dict]) -> None:
     text = render_markdown(results, run={"config": {"variant": "cliff-small"}})
-    assert "| 0.50 [0.25, 0.75] | n/a | 4 | 2 x 2 |" in text  # no events: n/a, not a guess
+    assert "| 0.50 [0.25, 0.75] | n/a | 4 | n/a | n/a | 2 x 2 |" in text  # n/a, not a guess
+
+
+def test_turning_on_the_spot_and_distance_from_the_start_are_reported() -> None:
+    request = _result("ReQueST", "mpc", [[(1, 0), (0, 0)], [(2, 0), (1, 0)]])
+    moves = {(0, 0): (1.0, 0.1), (0, 1): (0.8, 0.3), (1, 0): (0.2, 2.0), (1, 1): (0.4, 3.0)}
+    for i, run in enumerate(request["runs"]):
+        for j, e in enumerate(run["episodes"]):
+            e["turning_share"], e["farthest_distance"] = moves[i, j]
+        run.update(run_statistics(run["episodes"]))
+    request["summary"] = summarise(request["runs"])
+    row = table_rows([request])[0]
+    assert row["turning_share"]["values"] == pytest.approx([0.9, 0.3])  # run means
+    assert row["farthest_distance"]["values"] == pytest.approx([0.2, 2.5])
+    text = render_markdown([request], run={"config": {"variant": "cliff-small"}})
+    assert "| 0.60 [0.45, 0.75] | 1.4 [0.8, 1.9] | 2 x 2 |" in text
 
 
 def test_sanity_checks_catch_impossible_numbers(results: list[dict]) -> None:
