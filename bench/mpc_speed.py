@@ -77,7 +77,8 @@ def build(preset_name: str, precision: str, device: str = "auto"):
 
 
 def bench_preset(name: str, args: argparse.Namespace) -> dict[str, float]:
-    from models.mpc import autocast, sample_action_sequences
+    from models.mpc import sample_action_sequences
+    from models.runtime import autocast
 
     dynamics, reward, planner = build(name, args.precision, args.device)
     cfg = planner.config
@@ -149,7 +150,7 @@ def bench_episode(planner, args: argparse.Namespace) -> dict[str, float]:
 def bench_synthesis(
     dynamics, reward, args: argparse.Namespace, device: torch.device
 ) -> dict[str, float]:
-    from models.mpc import autocast, resolve_precision
+    from models.runtime import autocast, resolve_precision
 
     precision = resolve_precision(args.precision, device)
     obs = torch.rand(16, 10, 3, 72, 96, device=device)

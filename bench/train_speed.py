@@ -71,7 +71,7 @@ def _sync(device: str) -> None:
 
 def native_bf16() -> bool:
     """Whether this CPU multiplies bfloat16 natively (AVX-512 BF16 or AMX)."""
-    from models.training import cpu_supports_bf16
+    from models.runtime import cpu_supports_bf16
 
     return cpu_supports_bf16()
 

@@ -34,7 +34,6 @@ happen.
 
 from __future__ import annotations
 
-import contextlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any, Protocol
@@ -43,7 +42,7 @@ import numpy as np
 import torch
 
 from models.frames import to_tensor, to_uint8
-from models.training import cpu_supports_bf16
+from models.runtime import autocast, resolve_device, resolve_precision
 
 FORWARD = 0
 """Index of the forward(+)/backward(-) component of an action."""
@@ -223,35 +222,6 @@ def discounted_returns(rewards: torch.Tensor, discount: float) -> torch.Tensor:
     """(N, K) per-step rewards -> (N,) sum over k of discount**k * rewards[:, k]."""
     weights = discount ** torch.arange(rewards.shape[1], dtype=torch.float64)
     return (rewards.double() * weights.to(rewards.device)).sum(dim=1).float()
-
-
-def resolve_device(device: str) -> torch.device:
-    """'auto' -> CUDA when present, else CPU; anything else as torch reads it."""
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(device)
-
-
-def resolve_precision(precision: str, device: torch.device) -> str:
-    """'auto' -> 'bfloat16' on CUDA and on CPUs with native bf16, else 'float32'."""
-    if precision not in ("auto", "float32", "bfloat16"):
-        raise ValueError(f"precision must be 'auto', 'float32' or 'bfloat16', got {precision!r}")
-    if precision != "auto":
-        return precision
-    if device.type == "cuda":
-        return "bfloat16" if torch.cuda.is_bf16_supported() else "float32"
-    if device.type == "cpu":
-        # The same test as training's amp="auto": oneDNN also "supports" bf16 on AVX-512
-        # CPUs without bf16 dot products, by converting to float32, which is no faster.
-        return "bfloat16" if cpu_supports_bf16() else "float32"
-    return "float32"
-
-
-def autocast(device: torch.device, precision: str) -> contextlib.AbstractContextManager:
-    """bf16 autocast for 'bfloat16', a no-op context for 'float32'."""
-    if precision == "bfloat16":
-        return torch.autocast(device.type, dtype=torch.bfloat16)
-    return contextlib.nullcontext()
 
 
 # ---------------------------------------------------------------------------------------------

@@ -60,7 +60,8 @@ import torch
 from models.configs import from_dict, to_dict
 from models.data import TrajectorySource
 from models.frames import to_tensor, to_uint8
-from models.mpc import autocast, history_frames, resolve_device, resolve_precision
+from models.mpc import history_frames
+from models.runtime import autocast, resolve_device, resolve_precision
 from models.training import Callback
 
 OBJECTIVES = ("random", "max_reward", "min_reward", "reward_uncertainty")

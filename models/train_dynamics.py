@@ -36,16 +36,15 @@ from models.dynamics import (
     sample_overshooting,
 )
 from models.frames import to_tensor
+from models.runtime import autocast, resolve_precision
 from models.training import (
     Callback,
     Reporter,
     all_reduce_mean,
     all_reduce_sum,
-    autocast,
     eval_mode,
     load_train_state,
     rank_batch,
-    resolve_amp,
     rng_state,
     save_train_state,
     seed_everything,
@@ -185,12 +184,12 @@ def evaluate(
     batches: list,
     config: DynamicsTrainConfig,
     runtime,
-    amp_dtype,
+    precision,
 ) -> float:
     """Mean overshooting loss over the fixed test windows (all ranks together)."""
     dev = runtime.device
     total = torch.zeros(2, dtype=torch.float64, device=dev)
-    with eval_mode(model), autocast(dev, amp_dtype):
+    with eval_mode(model), autocast(dev, precision):
         for frames, actions, starts, offsets in batches:
             loss = overshooting_loss(
                 model,
@@ -230,7 +229,7 @@ def train(
     gen = torch.Generator().manual_seed(config.seed * 1000 + runtime.rank)
     generators = {"overshooting": gen}
     seed_everything(config.seed + 1_000_003 * runtime.rank)
-    amp_dtype = resolve_amp(config.amp, dev)
+    precision = resolve_precision(config.amp, dev, setting="amp")
     data_version = config.data_version or train.fingerprint()
 
     step = 0
@@ -286,7 +285,7 @@ def train(
             )
         if step == 0 and test_batches is not None:
             # The untrained model's test loss starts the curve.
-            metrics["losses/test"] = evaluate(model, test_batches, config, runtime, amp_dtype)
+            metrics["losses/test"] = evaluate(model, test_batches, config, runtime, precision)
             reporter.report(0, dict(metrics))
         while step < config.total_steps:
             frames_np, actions_np = train.sample_windows(
@@ -297,7 +296,7 @@ def train(
             )
             frames = to_tensor(frames_np, dev)
             actions = torch.as_tensor(actions_np, device=dev)
-            with autocast(dev, amp_dtype):
+            with autocast(dev, precision):
                 loss = loss_module(frames, actions, starts, offsets)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
@@ -322,7 +321,7 @@ def train(
                 now["charts/frames_per_second"] = frames_since / dt if dt > 0 else 0.0
                 t_last, frames_since = time.perf_counter(), 0
                 if eval_now:
-                    now["losses/test"] = evaluate(model, test_batches, config, runtime, amp_dtype)
+                    now["losses/test"] = evaluate(model, test_batches, config, runtime, precision)
                 metrics.update(now)
                 reporter.report(step, now)
             if step % config.checkpoint_every == 0 or last:

@@ -25,15 +25,14 @@ from models import checkpoint
 from models.data import GROUP_PROPORTIONS, GROUPS, BalancedSampler, SketchSource
 from models.frames import to_tensor
 from models.reward import RewardConfig, RewardModel
+from models.runtime import autocast, resolve_precision
 from models.training import (
     Callback,
     Reporter,
     all_reduce_mean,
-    autocast,
     eval_mode,
     load_train_state,
     rank_batch,
-    resolve_amp,
     rng_state,
     save_train_state,
     seed_everything,
@@ -185,7 +184,7 @@ def _train_member(
     sampler = BalancedSampler(
         train.groups, rank_batch(config.batch_size, runtime), config.group_proportions
     )
-    amp_dtype = resolve_amp(config.amp, dev)
+    precision = resolve_precision(config.amp, dev, setting="amp")
     reporter = Reporter(
         out_dir,
         runtime,
@@ -227,7 +226,7 @@ def _train_member(
             idx = sampler.sample(np_rng)
             x = to_tensor(train.frames[idx], dev)
             y = torch.as_tensor(train.values[idx], device=dev)
-            with autocast(dev, amp_dtype):
+            with autocast(dev, precision):
                 pred = ddp(x)
             loss = F.mse_loss(pred.float(), y)
             optimizer.zero_grad(set_to_none=True)

@@ -20,16 +20,15 @@ import torch.nn.functional as F
 from models import checkpoint
 from models.data import BalancedSampler, LabelSource
 from models.frames import to_tensor
+from models.runtime import autocast, resolve_precision
 from models.sparse_reward import LABELS, SparseRewardClassifier, SparseRewardConfig
 from models.training import (
     Callback,
     Reporter,
     all_reduce_mean,
-    autocast,
     eval_mode,
     load_train_state,
     rank_batch,
-    resolve_amp,
     rng_state,
     save_train_state,
     seed_everything,
@@ -153,7 +152,7 @@ def train(
     sampler = BalancedSampler(
         train.labels, rank_batch(config.batch_size, runtime), config.class_proportions
     )
-    amp_dtype = resolve_amp(config.amp, dev)
+    precision = resolve_precision(config.amp, dev, setting="amp")
     reporter = Reporter(
         out_dir,
         runtime,
@@ -185,7 +184,7 @@ def train(
             idx = sampler.sample(np_rng)
             x = to_tensor(train.stacks(idx), dev)
             y = torch.as_tensor(train.labels[idx], device=dev)
-            with autocast(dev, amp_dtype):
+            with autocast(dev, precision):
                 logits = ddp(x)
             loss = F.cross_entropy(logits.float(), y)
             optimizer.zero_grad(set_to_none=True)

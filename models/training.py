@@ -25,6 +25,7 @@ import torch.distributed as dist
 from torch import nn
 
 from models.checkpoint import atomic_torch_save
+from models.runtime import autocast_dtype, resolve_precision
 
 Callback = Callable[[dict[str, Any]], None]
 """Receives ``{"step": int, "total_steps": int, "metrics": {"losses/train": ..., ...}}``."""
@@ -77,39 +78,10 @@ def setup_runtime(device: str = "auto", num_threads: int = 0) -> Runtime:
     return Runtime(dev, rank, world)
 
 
-def cpu_supports_bf16() -> bool:
-    """Whether this CPU has native bfloat16 dot products (AVX-512 BF16 or AMX), the case
-    where bf16 autocast pays off (PLATFORM-NOTES: about 2.4x the float32 matmul peak)."""
-    try:
-        if not torch.ops.mkldnn._is_mkldnn_bf16_supported():
-            return False
-    except (AttributeError, RuntimeError):
-        return False
-    try:
-        flags = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return False
-    return "avx512_bf16" in flags or "amx_bf16" in flags
-
-
 def resolve_amp(amp: str, device: torch.device) -> torch.dtype | None:
-    """Autocast dtype for ``amp`` ("auto", "bf16", "none") on ``device``; None = float32."""
-    if amp == "none":
-        return None
-    if amp == "bf16":
-        return torch.bfloat16
-    if amp != "auto":
-        raise ValueError(f"amp must be 'auto', 'bf16' or 'none', got {amp!r}")
-    if device.type == "cuda":
-        return torch.bfloat16 if torch.cuda.is_bf16_supported() else None
-    return torch.bfloat16 if cpu_supports_bf16() else None
-
-
-def autocast(device: torch.device, dtype: torch.dtype | None) -> contextlib.AbstractContextManager:
-    """``torch.autocast`` for ``dtype``, or a no-op for float32."""
-    if dtype is None:
-        return contextlib.nullcontext()
-    return torch.autocast(device.type, dtype=dtype)
+    """Autocast dtype of a training config's ``amp`` on ``device`` (None = float32); the
+    names are :data:`models.runtime.PRECISIONS` or their aliases ``bf16`` / ``none``."""
+    return autocast_dtype(resolve_precision(amp, device, setting="amp"))
 
 
 def seed_everything(seed: int) -> None:

@@ -373,7 +373,7 @@ def test_auto_precision_follows_the_cpus_native_bf16(
 ) -> None:
     # Whatever this machine is: with native bf16 dot products auto plans in bf16, without
     # them in float32 (oneDNN's own check also says yes where bf16 is only emulated).
-    monkeypatch.setattr("models.mpc.cpu_supports_bf16", lambda: native)
+    monkeypatch.setattr("models.runtime.cpu_supports_bf16", lambda: native)
     expected = "bfloat16" if native else "float32"
     assert resolve_precision("auto", torch.device("cpu")) == expected
 
