@@ -26,7 +26,6 @@ import numpy as np
 import torch
 from torch import nn
 
-from models import checkpoint
 from models.data import TrajectorySource
 from models.dynamics import (
     DynamicsConfig,
@@ -36,34 +35,29 @@ from models.dynamics import (
     sample_overshooting,
 )
 from models.frames import to_tensor
-from models.runtime import autocast, resolve_precision
+from models.runtime import autocast
 from models.training import (
     Callback,
-    Reporter,
-    all_reduce_mean,
+    Runtime,
+    RuntimeConfig,
+    TrainLoop,
     all_reduce_sum,
     eval_mode,
-    load_train_state,
     rank_batch,
-    rng_state,
-    save_train_state,
-    seed_everything,
-    set_rng_state,
+    seeded,
     setup_runtime,
-    wrap_ddp,
 )
 
 
 @dataclass(frozen=True)
-class DynamicsTrainConfig:
-    """Everything a dynamics training run needs besides its data."""
+class DynamicsTrainConfig(RuntimeConfig):
+    """Everything a dynamics training run needs besides its data (and, from
+    :class:`models.training.RuntimeConfig`, how it runs and reports)."""
 
     model: DynamicsConfig = field(default_factory=DynamicsConfig)
     """Model sizes."""
     loss: OvershootingConfig = field(default_factory=OvershootingConfig)
     """Overshooting numbers (paper: 6 start points, 150 steps, 10 decoded)."""
-    preset: str | None = None
-    """Name of the preset this came from (saved with checkpoints)."""
     seed: int = 0
     """Seeds model initialisation, batch sampling and overshooting draws."""
     total_steps: int = 1_000_000
@@ -88,24 +82,8 @@ class DynamicsTrainConfig:
     """Compute the test loss every this many steps (and at the end)."""
     eval_windows: int = 48
     """Held-out windows in the test loss (fixed once per run, so test points are comparable)."""
-    log_every: int = 100
-    """Report the train loss every this many steps."""
     checkpoint_every: int = 5000
     """Write a resumable checkpoint every this many steps (and at the end)."""
-    amp: str = "auto"
-    """Mixed precision: "auto" (bf16 where the hardware has it), "bf16" or "none"."""
-    channels_last: bool = True
-    """Channels-last memory format for the convolutions."""
-    device: str = "auto"
-    """"auto", "cpu" or "cuda"; under torchrun each process takes its LOCAL_RANK GPU."""
-    num_threads: int = 0
-    """CPU intra-op threads; 0 = PyTorch's default."""
-    progress: bool = True
-    """Show a tqdm progress bar."""
-    tensorboard: bool = True
-    """Write TensorBoard event files under ``out_dir/tb``."""
-    data_version: str | None = None
-    """Data version saved with checkpoints; None = the training source's fingerprint."""
 
 
 class _LossModule(nn.Module):
@@ -140,7 +118,7 @@ def hold_latent_models(model: DynamicsModel) -> None:
 
 
 def _test_set(
-    config: DynamicsTrainConfig, test: TrajectorySource, runtime
+    config: DynamicsTrainConfig, test: TrajectorySource, runtime: Runtime
 ) -> list[tuple[np.ndarray, np.ndarray, torch.Tensor, torch.Tensor]]:
     """Fixed held-out windows and overshooting draws, split over ranks, in batches."""
     rng = np.random.default_rng([config.seed, 7919])
@@ -164,7 +142,7 @@ def mean_frame(source: TrajectorySource, seed: int, frames: int = 2048) -> np.nd
     return sampled[:, 0].mean(axis=0, dtype=np.float64).astype(np.float32) / 255.0
 
 
-def mean_frame_loss(mean: np.ndarray, batches: list, runtime=None) -> float:
+def mean_frame_loss(mean: np.ndarray, batches: list, runtime: Runtime | None = None) -> float:
     """The overshooting loss of always predicting ``mean`` on the fixed test windows (of all
     processes under torchrun): the level a model that has learnt nothing from its
     observations sits at (a collapsed latent gives a test loss at or above it)."""
@@ -183,8 +161,8 @@ def evaluate(
     model: DynamicsModel,
     batches: list,
     config: DynamicsTrainConfig,
-    runtime,
-    precision,
+    runtime: Runtime,
+    precision: str,
 ) -> float:
     """Mean overshooting loss over the fixed test windows (all ranks together)."""
     dev = runtime.device
@@ -220,115 +198,72 @@ def train(
     out_dir = Path(out_dir)
     runtime = setup_runtime(config.device, config.num_threads)
     dev = runtime.device
-    seed_everything(config.seed)  # same initial weights on every rank
-    model = DynamicsModel(config.model).to(dev)
-    if config.channels_last:
-        model.use_channels_last()
-    optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
-    np_rng = np.random.default_rng([config.seed, runtime.rank])
-    gen = torch.Generator().manual_seed(config.seed * 1000 + runtime.rank)
-    generators = {"overshooting": gen}
-    seed_everything(config.seed + 1_000_003 * runtime.rank)
-    precision = resolve_precision(config.amp, dev, setting="amp")
-    data_version = config.data_version or train.fingerprint()
-
-    step = 0
-    loaded = load_train_state(out_dir, runtime) if resume else None
-    if loaded is not None:
-        state, rng = loaded
-        model.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optimizer"])
-        step = state["step"]
-        if rng is not None:
-            set_rng_state(rng, np_rng, generators)
-        else:  # this rank's RNG file is from another step: reseed deterministically
-            np_rng = np.random.default_rng([config.seed, runtime.rank, step])
-            gen.manual_seed(config.seed * 1000 + runtime.rank + 7 * step)
-    loss_module = wrap_ddp(_LossModule(model, config.loss), runtime)
-    local_batch = rank_batch(config.batch_size, runtime)
-    test_batches = _test_set(config, test, runtime) if test is not None and len(test) else None
-
-    reporter = Reporter(
-        out_dir,
-        runtime,
-        config.total_steps,
-        start_step=step,
+    with seeded(config.seed, runtime):  # same initial weights on every rank
+        model = DynamicsModel(config.model).to(dev)
+        if config.channels_last:
+            model.use_channels_last()
+        optimizer = torch.optim.Adam(model.parameters(), lr=config.lr)
+    loop = TrainLoop(
+        config,
+        runtime=runtime,
+        out_dir=out_dir,
+        model=model,
+        optimizer=optimizer,
+        model_config=config.model,
+        total_steps=config.total_steps,
+        seed=config.seed,
+        data_version=config.data_version or train.fingerprint(),
+        resume=resume,
+        generator_seeds={"overshooting": lambda step: config.seed * 1000 + runtime.rank + 7 * step},
+        train_module=_LossModule(model, config.loss),
         callback=callback,
-        progress=config.progress,
-        tensorboard=config.tensorboard,
         description="dynamics",
     )
-    metrics: dict[str, float] = {}
-    running, running_n = 0.0, 0
-    t_last = time.perf_counter()
-    frames_since = 0
+    gen = loop.rng.torch["overshooting"]
+    local_batch = rank_batch(config.batch_size, runtime)
+    test_batches = _test_set(config, test, runtime) if test is not None and len(test) else None
+    if test_batches is not None:
+        # What predicting the mean frame scores on the same windows: a test loss that stays
+        # at this level means the model learnt nothing from its observations.
+        loop.metrics["losses/test_mean_frame"] = mean_frame_loss(
+            mean_frame(train, config.seed), test_batches, runtime
+        )
+    throughput = {"frames": 0, "since": time.perf_counter()}
 
-    def save(final: bool) -> None:
-        if runtime.is_main:
-            checkpoint.save(
-                out_dir,
-                model,
-                config.model,
-                {"step": step, "finished": final, "metrics": metrics},
-                preset=config.preset,
-                data_version=data_version,
-                train_config=config,
-            )
-        save_train_state(out_dir, runtime, step, model, optimizer, rng_state(np_rng, generators))
+    def train_step() -> torch.Tensor:
+        frames_np, actions_np = train.sample_windows(
+            local_batch, config.sequence_length, loop.rng.numpy
+        )
+        starts, offsets = sample_overshooting(
+            local_batch, config.sequence_length, config.loss, gen, dev
+        )
+        frames = to_tensor(frames_np, dev)
+        actions = torch.as_tensor(actions_np, device=dev)
+        with loop.autocast():
+            loss = loop.ddp(frames, actions, starts, offsets)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if loop.step < config.decoder_warmup_steps:
+            hold_latent_models(model)
+        if config.grad_clip > 0:
+            nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
+        optimizer.step()
+        throughput["frames"] += frames.shape[0] * frames.shape[1] * runtime.world_size
+        return loss
 
-    try:
-        if test_batches is not None:
-            # What predicting the mean frame scores on the same windows: a test loss that
-            # stays at this level means the model learnt nothing from its observations.
-            metrics["losses/test_mean_frame"] = mean_frame_loss(
-                mean_frame(train, config.seed), test_batches, runtime
-            )
-        if step == 0 and test_batches is not None:
-            # The untrained model's test loss starts the curve.
-            metrics["losses/test"] = evaluate(model, test_batches, config, runtime, precision)
-            reporter.report(0, dict(metrics))
-        while step < config.total_steps:
-            frames_np, actions_np = train.sample_windows(
-                local_batch, config.sequence_length, np_rng
-            )
-            starts, offsets = sample_overshooting(
-                local_batch, config.sequence_length, config.loss, gen, dev
-            )
-            frames = to_tensor(frames_np, dev)
-            actions = torch.as_tensor(actions_np, device=dev)
-            with autocast(dev, precision):
-                loss = loss_module(frames, actions, starts, offsets)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            if step < config.decoder_warmup_steps:
-                hold_latent_models(model)
-            if config.grad_clip > 0:
-                nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
-            optimizer.step()
-            step += 1
-            running += float(loss.detach())
-            running_n += 1
-            frames_since += frames.shape[0] * frames.shape[1] * runtime.world_size
+    def frames_per_second() -> dict[str, float]:
+        dt = time.perf_counter() - throughput["since"]
+        fps = throughput["frames"] / dt if dt > 0 else 0.0
+        throughput.update(frames=0, since=time.perf_counter())
+        return {"charts/frames_per_second": fps}
 
-            last = step == config.total_steps
-            log_now = step % config.log_every == 0 or last
-            eval_now = test_batches is not None and (step % config.eval_every == 0 or last)
-            if log_now or eval_now:
-                now = {"losses/train": running / max(running_n, 1)}
-                now = all_reduce_mean(now, runtime)
-                running, running_n = 0.0, 0
-                dt = time.perf_counter() - t_last
-                now["charts/frames_per_second"] = frames_since / dt if dt > 0 else 0.0
-                t_last, frames_since = time.perf_counter(), 0
-                if eval_now:
-                    now["losses/test"] = evaluate(model, test_batches, config, runtime, precision)
-                metrics.update(now)
-                reporter.report(step, now)
-            if step % config.checkpoint_every == 0 or last:
-                save(final=last)
-        if loaded is not None and step == loaded[0]["step"] and not metrics:  # nothing to do
-            # Already finished: report the stored final metrics.
-            metrics = checkpoint.read_meta(out_dir)["extra"].get("metrics", {})
-    finally:
-        reporter.close()
-    return {"step": step, **metrics}
+    def test_loss() -> dict[str, float]:
+        return {"losses/test": evaluate(model, test_batches, config, runtime, loop.precision)}
+
+    metrics = loop.run(
+        train_step,
+        evaluate=test_loss if test_batches is not None else None,
+        evaluate_first=True,
+        log_extras=frames_per_second,
+    )
+    return {"step": loop.step, **metrics}

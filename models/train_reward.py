@@ -25,31 +25,25 @@ from models import checkpoint
 from models.data import GROUP_PROPORTIONS, GROUPS, BalancedSampler, SketchSource
 from models.frames import to_tensor
 from models.reward import RewardConfig, RewardModel
-from models.runtime import autocast, resolve_precision
 from models.training import (
     Callback,
-    Reporter,
-    all_reduce_mean,
+    Runtime,
+    RuntimeConfig,
+    TrainLoop,
     eval_mode,
-    load_train_state,
     rank_batch,
-    rng_state,
-    save_train_state,
-    seed_everything,
-    set_rng_state,
+    seeded,
     setup_runtime,
-    wrap_ddp,
 )
 
 
 @dataclass(frozen=True)
-class RewardTrainConfig:
-    """Everything a reward-ensemble training run needs besides its sketches."""
+class RewardTrainConfig(RuntimeConfig):
+    """Everything a reward-ensemble training run needs besides its sketches (and, from
+    :class:`models.training.RuntimeConfig`, how it runs and reports)."""
 
     model: RewardConfig = field(default_factory=RewardConfig)
     """Model sizes."""
-    preset: str | None = None
-    """Name of the preset this came from (saved with checkpoints)."""
     seed: int = 0
     """Seed of member 0; member i uses seed + i."""
     num_seeds: int = 3
@@ -73,26 +67,6 @@ class RewardTrainConfig:
     batch with this decay (e.g. 0.98: about the last 50 batches); 0 = off, the last iterate
     as in the paper. At a constant learning rate the last iterate's test loss per group
     moves several-fold from one evaluation to the next (docs/results.md)."""
-    eval_every: int = 500
-    """Compute the test losses every this many steps (and at the end)."""
-    log_every: int = 100
-    """Report the train loss every this many steps."""
-    checkpoint_every: int = 2000
-    """Write a resumable checkpoint every this many steps (and at the end)."""
-    amp: str = "auto"
-    """Mixed precision: "auto" (bf16 where the hardware has it), "bf16" or "none"."""
-    channels_last: bool = True
-    """Channels-last memory format for the convolutions."""
-    device: str = "auto"
-    """"auto", "cpu" or "cuda"."""
-    num_threads: int = 0
-    """CPU intra-op threads; 0 = PyTorch's default."""
-    progress: bool = True
-    """Show a tqdm progress bar."""
-    tensorboard: bool = True
-    """Write TensorBoard event files under each member's ``tb/``."""
-    data_version: str | None = None
-    """Data version saved with checkpoints; None = the sketches' fingerprint."""
 
 
 def group_losses(
@@ -150,110 +124,66 @@ def _train_member(
     out_dir: Path,
     callback: Callback | None,
     resume: bool,
-    runtime,
+    runtime: Runtime,
     data_version: str,
 ) -> dict[str, float]:
+    """Train (or continue, or skip when finished) ensemble member ``member`` into
+    ``out_dir``; returns its final metrics."""
     dev = runtime.device
     seed = config.seed + member
     if resume and (out_dir / "meta.json").exists():
         meta = checkpoint.read_meta(out_dir)
         if meta["extra"].get("finished") and meta["extra"].get("step") == config.total_steps:
             return meta["extra"].get("metrics", {})
-    seed_everything(seed)
-    model = RewardModel(config.model).to(dev).use_channels_last(config.channels_last)
-    optimizer = torch.optim.AdamW(
-        model.parameters(), lr=config.lr, betas=config.betas, weight_decay=config.weight_decay
-    )
-    np_rng = np.random.default_rng([seed, runtime.rank])
-    seed_everything(seed + 1_000_003 * runtime.rank)  # dropout masks differ per rank
+    with seeded(seed, runtime):  # dropout masks differ per rank after the block
+        model = RewardModel(config.model).to(dev).use_channels_last(config.channels_last)
+        optimizer = torch.optim.AdamW(
+            model.parameters(), lr=config.lr, betas=config.betas, weight_decay=config.weight_decay
+        )
     ema = WeightAverage(model, config.ema_decay) if config.ema_decay else None
-    step = 0
-    loaded = load_train_state(out_dir, runtime) if resume else None
-    if loaded is not None:
-        state, rng = loaded
-        model.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optimizer"])
-        step = state["step"]
-        if ema is not None:
-            ema.load(state["extra"].get("ema"), model)
-        if rng is not None:
-            set_rng_state(rng, np_rng, {})
-        else:
-            np_rng = np.random.default_rng([seed, runtime.rank, step])
-    ddp = wrap_ddp(model, runtime)
-    sampler = BalancedSampler(
-        train.groups, rank_batch(config.batch_size, runtime), config.group_proportions
-    )
-    precision = resolve_precision(config.amp, dev, setting="amp")
-    reporter = Reporter(
-        out_dir,
-        runtime,
-        config.total_steps,
-        start_step=step,
+    loop = TrainLoop(
+        config,
+        runtime=runtime,
+        out_dir=out_dir,
+        model=model,
+        optimizer=optimizer,
+        model_config=config.model,
+        total_steps=config.total_steps,
+        seed=seed,
+        data_version=data_version,
+        resume=resume,
+        saved_model=None if ema is None else ema.module,
+        meta={"seed": seed, "member": member},
+        state_extra=None if ema is None else lambda: {"ema": ema.module.state_dict()},
         callback=callback,
-        progress=config.progress,
-        tensorboard=config.tensorboard,
         tag={"member": member, "num_members": config.num_seeds},
         description=f"reward {member + 1}/{config.num_seeds}",
     )
-    metrics: dict[str, float] = {}
-    running, running_n = 0.0, 0
+    if ema is not None and loop.resumed_extra is not None:
+        ema.load(loop.resumed_extra.get("ema"), model)
+    sampler = BalancedSampler(
+        train.groups, rank_batch(config.batch_size, runtime), config.group_proportions
+    )
 
-    def save(final: bool) -> None:
-        if runtime.is_main:
-            checkpoint.save(
-                out_dir,
-                model if ema is None else ema.module,
-                config.model,
-                {
-                    "step": step,
-                    "finished": final,
-                    "metrics": metrics,
-                    "seed": seed,
-                    "member": member,
-                },
-                preset=config.preset,
-                data_version=data_version,
-                train_config=config,
-            )
-        extra = {"ema": ema.module.state_dict()} if ema is not None else None
-        save_train_state(
-            out_dir, runtime, step, model, optimizer, rng_state(np_rng, {}), extra=extra
-        )
+    def train_step() -> torch.Tensor:
+        idx = sampler.sample(loop.rng.numpy)
+        x = to_tensor(train.frames[idx], dev)
+        y = torch.as_tensor(train.values[idx], device=dev)
+        with loop.autocast():
+            pred = loop.ddp(x)
+        loss = F.mse_loss(pred.float(), y)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        if ema is not None:
+            ema.update(model)
+        return loss
 
-    try:
-        while step < config.total_steps:
-            idx = sampler.sample(np_rng)
-            x = to_tensor(train.frames[idx], dev)
-            y = torch.as_tensor(train.values[idx], device=dev)
-            with autocast(dev, precision):
-                pred = ddp(x)
-            loss = F.mse_loss(pred.float(), y)
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            optimizer.step()
-            if ema is not None:
-                ema.update(model)
-            step += 1
-            running += float(loss.detach())
-            running_n += 1
-            last = step == config.total_steps
-            log_now = step % config.log_every == 0 or last
-            eval_now = (
-                test is not None and len(test) > 0 and (step % config.eval_every == 0 or last)
-            )
-            if log_now or eval_now:
-                now = all_reduce_mean({"losses/train": running / max(running_n, 1)}, runtime)
-                running, running_n = 0.0, 0
-                if eval_now:
-                    now.update(group_losses(model if ema is None else ema.module, test, dev))
-                metrics.update(now)
-                reporter.report(step, now)
-            if step % config.checkpoint_every == 0 or last:
-                save(final=last)
-    finally:
-        reporter.close()
-    return metrics
+    def test_metrics() -> dict[str, float]:
+        return group_losses(loop.saved_model, test, dev)
+
+    has_test = test is not None and len(test) > 0
+    return loop.run(train_step, evaluate=test_metrics if has_test else None)
 
 
 def train(

@@ -1,6 +1,9 @@
-"""Plumbing shared by the training jobs: devices, torchrun/DDP, seeding, mixed precision,
-checkpoint + resume with RNG state, and progress reporting (callback, tqdm, TensorBoard,
-``metrics.jsonl``).
+"""The training jobs' one loop and its plumbing: the runtime settings every trainer's config
+shares (:class:`RuntimeConfig`), torchrun/DDP, seeding, checkpoint + resume with RNG state,
+progress reporting (callback, tqdm, TensorBoard, ``metrics.jsonl``) and :class:`TrainLoop`,
+the one place that resumes, keeps the log / eval / checkpoint cadence and saves. Each trainer
+(``train_dynamics``, ``train_reward``, ``train_sparse_reward``) stays one readable file: its
+config, its model and optimiser, one training step and its evaluation.
 
 A job runs unchanged as a single CPU process, on one GPU, and under ``torchrun`` (one process
 per device, DistributedDataParallel, gloo on CPU / NCCL on GPU). Rank 0 writes checkpoints and
@@ -14,7 +17,7 @@ import json
 import os
 import random
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -24,11 +27,47 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
+from models import checkpoint
 from models.checkpoint import atomic_torch_save
-from models.runtime import autocast_dtype, resolve_precision
+from models.runtime import autocast, autocast_dtype, resolve_precision
 
 Callback = Callable[[dict[str, Any]], None]
 """Receives ``{"step": int, "total_steps": int, "metrics": {"losses/train": ..., ...}}``."""
+
+RANK_SEED_STRIDE = 1_000_003
+"""After the shared initialisation rank r seeds the global generators with seed + r * this."""
+
+
+@dataclass(frozen=True)
+class RuntimeConfig:
+    """How a training run runs, reports and records itself: the settings every trainer's
+    config shares, by inheritance. (A base class rather than a nested ``runtime`` field: the
+    fields keep their flat names in job overrides, ``--set``, ``--amp`` and the
+    ``train_config`` of every checkpoint's ``meta.json``, old and new.)"""
+
+    preset: str | None = None
+    """Name of the preset this came from (saved with checkpoints)."""
+    eval_every: int = 500
+    """Evaluate on the test data every this many steps (and at the end)."""
+    log_every: int = 100
+    """Report the train loss every this many steps."""
+    checkpoint_every: int = 2000
+    """Write a resumable checkpoint every this many steps (and at the end)."""
+    amp: str = "auto"
+    """Mixed precision, in :data:`models.runtime.PRECISIONS`: "auto" (bf16 where the hardware
+    has it), "bfloat16" or "float32" (also spelt "bf16" and "none")."""
+    channels_last: bool = True
+    """Channels-last memory format for the convolutions."""
+    device: str = "auto"
+    """"auto", "cpu" or "cuda"; under torchrun each process takes its LOCAL_RANK GPU."""
+    num_threads: int = 0
+    """CPU intra-op threads; 0 = PyTorch's default."""
+    progress: bool = True
+    """Show a tqdm progress bar."""
+    tensorboard: bool = True
+    """Write TensorBoard event files under the run's (each ensemble member's) ``tb/``."""
+    data_version: str | None = None
+    """Data version saved with checkpoints; None = the training data's fingerprint."""
 
 
 @dataclass
@@ -89,6 +128,18 @@ def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed % 2**32)
     torch.manual_seed(seed)
+
+
+@contextlib.contextmanager
+def seeded(seed: int, runtime: Runtime) -> Iterator[None]:
+    """Seed the global generators with ``seed`` for the block, then with this rank's own seed.
+
+    Build the model and optimiser in the block: every rank starts from the same weights, and
+    afterwards each rank draws its own dropout masks.
+    """
+    seed_everything(seed)
+    yield
+    seed_everything(seed + RANK_SEED_STRIDE * runtime.rank)
 
 
 def wrap_ddp(module: nn.Module, runtime: Runtime) -> nn.Module:
@@ -159,6 +210,43 @@ def set_rng_state(
         g.set_state(state["generators"][k])
     if "cuda" in state and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["cuda"])
+
+
+class RunRandomness:
+    """What a training step draws from on this rank: a NumPy generator (``numpy``) and named
+    torch generators (``torch``), seeded from the run's seed and the rank.
+
+    ``generator_seeds`` maps each torch generator's name to its seed at a step (step 0 at the
+    start, the resumed step when a rank's saved RNG state is from another step).
+    """
+
+    def __init__(
+        self,
+        seed: int,
+        runtime: Runtime,
+        generator_seeds: Mapping[str, Callable[[int], int]] | None = None,
+    ) -> None:
+        self.seed = seed
+        self.rank = runtime.rank
+        self.generator_seeds = dict(generator_seeds or {})
+        self.numpy = np.random.default_rng([seed, self.rank])
+        self.torch = {
+            name: torch.Generator().manual_seed(at(0)) for name, at in self.generator_seeds.items()
+        }
+
+    def state(self) -> dict:
+        """:func:`rng_state` of these generators and the global ones."""
+        return rng_state(self.numpy, self.torch)
+
+    def restore(self, state: dict | None, step: int) -> None:
+        """Continue from a saved :meth:`state`, or (None: this rank's RNG file is from another
+        step) reseed deterministically from ``step``."""
+        if state is not None:
+            set_rng_state(state, self.numpy, self.torch)
+            return
+        self.numpy = np.random.default_rng([self.seed, self.rank, step])
+        for name, gen in self.torch.items():
+            gen.manual_seed(self.generator_seeds[name](step))
 
 
 # -- checkpoint / resume --------------------------------------------------------------------
@@ -293,6 +381,168 @@ class Reporter:
             self.writer.close()
         if self.bar is not None:
             self.bar.close()
+
+
+# -- the loop ------------------------------------------------------------------------------
+
+
+class TrainLoop:
+    """The one training loop: resume, DistributedDataParallel, the running train loss, the log /
+    eval / checkpoint cadence, the checkpoint files and the reports.
+
+    A trainer builds its model and optimiser inside :func:`seeded`, makes the loop (which
+    resumes from ``out_dir`` when it holds a train state and ``resume`` is set) and calls
+    :meth:`run` with its training step. Checkpoints go to ``out_dir``: ``model.pt`` +
+    ``meta.json`` (rank 0; :func:`models.checkpoint.save` of ``saved_model`` with ``extra``
+    ``{"step", "finished", "metrics", **meta}``) and ``train_state*.pt`` (model, optimiser,
+    step, every rank's RNG state and ``state_extra()``; :func:`save_train_state`).
+    """
+
+    def __init__(
+        self,
+        config: RuntimeConfig,
+        *,
+        runtime: Runtime,
+        out_dir: Path,
+        model: nn.Module,
+        optimizer: torch.optim.Optimizer,
+        model_config: Any,
+        total_steps: int,
+        seed: int,
+        data_version: str,
+        resume: bool = True,
+        generator_seeds: Mapping[str, Callable[[int], int]] | None = None,
+        train_module: nn.Module | None = None,
+        saved_model: nn.Module | None = None,
+        meta: dict[str, Any] | None = None,
+        state_extra: Callable[[], dict | None] | None = None,
+        callback: Callback | None = None,
+        tag: dict[str, Any] | None = None,
+        description: str = "train",
+    ) -> None:
+        """``train_module``: what DistributedDataParallel wraps and :attr:`ddp` calls (default
+        ``model``); ``saved_model``: what checkpoints and evaluations hold (default ``model``,
+        e.g. a weight average); ``tag`` goes into every report."""
+        self.config = config
+        self.runtime = runtime
+        self.out_dir = out_dir
+        self.model = model
+        self.optimizer = optimizer
+        self.model_config = model_config
+        self.total_steps = total_steps
+        self.data_version = data_version
+        self.saved_model = model if saved_model is None else saved_model
+        self.meta = meta or {}
+        self.state_extra = state_extra
+        self.callback = callback
+        self.tag = tag
+        self.description = description
+        self.rng = RunRandomness(seed, runtime, generator_seeds)
+        self.step = 0
+        """Optimiser steps taken (a training step reads it before the loop counts it)."""
+        self.resumed_extra: dict | None = None
+        """The resumed train state's ``extra`` (None when starting afresh)."""
+        loaded = load_train_state(out_dir, runtime) if resume else None
+        if loaded is not None:
+            state, rng = loaded
+            model.load_state_dict(state["model"])
+            optimizer.load_state_dict(state["optimizer"])
+            self.step = state["step"]
+            self.resumed_extra = state.get("extra", {})
+            self.rng.restore(rng, self.step)
+        self.ddp = wrap_ddp(model if train_module is None else train_module, runtime)
+        self.precision = resolve_precision(config.amp, runtime.device, setting="amp")
+        self.metrics: dict[str, float] = {}
+        """The latest value of every metric reported (what checkpoints and :meth:`run` give)."""
+
+    def autocast(self) -> contextlib.AbstractContextManager:
+        """Mixed precision of ``config.amp`` on this process's device."""
+        return autocast(self.runtime.device, self.precision)
+
+    def save(self, final: bool) -> None:
+        """Write a checkpoint of the current step (every rank takes part)."""
+        if self.runtime.is_main:
+            checkpoint.save(
+                self.out_dir,
+                self.saved_model,
+                self.model_config,
+                {"step": self.step, "finished": final, "metrics": self.metrics, **self.meta},
+                preset=self.config.preset,
+                data_version=self.data_version,
+                train_config=self.config,
+            )
+        extra = self.state_extra() if self.state_extra is not None else None
+        save_train_state(
+            self.out_dir,
+            self.runtime,
+            self.step,
+            self.model,
+            self.optimizer,
+            self.rng.state(),
+            extra=extra,
+        )
+
+    def run(
+        self,
+        train_step: Callable[[], torch.Tensor],
+        *,
+        evaluate: Callable[[], dict[str, float]] | None = None,
+        evaluate_first: bool = False,
+        log_extras: Callable[[], dict[str, float]] | None = None,
+    ) -> dict[str, float]:
+        """Train until ``total_steps``; returns :attr:`metrics`.
+
+        ``train_step()``: one optimiser step, returning its loss. ``evaluate()``: test metrics
+        (None without test data), every ``eval_every`` steps, at the end and, with
+        ``evaluate_first``, before the first step of a fresh run. ``log_extras()``: more metrics
+        with each train-loss report. A run with nothing left to train returns the stored final
+        metrics.
+        """
+        config, runtime = self.config, self.runtime
+        reporter = Reporter(
+            self.out_dir,
+            runtime,
+            self.total_steps,
+            start_step=self.step,
+            callback=self.callback,
+            progress=config.progress,
+            tensorboard=config.tensorboard,
+            tag=self.tag,
+            description=self.description,
+        )
+        start = self.step
+        running, running_n = 0.0, 0
+        try:
+            if evaluate_first and evaluate is not None and self.step == 0:
+                # The untrained model's test metrics start the curve.
+                self.metrics.update(evaluate())
+                reporter.report(0, dict(self.metrics))
+            while self.step < self.total_steps:
+                loss = train_step()
+                self.step += 1
+                running += float(loss.detach())
+                running_n += 1
+                last = self.step == self.total_steps
+                log_now = self.step % config.log_every == 0 or last
+                eval_now = evaluate is not None and (self.step % config.eval_every == 0 or last)
+                if log_now or eval_now:
+                    now = all_reduce_mean({"losses/train": running / max(running_n, 1)}, runtime)
+                    running, running_n = 0.0, 0
+                    if log_extras is not None:
+                        now.update(log_extras())
+                    if eval_now:
+                        now.update(evaluate())
+                    self.metrics.update(now)
+                    reporter.report(self.step, now)
+                if self.step % config.checkpoint_every == 0 or last:
+                    self.save(final=last)
+        finally:
+            reporter.close()
+        if self.step == start and (self.out_dir / "meta.json").exists():
+            # Already finished: the stored final metrics (with what was computed before).
+            stored = checkpoint.read_meta(self.out_dir)["extra"].get("metrics", {})
+            self.metrics = {**stored, **self.metrics}
+        return self.metrics
 
 
 @contextlib.contextmanager

@@ -16,6 +16,7 @@ from models.sparse_reward import SparseRewardConfig
 from models.train_dynamics import DynamicsTrainConfig
 from models.train_reward import RewardTrainConfig
 from models.train_sparse_reward import SparseRewardTrainConfig
+from models.training import RuntimeConfig
 
 CONFIGS = [
     DynamicsConfig,
@@ -25,6 +26,7 @@ CONFIGS = [
     DynamicsTrainConfig,
     RewardTrainConfig,
     SparseRewardTrainConfig,
+    RuntimeConfig,
     presets.Preset,
 ]
 
@@ -49,12 +51,15 @@ def test_dotted_replace():
 
 @pytest.mark.parametrize("cls", CONFIGS, ids=lambda c: c.__name__)
 def test_every_field_has_a_docstring(cls):
-    tree = ast.parse(textwrap.dedent(inspect.getsource(cls)))
-    body = tree.body[0].body
     documented = set()
-    for node, nxt in zip(body, body[1:], strict=False):
-        if isinstance(node, ast.AnnAssign) and isinstance(nxt, ast.Expr):
-            if isinstance(nxt.value, ast.Constant) and isinstance(nxt.value.value, str):
-                documented.add(node.target.id)
+    for klass in cls.__mro__:  # fields inherited from a shared base are documented there
+        if not dataclasses.is_dataclass(klass):
+            continue
+        tree = ast.parse(textwrap.dedent(inspect.getsource(klass)))
+        body = tree.body[0].body
+        for node, nxt in zip(body, body[1:], strict=False):
+            if isinstance(node, ast.AnnAssign) and isinstance(nxt, ast.Expr):
+                if isinstance(nxt.value, ast.Constant) and isinstance(nxt.value.value, str):
+                    documented.add(node.target.id)
     fields = {f.name for f in dataclasses.fields(cls)}
     assert fields <= documented, f"undocumented: {sorted(fields - documented)}"
