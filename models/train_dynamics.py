@@ -51,8 +51,7 @@ from models.training import (
 
 @dataclass(frozen=True)
 class DynamicsTrainConfig(RuntimeConfig):
-    """Everything a dynamics training run needs besides its data (and, from
-    :class:`models.training.RuntimeConfig`, how it runs and reports)."""
+    """Everything a dynamics training run needs besides its data."""
 
     model: DynamicsConfig = field(default_factory=DynamicsConfig)
     """Model sizes."""
@@ -209,8 +208,6 @@ def train(
         out_dir=out_dir,
         model=model,
         optimizer=optimizer,
-        model_config=config.model,
-        total_steps=config.total_steps,
         seed=config.seed,
         data_version=config.data_version or train.fingerprint(),
         resume=resume,

@@ -39,8 +39,7 @@ from models.training import (
 
 @dataclass(frozen=True)
 class RewardTrainConfig(RuntimeConfig):
-    """Everything a reward-ensemble training run needs besides its sketches (and, from
-    :class:`models.training.RuntimeConfig`, how it runs and reports)."""
+    """Everything a reward-ensemble training run needs besides its sketches."""
 
     model: RewardConfig = field(default_factory=RewardConfig)
     """Model sizes."""
@@ -147,8 +146,6 @@ def _train_member(
         out_dir=out_dir,
         model=model,
         optimizer=optimizer,
-        model_config=config.model,
-        total_steps=config.total_steps,
         seed=seed,
         data_version=data_version,
         resume=resume,

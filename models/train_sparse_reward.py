@@ -33,8 +33,7 @@ from models.training import (
 
 @dataclass(frozen=True)
 class SparseRewardTrainConfig(RuntimeConfig):
-    """Everything a sparse-classifier training run needs besides its labels (and, from
-    :class:`models.training.RuntimeConfig`, how it runs and reports)."""
+    """Everything a sparse-classifier training run needs besides its labels."""
 
     model: SparseRewardConfig = field(default_factory=SparseRewardConfig)
     """Model sizes (stack length, trunk)."""
@@ -113,8 +112,6 @@ def train(
         out_dir=out_dir,
         model=model,
         optimizer=optimizer,
-        model_config=config.model,
-        total_steps=config.total_steps,
         seed=config.seed,
         data_version=config.data_version or train.fingerprint(),
         resume=resume,

@@ -18,7 +18,7 @@ import os
 import random
 import time
 from collections.abc import Callable, Iterator, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -386,6 +386,7 @@ class Reporter:
 # -- the loop ------------------------------------------------------------------------------
 
 
+@dataclass(eq=False)
 class TrainLoop:
     """The one training loop: resume, DistributedDataParallel, the running train loss, the log /
     eval / checkpoint cadence, the checkpoint files and the reports.
@@ -398,60 +399,58 @@ class TrainLoop:
     step, every rank's RNG state and ``state_extra()``; :func:`save_train_state`).
     """
 
-    def __init__(
-        self,
-        config: RuntimeConfig,
-        *,
-        runtime: Runtime,
-        out_dir: Path,
-        model: nn.Module,
-        optimizer: torch.optim.Optimizer,
-        model_config: Any,
-        total_steps: int,
-        seed: int,
-        data_version: str,
-        resume: bool = True,
-        generator_seeds: Mapping[str, Callable[[int], int]] | None = None,
-        train_module: nn.Module | None = None,
-        saved_model: nn.Module | None = None,
-        meta: dict[str, Any] | None = None,
-        state_extra: Callable[[], dict | None] | None = None,
-        callback: Callback | None = None,
-        tag: dict[str, Any] | None = None,
-        description: str = "train",
-    ) -> None:
-        """``train_module``: what DistributedDataParallel wraps and :attr:`ddp` calls (default
-        ``model``); ``saved_model``: what checkpoints and evaluations hold (default ``model``,
-        e.g. a weight average); ``tag`` goes into every report."""
-        self.config = config
-        self.runtime = runtime
-        self.out_dir = out_dir
-        self.model = model
-        self.optimizer = optimizer
-        self.model_config = model_config
-        self.total_steps = total_steps
-        self.data_version = data_version
-        self.saved_model = model if saved_model is None else saved_model
-        self.meta = meta or {}
-        self.state_extra = state_extra
-        self.callback = callback
-        self.tag = tag
-        self.description = description
-        self.rng = RunRandomness(seed, runtime, generator_seeds)
+    config: RuntimeConfig
+    """The trainer's config; also read: ``model`` (saved as the model config), ``total_steps``."""
+    runtime: Runtime
+    """Where this process runs."""
+    out_dir: Path
+    """Checkpoints, ``metrics.jsonl`` and ``tb/``."""
+    model: nn.Module
+    """The model trained (and resumed)."""
+    optimizer: torch.optim.Optimizer
+    """Its optimiser (resumed too)."""
+    seed: int
+    """Seed of this run's generators (:class:`RunRandomness`)."""
+    data_version: str
+    """Data version saved with checkpoints."""
+    resume: bool = True
+    """Continue from ``out_dir``'s train state when there is one."""
+    generator_seeds: Mapping[str, Callable[[int], int]] | None = None
+    """Torch generators the training step draws from, by name (:class:`RunRandomness`)."""
+    train_module: nn.Module | None = None
+    """What DistributedDataParallel wraps and :attr:`ddp` calls (None: ``model``)."""
+    saved_model: nn.Module | None = None
+    """What checkpoints hold (None: ``model``; e.g. a weight average)."""
+    meta: dict[str, Any] = field(default_factory=dict)
+    """More entries of the checkpoints' ``extra``."""
+    state_extra: Callable[[], dict | None] | None = None
+    """More state for the train state files (e.g. a weight average)."""
+    callback: Callback | None = None
+    """Receives every report (rank 0)."""
+    tag: dict[str, Any] | None = None
+    """Goes into every report (e.g. the ensemble member)."""
+    description: str = "train"
+    """The progress bar's label."""
+
+    def __post_init__(self) -> None:
+        self.rng = RunRandomness(self.seed, self.runtime, self.generator_seeds)
         self.step = 0
         """Optimiser steps taken (a training step reads it before the loop counts it)."""
         self.resumed_extra: dict | None = None
         """The resumed train state's ``extra`` (None when starting afresh)."""
-        loaded = load_train_state(out_dir, runtime) if resume else None
+        loaded = load_train_state(self.out_dir, self.runtime) if self.resume else None
         if loaded is not None:
             state, rng = loaded
-            model.load_state_dict(state["model"])
-            optimizer.load_state_dict(state["optimizer"])
+            self.model.load_state_dict(state["model"])
+            self.optimizer.load_state_dict(state["optimizer"])
             self.step = state["step"]
             self.resumed_extra = state.get("extra", {})
             self.rng.restore(rng, self.step)
-        self.ddp = wrap_ddp(model if train_module is None else train_module, runtime)
-        self.precision = resolve_precision(config.amp, runtime.device, setting="amp")
+        trained = self.model if self.train_module is None else self.train_module
+        self.ddp = wrap_ddp(trained, self.runtime)
+        self.precision = resolve_precision(self.config.amp, self.runtime.device, setting="amp")
+        if self.saved_model is None:
+            self.saved_model = self.model
         self.metrics: dict[str, float] = {}
         """The latest value of every metric reported (what checkpoints and :meth:`run` give)."""
 
@@ -465,7 +464,7 @@ class TrainLoop:
             checkpoint.save(
                 self.out_dir,
                 self.saved_model,
-                self.model_config,
+                self.config.model,
                 {"step": self.step, "finished": final, "metrics": self.metrics, **self.meta},
                 preset=self.config.preset,
                 data_version=self.data_version,
@@ -502,7 +501,7 @@ class TrainLoop:
         reporter = Reporter(
             self.out_dir,
             runtime,
-            self.total_steps,
+            self.config.total_steps,
             start_step=self.step,
             callback=self.callback,
             progress=config.progress,
@@ -517,12 +516,12 @@ class TrainLoop:
                 # The untrained model's test metrics start the curve.
                 self.metrics.update(evaluate())
                 reporter.report(0, dict(self.metrics))
-            while self.step < self.total_steps:
+            while self.step < self.config.total_steps:
                 loss = train_step()
                 self.step += 1
                 running += float(loss.detach())
                 running_n += 1
-                last = self.step == self.total_steps
+                last = self.step == self.config.total_steps
                 log_now = self.step % config.log_every == 0 or last
                 eval_now = evaluate is not None and (self.step % config.eval_every == 0 or last)
                 if log_now or eval_now:
