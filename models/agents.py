@@ -18,9 +18,12 @@ kind            agent
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from typing import TYPE_CHECKING
 
-from models.mpc import MPCAgent, MPCConfig, MPCPlanner
+from models.mpc import Dynamics, MPCAgent, MPCConfig, MPCPlanner, Reward
+
+if TYPE_CHECKING:
+    from sim.agent import Agent
 
 AGENT_KINDS = ("mpc", "sparse_mpc", "random")
 """Names accepted by :func:`make_agent` and ``EvaluationConfig.agent``."""
@@ -33,10 +36,10 @@ def make_agent(
     kind: str,
     *,
     seed: int = 0,
-    dynamics: Any = None,
-    reward: Any = None,
+    dynamics: Dynamics | None = None,
+    reward: Reward | None = None,
     mpc: MPCConfig | None = None,
-) -> Any:
+) -> Agent:
     """An agent of ``kind`` (see the module docstring); ``seed`` is its run (MPC) seed.
 
     ``mpc`` and ``sparse_mpc`` need ``dynamics`` (a ``DynamicsModel``) and ``reward`` (a

@@ -36,7 +36,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 import torch
@@ -96,6 +96,7 @@ class MPCConfig:
 # ---------------------------------------------------------------------------------------------
 
 
+@runtime_checkable
 class Dynamics(Protocol):
     """The part of ``models.dynamics.DynamicsModel`` the planner uses. Its latent must support
     ``latent[rows]`` with a LongTensor of rows (``models.dynamics.Latent`` does, keeping the
@@ -114,6 +115,7 @@ class Dynamics(Protocol):
         raise NotImplementedError("decode(latent) -> (B,3,72,96)")
 
 
+@runtime_checkable
 class Reward(Protocol):
     """The reward interface shared by ``models.reward.RewardModel``, ``RewardEnsemble`` (its
     mean) and ``models.sparse_reward.SparseRewardClassifier`` (its expected value)."""
@@ -123,6 +125,57 @@ class Reward(Protocol):
         raise NotImplementedError(
             "rewards(frames (B,K,3,72,96), history (B,M,3,72,96) | None) -> (B,K)"
         )
+
+
+@runtime_checkable
+class RolloutDynamics(Dynamics, Protocol):
+    """A :class:`Dynamics` that also imagines several steps in one call, as
+    ``models.dynamics.DynamicsModel`` does (query synthesis uses it when it is there)."""
+
+    def rollout(self, latent: Any, actions: torch.Tensor) -> tuple[torch.Tensor, Any]:
+        """latent, actions (B, K, 2) -> (features (B, K, D) to decode, final latent)."""
+        raise NotImplementedError("rollout(latent, actions (B,K,2)) -> (features, latent)")
+
+    def decode(self, latent: Any, frame: torch.Tensor | None = None) -> torch.Tensor:
+        """latent or features (..., D) [+ the last observed frame] -> (..., 3, 72, 96)."""
+        raise NotImplementedError("decode(latent | features (...,D), frame=None)")
+
+
+@runtime_checkable
+class EnsembleReward(Reward, Protocol):
+    """A :class:`Reward` made of members, with their mean and spread
+    (``models.reward.RewardEnsemble``)."""
+
+    def __len__(self) -> int:
+        """Number of members."""
+        raise NotImplementedError("__len__() -> number of members")
+
+    def predict(self, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """frames (B, 3, 72, 96) -> (mean (B,), std (B,)) over members."""
+        raise NotImplementedError("predict(frames (B,3,72,96)) -> (mean (B,), std (B,))")
+
+
+@runtime_checkable
+class ChannelsLast(Protocol):
+    """A model that stores (and feeds) its convolutions channels-last on request."""
+
+    def use_channels_last(self, enabled: bool = True) -> Any:
+        """Switch channels-last convolutions on (or off); returns the model."""
+        raise NotImplementedError("use_channels_last(enabled=True) -> model")
+
+
+def place_models(
+    dynamics: Dynamics, reward: Reward | None, device: torch.device, channels_last: bool
+) -> None:
+    """Put the models in eval mode on ``device`` and, with ``channels_last``, in channels-last
+    memory format (the dynamics model feeding its convolutions channels-last too)."""
+    for module in (dynamics, reward):
+        if isinstance(module, torch.nn.Module):
+            module.to(device).eval()
+            if channels_last:
+                module.to(memory_format=torch.channels_last)
+    if channels_last and isinstance(dynamics, ChannelsLast):
+        dynamics.use_channels_last()
 
 
 def history_frames(reward: Any) -> int:
@@ -280,7 +333,7 @@ class MPCPlanner:
     to ``config.device`` and (``config.channels_last``) to channels-last memory format.
     """
 
-    def __init__(self, dynamics: Any, reward: Any, config: MPCConfig | None = None) -> None:
+    def __init__(self, dynamics: Dynamics, reward: Reward, config: MPCConfig | None = None) -> None:
         self.config = config or MPCConfig()
         if not 1 <= self.config.replan_every <= self.config.horizon:
             raise ValueError(
@@ -292,13 +345,7 @@ class MPCPlanner:
         self.dynamics = dynamics
         self.reward = reward
         self.history_frames = history_frames(reward)
-        for module in (dynamics, reward):
-            if isinstance(module, torch.nn.Module):
-                module.to(self.device).eval()
-                if self.config.channels_last:
-                    module.to(memory_format=torch.channels_last)
-        if self.config.channels_last and hasattr(dynamics, "use_channels_last"):
-            dynamics.use_channels_last()
+        place_models(dynamics, reward, self.device, self.config.channels_last)
 
     def plan(
         self,

@@ -60,7 +60,14 @@ import torch
 from models.configs import from_dict, to_dict
 from models.data import TrajectorySource
 from models.frames import to_tensor, to_uint8
-from models.mpc import history_frames
+from models.mpc import (
+    Dynamics,
+    EnsembleReward,
+    Reward,
+    RolloutDynamics,
+    history_frames,
+    place_models,
+)
 from models.runtime import autocast, resolve_device, resolve_precision
 from models.training import Callback
 
@@ -264,9 +271,9 @@ def random_action_sequences(
     return torch.from_numpy(out)
 
 
-def _imagine(dynamics: Any, latent: Any, actions: torch.Tensor) -> torch.Tensor:
+def _imagine(dynamics: Dynamics, latent: Any, actions: torch.Tensor) -> torch.Tensor:
     """Frames (B, K, 3, 72, 96) after each action of (B, K, 2), differentiable in the actions."""
-    if hasattr(dynamics, "rollout"):
+    if isinstance(dynamics, RolloutDynamics):
         feats, _ = dynamics.rollout(latent, actions)
         return dynamics.decode(feats, getattr(latent, "frame", None))
     frames = []
@@ -277,10 +284,10 @@ def _imagine(dynamics: Any, latent: Any, actions: torch.Tensor) -> torch.Tensor:
 
 
 def _score(
-    reward: Any, frames: torch.Tensor, history: torch.Tensor
+    reward: Reward, frames: torch.Tensor, history: torch.Tensor
 ) -> tuple[torch.Tensor, torch.Tensor | None]:
     """(mean (B, K), std (B, K) or None) predicted rewards of frames (B, K, 3, 72, 96)."""
-    if hasattr(reward, "predict"):
+    if isinstance(reward, EnsembleReward):
         b, k = frames.shape[:2]
         mean, std = reward.predict(frames.reshape(b * k, *frames.shape[2:]))
         return mean.reshape(b, k), std.reshape(b, k)
@@ -316,42 +323,38 @@ OBJECTIVE_DESCRIPTIONS = {
 }
 
 
-def synthesize_batch(
-    config: SynthesisConfig,
-    batch: BatchSpec,
-    dynamics: Any,
-    reward: Any,
-    source: TrajectorySource,
-    *,
-    first_id: int = 0,
-    versions: Mapping[str, str | None] | None = None,
-    on_step: Callable[[int, float], None] | None = None,
-) -> list[Query]:
-    """Synthesise the queries of one batch (see the module docstring)."""
-    config.validate()
-    objective = config.objective
+def _check_reward(objective: str, reward: Reward | None) -> None:
+    """The objective's reward model is there (an ensemble of >= 2 for the uncertainty)."""
     if objective != "random" and reward is None:
         raise ValueError(f"objective {objective!r} needs a reward model; pass reward=...")
     if objective == "reward_uncertainty" and (
-        not hasattr(reward, "predict") or len(getattr(reward, "members", ())) < 2
+        not isinstance(reward, EnsembleReward) or len(reward) < 2
     ):
         raise ValueError(
             "objective 'reward_uncertainty' needs a RewardEnsemble of at least 2 members"
         )
-    device = resolve_device(config.device)
-    precision = resolve_precision(config.precision, device)
-    for module in (dynamics, reward):
-        if isinstance(module, torch.nn.Module):
-            module.to(device).eval()
-            if config.channels_last:
-                module.to(memory_format=torch.channels_last)
-    if config.channels_last and hasattr(dynamics, "use_channels_last"):
-        dynamics.use_channels_last()
-    versions = dict(versions or {})
-    versions.setdefault("dynamics", model_version(dynamics))
-    versions.setdefault("reward", model_version(reward))
 
-    # Start states: encode each member's real prefix once; the optimiser only moves actions.
+
+@dataclass
+class _Start:
+    """A batch's start states, encoded once (the optimiser only moves the actions)."""
+
+    prefixes: list[tuple[Any, Any]]
+    """(real frames, actions) of each member's prefix."""
+    latent: Any
+    """The dynamics model's latent after each prefix (batched)."""
+    history: torch.Tensor
+    """The last real frames before the clip (B, M, 3, 72, 96), for rewards over stacks."""
+
+
+def _encode_start(
+    dynamics: Dynamics,
+    reward: Reward | None,
+    source: TrajectorySource,
+    batch: BatchSpec,
+    device: torch.device,
+    precision: str,
+) -> _Start:
     prefixes = [_prefix(source, t, batch.prefix_frames) for t in batch.trajectories]
     obs = to_tensor(np.stack([p[0] for p in prefixes]), device=device)
     past = torch.as_tensor(np.stack([p[1] for p in prefixes]), device=device).reshape(
@@ -361,88 +364,82 @@ def synthesize_batch(
     history = obs[:, -max(history_frames(reward), 1) :]
     with torch.no_grad(), autocast(device, precision):
         latent = dynamics.encode(obs, past).detach()
+    return _Start(prefixes, latent, history)
 
-    num = len(batch.trajectories)
-    start = random_action_sequences(
-        num,
-        config.clip_frames,
-        seed=config.seed,
-        batch_index=batch.index,
-        kind=config.random_actions,
-    ).to(device)
 
-    def evaluate(actions: torch.Tensor) -> tuple[torch.Tensor, Any, Any, Any]:
-        with autocast(device, precision):
-            frames = _imagine(dynamics, latent, actions)
-            mean, std = (None, None) if reward is None else _score(reward, frames, history)
-        return frames, mean, std, _objective(objective, mean, std)
+@dataclass
+class _Imagined:
+    """Predicted clips of a batch of action sequences and their scores."""
 
-    steps = 0 if objective == "random" else config.optimiser_steps
+    frames: torch.Tensor
+    """(B, K, 3, 72, 96) in [0, 1]."""
+    mean: torch.Tensor | None
+    """(B, K) predicted reward (ensemble mean); None without a reward model."""
+    std: torch.Tensor | None
+    """(B, K) ensemble spread; None without an ensemble."""
+    value: torch.Tensor | None
+    """(B,) the objective (what the optimiser maximises)."""
+
+
+def _optimise(
+    config: SynthesisConfig,
+    start: torch.Tensor,
+    imagine: Callable[[torch.Tensor], _Imagined],
+    on_step: Callable[[int, float], None] | None,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Adam on ``u`` with actions = tanh(u) from the random ``start`` sequences: (the best
+    actions seen per query, the objective of the start)."""
+    steps = config.optimiser_steps
+    u = torch.atanh(start * config.init_scale).requires_grad_(True)
+    optimiser = torch.optim.Adam([u], lr=config.learning_rate)
+    best_u = u.detach().clone()
+    best = torch.full((len(start),), -math.inf, device=start.device)
     initial = None
-    if objective == "random":
-        actions = start
-    else:
-        u = torch.atanh(start * config.init_scale).requires_grad_(True)
-        optimiser = torch.optim.Adam([u], lr=config.learning_rate)
-        best_u = u.detach().clone()
-        best = torch.full((num,), -math.inf, device=device)
-        for step in range(steps + 1):
-            _, _, _, value = evaluate(torch.tanh(u))
-            value_now = value.detach().float()
-            if initial is None:
-                initial = value_now.clone()
-            improved = value_now > best
-            best = torch.where(improved, value_now, best)
-            best_u[improved] = u.detach()[improved]
-            if on_step is not None:
-                on_step(step, float(value_now.mean()))
-            if step == steps:
-                break
-            # Summed over queries: each query's gradient depends on that query alone.
-            (grad,) = torch.autograd.grad(-value.sum(), u)
-            u.grad = grad
-            optimiser.step()
-        actions = torch.tanh(best_u)
+    for step in range(steps + 1):
+        value = imagine(torch.tanh(u)).value
+        value_now = value.detach().float()
+        if initial is None:
+            initial = value_now.clone()
+        improved = value_now > best
+        best = torch.where(improved, value_now, best)
+        best_u[improved] = u.detach()[improved]
+        if on_step is not None:
+            on_step(step, float(value_now.mean()))
+        if step == steps:
+            break
+        # Summed over queries: each query's gradient depends on that query alone.
+        (grad,) = torch.autograd.grad(-value.sum(), u)
+        u.grad = grad
+        optimiser.step()
+    return torch.tanh(best_u), initial
 
-    with torch.no_grad():
-        frames, mean, std, value = evaluate(actions)
-    if initial is None:
-        initial = value
-    frames_u8 = to_uint8(frames)
+
+def _queries(
+    config: SynthesisConfig,
+    batch: BatchSpec,
+    start: _Start,
+    actions: torch.Tensor,
+    final: _Imagined,
+    initial: torch.Tensor | None,
+    *,
+    versions: Mapping[str, str | None],
+    device: torch.device,
+    precision: str,
+    first_id: int,
+) -> list[Query]:
+    """The batch's queries, each with its provenance (see :class:`Query`)."""
+    num = len(batch.trajectories)
+    frames_u8 = to_uint8(final.frames)
     nan = np.full((num, config.clip_frames), np.nan, dtype=np.float32)
-    mean_np = nan if mean is None else mean.float().cpu().numpy()
-    std_np = nan if std is None else std.float().cpu().numpy()
-    final_values = _reported(objective, value)
-    initial_values = _reported(objective, initial)
+    mean_np = nan if final.mean is None else final.mean.float().cpu().numpy()
+    std_np = nan if final.std is None else final.std.float().cpu().numpy()
+    steps = 0 if config.objective == "random" else config.optimiser_steps
     config_dict = to_dict(config)
+    final_values = _reported(config.objective, final.value)
+    initial_values = _reported(config.objective, initial)
     queries = []
     for i, trajectory in enumerate(batch.trajectories):
         query_id = f"q{first_id + i:05d}"
-        provenance = {
-            "query_id": query_id,
-            "objective": objective,
-            "dynamics_version": versions["dynamics"],
-            "reward_version": versions["reward"],
-            "start_state": {"trajectory": trajectory, "prefix_frames": batch.prefix_frames},
-            "seed": config.seed,
-            "batch": {
-                "index": batch.index,
-                "position": i,
-                "prefix_frames": batch.prefix_frames,
-                "trajectories": list(batch.trajectories),
-                "first_id": first_id,
-            },
-            "optimiser": {"name": "adam", "steps": steps, "learning_rate": config.learning_rate},
-            "initial_objective_value": initial_values[i] if initial_values else None,
-            "final_objective_value": final_values[i] if final_values else None,
-            "objective_description": OBJECTIVE_DESCRIPTIONS[objective],
-            "clip_frames": config.clip_frames,
-            "device": device.type,
-            "precision": precision,
-            "torch_version": torch.__version__,
-            "num_threads": torch.get_num_threads(),
-            "config": config_dict,
-        }
         queries.append(
             Query(
                 query_id=query_id,
@@ -450,11 +447,103 @@ def synthesize_batch(
                 actions=actions[i].detach().float().cpu().numpy(),
                 predicted_rewards=mean_np[i],
                 predicted_reward_std=std_np[i],
-                start_frame=np.asarray(prefixes[i][0][-1], dtype=np.uint8),
-                provenance=provenance,
+                start_frame=np.asarray(start.prefixes[i][0][-1], dtype=np.uint8),
+                provenance={
+                    "query_id": query_id,
+                    "objective": config.objective,
+                    "dynamics_version": versions["dynamics"],
+                    "reward_version": versions["reward"],
+                    "start_state": {"trajectory": trajectory, "prefix_frames": batch.prefix_frames},
+                    "seed": config.seed,
+                    "batch": {
+                        "index": batch.index,
+                        "position": i,
+                        "prefix_frames": batch.prefix_frames,
+                        "trajectories": list(batch.trajectories),
+                        "first_id": first_id,
+                    },
+                    "optimiser": {
+                        "name": "adam",
+                        "steps": steps,
+                        "learning_rate": config.learning_rate,
+                    },
+                    "initial_objective_value": initial_values[i] if initial_values else None,
+                    "final_objective_value": final_values[i] if final_values else None,
+                    "objective_description": OBJECTIVE_DESCRIPTIONS[config.objective],
+                    "clip_frames": config.clip_frames,
+                    "device": device.type,
+                    "precision": precision,
+                    "torch_version": torch.__version__,
+                    "num_threads": torch.get_num_threads(),
+                    "config": config_dict,
+                },
             )
         )
     return queries
+
+
+def synthesize_batch(
+    config: SynthesisConfig,
+    batch: BatchSpec,
+    dynamics: Dynamics,
+    reward: Reward | None,
+    source: TrajectorySource,
+    *,
+    first_id: int = 0,
+    versions: Mapping[str, str | None] | None = None,
+    on_step: Callable[[int, float], None] | None = None,
+) -> list[Query]:
+    """Synthesise the queries of one batch (see the module docstring)."""
+    config.validate()
+    objective = config.objective
+    _check_reward(objective, reward)
+    device = resolve_device(config.device)
+    precision = resolve_precision(config.precision, device)
+    place_models(dynamics, reward, device, config.channels_last)
+    versions = dict(versions or {})
+    versions.setdefault("dynamics", model_version(dynamics))
+    versions.setdefault("reward", model_version(reward))
+
+    # Start states: encode each member's real prefix once
+    start = _encode_start(dynamics, reward, source, batch, device, precision)
+
+    def imagine(actions: torch.Tensor) -> _Imagined:
+        with autocast(device, precision):
+            frames = _imagine(dynamics, start.latent, actions)
+            mean, std = (None, None) if reward is None else _score(reward, frames, start.history)
+        return _Imagined(frames, mean, std, _objective(objective, mean, std))
+
+    # Random action sequences, the clips of 'random' and the optimiser's start
+    actions = random_action_sequences(
+        len(batch.trajectories),
+        config.clip_frames,
+        seed=config.seed,
+        batch_index=batch.index,
+        kind=config.random_actions,
+    ).to(device)
+
+    # Optimise them for the objective, keeping each query's best iterate
+    initial = None
+    if objective != "random":
+        actions, initial = _optimise(config, actions, imagine, on_step)
+
+    # Imagine the clips of the chosen actions and record them
+    with torch.no_grad():
+        final = imagine(actions)
+    if initial is None:
+        initial = final.value
+    return _queries(
+        config,
+        batch,
+        start,
+        actions,
+        final,
+        initial,
+        versions=versions,
+        device=device,
+        precision=precision,
+        first_id=first_id,
+    )
 
 
 def synthesize(
