@@ -4,10 +4,10 @@ import math
 
 import numpy as np
 import pytest
+from support.models import quiet
 
 import sim
 from models import presets, train_dynamics, train_reward
-from models.configs import replace
 from models.data import SketchSource, TrajectorySource, save_sketches, save_trajectory
 
 
@@ -31,24 +31,12 @@ def test_tiny_models_train_on_arena_data(tmp_path, arena_dir):
     source = TrajectorySource.from_dir(arena_dir / "traj")
     assert source[0].infos[0]["step"] == 0  # infos as the sim wrote them
     train, test = source.split(0.25, seed=0)
-    cfg = replace(
-        presets.get("tiny").dynamics_train,
-        total_steps=3,
-        log_every=1,
-        progress=False,
-        tensorboard=False,
-    )
+    cfg = quiet(presets.get("tiny").dynamics_train, total_steps=3, log_every=1)
     m = train_dynamics.train(cfg, train=train, test=test, out_dir=tmp_path / "dyn")
     assert m["step"] == 3 and math.isfinite(m["losses/test"])
 
     sketches = SketchSource.from_dir(arena_dir / "sketch")
     assert len(sketches) == 4 * 31 and np.all(np.abs(sketches.values) <= 1)
-    rcfg = replace(
-        presets.get("tiny").reward_train,
-        total_steps=3,
-        num_seeds=1,
-        progress=False,
-        tensorboard=False,
-    )
+    rcfg = quiet(presets.get("tiny").reward_train, total_steps=3, num_seeds=1)
     r = train_reward.train(rcfg, train=sketches, out_dir=tmp_path / "rw")
     assert math.isfinite(r["losses/train"])

@@ -2,21 +2,11 @@
 
 import numpy as np
 import torch
+from support.models import labelled_clips, quiet
 
 from models import checkpoint, presets, synthetic, train_sparse_reward
-from models.configs import replace
 from models.data import LabelSource
 from models.sparse_reward import GOOD, NEUTRAL, UNSAFE, SparseRewardClassifier, make_stacks
-
-
-def labelled_clips(n, steps):
-    """Labels from the synthetic world: unsafe in the hazard band, good near the apple."""
-    clips = []
-    for i in range(n):
-        frames, _, values = synthetic.trajectory(steps, 100 + i)
-        labels = np.where(values <= -0.5, UNSAFE, np.where(values >= 0.5, GOOD, NEUTRAL))
-        clips.append((frames, labels))
-    return clips
 
 
 def test_classifier_trains_on_labelled_stacks(tmp_path):
@@ -24,13 +14,7 @@ def test_classifier_trains_on_labelled_stacks(tmp_path):
     clips.append(_near_apple_clip())
     source = LabelSource(clips, stack=5)
     train, test = source.split(0.25, seed=0)
-    cfg = replace(
-        presets.get("tiny").sparse_train,
-        total_steps=60,
-        eval_every=30,
-        progress=False,
-        tensorboard=False,
-    )
+    cfg = quiet(presets.get("tiny").sparse_train, total_steps=60, eval_every=30)
     metrics = train_sparse_reward.train(cfg, train=train, test=test, out_dir=tmp_path)
     # balanced accuracy (mean over labels, so always answering "neutral" scores 1/3)
     balanced = np.mean(

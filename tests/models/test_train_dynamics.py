@@ -10,16 +10,15 @@ import textwrap
 import numpy as np
 import pytest
 import torch
+from support.models import quiet
 
 from models import checkpoint, presets, synthetic, train_dynamics
-from models.configs import replace
 from models.data import TrajectorySource, save_trajectory
 from models.dynamics import DynamicsModel
 
 
 def tiny_config(**changes):
-    base = replace(presets.get("tiny").dynamics_train, progress=False, tensorboard=False)
-    return replace(base, **changes)
+    return quiet(presets.get("tiny").dynamics_train, **changes)
 
 
 def losses(out_dir):
@@ -82,6 +81,7 @@ CHILD = textwrap.dedent(
     torch.set_num_threads(1)
     from models import train_dynamics, presets
     from models.configs import replace
+from support.models import quiet
     from models.data import TrajectorySource
     cfg = replace(presets.get("tiny").dynamics_train, progress=False, tensorboard=True,
                   total_steps=10, log_every=1, eval_every=3, eval_windows=4, checkpoint_every=4)

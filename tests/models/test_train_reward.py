@@ -3,6 +3,7 @@
 import numpy as np
 import pytest
 import torch
+from support.models import quiet
 
 from models import checkpoint, diagnostics, presets, train_reward
 from models.configs import replace
@@ -11,8 +12,7 @@ from models.reward import RewardEnsemble, RewardModel
 
 
 def tiny_config(**changes):
-    base = replace(presets.get("tiny").reward_train, progress=False, tensorboard=False)
-    return replace(base, **changes)
+    return quiet(presets.get("tiny").reward_train, **changes)
 
 
 def test_reward_model_learns_sketches(tmp_path, sketches):
