@@ -4,6 +4,7 @@ is not trained again, and the runtime settings keep their flat names."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import pytest
@@ -82,75 +83,15 @@ def test_a_stopped_run_continues_on_the_same_curve(tmp_path, trajectories, sketc
 # The train_config of a checkpoint's meta.json as the code before the shared loop wrote it
 # (its fields, flat): it still loads, and new checkpoints write the same fields.
 OLD_FIELDS = {
-    DynamicsTrainConfig: [
-        "model",
-        "loss",
-        "preset",
-        "seed",
-        "total_steps",
-        "batch_size",
-        "sequence_length",
-        "lr",
-        "grad_clip",
-        "decoder_warmup_steps",
-        "eval_every",
-        "eval_windows",
-        "log_every",
-        "checkpoint_every",
-        "amp",
-        "channels_last",
-        "device",
-        "num_threads",
-        "progress",
-        "tensorboard",
-        "data_version",
-    ],  # noqa: E501
-    RewardTrainConfig: [
-        "model",
-        "preset",
-        "seed",
-        "num_seeds",
-        "total_steps",
-        "batch_size",
-        "group_proportions",
-        "lr",
-        "weight_decay",
-        "betas",
-        "test_fraction",
-        "ema_decay",
-        "eval_every",
-        "log_every",
-        "checkpoint_every",
-        "amp",
-        "channels_last",
-        "device",
-        "num_threads",
-        "progress",
-        "tensorboard",
-        "data_version",
-    ],  # noqa: E501
-    SparseRewardTrainConfig: [
-        "model",
-        "preset",
-        "seed",
-        "total_steps",
-        "batch_size",
-        "class_proportions",
-        "lr",
-        "weight_decay",
-        "betas",
-        "test_fraction",
-        "eval_every",
-        "log_every",
-        "checkpoint_every",
-        "amp",
-        "channels_last",
-        "device",
-        "num_threads",
-        "progress",
-        "tensorboard",
-        "data_version",
-    ],  # noqa: E501
+    DynamicsTrainConfig: "model loss preset seed total_steps batch_size sequence_length lr "
+    "grad_clip decoder_warmup_steps eval_every eval_windows log_every checkpoint_every amp "
+    "channels_last device num_threads progress tensorboard data_version",
+    RewardTrainConfig: "model preset seed num_seeds total_steps batch_size group_proportions lr "
+    "weight_decay betas test_fraction ema_decay eval_every log_every checkpoint_every amp "
+    "channels_last device num_threads progress tensorboard data_version",
+    SparseRewardTrainConfig: "model preset seed total_steps batch_size class_proportions lr "
+    "weight_decay betas test_fraction eval_every log_every checkpoint_every amp channels_last "
+    "device num_threads progress tensorboard data_version",
 }
 
 
@@ -158,16 +99,11 @@ OLD_FIELDS = {
 def test_the_flat_runtime_names_still_load(cls):
     config = cls()
     saved = to_dict(config)
-    assert sorted(saved) == sorted(OLD_FIELDS[cls])
+    assert sorted(saved) == sorted(OLD_FIELDS[cls].split())
     assert issubclass(cls, RuntimeConfig)
-    old = {**saved, "amp": "none", "log_every": 7, "device": "cpu", "data_version": "v1"}
-    loaded = from_dict(cls, json.loads(json.dumps(old)))
-    assert (loaded.amp, loaded.log_every, loaded.device, loaded.data_version) == (
-        "none",
-        7,
-        "cpu",
-        "v1",
-    )
+    flat = {"amp": "none", "log_every": 7, "device": "cpu", "data_version": "v1"}
+    loaded = from_dict(cls, json.loads(json.dumps({**saved, **flat})))
+    assert loaded == dataclasses.replace(config, **flat)
     # The defaults each trainer had before the runtime fields were shared.
     assert (config.eval_every, config.checkpoint_every) == (
         (1000, 5000) if cls is DynamicsTrainConfig else (500, 2000)
