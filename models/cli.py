@@ -24,7 +24,10 @@ Steps = Annotated[int | None, typer.Option("--steps", help="Override the preset'
 Seed = Annotated[int, typer.Option(help="Seed of the run and of the train/test split.")]
 TestFraction = Annotated[float, typer.Option(help="Share of the data held out for the test loss.")]
 Device = Annotated[str, typer.Option(help="auto, cpu or cuda.")]
-Amp = Annotated[str | None, typer.Option(help="Override mixed precision: auto, bf16 or none.")]
+Amp = Annotated[
+    str | None,
+    typer.Option(help="Override mixed precision: auto, bfloat16 (bf16) or float32 (none)."),
+]
 Threads = Annotated[int, typer.Option(help="CPU threads per process (0 = default).")]
 Progress = Annotated[bool, typer.Option("--progress/--no-progress", help="tqdm progress bar.")]
 Resume = Annotated[bool, typer.Option("--resume/--no-resume", help="Continue from --out.")]
