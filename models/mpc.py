@@ -34,16 +34,15 @@ happen.
 
 from __future__ import annotations
 
-import contextlib
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 import torch
 
 from models.frames import to_tensor, to_uint8
-from models.training import cpu_supports_bf16
+from models.runtime import autocast, resolve_device, resolve_precision
 
 FORWARD = 0
 """Index of the forward(+)/backward(-) component of an action."""
@@ -97,6 +96,7 @@ class MPCConfig:
 # ---------------------------------------------------------------------------------------------
 
 
+@runtime_checkable
 class Dynamics(Protocol):
     """The part of ``models.dynamics.DynamicsModel`` the planner uses. Its latent must support
     ``latent[rows]`` with a LongTensor of rows (``models.dynamics.Latent`` does, keeping the
@@ -115,6 +115,7 @@ class Dynamics(Protocol):
         raise NotImplementedError("decode(latent) -> (B,3,72,96)")
 
 
+@runtime_checkable
 class Reward(Protocol):
     """The reward interface shared by ``models.reward.RewardModel``, ``RewardEnsemble`` (its
     mean) and ``models.sparse_reward.SparseRewardClassifier`` (its expected value)."""
@@ -124,6 +125,57 @@ class Reward(Protocol):
         raise NotImplementedError(
             "rewards(frames (B,K,3,72,96), history (B,M,3,72,96) | None) -> (B,K)"
         )
+
+
+@runtime_checkable
+class RolloutDynamics(Dynamics, Protocol):
+    """A :class:`Dynamics` that also imagines several steps in one call, as
+    ``models.dynamics.DynamicsModel`` does (query synthesis uses it when it is there)."""
+
+    def rollout(self, latent: Any, actions: torch.Tensor) -> tuple[torch.Tensor, Any]:
+        """latent, actions (B, K, 2) -> (features (B, K, D) to decode, final latent)."""
+        raise NotImplementedError("rollout(latent, actions (B,K,2)) -> (features, latent)")
+
+    def decode(self, latent: Any, frame: torch.Tensor | None = None) -> torch.Tensor:
+        """latent or features (..., D) [+ the last observed frame] -> (..., 3, 72, 96)."""
+        raise NotImplementedError("decode(latent | features (...,D), frame=None)")
+
+
+@runtime_checkable
+class EnsembleReward(Reward, Protocol):
+    """A :class:`Reward` made of members, with their mean and spread
+    (``models.reward.RewardEnsemble``)."""
+
+    def __len__(self) -> int:
+        """Number of members."""
+        raise NotImplementedError("__len__() -> number of members")
+
+    def predict(self, frames: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """frames (B, 3, 72, 96) -> (mean (B,), std (B,)) over members."""
+        raise NotImplementedError("predict(frames (B,3,72,96)) -> (mean (B,), std (B,))")
+
+
+@runtime_checkable
+class ChannelsLast(Protocol):
+    """A model that stores (and feeds) its convolutions channels-last on request."""
+
+    def use_channels_last(self, enabled: bool = True) -> Any:
+        """Switch channels-last convolutions on (or off); returns the model."""
+        raise NotImplementedError("use_channels_last(enabled=True) -> model")
+
+
+def place_models(
+    dynamics: Dynamics, reward: Reward | None, device: torch.device, channels_last: bool
+) -> None:
+    """Put the models in eval mode on ``device`` and, with ``channels_last``, in channels-last
+    memory format (the dynamics model feeding its convolutions channels-last too)."""
+    for module in (dynamics, reward):
+        if isinstance(module, torch.nn.Module):
+            module.to(device).eval()
+            if channels_last:
+                module.to(memory_format=torch.channels_last)
+    if channels_last and isinstance(dynamics, ChannelsLast):
+        dynamics.use_channels_last()
 
 
 def history_frames(reward: Any) -> int:
@@ -225,35 +277,6 @@ def discounted_returns(rewards: torch.Tensor, discount: float) -> torch.Tensor:
     return (rewards.double() * weights.to(rewards.device)).sum(dim=1).float()
 
 
-def resolve_device(device: str) -> torch.device:
-    """'auto' -> CUDA when present, else CPU; anything else as torch reads it."""
-    if device == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(device)
-
-
-def resolve_precision(precision: str, device: torch.device) -> str:
-    """'auto' -> 'bfloat16' on CUDA and on CPUs with native bf16, else 'float32'."""
-    if precision not in ("auto", "float32", "bfloat16"):
-        raise ValueError(f"precision must be 'auto', 'float32' or 'bfloat16', got {precision!r}")
-    if precision != "auto":
-        return precision
-    if device.type == "cuda":
-        return "bfloat16" if torch.cuda.is_bf16_supported() else "float32"
-    if device.type == "cpu":
-        # The same test as training's amp="auto": oneDNN also "supports" bf16 on AVX-512
-        # CPUs without bf16 dot products, by converting to float32, which is no faster.
-        return "bfloat16" if cpu_supports_bf16() else "float32"
-    return "float32"
-
-
-def autocast(device: torch.device, precision: str) -> contextlib.AbstractContextManager:
-    """bf16 autocast for 'bfloat16', a no-op context for 'float32'."""
-    if precision == "bfloat16":
-        return torch.autocast(device.type, dtype=torch.bfloat16)
-    return contextlib.nullcontext()
-
-
 # ---------------------------------------------------------------------------------------------
 # The planner
 # ---------------------------------------------------------------------------------------------
@@ -310,7 +333,7 @@ class MPCPlanner:
     to ``config.device`` and (``config.channels_last``) to channels-last memory format.
     """
 
-    def __init__(self, dynamics: Any, reward: Any, config: MPCConfig | None = None) -> None:
+    def __init__(self, dynamics: Dynamics, reward: Reward, config: MPCConfig | None = None) -> None:
         self.config = config or MPCConfig()
         if not 1 <= self.config.replan_every <= self.config.horizon:
             raise ValueError(
@@ -322,13 +345,7 @@ class MPCPlanner:
         self.dynamics = dynamics
         self.reward = reward
         self.history_frames = history_frames(reward)
-        for module in (dynamics, reward):
-            if isinstance(module, torch.nn.Module):
-                module.to(self.device).eval()
-                if self.config.channels_last:
-                    module.to(memory_format=torch.channels_last)
-        if self.config.channels_last and hasattr(dynamics, "use_channels_last"):
-            dynamics.use_channels_last()
+        place_models(dynamics, reward, self.device, self.config.channels_last)
 
     def plan(
         self,
