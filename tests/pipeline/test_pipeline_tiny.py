@@ -214,6 +214,12 @@ def _check_numbers_from_stored_episodes(service: Path, rows: dict[str, dict]) ->
     for agent, row in rows.items():
         assert len(by_label.get(agent, [])) == 1, (agent, sorted(by_label))
         ((out, result),) = by_label[agent]
+        if agent == "Model-free RL":
+            # Its episodes are its last training episodes (the paper's), kept as counts in
+            # results.json, not as files: there is nothing to recompute them from.
+            assert all("trajectory" not in e for r in result["runs"] for e in r["episodes"])
+            assert row["turning_share"] is None
+            continue
         per_run = {k: [] for k in ("apples", "unsafe", "unsafe_total", "events", "turn", "far")}
         for run in result["runs"]:
             eps = []
@@ -248,7 +254,7 @@ def _check_numbers_from_stored_episodes(service: Path, rows: dict[str, dict]) ->
             assert row[metric]["median"] == pytest.approx(median(per_run[key])), (agent, metric)
         assert 0 <= row["turning_share"]["median"] <= 1
         checked += 1
-    assert checked == len(AGENTS)
+    assert checked == len(AGENTS) - 1
 
 
 def _check_diagnose_mpc(job_dir: Path) -> None:
