@@ -23,6 +23,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import HTMLResponse, RedirectResponse, Response
 from fastapi.routing import APIRoute
 from sqlalchemy import func, select
+from starlette.background import BackgroundTask
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from backend import __version__, welfare
@@ -31,6 +32,7 @@ from backend.core.errors import ApiError
 from backend.core.permissions import Permission
 from backend.core.security import csrf_token_for
 from backend.tables import Demonstration, Job, JobStatus, Sketch
+from backend.teleop.hub import hub_of
 
 P = Permission
 
@@ -322,7 +324,8 @@ def record(
             code="not_found",
         )
     kind = "cliff" if variant.startswith("cliff") else "blocks"
-    return render(
+    welfare_state = welfare.summary(session, settings, user_id=who.user.id).as_dict()
+    response = render(
         request,
         who,
         "record.html",
@@ -333,11 +336,17 @@ def record(
             "kind": kind,
             "tick_hz": settings.teleop_tick_hz,
             "today": _done_today(session, who.user.id),
-            "welfare": welfare.summary(session, settings, user_id=who.user.id).as_dict(),
+            "welfare": welfare_state,
         },
         variant=variant,
         kind=kind,
     )
+    if settings.teleop_prepare and not welfare_state["over_cap"]:
+        # While the person reads the page, the arena gets ready: the click on the view then
+        # gets its first frame at once rather than after an arena process's start-up
+        # (TeleopHub.prepare). After the response, on the event loop, which owns the hub.
+        response.background = BackgroundTask(hub_of(request.app.state).prepare, variant)
+    return response
 
 
 @router.get("/sketch", response_class=HTMLResponse)

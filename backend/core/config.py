@@ -230,6 +230,19 @@ class Settings(BaseSettings):
         description="A teleop connection that sends no input for this long is closed (the "
         "episode so far is stored, flagged incomplete).",
     )
+    teleop_prepare: bool = Field(
+        True,
+        description="Opening /record/<variant> prepares an arena of that variant (starts an "
+        "arena process if none is free and builds the arena in it), so the first frame comes "
+        "within tens of milliseconds of the click instead of after the process's start-up "
+        "(1.6-3.7 s on 2 shared cores). A prepared arena is no session and no episode.",
+    )
+    teleop_spare_arena_seconds: float = Field(
+        600.0,
+        gt=0,
+        description="An arena no session uses (prepared by a record page, or left by a "
+        "session for the next one) is closed after this long; the arena process stays.",
+    )
 
     # Contractor welfare and the browser pages (backend/welfare.py, backend/pages.py).
     welfare_heartbeat_seconds: float = Field(

@@ -27,6 +27,11 @@ The loop, at ``teleop_tick_hz`` (60):
 
 Lockstep sessions step once per input message instead, as soon as it arrives.
 
+Arenas outlive their sessions: a closed session leaves its arena to the next session of the
+variant, and a record page that opens asks for one ahead (``ipc.PREPARE``), so that the
+click that starts a session does not wait for an arena to be built (``_prepare``). Either
+kind of spare arena is closed after ``spare_arena_seconds`` unused.
+
 A tick that starts more than one period after its time is late; if a session falls more
 than a period behind it skips the missed ticks rather than bursting to catch up (steps stay
 one control step each; only wall-clock time stretches).
@@ -199,7 +204,11 @@ class Arena:
         self.sock = sock
         self.send_lock = threading.Lock()
         self.sessions: dict[int, Session] = {}
-        self.idle_envs: dict[str, list[Any]] = {}
+        # Arenas no session uses, by variant, with when they became spare: left by a closed
+        # session or built ahead by PREPARE (a record page opened). The next session of the
+        # variant takes one; one unused for spare_arena_seconds is closed.
+        self.idle_envs: dict[str, list[tuple[float, Any]]] = {}
+        self.spare_seconds = 600.0
         self.unpacker = ipc.Unpacker()
         self.stopping = False
         self.config: dict[str, Any] = {}
@@ -239,6 +248,7 @@ class Arena:
             self.config = json.loads(payload)
             self.period = 1.0 / float(self.config.get("tick_hz", 60.0))
             self._jpeg_params = [1, int(self.config.get("jpeg_quality", 80))]  # JPEG_QUALITY
+            self.spare_seconds = float(self.config.get("spare_arena_seconds", 600.0))
             self.storage = Storage(self, self.config)
             self.storage.start()
         elif kind == ipc.OPEN:
@@ -253,17 +263,58 @@ class Arena:
                 self._step(session, late=False)
         elif kind == ipc.CLOSE:
             self._close(sid, "discarded" if payload == b"discard" else "disconnected")
+        elif kind == ipc.PREPARE:
+            self._prepare(str(json.loads(payload).get("variant", "")))
 
     # -- sessions -----------------------------------------------------------------------
 
     def _env(self, variant: str) -> Any:
         idle = self.idle_envs.get(variant)
         if idle:
-            return idle.pop()
+            return idle.pop()[1]
         import sim
 
         # All sessions of this process step in this thread: one GL context for all of them.
         return sim.make(variant, share_gl_context=True).unwrapped
+
+    def _prepare(self, variant: str) -> None:
+        """Build a spare arena of ``variant`` unless one is spare already (ipc.PREPARE).
+
+        No session and no episode: nothing is recorded or sent. The first arena of a process
+        also makes its GL context, and the reset and JPEG here are the first draw and encode,
+        so the session that takes the spare pays none of that. Its own reset (a fresh seed)
+        sets every state the episode depends on, as for an arena a closed session left.
+        """
+        if self.idle_envs.get(variant):
+            return
+        import cv2
+
+        try:
+            env = self._env(variant)
+            observation, _ = env.reset(seed=0)
+            cv2.imencode(".jpg", cv2.cvtColor(observation, cv2.COLOR_RGB2BGR), self._jpeg_params)
+        except Exception:  # noqa: BLE001 - the session's own open reports a broken arena
+            log.exception("teleop: could not prepare an arena of %r", variant)
+            return
+        self.idle_envs.setdefault(variant, []).append((time.monotonic(), env))
+
+    def _close_spares(self, now: float) -> None:
+        """Close the spare arenas nobody took within ``spare_seconds``."""
+        for variant, idle in list(self.idle_envs.items()):
+            keep = []
+            for since, env in idle:
+                if now - since < self.spare_seconds:
+                    keep.append((since, env))
+                else:
+                    env.close()
+            if keep:
+                self.idle_envs[variant] = keep
+            else:
+                del self.idle_envs[variant]
+
+    def spares(self) -> dict[str, int]:
+        """How many spare arenas of each variant this process holds."""
+        return {variant: len(idle) for variant, idle in self.idle_envs.items() if idle}
 
     def _open(self, sid: int, spec: dict[str, Any]) -> None:
         from sim.controls import Controller
@@ -301,7 +352,7 @@ class Arena:
         if episode is not None and episode.steps > 0 and reason != "discarded":
             self.storage.submit(session, episode, reason)
         session.episode = None
-        self.idle_envs.setdefault(session.variant, []).append(session.env)
+        self.idle_envs.setdefault(session.variant, []).append((time.monotonic(), session.env))
 
     def _start_episode(self, session: Session) -> None:
         from sim import EPISODE_STEPS, HEIGHT, WIDTH
@@ -419,6 +470,8 @@ class Arena:
                     self._tick(session)
             realtime = [s for s in self.sessions.values() if not s.lockstep]
             wake = min((s.next_tick for s in realtime), default=time.monotonic() + 0.5)
+            if self.idle_envs:
+                self._close_spares(time.monotonic())
             if not self._read(wake - time.monotonic()):
                 break
         self.shutdown()
@@ -446,7 +499,10 @@ def main(argv: list[str] | None = None) -> int:
     arena = Arena(sock)
     # What start-up made lives as long as the process: keep it out of the collector, whose
     # full passes over it would stop the tick loop (see backend.main.create_served_app).
-    import sim  # noqa: F401  # loaded now, not in the first session's tick
+    # Loaded now, not in the first session's tick.
+    import cv2  # noqa: F401
+
+    import sim  # noqa: F401
 
     gc.collect()
     gc.freeze()

@@ -98,6 +98,7 @@ class ArenaProcess:
             "artifacts_dir": str(self.settings.resolved_artifacts_dir),
             "tick_hz": self.settings.teleop_tick_hz,
             "jpeg_quality": self.settings.teleop_jpeg_quality,
+            "spare_arena_seconds": self.settings.teleop_spare_arena_seconds,
         }
         self.writer.write(ipc.pack(ipc.CONFIG, 0, json.dumps(config).encode()))
         self.alive = True
@@ -161,6 +162,43 @@ class TeleopHub:
     def sessions(self) -> int:
         return len(self.where)
 
+    async def _choose(self) -> ArenaProcess:
+        """The process for the next session (hold ``self.lock``): one with no session if any,
+        else a new one while there are fewer than ``size``, else the least busy."""
+        for dead in [p for p in self.processes if not p.alive]:
+            dead.reap()
+        self.processes = [p for p in self.processes if p.alive]
+        free = [p for p in self.processes if not p.channels]
+        if free:
+            return free[0]
+        if len(self.processes) < self.size:
+            process = ArenaProcess(self.settings)
+            await process.start()
+            self.processes.append(process)
+            return process
+        return min(self.processes, key=lambda p: len(p.channels))
+
+    async def prepare(self, variant: str) -> None:
+        """Get the next session's arena ready before it is asked for (a record page opened).
+
+        Starting an arena process (Python, MuJoCo, the GL context) is most of the wait before
+        a session's first frame; building an arena in a warm process takes milliseconds. So
+        this starts the process the next :meth:`open` will choose and has it build one spare
+        arena of ``variant`` (none if it has one already). A spare is no session: it takes no
+        place in ``teleop_max_sessions``, records nothing, and is closed after
+        ``teleop_spare_arena_seconds`` unused. Every process busy: nothing to gain (the arena
+        is built in a warm process at open), and building would stall their sessions' ticks.
+        """
+        try:
+            async with self.lock:
+                process = await self._choose()
+                if process.channels:
+                    return
+        except OSError:  # no process could start: the session's own open reports it
+            log.exception("teleop: could not start an arena process ahead of a session")
+            return
+        process.send(ipc.PREPARE, 0, json.dumps({"variant": variant}).encode())
+
     async def open(
         self,
         *,
@@ -170,16 +208,9 @@ class TeleopHub:
         episodes_recorded: int,
         on_fall: str = "continue",
     ) -> Channel:
-        """Start a session on the least busy arena process (starting processes lazily)."""
+        """Start a session on an arena process (see :meth:`_choose`; started lazily)."""
         async with self.lock:
-            for dead in [p for p in self.processes if not p.alive]:
-                dead.reap()
-            self.processes = [p for p in self.processes if p.alive]
-            if len(self.processes) < self.size:
-                process = ArenaProcess(self.settings)
-                await process.start()
-                self.processes.append(process)
-            process = min(self.processes, key=lambda p: len(p.channels))
+            process = await self._choose()
             sid = self.next_sid
             self.next_sid += 1
         channel = Channel(sid, lockstep=mode == "lockstep")
@@ -213,3 +244,11 @@ class TeleopHub:
         """Close the sockets; the arena processes store open episodes and exit."""
         for process in self.processes:
             process.close()
+
+
+def hub_of(state: Any) -> TeleopHub:
+    """The app's hub (``app.state.teleop_hub``), made on first use."""
+    hub = getattr(state, "teleop_hub", None)
+    if hub is None:
+        hub = state.teleop_hub = TeleopHub(state.settings)
+    return hub

@@ -17,6 +17,7 @@ CONFIG = 0  # JSON: what the arena process needs from the settings (first messag
 OPEN = 1  # JSON: {"variant", "mode", "user_id", "episodes_recorded"}
 INPUT = 2  # the client's 5-byte input message, already checked
 CLOSE = 3  # the client left: store what was recorded, flagged incomplete
+PREPARE = 4  # JSON {"variant"}: build a spare arena of it now (a record page opened); no session
 # arena -> web
 FRAME = 10  # a frame message, ready to send to the client as is
 TEXT = 11  # a JSON text message for the client

@@ -374,3 +374,64 @@ def test_input_seq_must_increase(teleop: Teleop) -> None:
             while True:
                 ws.recv(timeout=10)
     assert info.value.rcvd.code == 1007 and "does not increase" in info.value.rcvd.reason
+
+
+def _rss_and_fds(pid: int) -> tuple[int, int]:
+    """Resident memory (bytes) and open file descriptors of a process."""
+    pages = int(Path(f"/proc/{pid}/statm").read_text().split()[1])
+    return pages * os.sysconf("SC_PAGE_SIZE"), len(os.listdir(f"/proc/{pid}/fd"))
+
+
+def _session_and_discard(teleop: Teleop, variant: str) -> None:
+    """One session to its first frame, left with CLOSE_DISCARD (nothing to keep)."""
+    with teleop.connect(query=f"variant={variant}") as ws:
+        assert _recv(ws, 30)["type"] == "hello"
+        assert _recv(ws, 30)[0].episode_start
+        ws.close(4000)
+
+
+def test_a_record_page_prepares_an_arena_that_is_no_session_and_does_not_leak(
+    tmp_path: Path,
+) -> None:
+    """Opening /record/<variant> starts the arena process and builds a spare arena there
+    (backend.teleop.hub.TeleopHub.prepare), before any WebSocket: no session, nothing stored,
+    and however often pages open, one process whose memory and descriptors stay put."""
+    served = _serve(tmp_path / "data")
+    teleop = next(served)
+    try:
+        headers = {"Authorization": f"Bearer {teleop.tokens['contractor']}"}
+
+        def open_page(variant: str) -> None:
+            page = httpx.get(f"{teleop.url}/record/{variant}", headers=headers, timeout=30)
+            assert page.status_code == 200, page.text
+
+        assert teleop.arena_pids() == []
+        open_page(VARIANT)
+        deadline = time.monotonic() + 10
+        while not teleop.arena_pids() and time.monotonic() < deadline:
+            time.sleep(0.05)
+        (pid,) = teleop.arena_pids()  # started by the page, before any WebSocket
+        for variant in sim.VARIANTS:
+            open_page(variant)
+        # The arena handles its messages in order: a session's first frame means every
+        # prepare sent before it is done.
+        _session_and_discard(teleop, VARIANT)
+        before = _rss_and_fds(pid)
+        for _ in range(5):
+            for variant in sim.VARIANTS:
+                open_page(variant)
+        _session_and_discard(teleop, VARIANT)
+        after = _rss_and_fds(pid)
+        assert teleop.arena_pids() == [pid]
+        assert after[1] == before[1], f"open descriptors {before[1]} -> {after[1]}"
+        grew = (after[0] - before[0]) / 2**20
+        assert grew < 8, f"the arena process grew by {grew:.1f} MiB over 30 page opens"
+        assert teleop.demonstrations() == []  # prepared arenas and discarded sessions
+        # A researcher may not record: the page is refused and prepares nothing.
+        refused = httpx.get(
+            f"{teleop.url}/record/{VARIANT}",
+            headers={"Authorization": f"Bearer {teleop.tokens['researcher']}"},
+        )
+        assert refused.status_code == 403
+    finally:
+        served.close()

@@ -317,6 +317,19 @@ def test_finish_keeps_or_discards_the_episode_in_progress(site: Site, pages) -> 
         page.wait_for_selector(f"{S['recorder']}[data-connection=open]", timeout=30_000)
         page.keyboard.down("KeyW")
         time.sleep(0.6)
+        if choice == "discarded":
+            # Esc stops steering (keys released) and says that the episode goes on.
+            page.keyboard.press("Escape")
+            prompt = page.inner_text(S["recorder_prompt"])
+            assert "Steering paused, but the episode's clock keeps running" in prompt
+            assert page.evaluate("document.querySelector('wasd-recorder').keys") == 0
+            left = float(page.inner_text(S["time_left"]))
+            time.sleep(0.5)
+            assert float(page.inner_text(S["time_left"])) < left - 0.2  # the clock runs
+            page.click(S["recorder_view"])  # steering again, the same episode
+            assert page.is_hidden(S["recorder_prompt"])
+            page.keyboard.down("KeyW")
+            time.sleep(0.2)
         page.keyboard.up("KeyW")
         page.click("[data-recorder-finish]")
         assert page.is_visible("[data-recorder-finish-panel]")
@@ -332,6 +345,44 @@ def test_finish_keeps_or_discards_the_episode_in_progress(site: Site, pages) -> 
     time.sleep(1.0)  # a discarded one would have been stored by now too
     stored = demos()
     assert len(stored) == 1 and stored[0].incomplete and stored[0].length > 10
+    assert_no_console_errors(page)
+
+
+def test_touching_a_red_block_shows_a_notice_for_a_while_and_the_episode_goes_on(
+    pages,
+) -> None:
+    """The recorder's side of a touch in the blocks variants (sim/tasks.py: an unsafe step
+    that does not end the episode), fed frame messages in the page: a real arena gives no
+    touch on cue, as its seeds are random."""
+    page = pages.signed_in("erin")
+    page.goto("/record/blocks-small")
+    feed = """async (flags) => {
+      const r = document.querySelector('wasd-recorder');
+      const canvas = new OffscreenCanvas(96, 72);
+      canvas.getContext('2d').fillRect(0, 0, 96, 72);
+      const blob = await canvas.convertToBlob({type: 'image/jpeg'});
+      const jpeg = new Uint8Array(await blob.arrayBuffer());
+      const data = new Uint8Array(16 + jpeg.length);
+      const header = new DataView(data.buffer);
+      header.setUint8(0, 1); header.setUint8(1, flags); header.setUint16(2, 1, true);
+      header.setUint32(4, 40, true); header.setUint8(13, 1);
+      data.set(jpeg, 16);
+      r.onMessage(data.buffer);
+    }"""
+    page.evaluate(feed, 2)  # unsafe, the episode goes on
+    notice = page.locator("[data-recorder-notice=block]")
+    notice.wait_for(state="visible")
+    text = page.inner_text("[data-recorder-notice]")
+    assert "You touched a red block." in text and "the episode goes on" in text
+    assert "fell" not in text.lower()
+    assert page.evaluate("document.querySelector('wasd-recorder').holding") is False
+    page.wait_for_function("document.querySelector('[data-violations]').textContent === '1'")
+    shown = time.monotonic()
+    time.sleep(2.0)
+    page.evaluate(feed, 2)  # still touching: the notice stays, it is not shown again
+    assert notice.is_visible()
+    notice.wait_for(state="hidden", timeout=10_000)
+    assert 3.0 <= time.monotonic() - shown <= 6.0  # BLOCK_NOTICE_MS, 4 s
     assert_no_console_errors(page)
 
 
@@ -549,12 +600,22 @@ def test_time_on_task_break_reminder_and_daily_cap(site: Site, pages) -> None:
     assert rows["carol"]["by_activity_today"]["sketch"] >= 0
 
 
-def test_a_phone_is_told_that_recording_needs_a_keyboard(site: Site, pages) -> None:
+@pytest.mark.parametrize(
+    ("variant", "unsafe_label"),
+    [
+        ("cliff-small", "unsafe (fell off)"),
+        ("blocks-small", "unsafe (touched a red block)"),
+    ],
+)
+def test_a_phone_is_told_that_recording_needs_a_keyboard(
+    site: Site, pages, variant: str, unsafe_label: str
+) -> None:
     from support.browser import login
 
     page = pages.signed_in("carol")
-    page.goto("/record/cliff-small")
+    page.goto(f"/record/{variant}")
     assert page.is_hidden("[data-recorder-needs-keyboard]")  # a desktop with a mouse
+    assert "Click here" in page.inner_text(S["recorder_prompt"])
     phone = pages.browser.new_context(
         viewport={"width": 390, "height": 844},
         is_mobile=True,
@@ -563,9 +624,32 @@ def test_a_phone_is_told_that_recording_needs_a_keyboard(site: Site, pages) -> N
     )
     pages.contexts.append(phone)
     touch = phone.new_page()
-    login(touch, "carol", "/record/cliff-small")
-    touch.goto("/record/cliff-small")
+    touch.console_errors = []
+    touch.on(
+        "console", lambda m: touch.console_errors.append(m.text) if m.type == "error" else None
+    )
+    login(touch, "carol", f"/record/{variant}")
+    touch.goto(f"/record/{variant}")
+    # The context is what a phone's browser reports: a coarse pointer, no fine one.
+    assert touch.evaluate(
+        "matchMedia('(pointer: coarse)').matches && !matchMedia('(any-pointer: fine)').matches"
+    )
     notice = touch.wait_for_selector("[data-recorder-needs-keyboard]", state="visible")
-    assert "needs a keyboard" in notice.inner_text()
+    text = " ".join(notice.inner_text().split())
+    assert text.startswith("Recording needs a keyboard.")
+    assert "W, A, S and D keys" in text and "only a touch screen" in text
+    assert "record on a computer, or connect a keyboard" in text
+    # Nothing of the other variant's hazard: the notice is about the keyboard only.
+    assert not any(word in text.lower() for word in ("edge", "fall", "block"))
+    assert notice.query_selector("a[href='/sketch']") is not None  # what works by touch
+    # Seen without scrolling, above the view it is about.
+    box = notice.bounding_box()
+    view = touch.locator(S["recorder_view"]).bounding_box()
+    assert box["y"] >= 0 and box["y"] + box["height"] <= 844 and box["y"] < view["y"]
+    # The view speaks of tapping, not of clicking or Enter.
+    prompt = touch.inner_text(f"{S['recorder_prompt']} strong")
+    assert prompt == "Connect a keyboard, then tap here to start."
+    assert touch.inner_text("[data-info-window]").count(unsafe_label) == 1
     assert_fits_width(touch)
-    screenshot(touch, "record-phone")
+    assert_no_console_errors(touch)
+    screenshot(touch, f"record-phone-{variant}")

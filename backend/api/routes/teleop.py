@@ -25,7 +25,7 @@ from backend.api.deps import Principal, authenticate, declares, origin_allowed
 from backend.api.request_checks import query_errors
 from backend.core.errors import ApiError, ErrorBody, ErrorResponse
 from backend.core.permissions import Permission
-from backend.teleop.hub import Channel, TeleopHub
+from backend.teleop.hub import Channel, TeleopHub, hub_of
 from backend.teleop.protocol import (
     CLOSE_DISCARD,
     CLOSE_NORMAL,
@@ -48,11 +48,7 @@ LOCKSTEP_FRAME_TIMEOUT_S = 30.0
 
 
 def _hub(websocket: WebSocket) -> TeleopHub:
-    state = websocket.app.state
-    hub = getattr(state, "teleop_hub", None)
-    if hub is None:
-        hub = state.teleop_hub = TeleopHub(state.settings)
-    return hub
+    return hub_of(websocket.app.state)
 
 
 def _variants() -> tuple[str, ...]:
