@@ -25,6 +25,8 @@ from backend.core.security import LoginRateLimiter
 from backend.deployment import check_store
 from backend.group_commit import SketchGroupCommit
 from backend.jobs.code_stamp import CodeWatch, package_roots
+from backend.pages import error_page
+from backend.pages import router as pages_router
 
 log = logging.getLogger("request3d")
 
@@ -166,16 +168,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         window_s=settings.login_window_s,
     )
 
-    install_error_handlers(app)
+    install_error_handlers(app, error_page=error_page)
     # Inner to outer: the size limit runs inside the request id, so its 413 carries the id.
     app.add_middleware(BodySizeLimitMiddleware, max_bytes=settings.max_body_bytes)
     app.add_middleware(RequestIdMiddleware)
     app.include_router(api_router)
     install_api_docs(app)
     app.mount("/static", StaticFiles(directory=FRONTEND_DIR / "static"), name="static")
-
-    from backend.pages import router as pages_router
-
     app.include_router(pages_router)
     return app
 

@@ -5,12 +5,15 @@ Every error the API returns has this body, whatever raised it::
     {"error": {"status": 404, "code": "not_found", "message": "No clip 7.", "details": null},
      "request_id": "..."}
 
-Browser pages render the same error as HTML (see ``backend.pages``).
+Browser pages render the same error as HTML: the app passes its page renderer
+(``backend.pages.error_page``) to :func:`install_error_handlers`, so this module, below every
+layer that serves pages, imports none of them.
 """
 
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from http import HTTPStatus
 from typing import Any
 
@@ -119,17 +122,22 @@ def error_response(
 MACHINE_PATHS = ("/api/", "/ws/", "/static/", "/artifacts/", "/openapi.json", "/healthz")
 
 
+ErrorPage = Callable[[Request, int, str, str], Response]
+"""Renders an error for a browser: ``(request, status, code, message) -> response``."""
+
+
 def _browser_page(request: Request) -> bool:
-    """A browser asking for a page (not the API) of a service that serves pages."""
-    return (
-        "text/html" in request.headers.get("accept", "")
-        and not request.url.path.startswith(MACHINE_PATHS)
-        and hasattr(request.app.state, "templates")
+    """A browser asking for a page (not the API)."""
+    return "text/html" in request.headers.get("accept", "") and not request.url.path.startswith(
+        MACHINE_PATHS
     )
 
 
-def install_error_handlers(app: FastAPI) -> None:
-    """Route every exception the app raises through the one error shape."""
+def install_error_handlers(app: FastAPI, *, error_page: ErrorPage | None = None) -> None:
+    """Route every exception the app raises through the one error shape.
+
+    With ``error_page``, a browser asking for a page that does not exist gets it as HTML.
+    """
 
     @app.exception_handler(ApiError)
     async def _api_error(request: Request, exc: ApiError) -> JSONResponse:
@@ -138,9 +146,8 @@ def install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(StarletteHTTPException)
     async def _http_error(request: Request, exc: StarletteHTTPException) -> Response:
         message = exc.detail if isinstance(exc.detail, str) else HTTPStatus(exc.status_code).phrase
-        if _browser_page(request):  # a mistyped address in a browser: the HTML error page
-            from backend.pages import error_page
-
+        if error_page is not None and _browser_page(request):
+            # A mistyped address in a browser: the HTML error page.
             return error_page(request, exc.status_code, _code_for(exc.status_code), message)
         return error_response(
             request, exc.status_code, _code_for(exc.status_code), message, None, exc.headers
