@@ -10,7 +10,8 @@ remind the person to take a break once a stretch reaches ``welfare_break_minutes
 Operators cap a person's daily hours (``contractor_welfare.daily_hours_cap``; unset means the
 ``welfare_daily_hours_cap`` setting). Over the cap, new work is refused: the sketch queue
 hands out no clip and the record page does not start a session. A finished sketch is always
-accepted, so nothing already done is lost.
+accepted, so nothing already done is lost. (The routes apply the cap with
+``backend.api.deps.within_daily_cap``; this module knows nothing of HTTP.)
 """
 
 from __future__ import annotations
@@ -19,13 +20,11 @@ from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 from typing import Any
 
-from fastapi import Request
 from sqlalchemy import func, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from backend import crud
-from backend.api.deps import SessionDep, SettingsDep, authenticate
 from backend.core.config import Settings
 from backend.core.errors import ApiError
 from backend.tables import ContractorWelfare, Role, WorkTime
@@ -228,17 +227,6 @@ def hours_by_user(session: Session, *, days: list[str]) -> dict[int, dict[str, d
     for user_id, day, activity, seconds in rows:
         out.setdefault(user_id, {}).setdefault(day, {})[activity] = float(seconds or 0.0)
     return out
-
-
-def within_daily_cap(request: Request, session: SessionDep, settings: SettingsDep) -> None:
-    """Dependency for routes that hand out new work: refuse contractors over their cap.
-
-    It reads the caller ``require(...)`` authenticates (cached per request) and declares no
-    permission itself, so the route's own ``require`` stays what the permission matrix sees.
-    """
-    who = authenticate(request)
-    if who.user is not None and who.user.role == Role.contractor:
-        check_daily_cap(session, settings, user_id=who.user.id)
 
 
 def cap_refusal(factory: Any, settings: Settings, user: Any) -> DailyCapReached | None:

@@ -28,6 +28,7 @@ from sqlalchemy import Select, bindparam, func, select, update
 from sqlalchemy.orm import Session
 from starlette.requests import HTTPConnection
 
+from backend import welfare
 from backend.api.principal_cache import PrincipalCache
 from backend.artifacts import ArtifactStore
 from backend.core.config import Settings
@@ -329,6 +330,18 @@ def declares(*permissions: Permission) -> Callable[[], Awaitable[None]]:
     dependency.permissions = permissions  # type: ignore[attr-defined]
     dependency.__name__ = "declares_" + "_or_".join(p.name for p in permissions)
     return dependency
+
+
+def within_daily_cap(request: Request, session: SessionDep, settings: SettingsDep) -> None:
+    """Dependency for routes that hand out new work: refuse contractors over their daily
+    cap (:func:`backend.welfare.check_daily_cap`).
+
+    It reads the caller ``require(...)`` authenticates (cached per request) and declares no
+    permission itself, so the route's own ``require`` stays what the permission matrix sees.
+    """
+    who = authenticate(request)
+    if who.user is not None and who.user.role == Role.contractor:
+        welfare.check_daily_cap(session, settings, user_id=who.user.id)
 
 
 class PageParams(BaseModel):
