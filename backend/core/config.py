@@ -349,3 +349,62 @@ class Settings(BaseSettings):
 def get_settings() -> Settings:
     """Read the settings from the environment (a fresh object every call)."""
     return Settings()
+
+
+def redact_url(url: str) -> str:
+    """The URL without its credentials: its scheme and what follows the '@'."""
+    scheme, sep, rest = url.partition("://")
+    if sep and "@" in rest:
+        return f"{scheme}://***@{rest.rsplit('@', 1)[1]}"
+    return url
+
+
+def database_url_problem(url: str | None) -> str | None:
+    """Why ``url`` is not a database URL SQLAlchemy can open, or None."""
+    from sqlalchemy.engine import make_url
+    from sqlalchemy.exc import ArgumentError, NoSuchModuleError
+
+    if url is None:
+        return None
+    example = "e.g. sqlite:////abs/path/request3d.db or postgresql+psycopg://user:pw@host/db"
+    try:
+        make_url(url).get_dialect()
+    except NoSuchModuleError:  # an ArgumentError too: first
+        return (
+            f"REQUEST3D_DATABASE_URL={redact_url(url)!r} names a database SQLAlchemy has no "
+            f"driver for ({example})"
+        )
+    except ArgumentError:
+        return (
+            f"REQUEST3D_DATABASE_URL={redact_url(url)!r} is not a valid SQLAlchemy URL ({example})"
+        )
+    return None
+
+
+def settings_error_message(exc: Exception) -> str:
+    """One line for a ``Settings`` ValidationError: each bad ``REQUEST3D_*`` variable and why.
+
+    A database URL that is not one comes first: the other checks (a PostgreSQL database needs
+    a secret key...) read the URL, so their message would be beside the point."""
+    errors = exc.errors()  # type: ignore[attr-defined]
+    for error in errors:
+        values = error.get("input")
+        if not error.get("loc") and isinstance(values, dict):
+            problem = database_url_problem(values.get("database_url"))
+            if problem:
+                return problem
+    parts = []
+    for error in errors:
+        msg = str(error.get("msg", "")).removeprefix("Value error, ")
+        loc = error.get("loc") or ()
+        if loc:
+            field = str(loc[0])
+            got = "" if field == "secret_key" else f" (got {error.get('input')!r})"
+            if field == "database_url":
+                problem = database_url_problem(error.get("input"))
+                if problem:
+                    parts.append(problem)
+                    continue
+            msg = f"REQUEST3D_{field.upper()}: {msg}{got}"
+        parts.append(msg)
+    return "; ".join(parts)

@@ -16,6 +16,7 @@ from typing import Annotated, Any
 
 import typer
 
+from backend.core.config import settings_error_message
 from backend.pipeline.client import ServiceError
 from backend.pipeline.config import PRESETS, parse_settings, preset
 
@@ -83,8 +84,6 @@ def _service(
 
         message = str(exc)
         if isinstance(exc, ValidationError) and exc.title == "Settings":
-            from backend.cli import settings_error_message  # (backend.cli imports this module)
-
             message = settings_error_message(exc)
         typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
         raise typer.Exit(code=1) from exc
