@@ -43,10 +43,6 @@ def _now() -> datetime:
     return datetime.now(UTC)
 
 
-def _aware(value: datetime) -> datetime:
-    return value.replace(tzinfo=UTC) if value.tzinfo is None else value
-
-
 def audit(
     session: Session,
     *,
@@ -563,7 +559,7 @@ def renew_assignment(
     now = _now()
     if assignment.completed_at is not None:
         raise Conflict("This clip is sketched already; take the next one.", code="already_sketched")
-    if _aware(assignment.expires_at) <= now:
+    if assignment.expires_at <= now:
         raise Conflict(
             "This lease has expired and the clip may be someone else's now; take the next one.",
             code="lease_expired",
@@ -697,7 +693,7 @@ def prepare_sketch(
     clean = check_sketch_values(values, assignment.length)
     if assignment.completed_at is not None:
         raise Conflict(f"You sketched clip {clip_id} already.", code="already_sketched")
-    if _aware(assignment.expires_at) <= _now():
+    if assignment.expires_at <= _now():
         raise _lease_expired(clip_id)
     return SketchPlan(
         contractor_id=contractor_id,

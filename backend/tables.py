@@ -3,6 +3,9 @@
 Large binary data (frames, checkpoints, clip media) lives in the artifact store; rows
 here hold references (content hashes) to it. Change a table here, then regenerate the
 migration (see ``migrations/README.md``); ``tests/test_migrations.py`` fails on drift.
+
+Every moment in time is a :class:`UtcDateTime` column: written as UTC and read back as a
+timezone-aware UTC datetime on both databases, so no code above compares a naive one.
 """
 
 from __future__ import annotations
@@ -23,10 +26,12 @@ from sqlalchemy import (
     MetaData,
     String,
     Text,
+    TypeDecorator,
     UniqueConstraint,
     event,
     text,
 )
+from sqlalchemy.engine import Dialect
 from sqlalchemy.orm import DeclarativeBase, Mapped, ORMExecuteState, Session, mapped_column
 
 NAMING_CONVENTION = {
@@ -43,11 +48,39 @@ def utcnow() -> datetime:
     return datetime.now(UTC)
 
 
+def as_utc(value: datetime | None) -> datetime | None:
+    """``value`` as a timezone-aware UTC datetime; a naive one is taken to be UTC already."""
+    if value is None:
+        return None
+    return value.replace(tzinfo=UTC) if value.tzinfo is None else value.astimezone(UTC)
+
+
+class UtcDateTime(TypeDecorator[datetime]):
+    """A moment in time: stored as UTC, always read back timezone-aware, in UTC.
+
+    The column is ``TIMESTAMP WITH TIME ZONE`` on PostgreSQL, which answers in the session's
+    time zone, and text without an offset on SQLite, which answers naive datetimes; this
+    type makes both answer the same. Written values are converted to UTC first (SQLite
+    would drop any other offset without converting); naive ones are taken to be UTC.
+    """
+
+    impl = DateTime(timezone=True)
+    cache_ok = True
+
+    def process_bind_param(self, value: datetime | None, dialect: Dialect) -> datetime | None:
+        """To the database: UTC."""
+        return as_utc(value)
+
+    def process_result_value(self, value: datetime | None, dialect: Dialect) -> datetime | None:
+        """From the database: aware, UTC."""
+        return as_utc(value)
+
+
 class Base(DeclarativeBase):
     """Declarative base with constraint names that are stable across databases."""
 
     metadata = MetaData(naming_convention=NAMING_CONVENTION)
-    type_annotation_map = {datetime: DateTime(timezone=True), dict: JSON, list: JSON}
+    type_annotation_map = {datetime: UtcDateTime, dict: JSON, list: JSON}
 
 
 class Role(enum.StrEnum):

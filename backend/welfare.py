@@ -39,12 +39,6 @@ class DailyCapReached(ApiError):
     code = "daily_cap_reached"
 
 
-def _aware(value: datetime | None) -> datetime | None:
-    if value is None:
-        return None
-    return value.replace(tzinfo=UTC) if value.tzinfo is None else value
-
-
 def day_of(moment: datetime) -> str:
     """The UTC day of a moment, as stored in ``work_time.day``."""
     return moment.astimezone(UTC).strftime("%Y-%m-%d")
@@ -116,9 +110,9 @@ def summary(
     stretch = 0.0
     gap = timedelta(minutes=settings.welfare_break_gap_minutes)
     if row is not None and row.stretch_started_at and row.last_active_at:
-        last = _aware(row.last_active_at)
+        last = row.last_active_at
         if now - last < gap:
-            stretch = (last - _aware(row.stretch_started_at)).total_seconds()
+            stretch = (last - row.stretch_started_at).total_seconds()
     break_after = settings.welfare_break_minutes * 60
     return Summary(
         day=day,
@@ -149,7 +143,7 @@ def record_heartbeat(
     if row is None:
         row = ContractorWelfare(user_id=user_id)
         session.add(row)
-    last = _aware(row.last_active_at)
+    last = row.last_active_at
     elapsed = max(0.0, (now - last).total_seconds()) if last is not None else None
     if elapsed is None or elapsed >= settings.welfare_break_gap_minutes * 60:
         # First heartbeat, or back from a break: a new stretch, and the pause is not work.

@@ -6,10 +6,18 @@ from alembic import context
 
 from backend.core.config import get_settings
 from backend.core.db import is_sqlite, make_engine
-from backend.tables import Base
+from backend.tables import Base, UtcDateTime
 
 config = context.config
 target_metadata = Base.metadata
+
+
+def _render_item(type_: str, obj: object, autogen_context: object) -> str | bool:
+    """Write a ``UtcDateTime`` column as the plain type it is in the database, so that a
+    migration does not import ``backend.tables`` (whose classes change after it is written)."""
+    if type_ == "type" and isinstance(obj, UtcDateTime):
+        return "sa.DateTime(timezone=True)"
+    return False
 
 
 def _url() -> str:
@@ -23,6 +31,7 @@ def run_migrations_offline() -> None:
         target_metadata=target_metadata,
         literal_binds=True,
         render_as_batch=is_sqlite(url),
+        render_item=_render_item,
     )
     with context.begin_transaction():
         context.run_migrations()
@@ -48,6 +57,7 @@ def _run(connection, url: str) -> None:  # noqa: ANN001
         target_metadata=target_metadata,
         render_as_batch=is_sqlite(url),  # SQLite needs batch mode to alter tables
         compare_type=True,
+        render_item=_render_item,
     )
     with context.begin_transaction():
         context.run_migrations()

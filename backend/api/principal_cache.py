@@ -31,6 +31,8 @@ from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Generic, TypeVar
 
+from backend.tables import as_utc
+
 T = TypeVar("T")
 MAX_ENTRIES = 10_000
 SPREAD = 0.25
@@ -89,11 +91,10 @@ class PrincipalCache(Generic[T]):
 
     def put(self, key: str, value: T, *, expires_at: datetime | None = None) -> None:
         """Remember ``value`` for ``key`` for a random ``1 - spread`` to 1 times the TTL
-        (less if ``expires_at`` comes first)."""
+        (less if ``expires_at`` comes first; a naive one is taken to be UTC)."""
         if not self.enabled:
             return
-        if expires_at is not None and expires_at.tzinfo is None:
-            expires_at = expires_at.replace(tzinfo=UTC)  # SQLite hands back naive UTC
+        expires_at = as_utc(expires_at)
         now = self._clock()
         with self._lock:
             if len(self._entries) >= self._max_entries:

@@ -3,21 +3,19 @@
 from __future__ import annotations
 
 import re
-from datetime import UTC, datetime
+from datetime import datetime
 from typing import Annotated, Any, Generic, TypeVar
 
 from fastapi import Path, Query
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, PlainSerializer
 
 from backend.core.errors import ErrorResponse
-from backend.tables import Role
+from backend.tables import Role, as_utc
 
 
 def _utc(value: datetime) -> str:
-    # SQLite returns naive datetimes (stored as UTC); always answer with an explicit offset.
-    if value.tzinfo is None:
-        value = value.replace(tzinfo=UTC)
-    return value.astimezone(UTC).isoformat()
+    # Always answer with an explicit offset, whatever the value's source.
+    return as_utc(value).isoformat()
 
 
 T = TypeVar("T")

@@ -56,13 +56,6 @@ def csrf_valid(signing_key: str, session_token: str, presented: str | None) -> b
     return hmac.compare_digest(csrf_token_for(signing_key, session_token), presented)
 
 
-def _aware(value: datetime | None) -> datetime | None:
-    # SQLite hands back naive datetimes; everything is stored as UTC.
-    if value is not None and value.tzinfo is None:
-        return value.replace(tzinfo=UTC)
-    return value
-
-
 def create_session(
     session: Session, *, user: User, hours: float, ip: str | None = None
 ) -> tuple[BrowserSession, str]:
@@ -91,7 +84,7 @@ def find_session(session: Session, plain: str) -> tuple[BrowserSession, User] | 
     row, user = found
     if row.revoked_at is not None or not user.is_active:
         return None
-    if _aware(row.expires_at) <= datetime.now(UTC):
+    if row.expires_at <= datetime.now(UTC):
         return None
     return row, user
 
@@ -227,7 +220,7 @@ class LoginRateLimiter:
                 if key == address[0]:
                     fresh_address = not times
                 if len(times) >= limit and not (key == account[0] and fresh_address):
-                    oldest_that_counts = _aware(times[len(times) - limit])
+                    oldest_that_counts = times[len(times) - limit]
                     waits.append((oldest_that_counts + self.window - now).total_seconds())
             if waits:
                 raise LoginThrottled(max(max(waits), 0.0))

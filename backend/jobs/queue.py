@@ -31,7 +31,6 @@ from typing import Any
 
 from sqlalchemy import (
     ColumnElement,
-    DateTime,
     Interval,
     and_,
     func,
@@ -43,7 +42,7 @@ from sqlalchemy import (
 from sqlalchemy.orm import Session
 
 from backend.jobs.errors import JobNotFound, JobStateConflict, LeaseLost
-from backend.tables import TERMINAL_JOB_STATUSES, Job, JobLog, JobMetric, JobStatus
+from backend.tables import TERMINAL_JOB_STATUSES, Job, JobLog, JobMetric, JobStatus, UtcDateTime
 
 
 @dataclass(frozen=True)
@@ -66,21 +65,14 @@ def db_now(session: Session) -> ColumnElement[datetime]:
     """SQL expression for "now" on the clock every worker agrees on (see module docstring)."""
     if _is_postgres(session):
         return func.now()
-    return literal(datetime.now(UTC), DateTime(timezone=True))
+    return literal(datetime.now(UTC), UtcDateTime())
 
 
 def db_later(session: Session, seconds: float) -> ColumnElement[datetime]:
     """SQL expression for now + ``seconds``."""
     if _is_postgres(session):
         return func.now() + literal(timedelta(seconds=seconds), Interval())
-    return literal(datetime.now(UTC) + timedelta(seconds=seconds), DateTime(timezone=True))
-
-
-def as_utc(value: datetime | None) -> datetime | None:
-    """A timezone-aware UTC datetime (SQLite hands back naive ones; they are stored as UTC)."""
-    if value is None:
-        return None
-    return value.replace(tzinfo=UTC) if value.tzinfo is None else value.astimezone(UTC)
+    return literal(datetime.now(UTC) + timedelta(seconds=seconds), UtcDateTime())
 
 
 def enqueue(

@@ -126,7 +126,7 @@ def test_failed_attempts_requeue_then_fail(sessions: sessionmaker[Session]) -> N
     assert job.status == JobStatus.queued and job.error == "boom"
     assert _claim(sessions) is None  # waits out the retry delay
     with transaction(sessions) as s:
-        s.get(Job, job_id).run_after = queue.as_utc(job.created_at)
+        s.get(Job, job_id).run_after = job.created_at
     lease = _claim(sessions)
     assert lease.attempt == 2
     with transaction(sessions) as s:

@@ -127,8 +127,6 @@ def list_contractors(session: SessionDep, settings: SettingsDep, who: Manager) -
         today = per_day.get(days[0], {})
         row = rows.get(user.id)
         last = row.last_active_at if row else None
-        if last is not None and last.tzinfo is None:
-            last = last.replace(tzinfo=UTC)
         out.append(
             {
                 "user_id": user.id,
