@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import re
 import secrets
 from datetime import UTC, datetime, timedelta
@@ -12,6 +11,7 @@ from argon2.exceptions import InvalidHashError, VerificationError
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session
 
+from backend.core.security import secret_hash
 from backend.tables import ApiToken, AuditEntry, Role, User
 
 USERNAME_PATTERN = re.compile(r"^[A-Za-z0-9._-]{1,64}$")
@@ -109,11 +109,6 @@ def create_user(
     return user
 
 
-def _token_hash(token: str) -> str:
-    # Tokens carry 256 bits of randomness, so a fast hash is safe (no dictionary to attack).
-    return hashlib.sha256(token.encode()).hexdigest()
-
-
 def create_token(
     session: Session,
     *,
@@ -134,7 +129,7 @@ def create_token(
         user_id=user.id,
         name=name,
         prefix=prefix,
-        token_hash=_token_hash(plain),
+        token_hash=secret_hash(plain),  # 256 random bits: a fast hash is safe
         scopes=sorted(set(scopes)),
         expires_at=expires_at,
     )
@@ -151,15 +146,9 @@ def create_token(
     return row, plain
 
 
-def find_token(session: Session, plain: str) -> ApiToken | None:
-    """The live (not revoked, not expired) token row for a plain token, or None."""
-    row = session.scalar(select(ApiToken).where(ApiToken.token_hash == _token_hash(plain)))
-    if row is None or row.revoked_at is not None:
-        return None
-    if row.expires_at is not None:
-        expires = row.expires_at
-        if expires.tzinfo is None:  # SQLite returns naive datetimes; they are stored as UTC
-            expires = expires.replace(tzinfo=UTC)
-        if expires <= datetime.now(UTC):
-            return None
-    return row
+def token_live(token: ApiToken, *, now: datetime | None = None) -> bool:
+    """True if the token is neither revoked nor expired (the API checks every bearer token
+    with this)."""
+    if token.revoked_at is not None:
+        return False
+    return token.expires_at is None or token.expires_at > (now or datetime.now(UTC))

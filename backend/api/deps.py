@@ -29,6 +29,7 @@ from sqlalchemy.orm import Session
 from starlette.requests import HTTPConnection
 
 from backend import welfare
+from backend.accounts import token_live
 from backend.api.principal_cache import PrincipalCache
 from backend.artifacts import ArtifactStore
 from backend.core.config import Settings
@@ -160,7 +161,7 @@ def _authenticate(conn: HTTPConnection) -> Principal:
         if bearer is not None:
             found = db.execute(_TOKEN_AND_USER, {"token_hash": secret_hash(bearer)}).first()
             token, user = found if found is not None else (None, None)
-            if token is None or not _token_live(token) or not user.is_active:
+            if token is None or not token_live(token) or not user.is_active:
                 raise _AuthFailure("The bearer token is invalid, expired or revoked.")
             principal = Principal(
                 user=user, via="token", scopes=tuple(token.scopes), token_id=token.id
@@ -202,20 +203,9 @@ def credentials_changed(conn: HTTPConnection) -> None:
     principals(conn).clear()
 
 
-def _token_live(token: ApiToken) -> bool:
-    if token.revoked_at is not None:
-        return False
-    expires = token.expires_at
-    if expires is not None and expires.tzinfo is None:
-        expires = expires.replace(tzinfo=UTC)  # SQLite hands back naive UTC datetimes
-    return expires is None or expires > datetime.now(UTC)
-
-
 def _needs_touch(last_used_at: datetime | None) -> bool:
     if last_used_at is None:
         return True
-    if last_used_at.tzinfo is None:
-        last_used_at = last_used_at.replace(tzinfo=UTC)
     return datetime.now(UTC) - last_used_at > TOKEN_TOUCH_INTERVAL
 
 
