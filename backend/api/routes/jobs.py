@@ -11,7 +11,7 @@ from sqlalchemy import select
 
 from backend import crud
 from backend.api.deps import Pagination, Principal, SessionDep, SettingsDep, paginate, require
-from backend.api.schemas import Body, Out, Page, UtcDatetime
+from backend.api.schemas import MAX_ID, Body, Out, Page, UtcDatetime
 from backend.core.config import Settings
 from backend.core.errors import ApiError, Conflict, Forbidden, NotFound
 from backend.core.permissions import Permission
@@ -26,7 +26,6 @@ router = APIRouter(prefix="/jobs", tags=["jobs"])
 ReadJobs = Annotated[Principal, Depends(require(Permission.jobs_read))]
 LaunchJobs = Annotated[Principal, Depends(require(Permission.jobs_launch))]
 
-MAX_ID = 2**31 - 1  # ids are 32-bit integers in the database
 JobId = Annotated[int, Path(ge=1, le=MAX_ID, description="The job's id.")]
 MAX_LOG_LINES = 5000
 MAX_METRIC_POINTS = 10_000
