@@ -5,8 +5,11 @@ from __future__ import annotations
 import gc
 import logging
 import uuid
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
 from pathlib import Path
 
+import anyio.to_thread
 from fastapi import FastAPI, Request
 from fastapi.staticfiles import StaticFiles
 from fastapi.templating import Jinja2Templates
@@ -133,6 +136,14 @@ class RequestIdMiddleware:
         await self.app(scope, receive, send_with_id)
 
 
+@asynccontextmanager
+async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+    """What the app holds beyond a request, closed when the server stops: the sketch writer
+    commits and answers what is queued, then its thread ends."""
+    yield
+    await anyio.to_thread.run_sync(app.state.sketch_writer.close)
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     """Build the app: API routes, pages, static files, error shape."""
     settings = settings or get_settings()
@@ -146,6 +157,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         docs_url=None,  # install_api_docs: the same pages without a CDN
         redoc_url=None,
         openapi_url="/openapi.json",
+        lifespan=lifespan,
     )
     app.state.settings = settings
     app.state.engine = make_engine(settings.resolved_database_url)

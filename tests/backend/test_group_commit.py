@@ -8,6 +8,7 @@ import threading
 import time
 from datetime import UTC, datetime, timedelta
 
+import pytest
 from sqlalchemy import func, insert, select
 from support.api import Api
 
@@ -183,3 +184,19 @@ def test_one_batch_of_several_contractors_is_checked_as_if_one_by_one(api: Api) 
     assert sorted(audit) == sorted(
         [(f"sketch:{ann_a[0].id}", "req-0", ann_id), (f"sketch:{bob_b[0].id}", "req-1", bob.id)]
     )
+
+
+def test_the_apps_lifespan_closes_the_sketch_writer(sqlite_api: Api) -> None:
+    _, (clip_id,), _ = _leases(sqlite_api, 1)
+    writer = sqlite_api.app.state.sketch_writer
+    with sqlite_api.login("ann") as ann:  # the server starts, and stops at the end
+        r = ann.post(
+            f"/api/v1/clips/{clip_id}/sketches",
+            json={"values": VALUES, "time_spent_s": 1.0},
+            headers={"Idempotency-Key": "k"},
+        )
+        assert r.status_code == 201, r.text
+        assert writer._thread is not None and writer._thread.is_alive()
+    assert not writer._thread.is_alive()
+    with pytest.raises(RuntimeError, match="shut down"):
+        writer._enqueue([])
