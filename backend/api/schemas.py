@@ -80,12 +80,6 @@ class UserOut(Out):
     created_at: UtcDatetime
 
 
-class Deleted(BaseModel):
-    """Acknowledgement of a removal or revocation."""
-
-    ok: bool = True
-
-
 Json = dict[str, Any]
 
 ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {

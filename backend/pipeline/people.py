@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 import sim
-from backend.pipeline.client import ServiceClient, ServiceError
+from backend.pipeline.client import ServiceClient
 from backend.teleop.protocol import decode_frame, encode_input
 
 log = logging.getLogger("request3d.pipeline")
@@ -234,53 +234,3 @@ class Sketcher:
         key = uuid.uuid4().hex
         self.contractor.post(assignment["submit_url"], body, headers={"Idempotency-Key": key})
         return int(assignment["clip_id"])
-
-
-def sketch_until_done(
-    sketchers: list[Sketcher],
-    done: Callable[[], bool],
-    *,
-    poll: float = 1.0,
-    timeout: float | None = None,
-) -> int:
-    """Run the sketchers side by side until ``done()``; returns the clips sketched."""
-    count = 0
-    lock = threading.Lock()
-    stop = threading.Event()
-    errors: list[BaseException] = []
-    deadline = None if timeout is None else time.monotonic() + timeout
-
-    def work(sketcher: Sketcher) -> None:
-        nonlocal count
-        while not stop.is_set():
-            try:
-                clip_id = sketcher.sketch_next()
-            except ServiceError as exc:
-                if exc.code == "daily_cap_reached":
-                    return
-                errors.append(exc)
-                stop.set()
-                return
-            if clip_id is None:
-                stop.wait(poll)
-            else:
-                with lock:
-                    count += 1
-
-    threads = [threading.Thread(target=work, args=(s,), daemon=True) for s in sketchers]
-    for t in threads:
-        t.start()
-    try:
-        while not done():
-            if errors:
-                break
-            if deadline is not None and time.monotonic() > deadline:
-                raise ServiceError("sketching did not finish in time")
-            time.sleep(poll)
-    finally:
-        stop.set()
-        for t in threads:
-            t.join(timeout=120)
-    if errors:
-        raise errors[0]
-    return count
