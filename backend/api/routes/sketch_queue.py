@@ -8,14 +8,8 @@ from fastapi import APIRouter, Depends
 from fastapi.responses import Response
 
 from backend import crud
-from backend.api.deps import (
-    Principal,
-    SessionDep,
-    SettingsDep,
-    StoreDep,
-    require,
-    within_daily_cap,
-)
+from backend.api import deps
+from backend.api.deps import Principal, SessionDep, SettingsDep, StoreDep, require
 from backend.api.routes.clips import ClipOut, clip_out
 from backend.api.schemas import IdPath, Out, UtcDatetime
 from backend.core.permissions import Permission
@@ -54,7 +48,7 @@ def _out(store: StoreDep, assignment: SketchAssignment, clip: Clip) -> Assignmen
     response_model=AssignmentOut,
     responses={204: {"description": "Nothing to sketch right now; ask again later"}},
     # Contractors over their daily hours get no new clip (403 daily_cap_reached).
-    dependencies=[Depends(within_daily_cap)],
+    dependencies=[Depends(deps.within_daily_cap)],
 )
 def next_clip(
     session: SessionDep, settings: SettingsDep, store: StoreDep, who: Sketcher
