@@ -194,6 +194,14 @@ def _done_today(session: SessionDep, user_id: int) -> dict[str, Any]:
     return {"demonstrations": int(demos[0]), "steps": int(demos[1]), "sketches": int(sketches or 0)}
 
 
+def _work_today(session: SessionDep, settings: SettingsDep, user_id: int) -> dict[str, Any]:
+    """What a contractor's pages start with: work done today and time on task (welfare)."""
+    return {
+        "today": _done_today(session, user_id),
+        "welfare": welfare.summary(session, settings, user_id=user_id).as_dict(),
+    }
+
+
 # -- everyone -------------------------------------------------------------------------------
 
 
@@ -228,8 +236,7 @@ def home(
     assert who.user is not None
     data: dict[str, Any] = {}
     if who.can(P.demonstrations_record) or who.can(P.sketch):
-        data["today"] = _done_today(session, who.user.id)
-        data["welfare"] = welfare.summary(session, settings, user_id=who.user.id).as_dict()
+        data.update(_work_today(session, settings, who.user.id))
     if who.can(P.jobs_read):
         data["jobs_active"] = int(
             session.scalar(
@@ -332,8 +339,7 @@ def record(
             "variant": variant,
             "kind": kind,
             "tick_hz": settings.teleop_tick_hz,
-            "today": _done_today(session, who.user.id),
-            "welfare": welfare.summary(session, settings, user_id=who.user.id).as_dict(),
+            **_work_today(session, settings, who.user.id),
         },
         variant=variant,
         kind=kind,
@@ -356,8 +362,7 @@ def sketch(
         "sketch",
         title="Sketch clips",
         data={
-            "today": _done_today(session, who.user.id),
-            "welfare": welfare.summary(session, settings, user_id=who.user.id).as_dict(),
+            **_work_today(session, settings, who.user.id),
             "lease_minutes": settings.sketch_lease_minutes,
             "guideline_seconds": 120,
         },
