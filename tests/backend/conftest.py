@@ -1,4 +1,5 @@
-"""Fixtures for the API tests: an app on a real database (``support.api``)."""
+"""Fixtures for the backend tests: an app on a real database (``support.api``), or only its
+sessions."""
 
 from __future__ import annotations
 
@@ -6,7 +7,11 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from sqlalchemy.orm import Session, sessionmaker
 from support.api import Api, build_api
+
+from backend.core.db import make_engine, make_sessionmaker
+from backend.migrate import upgrade
 
 
 @pytest.fixture
@@ -23,6 +28,17 @@ def sqlite_api(tmp_path: Path, sqlite_url: str) -> Iterator[Api]:
     built = build_api(tmp_path, sqlite_url)
     yield built
     built.app.state.engine.dispose()
+
+
+@pytest.fixture
+def sessions(database_url: str) -> Iterator[sessionmaker[Session]]:
+    """Sessions on a fresh real database migrated to the newest revision, without an app."""
+    upgrade(database_url)
+    engine = make_engine(database_url)
+    try:
+        yield make_sessionmaker(engine)
+    finally:
+        engine.dispose()
 
 
 @pytest.fixture(autouse=True)

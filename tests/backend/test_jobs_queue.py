@@ -5,27 +5,15 @@ from __future__ import annotations
 import threading
 import time
 from collections import Counter
-from collections.abc import Iterator
 
 import pytest
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
 
-from backend.core.db import make_engine, make_sessionmaker, transaction
+from backend.core.db import transaction
 from backend.jobs import queue
 from backend.jobs.errors import JobStateConflict, LeaseLost
-from backend.migrate import upgrade
 from backend.tables import Job, JobLog, JobMetric, JobStatus
-
-
-@pytest.fixture
-def sessions(database_url: str) -> Iterator[sessionmaker[Session]]:
-    upgrade(database_url)
-    engine = make_engine(database_url)
-    try:
-        yield make_sessionmaker(engine)
-    finally:
-        engine.dispose()
 
 
 def _enqueue(sessions: sessionmaker[Session], n: int = 1, **kwargs) -> list[int]:

@@ -22,26 +22,15 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 from support import SECRET_KEY
 
-from backend.core.db import make_engine, make_sessionmaker, transaction
+from backend.core.db import transaction
 from backend.jobs import queue
 from backend.jobs.kinds import get_kind, load_kinds
 from backend.jobs.runner import build_command
-from backend.migrate import upgrade
 from backend.tables import AuditEntry, Job, JobLog, JobMetric, JobStatus
 
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parents[1]
 LEASE_S = 1.5
-
-
-@pytest.fixture
-def sessions(database_url: str) -> Iterator[sessionmaker[Session]]:
-    upgrade(database_url)
-    engine = make_engine(database_url)
-    try:
-        yield make_sessionmaker(engine)
-    finally:
-        engine.dispose()
 
 
 @pytest.fixture
