@@ -749,30 +749,6 @@ def write_sketch(session: Session, *, plan: SketchPlan) -> Sketch:
     return Sketch(id=sketch_id, **row)
 
 
-def submit_sketch(
-    session: Session,
-    *,
-    contractor_id: int,
-    clip_id: int,
-    values: Sequence[float],
-    time_spent_s: float | None,
-    idempotency_key: str,
-) -> tuple[Sketch, bool]:
-    """Store a sketch in the caller's transaction; returns it and True, or (retry) the one
-    stored with this key and False. See :func:`prepare_sketch` for the rules."""
-    found = prepare_sketch(
-        session,
-        contractor_id=contractor_id,
-        clip_id=clip_id,
-        values=values,
-        time_spent_s=time_spent_s,
-        idempotency_key=idempotency_key,
-    )
-    if isinstance(found, Sketch):
-        return found, False
-    return write_sketch(session, plan=found), True
-
-
 def sketch_statistics(values_per_sketch: Iterable[Sequence[float]]) -> dict[str, Any]:
     """The paper's sketch statistics (appendix "Evaluating data and model quality").
 

@@ -61,8 +61,10 @@ class World:
             s.add_all([operator, contractor])
             s.flush()
             _, token = create_token(s, user=operator, scopes=["read", "jobs"])
+            _, sketcher = create_token(s, user=contractor, scopes=["read", "write"])
             self.operator_id, self.contractor_id = operator.id, contractor.id
         self.client.headers["Authorization"] = f"Bearer {token}"
+        self.contractor = TestClient(self.app, headers={"Authorization": f"Bearer {sketcher}"})
         self.workers: list[subprocess.Popen] = []
         self.dataset_id = self._dataset()
 
@@ -144,6 +146,8 @@ class World:
                 process.kill()
                 process.wait()
         self.client.close()
+        self.contractor.close()
+        self.app.state.sketch_writer.close()
         self.app.state.engine.dispose()
 
 
@@ -162,26 +166,26 @@ def world_postgres(tmp_path: Path, postgres_url: str) -> Iterator[World]:
 
 
 def _sketch_every_clip(world: World, round_id: int) -> int:
+    """Sketch the round's clips as a contractor does: lease from the queue, submit over HTTP
+    (the group-commit path the service takes)."""
     rng = np.random.default_rng(0)
-    n = 0
     with transaction(world.sessions) as s:
-        clips = s.scalars(select(Clip).where(Clip.round_id == round_id)).all()
-        for clip in clips:
-            assignment = crud.next_assignment(
-                s, contractor_id=world.contractor_id, lease_minutes=10, default_wanted=1
-            )
-            assert assignment is not None
-            length = s.get(Clip, assignment.clip_id).length
-            values = np.clip(np.linspace(-1, 1, length) + rng.normal(0, 0.1, length), -1, 1)
-            crud.submit_sketch(
-                s,
-                contractor_id=world.contractor_id,
-                clip_id=assignment.clip_id,
-                values=values.tolist(),
-                time_spent_s=1.0,
-                idempotency_key=f"k{clip.id}",
-            )
-            n += 1
+        clip_ids = set(s.scalars(select(Clip.id).where(Clip.round_id == round_id)))
+    n = 0
+    for _ in clip_ids:
+        lease = world.contractor.get("/api/v1/sketch-queue/next")
+        assert lease.status_code == 200, lease.text
+        lease = lease.json()
+        assert lease["clip_id"] in clip_ids
+        length = lease["clip"]["length"]
+        values = np.clip(np.linspace(-1, 1, length) + rng.normal(0, 0.1, length), -1, 1)
+        r = world.contractor.post(
+            lease["submit_url"],
+            json={"values": values.tolist(), "time_spent_s": 1.0},
+            headers={"Idempotency-Key": f"k{lease['clip_id']}"},
+        )
+        assert r.status_code == 201, r.text
+        n += 1
     return n
 
 
