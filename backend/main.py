@@ -5,8 +5,11 @@ from __future__ import annotations
 import gc
 import logging
 import uuid
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
 from pathlib import Path
 
+import anyio.to_thread
 from fastapi import FastAPI, Request
 from fastapi.staticfiles import StaticFiles
 from fastapi.templating import Jinja2Templates
@@ -25,6 +28,8 @@ from backend.core.security import LoginRateLimiter
 from backend.deployment import check_store
 from backend.group_commit import SketchGroupCommit
 from backend.jobs.code_stamp import CodeWatch, package_roots
+from backend.pages import error_page
+from backend.pages import router as pages_router
 
 log = logging.getLogger("request3d")
 
@@ -131,6 +136,14 @@ class RequestIdMiddleware:
         await self.app(scope, receive, send_with_id)
 
 
+@asynccontextmanager
+async def lifespan(app: FastAPI) -> AsyncIterator[None]:
+    """What the app holds beyond a request, closed when the server stops: the sketch writer
+    commits and answers what is queued, then its thread ends."""
+    yield
+    await anyio.to_thread.run_sync(app.state.sketch_writer.close)
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     """Build the app: API routes, pages, static files, error shape."""
     settings = settings or get_settings()
@@ -144,6 +157,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         docs_url=None,  # install_api_docs: the same pages without a CDN
         redoc_url=None,
         openapi_url="/openapi.json",
+        lifespan=lifespan,
     )
     app.state.settings = settings
     app.state.engine = make_engine(settings.resolved_database_url)
@@ -166,16 +180,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         window_s=settings.login_window_s,
     )
 
-    install_error_handlers(app)
+    install_error_handlers(app, error_page=error_page)
     # Inner to outer: the size limit runs inside the request id, so its 413 carries the id.
     app.add_middleware(BodySizeLimitMiddleware, max_bytes=settings.max_body_bytes)
     app.add_middleware(RequestIdMiddleware)
     app.include_router(api_router)
     install_api_docs(app)
     app.mount("/static", StaticFiles(directory=FRONTEND_DIR / "static"), name="static")
-
-    from backend.pages import router as pages_router
-
     app.include_router(pages_router)
     return app
 

@@ -196,6 +196,14 @@ def _done_today(session: SessionDep, user_id: int) -> dict[str, Any]:
     return {"demonstrations": int(demos[0]), "steps": int(demos[1]), "sketches": int(sketches or 0)}
 
 
+def _work_today(session: SessionDep, settings: SettingsDep, user_id: int) -> dict[str, Any]:
+    """What a contractor's pages start with: work done today and time on task (welfare)."""
+    return {
+        "today": _done_today(session, user_id),
+        "welfare": welfare.summary(session, settings, user_id=user_id).as_dict(),
+    }
+
+
 # -- everyone -------------------------------------------------------------------------------
 
 
@@ -230,8 +238,7 @@ def home(
     assert who.user is not None
     data: dict[str, Any] = {}
     if who.can(P.demonstrations_record) or who.can(P.sketch):
-        data["today"] = _done_today(session, who.user.id)
-        data["welfare"] = welfare.summary(session, settings, user_id=who.user.id).as_dict()
+        data.update(_work_today(session, settings, who.user.id))
     if who.can(P.jobs_read):
         data["jobs_active"] = int(
             session.scalar(
@@ -324,7 +331,7 @@ def record(
             code="not_found",
         )
     kind = "cliff" if variant.startswith("cliff") else "blocks"
-    welfare_state = welfare.summary(session, settings, user_id=who.user.id).as_dict()
+    work = _work_today(session, settings, who.user.id)
     response = render(
         request,
         who,
@@ -335,13 +342,12 @@ def record(
             "variant": variant,
             "kind": kind,
             "tick_hz": settings.teleop_tick_hz,
-            "today": _done_today(session, who.user.id),
-            "welfare": welfare_state,
+            **work,
         },
         variant=variant,
         kind=kind,
     )
-    if settings.teleop_prepare and not welfare_state["over_cap"]:
+    if settings.teleop_prepare and not work["welfare"]["over_cap"]:
         # While the person reads the page, the arena gets ready: the click on the view then
         # gets its first frame at once rather than after an arena process's start-up
         # (TeleopHub.prepare). After the response, on the event loop, which owns the hub.
@@ -365,8 +371,7 @@ def sketch(
         "sketch",
         title="Sketch clips",
         data={
-            "today": _done_today(session, who.user.id),
-            "welfare": welfare.summary(session, settings, user_id=who.user.id).as_dict(),
+            **_work_today(session, settings, who.user.id),
             "lease_minutes": settings.sketch_lease_minutes,
             "guideline_seconds": 120,
         },

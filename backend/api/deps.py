@@ -28,6 +28,8 @@ from sqlalchemy import Select, bindparam, func, select, update
 from sqlalchemy.orm import Session
 from starlette.requests import HTTPConnection
 
+from backend import welfare
+from backend.accounts import token_live
 from backend.api.principal_cache import PrincipalCache
 from backend.artifacts import ArtifactStore
 from backend.core.config import Settings
@@ -159,7 +161,7 @@ def _authenticate(conn: HTTPConnection) -> Principal:
         if bearer is not None:
             found = db.execute(_TOKEN_AND_USER, {"token_hash": secret_hash(bearer)}).first()
             token, user = found if found is not None else (None, None)
-            if token is None or not _token_live(token) or not user.is_active:
+            if token is None or not token_live(token) or not user.is_active:
                 raise _AuthFailure("The bearer token is invalid, expired or revoked.")
             principal = Principal(
                 user=user, via="token", scopes=tuple(token.scopes), token_id=token.id
@@ -201,20 +203,9 @@ def credentials_changed(conn: HTTPConnection) -> None:
     principals(conn).clear()
 
 
-def _token_live(token: ApiToken) -> bool:
-    if token.revoked_at is not None:
-        return False
-    expires = token.expires_at
-    if expires is not None and expires.tzinfo is None:
-        expires = expires.replace(tzinfo=UTC)  # SQLite hands back naive UTC datetimes
-    return expires is None or expires > datetime.now(UTC)
-
-
 def _needs_touch(last_used_at: datetime | None) -> bool:
     if last_used_at is None:
         return True
-    if last_used_at.tzinfo is None:
-        last_used_at = last_used_at.replace(tzinfo=UTC)
     return datetime.now(UTC) - last_used_at > TOKEN_TOUCH_INTERVAL
 
 
@@ -329,6 +320,18 @@ def declares(*permissions: Permission) -> Callable[[], Awaitable[None]]:
     dependency.permissions = permissions  # type: ignore[attr-defined]
     dependency.__name__ = "declares_" + "_or_".join(p.name for p in permissions)
     return dependency
+
+
+def within_daily_cap(request: Request, session: SessionDep, settings: SettingsDep) -> None:
+    """Dependency for routes that hand out new work: refuse contractors over their daily
+    cap (:func:`backend.welfare.check_daily_cap`).
+
+    It reads the caller ``require(...)`` authenticates (cached per request) and declares no
+    permission itself, so the route's own ``require`` stays what the permission matrix sees.
+    """
+    who = authenticate(request)
+    if who.user is not None and who.user.role == Role.contractor:
+        welfare.check_daily_cap(session, settings, user_id=who.user.id)
 
 
 class PageParams(BaseModel):

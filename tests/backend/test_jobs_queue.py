@@ -5,27 +5,15 @@ from __future__ import annotations
 import threading
 import time
 from collections import Counter
-from collections.abc import Iterator
 
 import pytest
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
 
-from backend.core.db import make_engine, make_sessionmaker, transaction
+from backend.core.db import transaction
 from backend.jobs import queue
 from backend.jobs.errors import JobStateConflict, LeaseLost
-from backend.migrate import upgrade
 from backend.tables import Job, JobLog, JobMetric, JobStatus
-
-
-@pytest.fixture
-def sessions(database_url: str) -> Iterator[sessionmaker[Session]]:
-    upgrade(database_url)
-    engine = make_engine(database_url)
-    try:
-        yield make_sessionmaker(engine)
-    finally:
-        engine.dispose()
 
 
 def _enqueue(sessions: sessionmaker[Session], n: int = 1, **kwargs) -> list[int]:
@@ -126,7 +114,7 @@ def test_failed_attempts_requeue_then_fail(sessions: sessionmaker[Session]) -> N
     assert job.status == JobStatus.queued and job.error == "boom"
     assert _claim(sessions) is None  # waits out the retry delay
     with transaction(sessions) as s:
-        s.get(Job, job_id).run_after = queue.as_utc(job.created_at)
+        s.get(Job, job_id).run_after = job.created_at
     lease = _claim(sessions)
     assert lease.attempt == 2
     with transaction(sessions) as s:
