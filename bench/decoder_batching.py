@@ -16,10 +16,10 @@ import time
 
 import torch
 from common import cpu_model  # bench/common.py
+from torch.utils.flop_counter import FlopCounterMode
 
 from models import presets
 from models.dynamics import DynamicsModel
-from torch.utils.flop_counter import FlopCounterMode
 
 
 def per_frame_ms(model: DynamicsModel, batch: int, repeats: int) -> float:
@@ -55,8 +55,10 @@ def main() -> None:
         f"{args.threads} thread(s), float32; load average {os.getloadavg()[0]:.1f}"
     )
     print()
-    print("| `small` decoder | MFLOP / frame | ms / frame, batch 1 | ms / frame, batch 128 | "
-          "batch 128 speed-up | GFLOP/s at 128 |")
+    print(
+        "| `small` decoder | MFLOP / frame | ms / frame, batch 1 | ms / frame, batch 128 | "
+        "batch 128 speed-up | GFLOP/s at 128 |"
+    )
     print("|---|---:|---:|---:|---:|---:|")
     for skip in ("warp", "none"):
         model = DynamicsModel(dataclasses.replace(base, frame_skip=skip)).eval()

@@ -111,9 +111,10 @@ def _evaluate_mpc(site: Site, dynamics_dir: Path, reward_dir: Path) -> dict:
 def _record_object_check(site: Site, model_id: int) -> dict:
     """An open-loop object check of the dynamics model, as evaluate_dynamics records it: real
     arena frames, 'predicted' here by a copy two steps stale (the page shows what is stored)."""
+    from support.browser import arena_frames
+
     from backend import crud
     from models.objects import object_metrics
-    from support.browser import arena_frames
 
     frames, _, _ = arena_frames("cliff-small", 14, seed=7)
     objects = object_metrics(frames[None, 2], frames[None, 3:13], frames[None, 1:11]).to_dict()
@@ -189,9 +190,10 @@ def test_every_dashboard_page_renders(site: Site, data: dict, pages) -> None:
             iou = objects["model"][1]["iou"], objects["copy"][1]["iou"]
             assert " / ".join("–" if v is None else f"{v:.2f}" for v in iou) in row
             # The strip scrolls sideways rather than being cut off.
-            assert page.evaluate(
-                "getComputedStyle(document.querySelector('.strip-scroll')).overflowX"
-            ) == "auto"
+            assert (
+                page.evaluate("getComputedStyle(document.querySelector('.strip-scroll')).overflowX")
+                == "auto"
+            )
         elif name == "admin-sketches":
             page.wait_for_selector("[data-sketch-grid] figure")
             assert page.locator("[data-sketch-grid] figure").count() == 2

@@ -119,8 +119,12 @@ def test_segment_rollouts_masks_every_context_frame_from_the_arena() -> None:
     episode = explorer.run_episode("cliff-small", 3)
     rep = replay("cliff-small", 3, episode.actions[:40])
     traj = Trajectory(
-        id="t", frames=rep.frames, actions=rep.actions, infos=rep.infos,
-        variant="cliff-small", seed=3,
+        id="t",
+        frames=rep.frames,
+        actions=rep.actions,
+        infos=rep.infos,
+        variant="cliff-small",
+        seed=3,
     )
     offset, context, k = 5, 4, 6
     last = offset + context - 1
