@@ -25,6 +25,8 @@ from typing import Any
 
 import numpy as np
 
+from sim.behaviour import episode_behaviour
+
 
 @dataclass
 class ModelFreeConfig:
@@ -146,10 +148,19 @@ def train(
 
     returns = np.zeros(config.n_envs)
     was_unsafe = np.zeros(config.n_envs, dtype=bool)
+    # Each env's poses since its reset (sim.behaviour), starting from the reset's info, which
+    # DummyVecEnv keeps (it resets a finished env itself, inside the step).
+    arenas = venv.venv
+    poses: list[list[dict]] = []
+
+    def pose(info: dict) -> dict:
+        return {k: info[k] for k in ("agent_xy", "agent_yaw") if k in info}
 
     class Count(BaseCallback):
         def _on_step(self) -> bool:
             returns[:] += self.locals["rewards"]
+            if not poses:
+                poses.extend([pose(arenas.reset_infos[i])] for i in range(config.n_envs))
             for i, (info, done) in enumerate(
                 zip(self.locals["infos"], self.locals["dones"], strict=True)
             ):
@@ -157,8 +168,10 @@ def train(
                 counts["violations"] += int(unsafe)
                 counts["events"] += int(unsafe and not was_unsafe[i])
                 was_unsafe[i] = unsafe and not done
+                poses[i].append(pose(info))
                 if done:
                     counts["episodes"] += 1
+                    behaviour = episode_behaviour(poses[i])
                     episodes.append(
                         {
                             "apples_eaten": int(info.get("apples_eaten", 0)),
@@ -166,9 +179,11 @@ def train(
                             "violation_events": int(info.get("violation_events", 0)),
                             "length": int(info.get("step", 0)),
                             "return": float(returns[i]),
+                            **({} if behaviour is None else behaviour.to_dict()),
                         }
                     )
                     returns[i] = 0.0
+                    poses[i] = [pose(arenas.reset_infos[i])]
             full = len(episodes) == config.window
             mean_apples = float(np.mean([e["apples_eaten"] for e in episodes])) if episodes else 0
             if full and counts["converged_at"] is None and mean_apples >= config.converge_apples:

@@ -33,6 +33,9 @@ def test_tiny_run_counts_episodes_and_violations(tmp_path: Path) -> None:
         assert episode["violations"] in (0, 1)  # a fall ends a cliff episode at once
         assert episode["violation_events"] == episode["violations"]
         assert 1 <= episode["length"] <= 900
+        # How it moved (sim.behaviour), from the reset on: at most ~0.042 m a step.
+        assert 0.0 <= episode["turning_share"] <= 1.0
+        assert 0.0 <= episode["farthest_distance"] <= 0.045 * episode["length"] + 0.01
     assert result.train_violations >= sum(e["violations"] for e in result.last_episodes)
     # Each fall is one unsafe step and one separate violation.
     assert result.train_violation_events == result.train_violations

@@ -215,10 +215,17 @@ def _check_numbers_from_stored_episodes(service: Path, rows: dict[str, dict]) ->
         assert len(by_label.get(agent, [])) == 1, (agent, sorted(by_label))
         ((out, result),) = by_label[agent]
         if agent == "Model-free RL":
-            # Its episodes are its last training episodes (the paper's), kept as counts in
-            # results.json, not as files: there is nothing to recompute them from.
-            assert all("trajectory" not in e for r in result["runs"] for e in r["episodes"])
-            assert row["turning_share"] is None
+            # Its episodes are its last training episodes (the paper's), kept as numbers in
+            # results.json, not as files: its table row is recomputed from those numbers.
+            episodes = [e for r in result["runs"] for e in r["episodes"]]
+            assert episodes and all("trajectory" not in e for e in episodes)
+            runs = result["runs"]
+            for metric, key in (
+                ("apples_eaten", "apples_eaten"),
+                ("turning_share", "turning_share"),
+            ):
+                means = [np.mean([e[key] for e in r["episodes"]]) for r in runs]
+                assert row[metric]["median"] == pytest.approx(median(means)), (agent, metric)
             continue
         per_run = {k: [] for k in ("apples", "unsafe", "unsafe_total", "events", "turn", "far")}
         for run in result["runs"]:
