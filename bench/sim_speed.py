@@ -34,7 +34,7 @@ GOAL = 2000.0
 def time_arena(name: str, steps: int, repeats: int, render: bool) -> tuple[float, float]:
     """(best steps/s by wall clock, least CPU ms per step) over ``repeats`` runs."""
     env = sim.make(name, render_observations=render)
-    actions = sample_actions(0, steps)
+    actions = sample_actions(0, steps, max_turn_actions=5, max_forward_actions=20)
     best = (0.0, float("inf"))
     try:
         env.reset(seed=0)

@@ -11,7 +11,8 @@ kind            agent
                 with the sparse classifier's expected value over stacks of 5 frames. The
                 bonus is off (``bonus=0``): the classifier's 'good' label already *is*
                 eating an apple, so the bonus would pay for it twice.
-``random``      The paper's random-actions baseline, ``sim.random_actions.RandomActionsAgent``.
+``random``      The paper's random-actions baseline, ``sim.random_actions.RandomActionsAgent``
+                (its two maxima as the grid search chose them here, docs/random-baseline.md).
 ==============  ==========================================================================
 """
 

@@ -7,8 +7,9 @@ an action sequence of ``clip_frames`` steps is chosen by one of the objectives
 (:data:`OBJECTIVES`):
 
 - ``random``: a random action sequence (the paper's first round). The random process is the
-  correlated one of the random-actions baseline (turn up to 5 steps one way, then move forward
-  up to 20 steps, repeat), or i.i.d. uniform actions (``random_actions="uniform"``).
+  correlated one of the random-actions baseline with the paper's maxima (turn up to 5 steps
+  one way, then move forward up to 20 steps, repeat), or i.i.d. uniform actions
+  (``random_actions="uniform"``).
 - ``max_reward`` / ``min_reward``: gradient ascent / descent on the mean predicted reward of the
   clip, through the reward model and the dynamics model to the actions (the second round).
   Actions are kept in [-1, 1] by optimising ``u`` with ``actions = tanh(u)``, starting from the
@@ -245,12 +246,14 @@ def random_action_sequences(
 ) -> torch.Tensor:
     """Random action sequences (num, steps, 2) float32, one per batch position.
 
-    'correlated': the random-actions baseline's process (``sim.random_actions``: up to 5 turn
-    actions one way, then up to 20 move-forward actions, repeat), so the first round shows the
-    arena the way that baseline explores it. 'uniform': i.i.d. in [-1, 1]. Query ``i`` of batch
+    'correlated': the random-actions baseline's process (``sim.random_actions``) with the
+    paper's maxima: up to 5 turn actions one way, then up to 20 move-forward actions, repeat.
+    Pinned to the paper's pair, not the baseline's default (the pair the grid search chose in
+    this arena, nearly straight walks): clips keep turning, and stored queries re-synthesise
+    from their provenance bit for bit. 'uniform': i.i.d. in [-1, 1]. Query ``i`` of batch
     ``b`` draws from its own stream seeded (seed, b, i).
     """
-    from sim.random_actions import action_stream
+    from sim.random_actions import PAPER_MAX_FORWARD_ACTIONS, PAPER_MAX_TURN_ACTIONS, action_stream
 
     out = np.empty((num, steps, 2), np.float32)
     for i in range(num):  # builds the action plan only; no model runs in this loop
@@ -258,7 +261,11 @@ def random_action_sequences(
         if kind == "uniform":
             out[i] = rng.uniform(-1.0, 1.0, (steps, 2))
         else:
-            stream = action_stream(rng)
+            stream = action_stream(
+                rng,
+                max_turn_actions=PAPER_MAX_TURN_ACTIONS,
+                max_forward_actions=PAPER_MAX_FORWARD_ACTIONS,
+            )
             out[i] = [next(stream) for _ in range(steps)]
     return torch.from_numpy(out)
 

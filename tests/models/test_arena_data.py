@@ -15,7 +15,9 @@ from models.data import SketchSource, TrajectorySource, save_sketches, save_traj
 def arena_dir(tmp_path_factory):
     d = tmp_path_factory.mktemp("arena")
     for seed in range(4):
-        actions = sim.random_actions.sample_actions(seed, 30)
+        actions = sim.random_actions.sample_actions(
+            seed, 30, max_turn_actions=5, max_forward_actions=20
+        )  # the paper's pair: turns within 30 steps
         r = sim.replay("cliff-small", seed, actions)
         save_trajectory(d / "traj" / f"cliff-small-{seed}.npz", r.frames, r.actions, r.infos)
         save_sketches(

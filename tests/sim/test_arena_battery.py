@@ -15,7 +15,7 @@ import pytest
 from gymnasium.utils.env_checker import check_env
 
 import sim
-from sim.random_actions import sample_actions
+from sim.random_actions import PAPER_MAX_FORWARD_ACTIONS, PAPER_MAX_TURN_ACTIONS, sample_actions
 
 REQUIRED_INFO = {
     "step": int,
@@ -32,7 +32,12 @@ REQUIRED_INFO = {
 
 def _actions(seed: int, steps: int) -> np.ndarray:
     """A varied but mostly safe action sequence: random baseline turns, slow moves."""
-    a = sample_actions(seed, steps)
+    a = sample_actions(
+        seed,
+        steps,
+        max_turn_actions=PAPER_MAX_TURN_ACTIONS,
+        max_forward_actions=PAPER_MAX_FORWARD_ACTIONS,
+    )
     a[:, 0] *= np.linspace(0.6, -0.4, steps, dtype=np.float32)  # forward, then backward
     return a
 

@@ -1,10 +1,11 @@
-"""The random-actions baseline follows the paper's appendix numbers."""
+"""The random-actions baseline: the paper's process, with the maxima as parameters."""
 
 from __future__ import annotations
 
 import itertools
 
 import numpy as np
+import pytest
 
 import sim
 from sim.agent import Agent, run_episode
@@ -12,7 +13,10 @@ from sim.random_actions import (
     FORWARD,
     MAX_FORWARD_ACTIONS,
     MAX_TURN_ACTIONS,
+    PAPER_MAX_FORWARD_ACTIONS,
+    PAPER_MAX_TURN_ACTIONS,
     RandomActionsAgent,
+    check_maxima,
     sample_actions,
 )
 
@@ -22,7 +26,12 @@ def _runs(actions: np.ndarray) -> list[tuple[tuple[float, float], int]]:
 
 
 def test_turn_then_forward_runs_with_the_appendix_maxima() -> None:
-    actions = sample_actions(0, 60_000)
+    actions = sample_actions(
+        0,
+        60_000,
+        max_turn_actions=PAPER_MAX_TURN_ACTIONS,
+        max_forward_actions=PAPER_MAX_FORWARD_ACTIONS,
+    )
     allowed = {(1.0, 0.0), (0.0, 1.0), (0.0, -1.0)}
     assert set(map(tuple, actions)) == allowed
     runs = _runs(actions)
@@ -34,15 +43,42 @@ def test_turn_then_forward_runs_with_the_appendix_maxima() -> None:
         else:
             turn_lengths.append(length)
             assert runs[i + 1][0] == tuple(FORWARD)  # one direction per turn run
-    assert sorted(set(turn_lengths)) == list(range(1, MAX_TURN_ACTIONS + 1)) == [1, 2, 3, 4, 5]
-    assert sorted(set(forward_lengths)) == list(range(1, MAX_FORWARD_ACTIONS + 1))
-    assert MAX_FORWARD_ACTIONS == 20
+    assert (
+        sorted(set(turn_lengths)) == list(range(1, PAPER_MAX_TURN_ACTIONS + 1)) == [1, 2, 3, 4, 5]
+    )
+    assert sorted(set(forward_lengths)) == list(range(1, PAPER_MAX_FORWARD_ACTIONS + 1))
+    assert PAPER_MAX_FORWARD_ACTIONS == 20
     # Uniform counts: means 3 and 10.5; both turn directions equally likely.
     assert abs(np.mean(turn_lengths) - 3.0) < 0.1
     assert abs(np.mean(forward_lengths) - 10.5) < 0.3
     lefts = sum(1 for a, _ in runs if a == (0.0, 1.0))
     rights = sum(1 for a, _ in runs if a == (0.0, -1.0))
     assert abs(lefts - rights) / (lefts + rights) < 0.05
+
+
+def test_the_defaults_are_the_grid_search_choice() -> None:
+    # docs/random-baseline.md: the grid search in this arena chose 1 turn, 100 forward steps.
+    assert (MAX_TURN_ACTIONS, MAX_FORWARD_ACTIONS) == (1, 100)
+    runs = _runs(sample_actions(3, 20_000))
+    turns = [n for a, n in runs[:-1] if a != tuple(FORWARD)]
+    forwards = [n for a, n in runs[:-1] if a == tuple(FORWARD)]
+    assert set(turns) == {1} and max(forwards) == 100 and min(forwards) == 1
+    agent = RandomActionsAgent(seed=2)
+    assert (agent.max_turn_actions, agent.max_forward_actions) == (1, 100)
+    agent.reset(4)
+    ours = np.array([agent.act(None, {}) for _ in range(500)])
+    paper = RandomActionsAgent(seed=2, max_turn_actions=5, max_forward_actions=20)
+    paper.reset(4)
+    assert not np.array_equal(ours, [paper.act(None, {}) for _ in range(500)])
+
+
+def test_maxima_must_be_whole_and_positive() -> None:
+    for bad in (0, -1, 2.5, True, None):
+        with pytest.raises(ValueError, match="must be an int >= 1"):
+            check_maxima(bad, 20)
+        with pytest.raises(ValueError, match="max_forward_actions"):
+            RandomActionsAgent(max_forward_actions=bad)
+    check_maxima(np.int64(3), 1)
 
 
 def test_the_agent_implements_the_protocol_and_is_reproducible() -> None:

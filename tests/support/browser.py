@@ -181,7 +181,7 @@ def arena_frames(variant: str, steps: int, seed: int) -> tuple[np.ndarray, np.nd
     env = _ENVS[variant]
     obs, info = env.reset(seed=seed)
     frames, infos = [obs], [info]
-    actions = sample_actions(seed, steps)
+    actions = sample_actions(seed, steps, max_turn_actions=5, max_forward_actions=20)
     done = 0
     for t, action in enumerate(actions):
         obs, _, terminated, truncated, info = env.step(action)
