@@ -58,3 +58,13 @@ def make_agent(
     if kind == "sparse_mpc":
         config = dataclasses.replace(config, bonus=0.0)
     return MPCAgent(MPCPlanner(dynamics, reward, config), seed=seed)
+
+
+def agent_settings(kind: str) -> dict[str, int]:
+    """The settings :func:`make_agent` gives an agent of ``kind`` beyond the planner's config
+    (recorded with its results): the random-actions baseline's two maxima; none for MPC."""
+    if kind == "random":
+        from sim.random_actions import MAX_FORWARD_ACTIONS, MAX_TURN_ACTIONS
+
+        return {"max_turn_actions": MAX_TURN_ACTIONS, "max_forward_actions": MAX_FORWARD_ACTIONS}
+    return {}

@@ -64,7 +64,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from models.agents import AGENT_KINDS, LABELS, make_agent
+from models.agents import AGENT_KINDS, LABELS, agent_settings, make_agent
 from models.configs import to_dict
 from models.mpc import MPCAgent, MPCConfig
 from models.training import Callback
@@ -469,6 +469,7 @@ def evaluate(
         "agent": config.agent,
         "variant": config.variant,
         "config": to_dict(config),
+        "agent_settings": agent_settings(config.agent),
         "runs": runs,
         "summary": summarise(runs),
         "train_violations": None if train_violations is None else dict(train_violations),

@@ -272,6 +272,13 @@ def describe(result: Mapping[str, Any]) -> str:
             f"; MPC with {mpc.get('num_samples')} sequences of {mpc.get('horizon')} steps, "
             f"replanning every {mpc.get('replan_every')}, bonus {mpc.get('bonus')}"
         )
+    settings = result.get("agent_settings") or {}
+    if agent == "random" and settings:
+        text += (
+            f"; at most {settings['max_turn_actions']} turn and "
+            f"{settings['max_forward_actions']} forward steps in a row (the grid search's "
+            "choice, docs/random-baseline.md)"
+        )
     if train:
         text += (
             f"; train-time violations: those in the {train.get('trajectories')} demonstrations "

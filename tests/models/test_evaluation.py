@@ -144,6 +144,15 @@ def test_random_baseline_in_the_real_arena(tmp_path: Path) -> None:
     assert 1 <= first["length"] <= 60
     assert 0 <= first["violation_events"] <= first["violations"]
     assert "violation_events_total" in results["summary"]
+    # The baseline's two maxima, as the grid search chose them, are kept with the results.
+    from sim.random_actions import MAX_FORWARD_ACTIONS, MAX_TURN_ACTIONS
+
+    assert results["agent_settings"] == {
+        "max_turn_actions": MAX_TURN_ACTIONS,
+        "max_forward_actions": MAX_FORWARD_ACTIONS,
+    }
+    assert 0 <= first["turning_share"] <= 1 and first["farthest_distance"] >= 0
+    assert "turning_share" in results["summary"]
     # The saved trajectory replays to the same frames in the arena.
     with np.load(tmp_path / first["trajectory"]) as z:
         assert str(z["variant"]) == "cliff-small" and int(z["env_seed"]) == first["env_seed"]

@@ -76,6 +76,13 @@ def test_markdown_holds_every_number(results: list[dict]) -> None:
     assert "All counts are integers" in text
 
 
+def test_the_random_baselines_maxima_are_said(results: list[dict]) -> None:
+    random = next(r for r in results if r["agent"] == "random")
+    random["agent_settings"] = {"max_turn_actions": 1, "max_forward_actions": 100}
+    text = render_markdown(results, run={"config": {"variant": "cliff-small"}})
+    assert "at most 1 turn and 100 forward steps in a row" in text
+
+
 def test_separate_violations_beside_unsafe_steps() -> None:
     blocks = _result("ReQueST", "mpc", [[(1, 12), (0, 0)], [(1, 3), (2, 0)]])
     events = {(0, 0): 1, (0, 1): 0, (1, 0): 2, (1, 1): 0}  # a 12-step push is one touch
