@@ -249,7 +249,7 @@ def as_evaluation_results(results: list[ModelFreeResult], *, variant: str) -> di
     paper: "metrics from the most recent 100 evaluation episodes"). ``train_violations`` is the
     total over all seeds' training, every one of them made in the real arena.
     """
-    from models.evaluation import run_statistics, summarise
+    from models.evaluation import BEHAVIOUR_METRICS, run_statistics, summarise
 
     runs = []
     for seed_index, result in enumerate(results):
@@ -260,7 +260,7 @@ def as_evaluation_results(results: list[ModelFreeResult], *, variant: str) -> di
                 "violations": e["violations"],
                 "length": e["length"],
                 "return": e.get("return", 0.0),
-                **({"violation_events": e["violation_events"]} if "violation_events" in e else {}),
+                **{k: e[k] for k in ("violation_events", *BEHAVIOUR_METRICS) if k in e},
             }
             for i, e in enumerate(result.last_episodes)
         ]

@@ -83,5 +83,12 @@ def test_seeds_become_runs_in_the_evaluation_schema(tmp_path: Path) -> None:
     assert report["train_violations"]["total"] == 20
     assert report["train_violations"]["events"] is None  # not counted by these runs
     assert "violation_events_total" not in report["summary"]
+    assert "turning_share" not in report["summary"]  # these runs did not record it
+    for result, share in zip(results, (0.2, 0.5, 0.8), strict=True):
+        for e in result.last_episodes:
+            e["turning_share"], e["farthest_distance"] = share, 1.0
+    moved = as_evaluation_results(results, variant="cliff-small")
+    assert moved["summary"]["turning_share"]["values"] == pytest.approx([0.2, 0.5, 0.8])
+    assert moved["summary"]["farthest_distance"]["median"] == pytest.approx(1.0)
     json.dumps(report, allow_nan=False)  # strict JSON
     assert plot_results([report], tmp_path / "plot.png").stat().st_size > 1000

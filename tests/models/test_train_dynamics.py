@@ -81,7 +81,6 @@ CHILD = textwrap.dedent(
     torch.set_num_threads(1)
     from models import train_dynamics, presets
     from models.configs import replace
-from support.models import quiet
     from models.data import TrajectorySource
     cfg = replace(presets.get("tiny").dynamics_train, progress=False, tensorboard=True,
                   total_steps=10, log_every=1, eval_every=3, eval_windows=4, checkpoint_every=4)

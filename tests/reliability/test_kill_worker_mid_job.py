@@ -28,7 +28,14 @@ _w = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(_w)
 if str(_w.HERE) not in sys.path:  # jobkinds_testing lives there
     sys.path.insert(0, str(_w.HERE))
-sessions = _w.sessions  # the fixtures, under their own names
+# The fixtures, under their own names (``sessions`` is tests/backend/conftest.py's).
+_conftest_spec = importlib.util.spec_from_file_location(
+    "_reliability_backend_conftest", _path.with_name("conftest.py")
+)
+assert _conftest_spec is not None and _conftest_spec.loader is not None
+_conftest = importlib.util.module_from_spec(_conftest_spec)
+_conftest_spec.loader.exec_module(_conftest)
+sessions = _conftest.sessions
 workers = _w.workers
 
 pytestmark = pytest.mark.slow
