@@ -58,7 +58,7 @@ from typing import Any
 import numpy as np
 
 from backend.teleop import ipc
-from backend.teleop.protocol import INPUT, FrameHeader, encode_frame
+from backend.teleop.protocol import INPUT, FrameHeader, encode_header
 
 log = logging.getLogger("request3d.teleop")
 
@@ -203,6 +203,7 @@ class Arena:
     def __init__(self, sock: socket.socket) -> None:
         self.sock = sock
         self.send_lock = threading.Lock()
+        self._out = bytearray()  # messages queued for the web process (send_lock)
         self.sessions: dict[int, Session] = {}
         # Arenas no session uses, by variant, with when they became spare: left by a closed
         # session or built ahead by PREPARE (a record page opened). The next session of the
@@ -219,14 +220,32 @@ class Arena:
 
     # -- plumbing -----------------------------------------------------------------------
 
-    def send(self, kind: int, sid: int, payload: bytes = b"") -> None:
-        """Send a message to the web process (thread-safe)."""
-        data = ipc.pack(kind, sid, payload)
+    def queue(self, kind: int, sid: int, *payload: bytes | memoryview) -> None:
+        """Add a message for the web process (its payload: the parts, in order) to the next
+        :meth:`flush` (thread-safe)."""
         with self.send_lock:
+            ipc.pack_into(self._out, kind, sid, *payload)
+
+    def flush(self) -> None:
+        """Send what :meth:`queue` collected, in order, in one ``sendall`` (thread-safe).
+
+        The tick loop queues the frames of a burst of due sessions and flushes once after
+        it: one system call and one wake-up of the web process per burst instead of per
+        frame (profiled at 9% of an arena process's samples with a ``sendall`` per frame).
+        """
+        with self.send_lock:
+            if not self._out:
+                return
             try:
-                self.sock.sendall(data)
+                self.sock.sendall(self._out)
             except OSError:
                 self.stopping = True
+            self._out.clear()
+
+    def send(self, kind: int, sid: int, payload: bytes = b"") -> None:
+        """Send a message to the web process now, after anything queued (thread-safe)."""
+        self.queue(kind, sid, payload)
+        self.flush()
 
     def _read(self, timeout: float) -> bool:
         """Handle the messages that arrive within ``timeout``; False once the web is gone."""
@@ -265,6 +284,7 @@ class Arena:
             self._close(sid, "discarded" if payload == b"discard" else "disconnected")
         elif kind == ipc.PREPARE:
             self._prepare(str(json.loads(payload).get("variant", "")))
+        self.flush()  # a lockstep step's frame, or what opening a session queued: now
 
     # -- sessions -----------------------------------------------------------------------
 
@@ -380,7 +400,7 @@ class Arena:
                 "seed": seed,
                 "controller_seed": controller_seed,
             }
-            self.send(ipc.TEXT, session.sid, json.dumps(start).encode())
+            self.queue(ipc.TEXT, session.sid, json.dumps(start).encode())
         self._send_frame(session, observation, episode_start=True)
 
     def _step(self, session: Session, *, late: bool) -> None:
@@ -434,7 +454,8 @@ class Arena:
             unsafe=unsafe,
             episode_start=episode_start,
         )
-        self.send(ipc.FRAME, session.sid, encode_frame(header, jpeg.tobytes()))
+        # Header and JPEG go straight into the send buffer (no joined copy of them).
+        self.queue(ipc.FRAME, session.sid, encode_header(header), jpeg.data)
 
     # -- the loop -----------------------------------------------------------------------
 
@@ -468,6 +489,7 @@ class Arena:
             for session in due:
                 if session.sid in self.sessions:  # not closed meanwhile
                     self._tick(session)
+            self.flush()  # the burst's frames, in one send
             realtime = [s for s in self.sessions.values() if not s.lockstep]
             wake = min((s.next_tick for s in realtime), default=time.monotonic() + 0.5)
             if self.idle_envs:
@@ -503,6 +525,11 @@ def main(argv: list[str] | None = None) -> int:
     import cv2  # noqa: F401
 
     import sim  # noqa: F401
+
+    # What the storage thread imports: importing it at the first stored episode took about
+    # a second of CPU under the import lock, in the middle of the sessions' ticks.
+    from backend import crud  # noqa: F401
+    from backend.teleop.recorded import recorded_counts  # noqa: F401
 
     gc.collect()
     gc.freeze()

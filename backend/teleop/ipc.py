@@ -29,6 +29,14 @@ def pack(kind: int, session_id: int, payload: bytes = b"") -> bytes:
     return PREFIX.pack(BODY_PREFIX + len(payload), kind, session_id) + payload
 
 
+def pack_into(out: bytearray, kind: int, session_id: int, *payload: bytes | memoryview) -> None:
+    """Append one message to ``out``; its payload is the ``payload`` parts, in order (no
+    intermediate bytes object is made of them)."""
+    out += PREFIX.pack(BODY_PREFIX + sum(len(part) for part in payload), kind, session_id)
+    for part in payload:
+        out += part
+
+
 class Unpacker:
     """Splits a byte stream into messages."""
 

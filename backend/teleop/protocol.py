@@ -115,21 +115,23 @@ class FrameHeader:
         )
 
 
+def encode_header(header: FrameHeader) -> bytes:
+    """A frame message's 16-byte header (the JPEG follows it)."""
+    return HEADER.pack(
+        PROTOCOL_VERSION,
+        header.flags,
+        header.episode & 0xFFFF,
+        header.step,
+        header.last_seq & 0xFFFFFFFF,
+        min(header.apples, 255),
+        min(header.violations, 255),
+        0,
+    )
+
+
 def encode_frame(header: FrameHeader, jpeg: bytes) -> bytes:
     """A frame message: the 16-byte header, then the JPEG."""
-    return (
-        HEADER.pack(
-            PROTOCOL_VERSION,
-            header.flags,
-            header.episode & 0xFFFF,
-            header.step,
-            header.last_seq & 0xFFFFFFFF,
-            min(header.apples, 255),
-            min(header.violations, 255),
-            0,
-        )
-        + jpeg
-    )
+    return encode_header(header) + jpeg
 
 
 def decode_frame(data: bytes) -> tuple[FrameHeader, bytes]:
