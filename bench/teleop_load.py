@@ -207,7 +207,10 @@ def run_level(
     late = sum(r["late"] + r["missing"] for r in results) + max(0, expected - received)
     total = max(expected, received)
     lat = np.array([x for r in results for x in r["latencies"]]) * 1e3
+    frames_per_s = max(received, 1) / seconds
     return {
+        "server_ms_per_frame": server_cpu * 1e3 / frames_per_s,
+        "arena_ms_per_frame": (server_cpu - web_cpu) * 1e3 / frames_per_s,
         "clients": len(tokens),
         "ticks": received,
         "late_fraction": late / total if total else 1.0,
@@ -225,6 +228,26 @@ def run_level(
     }
 
 
+def bare_step_ms(variant: str) -> float:
+    """CPU ms of one bare arena step with its frame (``bench/sim_speed.py``'s loop), in a
+    fresh process so that it runs beside the server as the arena processes do."""
+    import subprocess
+
+    code = (
+        "import sys; sys.path[:0] = [sys.argv[1], sys.argv[1] + '/bench']; "
+        "from sim_speed import time_arena; "
+        "print(time_arena(sys.argv[2], 2000, 3, True)[1])"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code, str(REPO), variant],
+        check=True,
+        capture_output=True,
+        text=True,
+        env={**os.environ, "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")},
+    )
+    return float(out.stdout.strip().splitlines()[-1])
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--clients", default="10,20,30,40,50,60", help="N values, comma-separated")
@@ -234,6 +257,12 @@ def main() -> None:
     parser.add_argument("--variant", default="cliff-small")
     parser.add_argument("--database-url", default=None, help="default: SQLite (embedded)")
     parser.add_argument("--processes", type=int, default=None, help="teleop_processes")
+    parser.add_argument(
+        "--bare",
+        action="store_true",
+        help="also time the bare arena step (bench/sim_speed.py's loop) before and after, "
+        "and give each row's CPU per frame as a multiple of it",
+    )
     args = parser.parse_args()
     levels = [int(x) for x in args.clients.split(",")]
 
@@ -269,15 +298,17 @@ def main() -> None:
         url = server.url.replace("http://", "ws://") + f"/ws/teleop?variant={args.variant}"
         rows = []
         print(f"machine: {cpu_model()}, {os.cpu_count()} cores; load {os.getloadavg()[0]:.2f}")
+        bare = [bare_step_ms(args.variant)] if args.bare else []
         # Start the arena processes (MuJoCo, EGL) before anything is measured.
         procs = args.processes or os.cpu_count() or 1
         run_level(url, tokens[:procs], 2.0, 1.0, 1, server.process.pid)
         print(
             "| contractors | late ticks | p50 ms | p95 ms | p99 ms | frames received "
             "| server CPU (cores): web + arenas | server CPU ms per frame | client CPU (cores) "
-            f"| load avg | probe wake-ups > {LATE_MS:g} ms late (per s) |"
+            f"| load avg | probe wake-ups > {LATE_MS:g} ms late (per s) "
+            "| CPU ms per frame received: server, arenas |"
         )
-        print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+        print("|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
         for n in levels:
             r = run_level(
                 url, tokens[:n], args.warmup, args.seconds, args.client_procs, server.process.pid
@@ -291,9 +322,23 @@ def main() -> None:
                 f"{r['server_cores'] - r['web_cores']:.2f} | {per_frame:.2f} "
                 f"| {r['client_cores']:.2f} "
                 f"| {r['load'][0]:.1f} → {r['load'][1]:.1f} "
-                f"| {r['probe']['late']} ({r['probe']['late_per_second']:.1f}) |",
+                f"| {r['probe']['late']} ({r['probe']['late_per_second']:.1f}) "
+                f"| {r['server_ms_per_frame']:.3f}, {r['arena_ms_per_frame']:.3f} |",
                 flush=True,
             )
+        if args.bare:
+            bare.append(bare_step_ms(args.variant))
+            step = sum(bare) / len(bare)
+            print(
+                f"\nbare step ({args.variant}, CPU ms per step, before / after the rows): "
+                f"{bare[0]:.3f} / {bare[1]:.3f}; CPU per frame received as a multiple of "
+                "their mean, server (arenas):"
+            )
+            for r in rows:
+                print(
+                    f"  {r['clients']} contractors: {r['server_ms_per_frame'] / step:.2f}x "
+                    f"({r['arena_ms_per_frame'] / step:.2f}x)"
+                )
         ok = [r for r in rows if r["late_fraction"] < 0.01]
         if ok:
             best = max(ok, key=lambda r: r["clients"])
