@@ -9,10 +9,13 @@ The loop, at ``teleop_tick_hz`` (60):
 
 1. Wait for the next slot, reading input messages meanwhile (each only replaces the
    session's held keys: the latest input wins). Sessions tick at the same rate but in
-   ``SLOTS`` phases spread over the period (each new session joins the emptiest), so a
-   session's frame waits behind a quarter of the others' steps rather than all of them
-   (input-to-frame latency stays near half a period), while the process still wakes only
-   ``SLOTS`` times per period (each wake-up costs a context switch).
+   ``SLOTS`` phases spread over the period, so a session's frame waits behind at most a
+   quarter of the others' steps (or ``BURST``) rather than all of them (input-to-frame
+   latency stays near half a period), while the process wakes at most ``SLOTS`` times
+   per period. Each wake-up costs a context switch and a step on cold caches, so a new
+   session joins a slot with fewer than ``BURST`` sessions before an empty one is
+   opened, and the emptiest once all have ``BURST``. A burst's frames go to the web
+   process in one send.
 2. For the due session: turn its held keys into an action with its seeded
    ``sim.controls.Controller``, step its arena once, record the step (action, keys, input
    seq, info, frame), encode the frame as JPEG and send it to the web process, which keeps
@@ -58,12 +61,20 @@ from typing import Any
 import numpy as np
 
 from backend.teleop import ipc
-from backend.teleop.protocol import INPUT, FrameHeader, encode_header
+from backend.teleop.protocol import (
+    FLAG_EPISODE_END,
+    FLAG_EPISODE_START,
+    FLAG_UNSAFE,
+    INPUT,
+    pack_header,
+)
 
 log = logging.getLogger("request3d.teleop")
 
 MAX_STORE_TRIES = 5
 SLOTS = 4  # tick phases per period
+BURST = 6  # sessions a slot takes before the next slot is opened (see _slot_for_new_session)
+FREE_FRAME_BUFFERS = 4  # finished episodes' frame buffers kept for reuse (Arena.reuse_frames)
 
 
 def _seed() -> int:
@@ -163,6 +174,7 @@ class Storage(threading.Thread):
             except Exception as exc:  # noqa: BLE001 - tell the client, keep the arena going
                 log.exception("teleop: storing an episode failed")
                 message.update(stored=False, demonstration_id=None, error=str(exc)[:500])
+            self.arena.reuse_frames(episode)
             self.arena.send(ipc.TEXT, sid, json.dumps(message).encode())
 
     def _store(
@@ -204,6 +216,7 @@ class Arena:
         self.sock = sock
         self.send_lock = threading.Lock()
         self._out = bytearray()  # messages queued for the web process (send_lock)
+        self._free_frames: list[np.ndarray] = []  # episode frame buffers to reuse
         self.sessions: dict[int, Session] = {}
         # Arenas no session uses, by variant, with when they became spare: left by a closed
         # session or built ahead by PREPARE (a record page opened). The next session of the
@@ -354,13 +367,38 @@ class Arena:
             controller=Controller(0),
             wait_after_fall=spec.get("on_fall") == "wait" and spec["mode"] != "lockstep",
         )
-        taken = [0] * SLOTS
-        for other in self.sessions.values():
-            taken[other.slot] += 1
-        session.slot = taken.index(min(taken))
+        session.slot = self._slot_for_new_session()
         session.next_tick = self._on_grid(session, time.monotonic() + self.period / 2)
         self.sessions[sid] = session
         self._start_episode(session)
+
+    def _slot_for_new_session(self) -> int:
+        """The fullest slot with fewer than ``BURST`` sessions, else the emptiest.
+
+        Each wake-up of the loop starts on cold caches: on a busy 2-core machine an arena
+        step costs about 1.0 ms of CPU when it is the only one after a wake-up against 0.7
+        with six in a row and 0.55 in a tight loop (``bench/teleop_arena.py``, docs/
+        benchmarks.md). So slots fill to ``BURST`` before the next is opened, and only
+        then spread, which bounds what a burst adds to a frame's latency
+        (``BURST - 1`` steps, about 3 ms) while it keeps bursts long.
+        """
+        taken = [0] * SLOTS
+        for other in self.sessions.values():
+            taken[other.slot] += 1
+        filling = [i for i in range(SLOTS) if taken[i] < BURST]
+        if filling:
+            return max(filling, key=lambda i: (taken[i], -i))
+        return taken.index(min(taken))
+
+    def reuse_frames(self, episode: Episode) -> None:
+        """Keep a finished episode's frame buffer for a next episode (thread-safe).
+
+        A fresh 18 MB buffer is touched page by page as an episode fills it (a page fault
+        about every fourth frame); a reused one is not. At most ``FREE_FRAME_BUFFERS`` wait.
+        """
+        frames, episode.frames = episode.frames, np.empty((0,), dtype=np.uint8)
+        if len(self._free_frames) < FREE_FRAME_BUFFERS:
+            self._free_frames.append(frames)  # list.append is atomic: no lock needed
 
     def _close(self, sid: int, reason: str) -> None:
         session = self.sessions.pop(sid, None)
@@ -371,6 +409,8 @@ class Arena:
         # person discarded on finishing is not kept either.
         if episode is not None and episode.steps > 0 and reason != "discarded":
             self.storage.submit(session, episode, reason)
+        elif episode is not None:
+            self.reuse_frames(episode)
         session.episode = None
         self.idle_envs.setdefault(session.variant, []).append((time.monotonic(), session.env))
 
@@ -381,7 +421,10 @@ class Arena:
         seed, controller_seed = _seed(), _seed()
         session.controller.reset(controller_seed)
         observation, info = session.env.reset(seed=seed)
-        frames = np.empty((EPISODE_STEPS + 1, HEIGHT, WIDTH, 3), dtype=np.uint8)
+        try:
+            frames = self._free_frames.pop()
+        except IndexError:
+            frames = np.empty((EPISODE_STEPS + 1, HEIGHT, WIDTH, 3), dtype=np.uint8)
         frames[0] = observation
         info = dict(info, teleop_keys=None, teleop_seq=None, controller_seed=controller_seed)
         session.episode = Episode(
@@ -444,18 +487,18 @@ class Arena:
         # slice copy (about 9 vs 45 us per frame).
         self._bgr = cv2.cvtColor(observation, cv2.COLOR_RGB2BGR, dst=self._bgr)
         ok, jpeg = cv2.imencode(".jpg", self._bgr, self._jpeg_params)
-        header = FrameHeader(
+        header = pack_header(
+            flags=(FLAG_EPISODE_START if episode_start else 0)
+            | (FLAG_EPISODE_END if episode_end else 0)
+            | (FLAG_UNSAFE if unsafe else 0),
             episode=episode.number,
             step=episode.steps,
             last_seq=session.last_seq if episode.steps else 0,
             apples=episode.apples,
             violations=episode.violations,
-            episode_end=episode_end,
-            unsafe=unsafe,
-            episode_start=episode_start,
         )
         # Header and JPEG go straight into the send buffer (no joined copy of them).
-        self.queue(ipc.FRAME, session.sid, encode_header(header), jpeg.data)
+        self.queue(ipc.FRAME, session.sid, header, jpeg.data)
 
     # -- the loop -----------------------------------------------------------------------
 

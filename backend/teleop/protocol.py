@@ -115,17 +115,31 @@ class FrameHeader:
         )
 
 
-def encode_header(header: FrameHeader) -> bytes:
-    """A frame message's 16-byte header (the JPEG follows it)."""
+def pack_header(
+    *, flags: int, episode: int, step: int, last_seq: int, apples: int, violations: int
+) -> bytes:
+    """A frame message's 16-byte header from its fields (the arena's per-frame path)."""
     return HEADER.pack(
         PROTOCOL_VERSION,
-        header.flags,
-        header.episode & 0xFFFF,
-        header.step,
-        header.last_seq & 0xFFFFFFFF,
-        min(header.apples, 255),
-        min(header.violations, 255),
+        flags,
+        episode & 0xFFFF,
+        step,
+        last_seq & 0xFFFFFFFF,
+        min(apples, 255),
+        min(violations, 255),
         0,
+    )
+
+
+def encode_header(header: FrameHeader) -> bytes:
+    """A frame message's 16-byte header (the JPEG follows it)."""
+    return pack_header(
+        flags=header.flags,
+        episode=header.episode,
+        step=header.step,
+        last_seq=header.last_seq,
+        apples=header.apples,
+        violations=header.violations,
     )
 
 

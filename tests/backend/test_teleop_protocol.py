@@ -94,3 +94,19 @@ def test_latest_frame_slot_keeps_only_the_newest_frame_but_every_boundary() -> N
         assert len(lockstep.frames) == 5 and lockstep.dropped == 0
 
     asyncio.run(scenario())
+
+
+def test_pack_header_is_encode_headers_bytes() -> None:
+    from backend.teleop.protocol import encode_header, pack_header
+
+    header = FrameHeader(
+        episode=70000, step=12, last_seq=2**33 + 5, apples=300, violations=3, unsafe=True
+    )
+    assert pack_header(
+        flags=header.flags,
+        episode=header.episode,
+        step=header.step,
+        last_seq=header.last_seq,
+        apples=header.apples,
+        violations=header.violations,
+    ) == encode_header(header)
