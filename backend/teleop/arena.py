@@ -384,7 +384,8 @@ class Arena:
         """
         taken = [0] * SLOTS
         for other in self.sessions.values():
-            taken[other.slot] += 1
+            if not other.lockstep:  # lockstep sessions step on input, in no slot's burst
+                taken[other.slot] += 1
         filling = [i for i in range(SLOTS) if taken[i] < BURST]
         if filling:
             return max(filling, key=lambda i: (taken[i], -i))

@@ -24,7 +24,9 @@ def _fill(count: int) -> list[int]:
     try:
         arena = Arena(theirs)
         for sid in range(count):
-            arena.sessions[sid] = SimpleNamespace(slot=arena._slot_for_new_session())
+            arena.sessions[sid] = SimpleNamespace(
+                slot=arena._slot_for_new_session(), lockstep=False
+            )
         taken = [0] * SLOTS
         for session in arena.sessions.values():
             taken[session.slot] += 1
@@ -42,12 +44,24 @@ def test_slots_fill_to_a_burst_before_the_next_opens_then_spread() -> None:
     assert _fill(SLOTS * BURST + 5) == [BURST + 2, BURST + 1, BURST + 1, BURST + 1]
 
 
+def test_lockstep_sessions_take_no_place_in_a_slot() -> None:
+    ours, theirs = socket.socketpair()
+    try:
+        arena = Arena(theirs)
+        for sid in range(BURST):
+            arena.sessions[sid] = SimpleNamespace(slot=0, lockstep=True)
+        assert arena._slot_for_new_session() == 0
+    finally:
+        ours.close()
+        theirs.close()
+
+
 def test_a_slot_emptied_by_leaving_sessions_is_filled_first() -> None:
     ours, theirs = socket.socketpair()
     try:
         arena = Arena(theirs)
         for sid, slot in enumerate([0] * BURST + [1] * 2):
-            arena.sessions[sid] = SimpleNamespace(slot=slot)
+            arena.sessions[sid] = SimpleNamespace(slot=slot, lockstep=False)
         del arena.sessions[0], arena.sessions[1]  # slot 0 now has BURST - 2
         assert arena._slot_for_new_session() == 0
     finally:
