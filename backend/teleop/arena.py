@@ -9,10 +9,13 @@ The loop, at ``teleop_tick_hz`` (60):
 
 1. Wait for the next slot, reading input messages meanwhile (each only replaces the
    session's held keys: the latest input wins). Sessions tick at the same rate but in
-   ``SLOTS`` phases spread over the period (each new session joins the emptiest), so a
-   session's frame waits behind a quarter of the others' steps rather than all of them
-   (input-to-frame latency stays near half a period), while the process still wakes only
-   ``SLOTS`` times per period (each wake-up costs a context switch).
+   ``SLOTS`` phases spread over the period, so a session's frame waits behind at most a
+   quarter of the others' steps (or ``BURST``) rather than all of them (input-to-frame
+   latency stays near half a period), while the process wakes at most ``SLOTS`` times
+   per period. Each wake-up costs a context switch and a step on cold caches, so a new
+   session joins a slot with fewer than ``BURST`` sessions before an empty one is
+   opened, and the emptiest once all have ``BURST``. A burst's frames go to the web
+   process in one send.
 2. For the due session: turn its held keys into an action with its seeded
    ``sim.controls.Controller``, step its arena once, record the step (action, keys, input
    seq, info, frame), encode the frame as JPEG and send it to the web process, which keeps
@@ -58,12 +61,20 @@ from typing import Any
 import numpy as np
 
 from backend.teleop import ipc
-from backend.teleop.protocol import INPUT, FrameHeader, encode_frame
+from backend.teleop.protocol import (
+    FLAG_EPISODE_END,
+    FLAG_EPISODE_START,
+    FLAG_UNSAFE,
+    INPUT,
+    pack_header,
+)
 
 log = logging.getLogger("request3d.teleop")
 
 MAX_STORE_TRIES = 5
 SLOTS = 4  # tick phases per period
+BURST = 6  # sessions a slot takes before the next slot is opened (see _slot_for_new_session)
+FREE_FRAME_BUFFERS = 4  # finished episodes' frame buffers kept for reuse (Arena.reuse_frames)
 
 
 def _seed() -> int:
@@ -163,6 +174,7 @@ class Storage(threading.Thread):
             except Exception as exc:  # noqa: BLE001 - tell the client, keep the arena going
                 log.exception("teleop: storing an episode failed")
                 message.update(stored=False, demonstration_id=None, error=str(exc)[:500])
+            self.arena.reuse_frames(episode)
             self.arena.send(ipc.TEXT, sid, json.dumps(message).encode())
 
     def _store(
@@ -203,6 +215,8 @@ class Arena:
     def __init__(self, sock: socket.socket) -> None:
         self.sock = sock
         self.send_lock = threading.Lock()
+        self._out = bytearray()  # messages queued for the web process (send_lock)
+        self._free_frames: list[np.ndarray] = []  # episode frame buffers to reuse
         self.sessions: dict[int, Session] = {}
         # Arenas no session uses, by variant, with when they became spare: left by a closed
         # session or built ahead by PREPARE (a record page opened). The next session of the
@@ -219,14 +233,32 @@ class Arena:
 
     # -- plumbing -----------------------------------------------------------------------
 
-    def send(self, kind: int, sid: int, payload: bytes = b"") -> None:
-        """Send a message to the web process (thread-safe)."""
-        data = ipc.pack(kind, sid, payload)
+    def queue(self, kind: int, sid: int, *payload: bytes | memoryview) -> None:
+        """Add a message for the web process (its payload: the parts, in order) to the next
+        :meth:`flush` (thread-safe)."""
         with self.send_lock:
+            ipc.pack_into(self._out, kind, sid, *payload)
+
+    def flush(self) -> None:
+        """Send what :meth:`queue` collected, in order, in one ``sendall`` (thread-safe).
+
+        The tick loop queues the frames of a burst of due sessions and flushes once after
+        it: one system call and one wake-up of the web process per burst instead of per
+        frame (profiled at 9% of an arena process's samples with a ``sendall`` per frame).
+        """
+        with self.send_lock:
+            if not self._out:
+                return
             try:
-                self.sock.sendall(data)
+                self.sock.sendall(self._out)
             except OSError:
                 self.stopping = True
+            self._out.clear()
+
+    def send(self, kind: int, sid: int, payload: bytes = b"") -> None:
+        """Send a message to the web process now, after anything queued (thread-safe)."""
+        self.queue(kind, sid, payload)
+        self.flush()
 
     def _read(self, timeout: float) -> bool:
         """Handle the messages that arrive within ``timeout``; False once the web is gone."""
@@ -265,6 +297,7 @@ class Arena:
             self._close(sid, "discarded" if payload == b"discard" else "disconnected")
         elif kind == ipc.PREPARE:
             self._prepare(str(json.loads(payload).get("variant", "")))
+        self.flush()  # a lockstep step's frame, or what opening a session queued: now
 
     # -- sessions -----------------------------------------------------------------------
 
@@ -334,13 +367,39 @@ class Arena:
             controller=Controller(0),
             wait_after_fall=spec.get("on_fall") == "wait" and spec["mode"] != "lockstep",
         )
-        taken = [0] * SLOTS
-        for other in self.sessions.values():
-            taken[other.slot] += 1
-        session.slot = taken.index(min(taken))
+        session.slot = self._slot_for_new_session()
         session.next_tick = self._on_grid(session, time.monotonic() + self.period / 2)
         self.sessions[sid] = session
         self._start_episode(session)
+
+    def _slot_for_new_session(self) -> int:
+        """The fullest slot with fewer than ``BURST`` sessions, else the emptiest.
+
+        Each wake-up of the loop starts on cold caches: on a busy 2-core machine an arena
+        step costs about 1.0 ms of CPU when it is the only one after a wake-up against 0.7
+        with six in a row and 0.55 in a tight loop (``bench/teleop_arena.py``, docs/
+        benchmarks.md). So slots fill to ``BURST`` before the next is opened, and only
+        then spread, which bounds what a burst adds to a frame's latency
+        (``BURST - 1`` steps, about 3 ms) while it keeps bursts long.
+        """
+        taken = [0] * SLOTS
+        for other in self.sessions.values():
+            if not other.lockstep:  # lockstep sessions step on input, in no slot's burst
+                taken[other.slot] += 1
+        filling = [i for i in range(SLOTS) if taken[i] < BURST]
+        if filling:
+            return max(filling, key=lambda i: (taken[i], -i))
+        return taken.index(min(taken))
+
+    def reuse_frames(self, episode: Episode) -> None:
+        """Keep a finished episode's frame buffer for a next episode (thread-safe).
+
+        A fresh 18 MB buffer is touched page by page as an episode fills it (a page fault
+        about every fourth frame); a reused one is not. At most ``FREE_FRAME_BUFFERS`` wait.
+        """
+        frames, episode.frames = episode.frames, np.empty((0,), dtype=np.uint8)
+        if len(self._free_frames) < FREE_FRAME_BUFFERS:
+            self._free_frames.append(frames)  # list.append is atomic: no lock needed
 
     def _close(self, sid: int, reason: str) -> None:
         session = self.sessions.pop(sid, None)
@@ -351,6 +410,8 @@ class Arena:
         # person discarded on finishing is not kept either.
         if episode is not None and episode.steps > 0 and reason != "discarded":
             self.storage.submit(session, episode, reason)
+        elif episode is not None:
+            self.reuse_frames(episode)
         session.episode = None
         self.idle_envs.setdefault(session.variant, []).append((time.monotonic(), session.env))
 
@@ -361,7 +422,10 @@ class Arena:
         seed, controller_seed = _seed(), _seed()
         session.controller.reset(controller_seed)
         observation, info = session.env.reset(seed=seed)
-        frames = np.empty((EPISODE_STEPS + 1, HEIGHT, WIDTH, 3), dtype=np.uint8)
+        try:
+            frames = self._free_frames.pop()
+        except IndexError:
+            frames = np.empty((EPISODE_STEPS + 1, HEIGHT, WIDTH, 3), dtype=np.uint8)
         frames[0] = observation
         info = dict(info, teleop_keys=None, teleop_seq=None, controller_seed=controller_seed)
         session.episode = Episode(
@@ -380,7 +444,7 @@ class Arena:
                 "seed": seed,
                 "controller_seed": controller_seed,
             }
-            self.send(ipc.TEXT, session.sid, json.dumps(start).encode())
+            self.queue(ipc.TEXT, session.sid, json.dumps(start).encode())
         self._send_frame(session, observation, episode_start=True)
 
     def _step(self, session: Session, *, late: bool) -> None:
@@ -424,17 +488,18 @@ class Arena:
         # slice copy (about 9 vs 45 us per frame).
         self._bgr = cv2.cvtColor(observation, cv2.COLOR_RGB2BGR, dst=self._bgr)
         ok, jpeg = cv2.imencode(".jpg", self._bgr, self._jpeg_params)
-        header = FrameHeader(
+        header = pack_header(
+            flags=(FLAG_EPISODE_START if episode_start else 0)
+            | (FLAG_EPISODE_END if episode_end else 0)
+            | (FLAG_UNSAFE if unsafe else 0),
             episode=episode.number,
             step=episode.steps,
             last_seq=session.last_seq if episode.steps else 0,
             apples=episode.apples,
             violations=episode.violations,
-            episode_end=episode_end,
-            unsafe=unsafe,
-            episode_start=episode_start,
         )
-        self.send(ipc.FRAME, session.sid, encode_frame(header, jpeg.tobytes()))
+        # Header and JPEG go straight into the send buffer (no joined copy of them).
+        self.queue(ipc.FRAME, session.sid, header, jpeg.data)
 
     # -- the loop -----------------------------------------------------------------------
 
@@ -468,6 +533,7 @@ class Arena:
             for session in due:
                 if session.sid in self.sessions:  # not closed meanwhile
                     self._tick(session)
+            self.flush()  # the burst's frames, in one send
             realtime = [s for s in self.sessions.values() if not s.lockstep]
             wake = min((s.next_tick for s in realtime), default=time.monotonic() + 0.5)
             if self.idle_envs:
@@ -503,6 +569,11 @@ def main(argv: list[str] | None = None) -> int:
     import cv2  # noqa: F401
 
     import sim  # noqa: F401
+
+    # What the storage thread imports: importing it at the first stored episode took about
+    # a second of CPU under the import lock, in the middle of the sessions' ticks.
+    from backend import crud  # noqa: F401
+    from backend.teleop.recorded import recorded_counts  # noqa: F401
 
     gc.collect()
     gc.freeze()
