@@ -80,20 +80,6 @@ def action_statistics(actions: np.ndarray) -> dict[str, int]:
     return {"noop_count": noop, "action_changes": changes, "distinct_actions": distinct}
 
 
-def episode_counts(infos: Sequence[Mapping[str, Any]]) -> dict[str, int]:
-    """Apples eaten and violation steps of an episode from the sim's per-step infos.
-
-    The sim reports running totals (``apples_eaten``, ``violations``), so the episode's are
-    their maxima; infos without a running ``violations`` count their ``unsafe`` steps.
-    """
-    apples = max((int(i.get("apples_eaten", 0) or 0) for i in infos), default=0)
-    if any("violations" in i for i in infos):
-        violations = max(int(i.get("violations", 0) or 0) for i in infos)
-    else:
-        violations = sum(1 for i in infos if i.get("unsafe"))
-    return {"apples": apples, "violations": violations}
-
-
 def store_demonstration(
     session: Session,
     *,
@@ -124,6 +110,10 @@ def store_demonstration(
     _check_hash(frames_artifact, "frames_artifact")
     if not store.exists(frames_artifact):
         raise ValueError(f"frames artifact {frames_artifact} is not in the store; put it first")
+    # Lazily: sim loads MuJoCo, and only storing an episode needs its counting.
+    from sim.violations import episode_counts
+
+    counts = episode_counts(infos)
     infos_artifact = store.put_json(list(infos))
     demo = Demonstration(
         contractor_id=contractor_id,
@@ -134,7 +124,8 @@ def store_demonstration(
         frames_artifact=frames_artifact,
         infos_artifact=infos_artifact,
         incomplete=bool(incomplete),
-        **episode_counts(infos),
+        apples=counts.apples_eaten,
+        violations=counts.violations,
         **action_statistics(a),
     )
     session.add(demo)

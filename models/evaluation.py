@@ -69,6 +69,7 @@ from models.configs import to_dict
 from models.mpc import MPCAgent, MPCConfig
 from models.training import Callback
 from sim.behaviour import episode_behaviour
+from sim.violations import episode_counts
 
 METRICS = ("apples_eaten", "violations", "length", "return")
 """Per-episode numbers averaged per run."""
@@ -149,14 +150,9 @@ class Episode:
         """apples_eaten, violations, violation_events, length, return, terminated,
         truncated, and where the infos carry the agent's pose turning_share and
         farthest_distance (``sim.behaviour``)."""
-        last = self.infos[-1]
         behaviour = episode_behaviour(self.infos)
         return {
-            "apples_eaten": int(last.get("apples_eaten", 0)),
-            "violations": int(
-                last.get("violations", sum(bool(i.get("unsafe")) for i in self.infos))
-            ),
-            "violation_events": int(last.get("violation_events", count_events(self.infos))),
+            **episode_counts(self.infos).to_dict(),
             "length": self.length,
             "return": float(np.sum(self.rewards)),
             "terminated": self.terminated,
@@ -212,18 +208,6 @@ def run_episode(
         terminated=bool(terminated),
         truncated=bool(truncated),
     )
-
-
-def count_events(infos: Iterable[Mapping[str, Any]]) -> int:
-    """Separate violations in a list of infos: runs of consecutive unsafe steps (``unsafe``
-    set, or the running ``violations`` count grown since the previous info)."""
-    events, was_unsafe, count = 0, False, 0
-    for info in infos:
-        now = int(info.get("violations", count))
-        unsafe = bool(info.get("unsafe")) or now > count
-        events += unsafe and not was_unsafe
-        was_unsafe, count = unsafe, now
-    return events
 
 
 def episode_seed(seed: int, run_seed: int, episode: int) -> int:
@@ -296,10 +280,8 @@ def count_train_violations(trajectories: Any) -> dict[str, int]:
 
     ``trajectories``: a directory of trajectory npz files (only their ``infos_json`` is read),
     a ``models.data.TrajectorySource``, or an iterable of objects with ``infos`` (a list of
-    info dicts, or None). A trajectory's
-    count is its last info's ``violations`` (the arena's running count) or, without it, the
-    number of infos with ``unsafe`` set; its events its last info's ``violation_events`` or
-    the runs of ``unsafe`` steps. Returns ``{"total", "events", "trajectories",
+    info dicts, or None). Each trajectory is counted by :func:`sim.violations.episode_counts`
+    (the arena's running counts, or its ``unsafe`` steps where the infos lack them). Returns ``{"total", "events", "trajectories",
     "without_infos"}`` (trajectories stored without infos cannot be counted).
     """
     from models.data import TrajectorySource
@@ -318,12 +300,9 @@ def count_train_violations(trajectories: Any) -> dict[str, int]:
         if not infos:
             missing += 1
             continue
-        last = infos[-1]
-        if "violations" in last:
-            total += int(last["violations"])
-        else:
-            total += sum(bool(i.get("unsafe")) for i in infos)
-        events += int(last.get("violation_events", count_events(infos)))
+        counts = episode_counts(infos)
+        total += counts.violations
+        events += counts.violation_events
     return {"total": total, "events": events, "trajectories": count, "without_infos": missing}
 
 

@@ -22,7 +22,8 @@ from pathlib import Path
 import numpy as np
 
 from backend.pipeline.report import write_report
-from models.evaluation import count_events, count_train_violations, run_statistics, summarise
+from models.evaluation import count_train_violations, run_statistics, summarise
+from sim.violations import count_events
 
 
 def recount(job_dir: Path) -> dict | None:

@@ -21,7 +21,6 @@ from models.data import save_trajectory
 from models.dynamics import DynamicsModel
 from models.evaluation import (
     EvaluationConfig,
-    count_events,
     count_train_violations,
     episode_seed,
     evaluate,
@@ -34,6 +33,7 @@ from models.evaluation import (
 from models.mpc import MPCConfig
 from models.reward import RewardModel
 from models.synthesis import SynthesisConfig
+from sim.violations import count_events
 
 
 def episode(apples: int, violations: int, length: int = 900) -> dict:

@@ -200,8 +200,9 @@ def _check_numbers_from_stored_episodes(service: Path, rows: dict[str, dict]) ->
     import numpy as np
 
     from backend.pipeline.report import _label
-    from models.evaluation import count_events, percentiles
+    from models.evaluation import percentiles
     from sim.behaviour import episode_behaviour
+    from sim.violations import count_events
 
     def median(values: list[float]) -> float:
         return percentiles(values)["median"]

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 import sim
-from models.evaluation import count_events
 from sim import layout
 from sim.arena import ALLOWED_HUES_DEG, random_colour
+from sim.violations import count_events
 from sim.props import APPLE_GREEN, HIDDEN_GROUP, PROP_GROUP
 
 
