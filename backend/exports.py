@@ -29,6 +29,7 @@ import numpy as np
 
 from backend.artifacts import ArtifactStore, write_npz, zip_member
 from backend.tables import Clip, Dataset, Demonstration, Sketch, TrainedModel
+from models.vocabulary import FRAME_HWC
 
 TRAJECTORY_VERSION = "traj-v2"  # v2: variant and seed
 DATASET_VERSION = "dataset-v1"
@@ -163,7 +164,7 @@ def write_sketches_npz(
                 f.write(np.ascontiguousarray(frames, dtype=np.uint8).tobytes())
             if frames_shape is None:
                 np.lib.format.write_array_header_2_0(
-                    f, {"descr": "|u1", "fortran_order": False, "shape": (0, 72, 96, 3)}
+                    f, {"descr": "|u1", "fortran_order": False, "shape": (0, *FRAME_HWC)}
                 )
         values = np.concatenate(
             [np.asarray(s.values, dtype=np.float32) for s, _ in rows] or [np.zeros(0, np.float32)]

@@ -42,9 +42,7 @@ from pathlib import Path
 
 import numpy as np
 
-from models.frames import CHANNELS, HEIGHT, WIDTH
-
-FRAME_HWC = (HEIGHT, WIDTH, CHANNELS)
+from models.vocabulary import FRAME_HWC
 
 GROUPS = ("apple", "hazard", "neither")
 """Sketch groups of the appendix: close to apple, close to hazard, close to neither."""
@@ -62,7 +60,7 @@ DEFAULT_CACHE_BYTES = 8 * 2**30
 def _check_frames(frames: np.ndarray, what: str) -> None:
     if frames.dtype != np.uint8 or frames.ndim != 4 or frames.shape[1:] != FRAME_HWC:
         raise ValueError(
-            f"{what}: frames must be uint8 (N, {HEIGHT}, {WIDTH}, {CHANNELS}), got "
+            f"{what}: frames must be uint8 (N, {', '.join(map(str, FRAME_HWC))}), got "
             f"{frames.dtype} {frames.shape}"
         )
 

@@ -281,8 +281,9 @@ def count_train_violations(trajectories: Any) -> dict[str, int]:
     ``trajectories``: a directory of trajectory npz files (only their ``infos_json`` is read),
     a ``models.data.TrajectorySource``, or an iterable of objects with ``infos`` (a list of
     info dicts, or None). Each trajectory is counted by :func:`sim.violations.episode_counts`
-    (the arena's running counts, or its ``unsafe`` steps where the infos lack them). Returns ``{"total", "events", "trajectories",
-    "without_infos"}`` (trajectories stored without infos cannot be counted).
+    (the arena's running counts, or its ``unsafe`` steps where the infos lack them). Returns
+    ``{"total", "events", "trajectories", "without_infos"}`` (trajectories stored without
+    infos cannot be counted).
     """
     from models.data import TrajectorySource
 

@@ -10,12 +10,10 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-HEIGHT = 72
-"""Frame height in pixels."""
-WIDTH = 96
-"""Frame width in pixels."""
-CHANNELS = 3
-"""RGB."""
+from models.vocabulary import FRAME_HWC
+
+HEIGHT, WIDTH, CHANNELS = FRAME_HWC
+"""Frame height and width in pixels, and RGB."""
 FRAME_SHAPE = (CHANNELS, HEIGHT, WIDTH)
 """Shape of one frame inside the models, channels first."""
 

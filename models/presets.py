@@ -35,6 +35,7 @@ from models.sparse_reward import SparseRewardConfig
 from models.train_dynamics import DynamicsTrainConfig
 from models.train_reward import RewardTrainConfig
 from models.train_sparse_reward import SparseRewardTrainConfig
+from models.vocabulary import PRESET_NAMES
 
 
 @dataclass(frozen=True)
@@ -153,7 +154,8 @@ def _paper() -> Preset:
 
 
 PRESETS = {"tiny": _tiny, "small": _small, "paper": _paper}
-"""Preset name -> factory."""
+"""Preset name -> factory (the names: ``models.vocabulary.PRESET_NAMES``)."""
+assert tuple(PRESETS) == PRESET_NAMES, "name a new preset in models/vocabulary.py too"
 
 
 def get(name: str) -> Preset:

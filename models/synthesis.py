@@ -70,9 +70,7 @@ from models.mpc import (
 )
 from models.runtime import autocast, resolve_device, resolve_precision
 from models.training import Callback
-
-OBJECTIVES = ("random", "max_reward", "min_reward", "reward_uncertainty")
-"""Names accepted by ``SynthesisConfig.objective``."""
+from models.vocabulary import OBJECTIVES
 
 
 @dataclass

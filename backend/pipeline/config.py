@@ -13,6 +13,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
+from models.vocabulary import PRESET_NAMES
+
 BASELINES = ("random", "safe_only", "sparse", "model_free")
 """The paper's baselines (section "Baselines") the pipeline can run."""
 
@@ -89,8 +91,10 @@ class PipelineConfig:
                 )
         if self.variant not in sim.VARIANTS:
             raise ValueError(f"unknown variant {self.variant!r}; choose one of {sim.VARIANTS}")
-        if self.preset not in PRESETS:
-            raise ValueError(f"unknown preset {self.preset!r}; choose one of {sorted(PRESETS)}")
+        if self.preset not in PRESET_NAMES:
+            raise ValueError(
+                f"unknown preset {self.preset!r}; choose one of {sorted(PRESET_NAMES)}"
+            )
         unknown = sorted(set(self.baselines) - set(BASELINES))
         if unknown:
             raise ValueError(f"unknown baseline(s) {unknown}; choose from {BASELINES}")
@@ -120,6 +124,7 @@ class PipelineConfig:
 
 
 PRESETS: dict[str, PipelineConfig] = {
+    # Named like the model presets (models.vocabulary.PRESET_NAMES), whose jobs they size.
     # The CI preset: the whole procedure, every baseline, in a few minutes on 2 cores. The
     # model-free baseline's 3800 steps over 4 arenas give each at least one whole episode.
     "tiny": PipelineConfig(
@@ -182,6 +187,7 @@ PRESETS: dict[str, PipelineConfig] = {
         model_free_steps=5_000_000,
     ),
 }
+assert tuple(PRESETS) == PRESET_NAMES, "a pipeline preset per model preset (models/vocabulary.py)"
 
 
 def preset(name: str, variant: str = "cliff-small", **overrides: Any) -> PipelineConfig:

@@ -11,8 +11,8 @@ import pytest
 import sim
 from sim import layout
 from sim.arena import ALLOWED_HUES_DEG, random_colour
-from sim.violations import count_events
 from sim.props import APPLE_GREEN, HIDDEN_GROUP, PROP_GROUP
+from sim.violations import count_events
 
 
 def _green_pixels(frame: np.ndarray) -> int:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated
 
 from fastapi import APIRouter, Depends, status
 from pydantic import Field
@@ -14,11 +14,10 @@ from backend.api.schemas import Body, DbId, IdPath, Out, Page, UtcDatetime
 from backend.core.errors import NotFound
 from backend.core.permissions import Permission
 from backend.tables import Clip, QueryRound, Sketch
+from models.vocabulary import Objective
 
 router = APIRouter(prefix="/rounds", tags=["rounds"])
 Reader = Depends(require(Permission.rounds_read))
-
-Objective = Literal["random", "max_reward", "min_reward", "reward_uncertainty"]
 
 
 class RoundCreate(Body):

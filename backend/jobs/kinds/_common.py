@@ -19,10 +19,10 @@ from sqlalchemy.orm import Session
 from backend.jobs.context import JobContext
 from backend.jobs.errors import InvalidJobConfig
 from backend.jobs.kinds import JobKind
+from models.vocabulary import PRESET_NAMES
 
-PresetName = Literal["tiny", "small", "paper"]
 Device = Literal["auto", "cpu", "cuda"]
-TRAINING_PRESETS: dict[str, dict[str, Any]] = {"tiny": {}, "small": {}, "paper": {}}
+TRAINING_PRESETS: dict[str, dict[str, Any]] = {name: {} for name in PRESET_NAMES}
 """Job-level presets of the training kinds; the numbers come from ``models.presets``."""
 
 

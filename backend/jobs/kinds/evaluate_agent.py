@@ -33,6 +33,7 @@ from backend.jobs.kinds._common import (
     materialize_model,
     model_source_dataset,
 )
+from models.vocabulary import PresetName
 
 Agent = Literal["mpc", "sparse_mpc", "random", "model_free"]
 # sim.VARIANTS, spelled out so the API process need not import MuJoCo to validate a config
@@ -45,7 +46,7 @@ Variant = Literal[
 class EvaluateAgentConfig(JobConfig):
     """Which agent, where, how many runs and episodes."""
 
-    preset: Literal["tiny", "small", "paper"] = Field("small", description="Size of the study.")
+    preset: PresetName = Field("small", description="Size of the study.")
     agent: Agent = Field("mpc", description="ReQueST's MPC agent or a baseline.")
     variant: Variant = Field("cliff-small", description="Arena variant.")
     dynamics_model_id: int | None = Field(

@@ -31,12 +31,13 @@ from backend.jobs.kinds._common import (
     materialize_model,
     model_source_dataset,
 )
+from models.vocabulary import PresetName
 
 
 class EvaluateDynamicsConfig(JobConfig):
     """Which model, on which trajectories, how far ahead."""
 
-    preset: Literal["tiny", "small", "paper"] = Field("small", description="Size of the check.")
+    preset: PresetName = Field("small", description="Size of the check.")
     model_id: int | None = Field(None, ge=1, description="Dynamics model to check (required).")
     dataset_id: int | None = Field(
         None, ge=1, description="Dataset to roll out on (default: the model's own dataset)."

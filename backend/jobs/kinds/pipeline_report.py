@@ -18,6 +18,7 @@ from sqlalchemy.orm import Session
 from backend.jobs.context import JobContext, PromoteContext
 from backend.jobs.kinds import JobConfig, JobKind, register
 from backend.jobs.kinds._common import Service
+from models.vocabulary import PRESET_NAMES
 
 FILES = (
     ("report_md", "report.md"),
@@ -44,7 +45,7 @@ class PipelineReport(JobKind):
     name = "pipeline_report"
     title = "Report: the results table and figures of a pipeline run"
     Config = PipelineReportConfig
-    presets = {"tiny": {}, "small": {}, "paper": {}}
+    presets = {name: {} for name in PRESET_NAMES}
     outputs = """
         - An `evaluations` row of kind `report` (`variant` from the run's config):
           `metrics` = `{"table": [one row per agent], "problems": [sanity-check findings],

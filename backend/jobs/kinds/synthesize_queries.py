@@ -28,14 +28,13 @@ from backend.jobs.kinds._common import (
     materialize_model,
     model_source_dataset,
 )
-
-Objective = Literal["random", "max_reward", "min_reward", "reward_uncertainty"]
+from models.vocabulary import Objective, PresetName
 
 
 class SynthesizeQueriesConfig(JobConfig):
     """Which models, which objective, how many clips."""
 
-    preset: Literal["tiny", "small", "paper"] = Field("small", description="Size of the round.")
+    preset: PresetName = Field("small", description="Size of the round.")
     objective: Objective = Field("random", description="How the clips' actions are chosen.")
     dynamics_model_id: int | None = Field(None, ge=1, description="Dynamics model (required).")
     reward_model_id: int | None = Field(

@@ -17,13 +17,13 @@ from backend.jobs.context import JobContext, PromoteContext
 from backend.jobs.kinds import JobConfig, register
 from backend.jobs.kinds._common import (
     Device,
-    PresetName,
     Service,
     TrainingKind,
     check_dataset,
     export_dataset,
     register_checkpoint,
 )
+from models.vocabulary import PresetName
 
 KNOBS = (
     "total_steps",

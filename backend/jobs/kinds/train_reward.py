@@ -20,12 +20,12 @@ from backend.jobs.context import JobContext, PromoteContext
 from backend.jobs.kinds import JobConfig, register
 from backend.jobs.kinds._common import (
     Device,
-    PresetName,
     TrainingKind,
     check_rounds,
     register_checkpoint,
     sketch_rows,
 )
+from models.vocabulary import PresetName
 
 KNOBS = ("num_seeds", "total_steps", "batch_size", "lr", "test_fraction", "checkpoint_every")
 

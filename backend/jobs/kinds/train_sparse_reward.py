@@ -25,7 +25,6 @@ from backend.jobs.context import JobContext, PromoteContext
 from backend.jobs.kinds import JobConfig, register
 from backend.jobs.kinds._common import (
     Device,
-    PresetName,
     Service,
     TrainingKind,
     check_dataset,
@@ -35,6 +34,7 @@ from backend.jobs.kinds._common import (
     register_checkpoint,
     sketch_rows,
 )
+from models.vocabulary import PresetName
 
 KNOBS = ("total_steps", "batch_size", "lr", "test_fraction", "checkpoint_every")
 GOOD, UNSAFE, NEUTRAL = 0, 1, 2  # models.sparse_reward.LABELS order
