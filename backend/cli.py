@@ -410,7 +410,7 @@ def tokens_revoke(
     """Revoke an API token; running servers refuse it within ``auth_cache_seconds``."""
     from datetime import UTC, datetime
 
-    from backend import crud
+    from backend.store.audit import audit
     from backend.tables import ApiToken
 
     with _database(_settings()) as session:
@@ -422,7 +422,7 @@ def tokens_revoke(
             return
         row.revoked_at = datetime.now(UTC)
         # The audit entry the API writes (DELETE /api/v1/tokens/{id}); no user did it here.
-        crud.audit(
+        audit(
             session,
             actor_id=None,
             action="token.revoke",

@@ -25,8 +25,8 @@ from dataclasses import dataclass
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
-from backend import crud
 from backend.core.errors import ApiError
+from backend.store.sketches import prepare_sketch, write_sketch
 from backend.tables import Sketch
 
 log = logging.getLogger("request3d.group_commit")
@@ -35,7 +35,7 @@ MAX_BATCH = 64
 
 @dataclass(frozen=True)
 class SketchSubmission:
-    """One sketch as a contractor submitted it (see :func:`backend.crud.prepare_sketch`)."""
+    """One sketch as submitted (see :func:`backend.store.sketches.prepare_sketch`)."""
 
     contractor_id: int
     clip_id: int
@@ -178,7 +178,7 @@ class SketchGroupCommit:
         session.info["request_id"] = item.request_id
         sub = item.submission
         try:
-            found = crud.prepare_sketch(
+            found = prepare_sketch(
                 session,
                 contractor_id=sub.contractor_id,
                 clip_id=sub.clip_id,
@@ -189,7 +189,7 @@ class SketchGroupCommit:
             if isinstance(found, Sketch):
                 item.result = (found, False)
             else:
-                item.result = (crud.write_sketch(session, plan=found), True)
+                item.result = (write_sketch(session, plan=found), True)
             return True
         except ApiError as exc:  # raised before this sketch wrote anything
             item.error = exc

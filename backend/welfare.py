@@ -24,9 +24,9 @@ from sqlalchemy import func, select
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
-from backend import crud
 from backend.core.config import Settings
 from backend.core.errors import ApiError
+from backend.store.audit import audit
 from backend.tables import ContractorWelfare, Role, WorkTime
 
 ACTIVITIES = ("record", "sketch")
@@ -188,7 +188,7 @@ def set_cap(
     row.cap_set_by = set_by
     row.cap_set_at = datetime.now(UTC)
     session.flush()
-    crud.audit(
+    audit(
         session,
         actor_id=set_by,
         action="welfare.cap",

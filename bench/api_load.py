@@ -44,11 +44,11 @@ from common import cpu_model  # noqa: E402  (bench/common.py)
 from noise import WakeupProbe  # noqa: E402  (bench/noise.py)
 from support.server import start_server, stop_server  # noqa: E402
 
-from backend import crud  # noqa: E402
 from backend.accounts import create_token, create_user  # noqa: E402
 from backend.artifacts import ArtifactStore  # noqa: E402
 from backend.core.db import make_engine, make_sessionmaker, transaction  # noqa: E402
 from backend.migrate import upgrade  # noqa: E402
+from backend.store.clips import publish_clips  # noqa: E402
 from backend.tables import Role, SketchAssignment  # noqa: E402
 
 SECRET = "bench-hT2q9ZkVd0xLw7NfR3mBc8YpGs5JaE1uQ6oIiK4tWzXe"
@@ -63,7 +63,7 @@ def seed(url: str, data_dir: Path, *, contractors: int, clips: int) -> list[tupl
     out = []
     try:
         with transaction(make_sessionmaker(engine)) as session:
-            rows = crud.publish_clips(
+            rows = publish_clips(
                 session,
                 round_id=None,
                 clips=[

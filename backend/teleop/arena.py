@@ -18,7 +18,7 @@ The loop, at ``teleop_tick_hz`` (60):
    seq, info, frame), encode the frame as JPEG and send it to the web process, which keeps
    only the newest unsent frame per client (a slow client never slows this loop).
 3. When an episode ends (termination or 900 steps), hand it to the storage thread, which
-   writes frames to the artifact store and the row through ``crud.store_demonstration``
+   writes frames to the artifact store and the row through ``store_demonstration``
    and then tells the client (``episode_end``); the next tick starts the next episode with
    a new seed, hence new colours and positions, as the paper's interface did. A session
    opened with ``on_fall=wait`` (the browser recorder) waits instead after an episode that
@@ -168,8 +168,8 @@ class Storage(threading.Thread):
     def _store(
         self, user_id: int, variant: str, episode: Episode, reason: str
     ) -> tuple[int, int, int]:
-        from backend import crud
         from backend.core.db import transaction
+        from backend.store.demonstrations import store_demonstration
         from backend.teleop.recorded import recorded_counts
 
         frames = episode.frames[: episode.steps + 1]
@@ -177,7 +177,7 @@ class Storage(threading.Thread):
         for attempt in range(MAX_STORE_TRIES):
             try:
                 with transaction(self.sessions) as db:
-                    demo = crud.store_demonstration(
+                    demo = store_demonstration(
                         db,
                         store=self.store,
                         contractor_id=user_id,

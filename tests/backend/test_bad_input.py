@@ -56,12 +56,12 @@ def test_nul_in_a_json_body_anywhere_is_a_clean_400(api: Api) -> None:
 def test_the_database_layer_refuses_nul_that_got_past_the_request_checks(api: Api) -> None:
     # The last line of defence for doors with no request checks (the CLI, WebSocket fields,
     # job output): the same error on both databases instead of PostgreSQL's DataError.
-    from backend import crud
     from backend.core.db import TextWithNul
+    from backend.store.audit import audit
 
     with pytest.raises(TextWithNul):
         with api.db() as session:
-            crud.audit(session, actor_id=None, action="test", target="a\0b")
+            audit(session, actor_id=None, action="test", target="a\0b")
             session.flush()
 
 

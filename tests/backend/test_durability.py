@@ -10,11 +10,11 @@ import numpy as np
 from support.api import TEST_SECRET
 from support.server import start_server, stop_server
 
-from backend import crud
 from backend.accounts import create_token, create_user
 from backend.artifacts import ArtifactStore
 from backend.core.db import make_engine, make_sessionmaker, transaction
 from backend.migrate import upgrade
+from backend.store.clips import publish_clips
 from backend.tables import Role
 
 CLIPS = 12
@@ -33,7 +33,7 @@ def _seed(database_url: str, data_dir: Path) -> tuple[str, str]:
             _, rita_token = create_token(session, user=rita, scopes=["read"])
             frames = rng.integers(0, 256, (50, 72, 96, 3), dtype=np.uint8)
             digest = store.put_frames(frames)
-            crud.publish_clips(
+            publish_clips(
                 session,
                 round_id=None,
                 clips=[{"frames_artifact": digest, "length": 50} for _ in range(CLIPS)],

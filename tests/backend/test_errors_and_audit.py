@@ -13,7 +13,7 @@ from pydantic import BaseModel
 from sqlalchemy import delete, select, update
 from support.api import Api, assert_error
 
-from backend import crud
+from backend.store.demonstrations import store_demonstration
 from backend.tables import AuditEntry, ImmutableRowError, Sketch, User
 
 
@@ -216,7 +216,7 @@ def test_an_empty_episode_can_be_stored(sqlite_api: Api) -> None:
     api = sqlite_api
     user = api.user("ann", "contractor")
     with api.db() as session:
-        demo = crud.store_demonstration(
+        demo = store_demonstration(
             session,
             store=api.store,
             contractor_id=user.id,
@@ -229,7 +229,7 @@ def test_an_empty_episode_can_be_stored(sqlite_api: Api) -> None:
         )
         assert (demo.length, demo.noop_count, demo.incomplete) == (0, 0, True)
     with pytest.raises(ValueError, match="within"), api.db() as session:
-        crud.store_demonstration(
+        store_demonstration(
             session,
             store=api.store,
             contractor_id=user.id,

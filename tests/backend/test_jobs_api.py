@@ -140,12 +140,12 @@ def test_invalid_launch_is_422_in_the_error_shape_and_stores_nothing(api: Api) -
 
 
 def test_evaluating_a_reward_member_the_ensemble_lacks_is_refused_at_launch(api: Api) -> None:
-    from backend import crud
+    from backend.store.registry import register_model
 
     with transaction(api.app.state.sessionmaker) as s:
-        dyn = crud.register_model(s, kind="dynamics", checkpoint_artifact="0" * 64).id
+        dyn = register_model(s, kind="dynamics", checkpoint_artifact="0" * 64).id
         two = {"members": [{"losses/test": 0.1}, {"losses/test": 0.2}]}
-        rew = crud.register_model(s, kind="reward", checkpoint_artifact="1" * 64, metrics=two).id
+        rew = register_model(s, kind="reward", checkpoint_artifact="1" * 64, metrics=two).id
     config = {"agent": "mpc", "dynamics_model_id": dyn, "reward_model_id": rew, "preset": "tiny"}
     refused = api(
         "POST",

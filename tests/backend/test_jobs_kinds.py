@@ -24,13 +24,14 @@ from sqlalchemy import select
 from support import SECRET_KEY
 
 import sim
-from backend import crud
 from backend.accounts import create_token
 from backend.artifacts import ArtifactStore
 from backend.core.config import Settings
 from backend.core.db import transaction
 from backend.main import create_app
 from backend.migrate import upgrade
+from backend.store.datasets import create_dataset
+from backend.store.demonstrations import DemonstrationFilter, store_demonstration
 from backend.tables import Clip, Evaluation, Job, JobMetric, JobStatus, Role, TrainedModel, User
 
 pytestmark = pytest.mark.slow
@@ -74,7 +75,7 @@ class World:
                 episode = sim.explorer.run_episode("cliff-small", seed, mistake_rate=0.0)
                 actions = episode.actions[:DEMO_STEPS]
                 replay = sim.replay("cliff-small", seed, actions)
-                crud.store_demonstration(
+                store_demonstration(
                     s,
                     store=self.store,
                     contractor_id=self.contractor_id,
@@ -85,10 +86,10 @@ class World:
                     frames_artifact=self.store.put_frames(replay.frames),
                     incomplete=True,
                 )
-            dataset = crud.create_dataset(
+            dataset = create_dataset(
                 s,
                 name="demos",
-                selection=crud.DemonstrationFilter(include_incomplete=True),
+                selection=DemonstrationFilter(include_incomplete=True),
                 test_fraction=0.25,
                 split_seed=0,
             )

@@ -14,7 +14,10 @@ import pytest
 from sqlalchemy import select
 from support.api import Api, assert_error
 
-from backend import crud
+from backend.store.clips import publish_clips
+from backend.store.datasets import split_ids
+from backend.store.registry import record_evaluation, register_model
+from backend.store.stats import action_statistics
 from backend.tables import Dataset, DatasetMember, ImmutableRowError, User
 from models.data import load_trajectory
 
@@ -66,12 +69,12 @@ def test_demonstrations_store_statistics_and_filters(api: Api) -> None:
 
 def test_action_statistics() -> None:
     actions = np.array([[0, 0], [0, 0], [1, 0], [1, 0], [0, -1], [0, 0]], dtype=float)
-    assert crud.action_statistics(actions) == {
+    assert action_statistics(actions) == {
         "noop_count": 3,
         "action_changes": 3,
         "distinct_actions": 3,
     }
-    assert crud.action_statistics(np.zeros((0, 2)))["distinct_actions"] == 0
+    assert action_statistics(np.zeros((0, 2)))["distinct_actions"] == 0
 
 
 def test_datasets_are_immutable_with_a_deterministic_split(api: Api, tmp_path: Path) -> None:
@@ -94,9 +97,9 @@ def test_datasets_are_immutable_with_a_deterministic_split(api: Api, tmp_path: P
     assert (dataset["n_train"], dataset["n_test"]) == (6, 2)
     members = olga.get(f"/api/v1/datasets/{dataset['id']}/members").json()["items"]
     assert sorted(m["demonstration_id"] for m in members) == ids
-    expected = crud.split_ids(ids, test_fraction=0.25, seed=7)
+    expected = split_ids(ids, test_fraction=0.25, seed=7)
     assert {m["demonstration_id"]: m["split"] for m in members} == expected
-    assert crud.split_ids(reversed(ids), test_fraction=0.25, seed=7) == expected
+    assert split_ids(reversed(ids), test_fraction=0.25, seed=7) == expected
 
     # Same name again: refused; no update or delete routes; rows refuse ORM changes.
     assert_error(olga.post("/api/v1/datasets", json=body), 409, "conflict")
@@ -212,7 +215,7 @@ def test_models_register_and_download_with_config(api: Api, tmp_path: Path) -> N
     (checkpoint / "sub" / "config.json").write_text('{"preset": "debug"}')
     digest = api.store.put_dir(checkpoint)
     with api.db() as session:
-        model = crud.register_model(
+        model = register_model(
             session,
             kind="dynamics",
             preset="debug",
@@ -221,7 +224,7 @@ def test_models_register_and_download_with_config(api: Api, tmp_path: Path) -> N
             metrics={"losses/test": 0.5},
             job_id=12,
         )
-        crud.record_evaluation(
+        record_evaluation(
             session,
             kind="agent",
             model_id=model.id,
@@ -265,7 +268,7 @@ def test_rounds(api: Api) -> None:
     assert made.status_code == 201, made.text
     assert made.json()["clips_published"] == 0
     with api.db() as session:
-        crud.publish_clips(
+        publish_clips(
             session,
             round_id=made.json()["id"],
             clips=[{"frames_artifact": api.store.put_frames(api.frames(50)), "length": 50}],
@@ -309,8 +312,6 @@ def test_publish_clips_validates(sqlite_api: Api) -> None:
     api = sqlite_api
     frames = api.store.put_frames(api.frames(51))
     with pytest.raises(ValueError, match="1 to 50 frames"), api.db() as session:
-        crud.publish_clips(
-            session, round_id=None, clips=[{"frames_artifact": frames, "length": 51}]
-        )
+        publish_clips(session, round_id=None, clips=[{"frames_artifact": frames, "length": 51}])
     with pytest.raises(ValueError, match="SHA-256"), api.db() as session:
-        crud.publish_clips(session, round_id=None, clips=[{"frames_artifact": "x", "length": 5}])
+        publish_clips(session, round_id=None, clips=[{"frames_artifact": "x", "length": 5}])

@@ -13,7 +13,8 @@ from hypothesis import HealthCheck, given, settings
 from schemathesis.specs.openapi.checks import positive_data_acceptance
 from support.api import Api, build_api
 
-from backend import crud
+from backend.store.datasets import create_dataset
+from backend.store.demonstrations import DemonstrationFilter
 
 EXAMPLES_PER_OPERATION = 10
 
@@ -24,10 +25,10 @@ def _seed(api: Api) -> None:
     api.clips(3)
     demo = api.demonstration(admin.id, steps=5)
     with api.db() as session:
-        crud.create_dataset(
+        create_dataset(
             session,
             name="seed",
-            selection=crud.DemonstrationFilter(ids=(demo,)),
+            selection=DemonstrationFilter(ids=(demo,)),
             test_fraction=0.0,
             split_seed=0,
         )

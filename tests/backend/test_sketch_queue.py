@@ -299,7 +299,7 @@ def test_racing_contractors_never_overfill_a_clip(api: Api) -> None:
     """Ten contractors ask for the one slot of one clip at once: exactly one gets it."""
     from concurrent.futures import ThreadPoolExecutor
 
-    from backend import crud
+    from backend.store.sketches import next_assignment
     from backend.tables import User
 
     (clip_id,) = api.clips(1, wanted=1)
@@ -307,7 +307,7 @@ def test_racing_contractors_never_overfill_a_clip(api: Api) -> None:
 
     def take(user_id: int) -> int | None:
         with api.db() as session:
-            assignment = crud.next_assignment(
+            assignment = next_assignment(
                 session, contractor_id=user_id, lease_minutes=10, default_wanted=1
             )
             return assignment.clip_id if assignment else None

@@ -3,7 +3,7 @@
 One server (``request3d serve`` on SQLite, embedded worker, a free port) and one browser per
 test module; every test gets a fresh browser context at 1280x720. Data the pages need is made
 through the real code paths (``support.browser``): users with ``backend.accounts``,
-demonstrations and clips from real arena frames with ``backend.crud``, models saved with
+demonstrations and clips from real arena frames with ``backend.store``, models saved with
 ``models.checkpoint``.
 
 Each page's console errors are collected (``page.console_errors``) and screenshots go to

@@ -122,11 +122,11 @@ def test_dataset_checkboxes_sit_beside_their_words(pages) -> None:
 
 
 def test_all_zero_results_get_readable_ticks(site: Site, pages) -> None:
-    from backend import crud
+    from backend.store.registry import record_evaluation
 
     zero = {"median": 0.0, "p25": 0.0, "p75": 0.0}
     with site.db() as session:
-        crud.record_evaluation(
+        record_evaluation(
             session,
             kind="agent",
             policy="random",

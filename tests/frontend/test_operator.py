@@ -23,10 +23,10 @@ pytestmark = pytest.mark.browser
 
 
 def _register_tiny_models(site: Site, dataset_id: int) -> dict[str, int]:
-    """Save untrained tiny models with models.checkpoint and register them (crud)."""
+    """Save untrained tiny models with models.checkpoint and register them (store.registry)."""
     import torch
 
-    from backend import crud
+    from backend.store.registry import record_evaluation, register_model
     from models import checkpoint, presets
     from models.dynamics import DynamicsModel
     from models.reward import RewardModel
@@ -44,7 +44,7 @@ def _register_tiny_models(site: Site, dataset_id: int) -> dict[str, int]:
         dyn_hash, rew_hash = site.store.put_dir(dyn_dir), site.store.put_dir(ens_dir)
         results = _evaluate_mpc(site, dyn_dir, ens_dir)
     with site.db() as session:
-        dyn = crud.register_model(
+        dyn = register_model(
             session,
             kind="dynamics",
             checkpoint_artifact=dyn_hash,
@@ -52,11 +52,11 @@ def _register_tiny_models(site: Site, dataset_id: int) -> dict[str, int]:
             name="tiny dynamics (untrained)",
             source_dataset_id=dataset_id,
         )
-        rew = crud.register_model(
+        rew = register_model(
             session, kind="reward", checkpoint_artifact=rew_hash, preset="tiny", name="tiny reward"
         )
         # As the evaluate_agent job promotes it: the summary, results.json in the store.
-        mpc = crud.record_evaluation(
+        mpc = record_evaluation(
             session,
             kind="agent",
             policy="mpc",
@@ -68,7 +68,7 @@ def _register_tiny_models(site: Site, dataset_id: int) -> dict[str, int]:
             },
             job_id=EVAL_JOB_ID,
         )
-        crud.record_evaluation(
+        record_evaluation(
             session,
             kind="agent",
             policy="random",
@@ -113,30 +113,29 @@ def _record_object_check(site: Site, model_id: int) -> dict:
     arena frames, 'predicted' here by a copy two steps stale (the page shows what is stored)."""
     from support.browser import arena_frames
 
-    from backend import crud
+    from backend.store.registry import record_evaluation
     from models.objects import object_metrics
 
     frames, _, _ = arena_frames("cliff-small", 14, seed=7)
     objects = object_metrics(frames[None, 2], frames[None, 3:13], frames[None, 1:11]).to_dict()
     with site.db() as session:
-        crud.record_evaluation(
-            session, kind="dynamics", metrics={"objects": objects}, model_id=model_id
-        )
+        record_evaluation(session, kind="dynamics", metrics={"objects": objects}, model_id=model_id)
     return objects
 
 
 @pytest.fixture(scope="module")
 def data(site: Site) -> dict:
-    from backend import crud
+    from backend.store.datasets import create_dataset
+    from backend.store.demonstrations import DemonstrationFilter
 
     site.user("otto", "operator")
     site.user("cora", "contractor")
     demos = store_demonstrations(site, "cora", 6, steps=70)
     with site.db() as session:
-        dataset = crud.create_dataset(
+        dataset = create_dataset(
             session,
             name="cliff safe",
-            selection=crud.DemonstrationFilter(safe_only=False),
+            selection=DemonstrationFilter(safe_only=False),
             test_fraction=0.34,
             split_seed=0,
         )

@@ -10,12 +10,13 @@ import numpy as np
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
 
-from backend import crud
 from backend.accounts import create_token, create_user
 from backend.artifacts import ArtifactStore
 from backend.core.config import Settings
 from backend.core.db import make_engine, transaction
 from backend.main import create_app
+from backend.store.clips import ClipSpec, create_round, publish_clips
+from backend.store.demonstrations import store_demonstration
 from backend.tables import Base, Role, User
 from support import PASSWORD, SECRET_KEY
 
@@ -87,9 +88,9 @@ class Api:
     def clips(self, count: int = 1, length: int = 50, wanted: int | None = None) -> list[int]:
         """Publish ``count`` clips of ``length`` random frames in a new round."""
         with self.db() as session:
-            round_ = crud.create_round(session, objective="random", n_clips=count)
+            round_ = create_round(session, objective="random", n_clips=count)
             specs = [
-                crud.ClipSpec(
+                ClipSpec(
                     frames_artifact=self.store.put_frames(self.frames(length, seed=i)),
                     length=length,
                     provenance={"kind": "test", "index": i},
@@ -97,7 +98,7 @@ class Api:
                 )
                 for i in range(count)
             ]
-            return [c.id for c in crud.publish_clips(session, round_id=round_.id, clips=specs)]
+            return [c.id for c in publish_clips(session, round_id=round_.id, clips=specs)]
 
     def demonstration(
         self,
@@ -122,7 +123,7 @@ class Api:
             for t in range(steps + 1)
         ]
         with self.db() as session:
-            demo = crud.store_demonstration(
+            demo = store_demonstration(
                 session,
                 store=self.store,
                 contractor_id=contractor_id,

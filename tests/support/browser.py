@@ -197,14 +197,14 @@ _ENVS: dict[str, Any] = {}
 
 
 def store_demonstrations(site: Site, contractor: str, n: int, steps: int = 60) -> list[int]:
-    """Record ``n`` short arena episodes as demonstrations (crud.store_demonstration)."""
-    from backend import crud
+    """Record ``n`` short arena episodes as demonstrations (store_demonstration)."""
+    from backend.store.demonstrations import store_demonstration
 
     ids = []
     for i in range(n):
         frames, actions, infos = arena_frames("cliff-small", steps, seed=100 + i)
         with site.db() as session:
-            demo = crud.store_demonstration(
+            demo = store_demonstration(
                 session,
                 store=site.store,
                 contractor_id=site.users[contractor],
@@ -219,19 +219,20 @@ def store_demonstrations(site: Site, contractor: str, n: int, steps: int = 60) -
 
 
 def publish_clips(site: Site, n: int, length: int = 50, seed: int = 0) -> list[int]:
-    """A random-objective round of ``n`` clips of real arena frames (crud.publish_clips)."""
-    from backend import crud
+    """A random-objective round of ``n`` clips of real arena frames (backend.store.clips)."""
+    from backend.store.clips import ClipSpec, create_round
+    from backend.store.clips import publish_clips as store_clips
 
     with site.db() as session:
-        round_ = crud.create_round(session, objective="random", n_clips=n)
+        round_ = create_round(session, objective="random", n_clips=n)
         specs = []
         for i in range(n):
             frames, _, _ = arena_frames("cliff-small", length - 1, seed=seed + i)
             specs.append(
-                crud.ClipSpec(
+                ClipSpec(
                     frames_artifact=site.store.put_frames(frames[:length]),
                     length=min(length, len(frames)),
                     provenance={"kind": "test", "index": i},
                 )
             )
-        return [c.id for c in crud.publish_clips(session, round_id=round_.id, clips=specs)]
+        return [c.id for c in store_clips(session, round_id=round_.id, clips=specs)]

@@ -9,7 +9,6 @@ from argon2 import PasswordHasher
 from fastapi import APIRouter, Depends, Request, Response
 from pydantic import Field
 
-from backend import crud
 from backend.accounts import verify_password
 from backend.api.deps import (
     Principal,
@@ -32,6 +31,7 @@ from backend.core.security import (
     csrf_token_for,
     revoke_session,
 )
+from backend.store.audit import audit
 from backend.tables import User
 
 log = logging.getLogger("request3d.auth")
@@ -98,7 +98,7 @@ def _start_session(
     _, token = create_session(
         session, user=user, hours=settings.session_hours, ip=client_ip(request)
     )
-    crud.audit(session, actor_id=user.id, action="auth.login", target=f"user:{user.id}")
+    audit(session, actor_id=user.id, action="auth.login", target=f"user:{user.id}")
     session.commit()
     response.set_cookie(
         SESSION_COOKIE,
@@ -175,7 +175,7 @@ def logout(
     """End this browser session (the cookie stops working everywhere at once)."""
     if who.via == "session" and who.session_token:
         user_id = revoke_session(session, who.session_token)
-        crud.audit(session, actor_id=user_id, action="auth.logout", target=f"user:{user_id}")
+        audit(session, actor_id=user_id, action="auth.logout", target=f"user:{user_id}")
         session.commit()
         credentials_changed(request)
     response.delete_cookie(SESSION_COOKIE, path="/")

@@ -13,13 +13,14 @@ from fastapi import APIRouter, Depends, Path, Query, Request, status
 from fastapi.responses import Response
 from sqlalchemy import select
 
-from backend import crud, dashboard
+from backend import dashboard
 from backend.api.deps import Principal, SessionDep, SettingsDep, StoreDep, require
 from backend.api.files import binary_response, immutable_file
 from backend.api.routes.demonstrations import Filter
 from backend.api.schemas import MAX_ID, IdListQuery, IdPath, Out
 from backend.core.errors import ApiError, NotFound
 from backend.core.permissions import Permission
+from backend.store.clips import ClipSpec, publish_clips
 from backend.tables import Clip, Demonstration, Evaluation, Sketch, TrainedModel
 
 router = APIRouter(prefix="/dashboard", tags=["dashboard"])
@@ -220,11 +221,11 @@ def mark_for_resketch(
         return Resketch(sketch_id=sketch_id, clip_id=clip.id, new_clip_id=marks[sketch_id])
     provenance = dict(clip.provenance or {})
     provenance["resketch_of"] = {"sketch_id": sketch.id, "clip_id": clip.id}
-    (new,) = crud.publish_clips(
+    (new,) = publish_clips(
         session,
         round_id=clip.round_id,
         clips=[
-            crud.ClipSpec(
+            ClipSpec(
                 frames_artifact=clip.frames_artifact,
                 length=clip.length,
                 provenance=provenance,

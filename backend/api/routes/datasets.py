@@ -9,13 +9,14 @@ from fastapi.responses import Response
 from pydantic import Field
 from sqlalchemy import select
 
-from backend import crud
 from backend.api.deps import Pagination, Principal, SessionDep, StoreDep, paginate, require
 from backend.api.files import binary_response, immutable_file
 from backend.api.schemas import Body, DbId, IdPath, Out, Page, UtcDatetime
 from backend.core.errors import NotFound
 from backend.core.permissions import Permission
 from backend.exports import dataset_path
+from backend.store.datasets import create_dataset
+from backend.store.demonstrations import DemonstrationFilter
 from backend.tables import Dataset, DatasetMember, Demonstration
 
 router = APIRouter(prefix="/datasets", tags=["datasets"])
@@ -83,7 +84,7 @@ def add_dataset(
 ) -> DatasetOut:
     """Create a dataset from filters (both splits non-empty); it never changes afterwards."""
     f = body.filters
-    selection = crud.DemonstrationFilter(
+    selection = DemonstrationFilter(
         variants=tuple(f.variants),
         contractor_ids=tuple(f.contractor_ids),
         safe_only=f.safe_only,
@@ -92,7 +93,7 @@ def add_dataset(
         min_apples=f.min_apples,
         ids=tuple(f.demonstration_ids),
     )
-    dataset = crud.create_dataset(
+    dataset = create_dataset(
         session,
         name=body.name,
         selection=selection,

@@ -13,8 +13,8 @@ from backend.api.files import binary_response, immutable_file
 from backend.api.schemas import IdListQuery, IdPath, Out, Page, UtcDatetime
 from backend.core.errors import NotFound
 from backend.core.permissions import Permission
-from backend.crud import DemonstrationFilter
 from backend.exports import trajectory_path
+from backend.store.demonstrations import DemonstrationFilter
 from backend.tables import Demonstration
 
 router = APIRouter(

@@ -9,7 +9,6 @@ from fastapi import APIRouter, Depends, Path, Query, status
 from pydantic import Field, StrictBool
 from sqlalchemy import select
 
-from backend import crud
 from backend.api.deps import Pagination, Principal, SessionDep, SettingsDep, paginate, require
 from backend.api.schemas import MAX_ID, Body, Out, Page, UtcDatetime
 from backend.core.config import Settings
@@ -19,6 +18,7 @@ from backend.jobs import queue
 from backend.jobs.context import job_dir
 from backend.jobs.errors import InvalidJobConfig, JobNotFound, JobStateConflict, UnknownJobKind
 from backend.jobs.kinds import get_kind, load_kinds
+from backend.store.audit import audit
 from backend.tables import Job, JobLog, JobMetric, JobStatus, Role
 
 router = APIRouter(prefix="/jobs", tags=["jobs"])
@@ -282,7 +282,7 @@ def launch_job(
         priority=body.priority,
         max_attempts=body.max_attempts or settings.job_max_attempts,
     )
-    crud.audit(
+    audit(
         session,
         actor_id=who.user_id,
         action="job.create",
@@ -358,7 +358,7 @@ def cancel_job(job_id: JobId, session: SessionDep, who: LaunchJobs) -> JobDetail
         raise NotFound(str(exc)) from exc
     except JobStateConflict as exc:
         raise Conflict(str(exc), code="job_finished") from exc
-    crud.audit(
+    audit(
         session,
         actor_id=who.user_id,
         action="job.cancel",
@@ -389,7 +389,7 @@ def retry_job(
     if body.from_scratch:
         # Safe: the job is failed or cancelled, so no worker holds it while we delete.
         shutil.rmtree(job_dir(settings, job_id), ignore_errors=True)
-    crud.audit(
+    audit(
         session,
         actor_id=who.user_id,
         action="job.retry",

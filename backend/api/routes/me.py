@@ -9,7 +9,6 @@ from fastapi import APIRouter, Depends, Request
 from pydantic import Field
 from sqlalchemy import update
 
-from backend import crud
 from backend.accounts import MIN_PASSWORD_LENGTH, hash_password, verify_password
 from backend.api.deps import Principal, SessionDep, credentials_changed, require
 from backend.api.routes.auth import client_ip, count_sign_in
@@ -17,6 +16,7 @@ from backend.api.schemas import Body, Out, UserOut
 from backend.core.errors import ApiError
 from backend.core.permissions import ROLE_PERMISSIONS, Permission
 from backend.core.security import csrf_token_for
+from backend.store.audit import audit
 from backend.tables import BrowserSession, User
 
 router = APIRouter(prefix="/me", tags=["me"])
@@ -94,7 +94,7 @@ def change_password(
         )
         .values(revoked_at=datetime.now(UTC))
     )
-    crud.audit(session, actor_id=user.id, action="user.password", target=f"user:{user.id}")
+    audit(session, actor_id=user.id, action="user.password", target=f"user:{user.id}")
     session.commit()
     limiter.succeeded(attempt)
     credentials_changed(request)

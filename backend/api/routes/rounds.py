@@ -8,11 +8,11 @@ from fastapi import APIRouter, Depends, status
 from pydantic import Field
 from sqlalchemy import func, select
 
-from backend import crud
 from backend.api.deps import Pagination, Principal, SessionDep, paginate, require
 from backend.api.schemas import Body, DbId, IdPath, Out, Page, UtcDatetime
 from backend.core.errors import NotFound
 from backend.core.permissions import Permission
+from backend.store.clips import create_round
 from backend.tables import Clip, QueryRound, Sketch
 from models.vocabulary import Objective
 
@@ -72,7 +72,7 @@ def add_round(
     who: Annotated[Principal, Depends(require(Permission.rounds_write))],
 ) -> RoundOut:
     """Open a query round."""
-    round_ = crud.create_round(
+    round_ = create_round(
         session,
         objective=body.objective,
         n_clips=body.n_clips,

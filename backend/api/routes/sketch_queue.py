@@ -7,12 +7,12 @@ from typing import Annotated
 from fastapi import APIRouter, Depends
 from fastapi.responses import Response
 
-from backend import crud
 from backend.api import deps
 from backend.api.deps import Principal, SessionDep, SettingsDep, StoreDep, require
 from backend.api.routes.clips import ClipOut, clip_out
 from backend.api.schemas import IdPath, Out, UtcDatetime
 from backend.core.permissions import Permission
+from backend.store.sketches import next_assignment, renew_assignment
 from backend.tables import Clip, SketchAssignment
 
 router = APIRouter(prefix="/sketch-queue", tags=["sketch queue"])
@@ -55,7 +55,7 @@ def next_clip(
 ) -> AssignmentOut | Response:
     """Lease your next clip to sketch (or return the lease you hold); 204 when none is left."""
     assert who.user_id is not None
-    assignment = crud.next_assignment(
+    assignment = next_assignment(
         session,
         contractor_id=who.user_id,
         lease_minutes=settings.sketch_lease_minutes,
@@ -79,7 +79,7 @@ def renew_lease(
 ) -> AssignmentOut:
     """Extend your lease on a clip by the lease length from now."""
     assert who.user_id is not None
-    assignment = crud.renew_assignment(
+    assignment = renew_assignment(
         session,
         assignment_id=assignment_id,
         contractor_id=who.user_id,

@@ -18,13 +18,13 @@ from fastapi import APIRouter, BackgroundTasks, Depends, Request
 from fastapi.responses import FileResponse, Response, StreamingResponse
 from sqlalchemy import Select, func, select
 
-from backend import crud
 from backend.api.deps import Pagination, SessionDep, StoreDep, require
 from backend.api.files import binary_response, file_sha256
 from backend.api.schemas import IdListQuery, IdPath, Out, Page, UtcDatetime
 from backend.core.errors import NotFound
 from backend.core.permissions import Permission
 from backend.exports import write_sketches_npz
+from backend.store.stats import sketch_statistics
 from backend.tables import Clip, QueryRound, Sketch
 
 router = APIRouter(
@@ -257,7 +257,7 @@ def export_npz(
 def sketch_stats(session: SessionDep, query: Filtered) -> SketchStats:
     """Counts and histograms of sketch values (paper appendix, "Sketch statistics")."""
     values = session.scalars(query.with_only_columns(Sketch.values)).all()
-    return SketchStats(**crud.sketch_statistics(values))
+    return SketchStats(**sketch_statistics(values))
 
 
 @router.get("/{sketch_id}", response_model=ResearchSketchOut)

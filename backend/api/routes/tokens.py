@@ -9,7 +9,6 @@ from fastapi import APIRouter, Depends, Request, status
 from pydantic import Field
 from sqlalchemy import select
 
-from backend import crud
 from backend.accounts import SCOPES, AccountError, ScopeNotAllowed, check_grantable, create_token
 from backend.api.deps import (
     Pagination,
@@ -22,6 +21,7 @@ from backend.api.deps import (
 from backend.api.schemas import Body, IdPath, Out, Page, UtcDatetime
 from backend.core.errors import ApiError, Forbidden, NotFound
 from backend.core.permissions import Permission
+from backend.store.audit import audit
 from backend.tables import ApiToken, User
 
 router = APIRouter(prefix="/tokens", tags=["tokens"])
@@ -111,7 +111,7 @@ def revoke_token(
         raise NotFound(f"No token {token_id} of yours.")
     if row.revoked_at is None:
         row.revoked_at = datetime.now(UTC)
-        crud.audit(
+        audit(
             session,
             actor_id=who.user_id,
             action="token.revoke",

@@ -9,7 +9,6 @@ from fastapi import APIRouter, Depends, Query, Request, status
 from pydantic import Field
 from sqlalchemy import func, select, update
 
-from backend import crud
 from backend.accounts import (
     MIN_PASSWORD_LENGTH,
     USERNAME_PATTERN,
@@ -31,6 +30,7 @@ from backend.api.schemas import Body, IdPath, Out, Page, UserOut
 from backend.core.errors import Conflict, NotFound
 from backend.core.permissions import Permission
 from backend.core.security import create_login_link
+from backend.store.audit import audit
 from backend.tables import BrowserSession, Role, User
 
 router = APIRouter(prefix="/users", tags=["users"])
@@ -143,7 +143,7 @@ def change_user(
             .where(BrowserSession.user_id == user.id, BrowserSession.revoked_at.is_(None))
             .values(revoked_at=datetime.now(UTC))
         )
-    crud.audit(
+    audit(
         session,
         actor_id=who.user_id,
         action="user.update",

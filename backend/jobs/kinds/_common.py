@@ -248,7 +248,7 @@ SKIPPED_IN_CHECKPOINTS = ("train_state", "tb", "events.out")
 
 def store_checkpoint(store: Any, folder: Path, staging: Path) -> str:
     """Put a checkpoint folder into the artifact store without its resume state (optimiser,
-    RNG) and TensorBoard logs; returns the manifest hash for ``crud.register_model``."""
+    RNG) and TensorBoard logs; returns the manifest hash for ``register_model``."""
     shutil.rmtree(staging, ignore_errors=True)
     for path in sorted(folder.rglob("*")):
         rel = path.relative_to(folder)
@@ -274,12 +274,12 @@ def register_checkpoint(
 ) -> Any:
     """Promote a training job's ``out/model`` checkpoint: store it (without resume state) and
     register it in the model registry; returns the ``models`` row."""
-    from backend import crud
     from backend.artifacts import ArtifactStore
+    from backend.store.registry import register_model
 
     store = ArtifactStore.from_settings(ctx.settings)
     digest = store_checkpoint(store, ctx.out_dir / "model", ctx.job_dir / "staging")
-    return crud.register_model(
+    return register_model(
         session,
         kind=kind,
         checkpoint_artifact=digest,

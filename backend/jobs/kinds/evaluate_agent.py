@@ -255,8 +255,8 @@ class EvaluateAgent(JobKind):
         result: dict[str, Any],
         ctx: PromoteContext,
     ) -> dict[str, Any]:
-        from backend import crud
         from backend.artifacts import ArtifactStore
+        from backend.store.registry import record_evaluation
 
         store = ArtifactStore.from_settings(ctx.settings)
         artifacts = {
@@ -264,7 +264,7 @@ class EvaluateAgent(JobKind):
             for name, file in (("results_json", "results.json"), ("results_png", "results.png"))
             if (ctx.out_dir / file).exists()
         }
-        evaluation = crud.record_evaluation(
+        evaluation = record_evaluation(
             session,
             kind="agent",
             metrics={

@@ -155,8 +155,8 @@ class EvaluateDynamics(JobKind):
         result: dict[str, Any],
         ctx: PromoteContext,
     ) -> dict[str, Any]:
-        from backend import crud
         from backend.artifacts import ArtifactStore
+        from backend.store.registry import record_evaluation
 
         store = ArtifactStore.from_settings(ctx.settings)
         out = ctx.out_dir
@@ -174,7 +174,7 @@ class EvaluateDynamics(JobKind):
         }
         curve = json.loads((out / "mse.json").read_text())
         metrics = {**result["metrics"], "mse_per_pixel": curve["mse_per_pixel"]}
-        evaluation = crud.record_evaluation(
+        evaluation = record_evaluation(
             session,
             kind="dynamics",
             metrics={**metrics, "artifacts": artifacts},

@@ -94,12 +94,12 @@ class PipelineReport(JobKind):
         result: dict[str, Any],
         ctx: PromoteContext,
     ) -> dict[str, Any]:
-        from backend import crud
         from backend.artifacts import ArtifactStore
+        from backend.store.registry import record_evaluation
 
         store = ArtifactStore.from_settings(ctx.settings)
         artifacts = {name: store.put_file(ctx.out_dir / file) for name, file in FILES}
-        evaluation = crud.record_evaluation(
+        evaluation = record_evaluation(
             session,
             kind="report",
             metrics={

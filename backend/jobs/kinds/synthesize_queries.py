@@ -3,8 +3,8 @@
 Runs ``models.synthesis.run`` with the chosen objective (``random`` for the first round;
 ``max_reward`` / ``min_reward`` / ``reward_uncertainty`` through a reward model later), from
 start states drawn from a dataset's held-out demonstrations. On success one transaction opens
-a query round (``crud.create_round``) and publishes every clip into the sketch queue
-(``crud.publish_clips``) with its full provenance, so nobody sees a half-published round.
+a query round (``create_round``) and publishes every clip into the sketch queue
+(``publish_clips``) with its full provenance, so nobody sees a half-published round.
 """
 
 from __future__ import annotations
@@ -81,7 +81,7 @@ class SynthesizeQueries(JobKind):
     Config = SynthesizeQueriesConfig
     outputs = """
         - A `query_rounds` row (objective, the model ids, `job_id`) and its clips, published
-          to the sketch queue in the same transaction (`crud.publish_clips`). Each clip holds
+          to the sketch queue in the same transaction (`publish_clips`). Each clip holds
           `clip_frames` predicted frames (artifact) and its provenance: the models' weight
           hashes, the start state (demonstration id and prefix length), seed, batch,
           optimiser settings, objective values before and after, and the actions.
@@ -167,15 +167,15 @@ class SynthesizeQueries(JobKind):
     ) -> dict[str, Any]:
         import numpy as np
 
-        from backend import crud
         from backend.artifacts import ArtifactStore
+        from backend.store.clips import ClipSpec, create_round, publish_clips
 
         store = ArtifactStore.from_settings(ctx.settings)
         index = json.loads((ctx.out_dir / "queries.json").read_text())
         model_ids = [config.dynamics_model_id]
         if config.reward_model_id is not None and config.objective != "random":
             model_ids.append(config.reward_model_id)
-        round_ = crud.create_round(
+        round_ = create_round(
             session,
             objective=config.objective,
             n_clips=len(index),
@@ -196,16 +196,14 @@ class SynthesizeQueries(JobKind):
                 actions=np.asarray(actions, dtype=float).round(6).tolist(),
             )
             clips.append(
-                crud.ClipSpec(
+                ClipSpec(
                     frames_artifact=store.put_frames(frames),
                     length=len(frames),
                     provenance=jsonable(provenance),
                     sketches_wanted=config.sketches_wanted,
                 )
             )
-        rows = crud.publish_clips(
-            session, round_id=round_.id, clips=clips, created_by=ctx.created_by
-        )
+        rows = publish_clips(session, round_id=round_.id, clips=clips, created_by=ctx.created_by)
         return {"round_id": round_.id, "clips": len(rows), "clip_ids": [c.id for c in rows]}
 
 
