@@ -3,8 +3,8 @@
 Runs ``models.synthesis.run`` with the chosen objective (``random`` for the first round;
 ``max_reward`` / ``min_reward`` / ``reward_uncertainty`` through a reward model later), from
 start states drawn from a dataset's held-out demonstrations. On success one transaction opens
-a query round (``create_round``) and publishes every clip into the sketch queue
-(``publish_clips``) with its full provenance, so nobody sees a half-published round.
+a query round (``store.clips.create_round``) and publishes every clip into the sketch queue
+(``store.clips.publish_clips``) with its full provenance, so nobody sees a half-published round.
 """
 
 from __future__ import annotations
@@ -81,7 +81,7 @@ class SynthesizeQueries(JobKind):
     Config = SynthesizeQueriesConfig
     outputs = """
         - A `query_rounds` row (objective, the model ids, `job_id`) and its clips, published
-          to the sketch queue in the same transaction (`publish_clips`). Each clip holds
+          to the sketch queue in the same transaction (`store.clips.publish_clips`). Each clip holds
           `clip_frames` predicted frames (artifact) and its provenance: the models' weight
           hashes, the start state (demonstration id and prefix length), seed, batch,
           optimiser settings, objective values before and after, and the actions.
