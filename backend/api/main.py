@@ -37,8 +37,9 @@ v1 = APIRouter(
     dependencies=[Depends(strict_query), Depends(json_body)],
 )
 # The hot paths first: FastAPI matches routes in order.
+v1.include_router(clips.router)
+v1.include_router(sketches.submission)
 for module in (
-    clips,
     sketch_queue,
     auth,
     me,

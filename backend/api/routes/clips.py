@@ -1,4 +1,5 @@
-"""Clips to sketch: metadata, sprite sheet, H.264 video, and sketch submission.
+"""Clips to sketch: metadata, sprite sheet and H.264 video (sketches are submitted through
+``backend.api.routes.sketches``).
 
 Contractors see only clips they hold (or held) a lease on; operators, researchers and
 admins see every clip. The provenance of a clip (which model, which objective) is hidden
@@ -10,25 +11,21 @@ from __future__ import annotations
 from functools import lru_cache
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Depends, Header, Request, status
-from fastapi.responses import JSONResponse, Response
-from pydantic import Field
+from fastapi import APIRouter, Depends, Request
+from fastapi.responses import Response
 from sqlalchemy import select
 
 from backend import media
 from backend.api.deps import Pagination, Principal, SessionDep, StoreDep, paginate, require
 from backend.api.files import binary_response, immutable_file
-from backend.api.schemas import Body, IdPath, IdQuery, Out, Page, UtcDatetime
+from backend.api.schemas import IdPath, IdQuery, Out, Page, UtcDatetime
 from backend.artifacts import ArtifactStore
 from backend.core.errors import NotFound
 from backend.core.permissions import Permission
-from backend.group_commit import SketchSubmission
 from backend.tables import Clip, SketchAssignment
 
 router = APIRouter(prefix="/clips", tags=["clips"])
 ClipViewer = Annotated[Principal, Depends(require(Permission.clips_read, Permission.sketch))]
-
-IDEMPOTENCY_KEY_PATTERN = r"^[\x21-\x7e]{1,128}$"
 
 
 class SpriteInfo(Out):
@@ -52,26 +49,6 @@ class ClipOut(Out):
     provenance: dict[str, Any] | None = None
     sprite: SpriteInfo
     video_url: str
-
-
-class SketchCreate(Body):
-    """One value in [-1, 1] per clip frame, and how long drawing took."""
-
-    values: list[Annotated[float, Field(strict=True, ge=-1, le=1, allow_inf_nan=False)]] = Field(
-        min_length=1, max_length=50
-    )
-    time_spent_s: float | None = Field(None, ge=0, le=86_400, allow_inf_nan=False)
-
-
-class SketchOut(Out):
-    """A stored sketch."""
-
-    id: int
-    clip_id: int
-    contractor_id: int
-    values: list[float]
-    time_spent_s: float | None
-    created_at: UtcDatetime
 
 
 @lru_cache(maxsize=4096)
@@ -186,41 +163,3 @@ def clip_video(
     clip = visible_clip(session, who, clip_id)
     path = media.video_path(store, clip.frames_artifact)
     return immutable_file(request, path, etag=path.name, media_type="video/mp4")
-
-
-@router.post(
-    "/{clip_id}/sketches",
-    response_model=SketchOut,
-    status_code=status.HTTP_201_CREATED,
-    responses={200: {"model": SketchOut, "description": "A retry: the sketch stored before"}},
-)
-async def submit_sketch(
-    clip_id: IdPath,
-    body: SketchCreate,
-    request: Request,
-    who: Annotated[Principal, Depends(require(Permission.sketch))],
-    idempotency_key: Annotated[
-        str,
-        Header(
-            alias="Idempotency-Key",
-            pattern=IDEMPOTENCY_KEY_PATTERN,
-            description="A key you choose per sketch (e.g. a UUID); retry with the same one.",
-        ),
-    ],
-) -> Any:
-    """Submit a sketch of a clip you hold a lease on; answers only after it is committed."""
-    assert who.user_id is not None
-    submission = SketchSubmission(
-        contractor_id=who.user_id,
-        clip_id=clip_id,
-        values=body.values,
-        time_spent_s=body.time_spent_s,
-        idempotency_key=idempotency_key,
-    )
-    # The group commit checks and writes it in its one writer thread and answers only once
-    # it is committed (several sketches share one fsync); no worker thread waits meanwhile.
-    sketch, created = await request.app.state.sketch_writer.submit(
-        submission, request_id=getattr(request.state, "request_id", None)
-    )
-    out = SketchOut.model_validate(sketch).model_dump(mode="json")
-    return JSONResponse(out, status_code=201 if created else 200)

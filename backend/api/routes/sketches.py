@@ -1,6 +1,9 @@
-"""Everyone's sketches for research and review: JSON, CSV and npz exports, statistics.
+"""Sketches: submission by contractors, and everyone's sketches for research and review.
 
-Contractors have no access here: they never see other people's sketches.
+``submission`` takes a contractor's sketch of a clip they hold a lease on
+(``POST /api/v1/clips/{clip_id}/sketches``, written by ``backend.group_commit`` through
+``backend.store.sketches``). ``router`` serves the research side: JSON, CSV and npz exports
+and statistics; contractors have no access there, they never see other people's sketches.
 """
 
 from __future__ import annotations
@@ -14,18 +17,26 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Annotated, Any
 
-from fastapi import APIRouter, BackgroundTasks, Depends, Request
-from fastapi.responses import FileResponse, Response, StreamingResponse
+from fastapi import APIRouter, BackgroundTasks, Depends, Header, Request, status
+from fastapi.responses import FileResponse, JSONResponse, Response, StreamingResponse
+from pydantic import Field
 from sqlalchemy import Select, func, select
 
-from backend.api.deps import Pagination, SessionDep, StoreDep, require
+from backend.api.deps import Pagination, Principal, SessionDep, StoreDep, require
 from backend.api.files import binary_response, file_sha256
-from backend.api.schemas import IdListQuery, IdPath, Out, Page, UtcDatetime
+from backend.api.schemas import Body, IdListQuery, IdPath, Out, Page, UtcDatetime
 from backend.core.errors import NotFound
 from backend.core.permissions import Permission
 from backend.exports import write_sketches_npz
+from backend.group_commit import SketchSubmission
 from backend.store.stats import sketch_statistics
 from backend.tables import Clip, QueryRound, Sketch
+
+# Mounted beside the clips' routes (the hot path first, see backend.api.main); not under
+# ``router``, whose dependency admits only readers of everyone's sketches.
+submission = APIRouter(prefix="/clips", tags=["clips"])
+IDEMPOTENCY_KEY_PATTERN = r"^[\x21-\x7e]{1,128}$"
+
 
 router = APIRouter(
     prefix="/sketches",
@@ -53,6 +64,26 @@ CLIP_CSV_COLUMNS = [
     "sketches",
     "clip_provenance",
 ]
+
+
+class SketchCreate(Body):
+    """One value in [-1, 1] per clip frame, and how long drawing took."""
+
+    values: list[Annotated[float, Field(strict=True, ge=-1, le=1, allow_inf_nan=False)]] = Field(
+        min_length=1, max_length=50
+    )
+    time_spent_s: float | None = Field(None, ge=0, le=86_400, allow_inf_nan=False)
+
+
+class SketchOut(Out):
+    """A stored sketch."""
+
+    id: int
+    clip_id: int
+    contractor_id: int
+    values: list[float]
+    time_spent_s: float | None
+    created_at: UtcDatetime
 
 
 class ProvenanceOut(Out):
@@ -267,3 +298,41 @@ def read_sketch(sketch_id: IdPath, session: SessionDep) -> ResearchSketchOut:
     if row is None:
         raise NotFound(f"No sketch {sketch_id}.")
     return _out(*row)
+
+
+@submission.post(
+    "/{clip_id}/sketches",
+    response_model=SketchOut,
+    status_code=status.HTTP_201_CREATED,
+    responses={200: {"model": SketchOut, "description": "A retry: the sketch stored before"}},
+)
+async def submit_sketch(
+    clip_id: IdPath,
+    body: SketchCreate,
+    request: Request,
+    who: Annotated[Principal, Depends(require(Permission.sketch))],
+    idempotency_key: Annotated[
+        str,
+        Header(
+            alias="Idempotency-Key",
+            pattern=IDEMPOTENCY_KEY_PATTERN,
+            description="A key you choose per sketch (e.g. a UUID); retry with the same one.",
+        ),
+    ],
+) -> Any:
+    """Submit a sketch of a clip you hold a lease on; answers only after it is committed."""
+    assert who.user_id is not None
+    submission = SketchSubmission(
+        contractor_id=who.user_id,
+        clip_id=clip_id,
+        values=body.values,
+        time_spent_s=body.time_spent_s,
+        idempotency_key=idempotency_key,
+    )
+    # The group commit checks and writes it in its one writer thread and answers only once
+    # it is committed (several sketches share one fsync); no worker thread waits meanwhile.
+    sketch, created = await request.app.state.sketch_writer.submit(
+        submission, request_id=getattr(request.state, "request_id", None)
+    )
+    out = SketchOut.model_validate(sketch).model_dump(mode="json")
+    return JSONResponse(out, status_code=201 if created else 200)
