@@ -70,7 +70,8 @@ def _check_frames(frames: np.ndarray, what: str) -> None:
 
 @dataclass
 class Trajectory:
-    """One stored trajectory."""
+    """One stored trajectory: a demonstration, as the service calls it
+    (``backend.store.demonstrations``; exported by ``backend.exports``)."""
 
     frames: np.ndarray
     """uint8 (T+1, 72, 96, 3)."""

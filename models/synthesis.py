@@ -210,7 +210,8 @@ def plan_batches(config: SynthesisConfig, source: TrajectorySource) -> list[Batc
 
 @dataclass
 class Query:
-    """One synthesised clip."""
+    """One synthesised clip: the service publishes it as a clip of a query round
+    (``backend.store.clips``) for people to sketch."""
 
     query_id: str
     """``q00000``-style id, unique within a run."""
