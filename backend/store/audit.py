@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 from datetime import UTC, datetime
-from typing import Any
+from typing import Any, TypeVar
 
 from sqlalchemy.orm import Session
 
 from backend.artifacts import HASH_PATTERN
 from backend.tables import AuditEntry
+
+Row = TypeVar("Row")
 
 
 def utcnow() -> datetime:
@@ -28,6 +30,22 @@ def audit(
     entry = AuditEntry(user_id=actor_id, action=action, target=target, details=details or {})
     session.add(entry)
     return entry
+
+
+def add_audited(
+    session: Session,
+    row: Row,
+    *,
+    actor_id: int | None,
+    action: str,
+    target: str,
+    details: dict[str, Any],
+) -> Row:
+    """Add ``row``, flush it (so it has its id) and audit the change to ``<target>:<id>``."""
+    session.add(row)
+    session.flush()
+    audit(session, actor_id=actor_id, action=action, target=f"{target}:{row.id}", details=details)
+    return row
 
 
 def check_hash(value: str, what: str) -> None:

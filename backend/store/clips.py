@@ -11,7 +11,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from backend.core.errors import NotFound
-from backend.store.audit import audit, check_hash
+from backend.store.audit import add_audited, audit, check_hash
 from backend.tables import MAX_CLIP_FRAMES, Clip, QueryRound, TrainedModel
 from models.vocabulary import OBJECTIVES
 
@@ -40,13 +40,12 @@ def create_round(
         job_id=job_id,
         created_by=created_by,
     )
-    session.add(round_)
-    session.flush()
-    audit(
+    add_audited(
         session,
+        round_,
         actor_id=created_by,
         action="round.create",
-        target=f"round:{round_.id}",
+        target="round",
         details={"objective": objective, "n_clips": n_clips, "model_ids": list(model_ids)},
     )
     return round_

@@ -9,7 +9,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from backend.core.errors import Conflict
-from backend.store.audit import audit
+from backend.store.audit import add_audited
 from backend.store.demonstrations import DemonstrationFilter
 from backend.tables import Dataset, DatasetMember, Demonstration
 
@@ -81,17 +81,16 @@ def create_dataset(
         n_test=n_test,
         created_by=created_by,
     )
-    session.add(dataset)
-    session.flush()
-    session.add_all(
-        DatasetMember(dataset_id=dataset.id, demonstration_id=i, split=s) for i, s in split.items()
-    )
-    audit(
+    add_audited(
         session,
+        dataset,
         actor_id=created_by,
         action="dataset.create",
-        target=f"dataset:{dataset.id}",
+        target="dataset",
         details={"name": name, "filters": filters, "n_train": dataset.n_train, "n_test": n_test},
+    )
+    session.add_all(
+        DatasetMember(dataset_id=dataset.id, demonstration_id=i, split=s) for i, s in split.items()
     )
     session.flush()
     return dataset

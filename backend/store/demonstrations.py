@@ -12,7 +12,7 @@ from sqlalchemy import Select
 from sqlalchemy.orm import Session
 
 from backend.artifacts import ArtifactStore
-from backend.store.audit import audit, check_hash
+from backend.store.audit import add_audited, check_hash
 from backend.store.stats import action_statistics
 from backend.tables import Demonstration
 
@@ -65,13 +65,12 @@ def store_demonstration(
         violations=counts.violations,
         **action_statistics(a),
     )
-    session.add(demo)
-    session.flush()
-    audit(
+    add_audited(
         session,
+        demo,
         actor_id=contractor_id,
         action="demonstration.create",
-        target=f"demonstration:{demo.id}",
+        target="demonstration",
         details={"variant": variant, "length": demo.length, "incomplete": demo.incomplete},
     )
     return demo

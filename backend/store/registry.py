@@ -6,7 +6,7 @@ from typing import Any
 
 from sqlalchemy.orm import Session
 
-from backend.store.audit import audit, check_hash
+from backend.store.audit import add_audited, check_hash
 from backend.tables import Evaluation, TrainedModel
 
 
@@ -38,13 +38,12 @@ def register_model(
         job_id=job_id,
         created_by=created_by,
     )
-    session.add(model)
-    session.flush()
-    audit(
+    add_audited(
         session,
+        model,
         actor_id=created_by,
         action="model.register",
-        target=f"model:{model.id}",
+        target="model",
         details={"kind": kind, "preset": preset, "job_id": job_id},
     )
     return model
@@ -73,13 +72,12 @@ def record_evaluation(
         job_id=job_id,
         created_by=created_by,
     )
-    session.add(evaluation)
-    session.flush()
-    audit(
+    add_audited(
         session,
+        evaluation,
         actor_id=created_by,
         action="evaluation.create",
-        target=f"evaluation:{evaluation.id}",
+        target="evaluation",
         details={"kind": kind, "model_id": model_id, "policy": policy, "job_id": job_id},
     )
     return evaluation

@@ -105,15 +105,19 @@ def next_assignment(
             if held is not None:
                 return held
             continue
-        audit(
-            session,
-            actor_id=contractor_id,
-            action="assignment.create",
-            target=f"clip:{clip_id}",
-            details={"assignment_id": assignment.id},
-        )
+        _audit_lease(session, assignment, "assignment.create")
         return assignment
     return None
+
+
+def _audit_lease(session: Session, assignment: SketchAssignment, action: str) -> None:
+    audit(
+        session,
+        actor_id=assignment.contractor_id,
+        action=action,
+        target=f"clip:{assignment.clip_id}",
+        details={"assignment_id": assignment.id},
+    )
 
 
 def _held_assignment(
@@ -148,13 +152,7 @@ def renew_assignment(
             code="lease_expired",
         )
     assignment.expires_at = now + timedelta(minutes=lease_minutes)
-    audit(
-        session,
-        actor_id=contractor_id,
-        action="assignment.renew",
-        target=f"clip:{assignment.clip_id}",
-        details={"assignment_id": assignment.id},
-    )
+    _audit_lease(session, assignment, "assignment.renew")
     session.flush()
     return assignment
 

@@ -6,15 +6,13 @@ import math
 from pathlib import Path
 
 import httpx
-import numpy as np
-from support.api import TEST_SECRET
+from support.api import TEST_SECRET, publish_noise_clips
 from support.server import start_server, stop_server
 
 from backend.accounts import create_token, create_user
 from backend.artifacts import ArtifactStore
 from backend.core.db import make_engine, make_sessionmaker, transaction
 from backend.migrate import upgrade
-from backend.store.clips import publish_clips
 from backend.tables import Role
 
 CLIPS = 12
@@ -23,7 +21,6 @@ CLIPS = 12
 def _seed(database_url: str, data_dir: Path) -> tuple[str, str]:
     """A contractor and a researcher with tokens, and CLIPS clips; returns both tokens."""
     store = ArtifactStore(data_dir / "artifacts")
-    rng = np.random.default_rng(0)
     engine = make_engine(database_url)
     try:
         with transaction(make_sessionmaker(engine)) as session:
@@ -31,13 +28,7 @@ def _seed(database_url: str, data_dir: Path) -> tuple[str, str]:
             rita = create_user(session, username="rita", role=Role.researcher, password="p" * 12)
             _, ann_token = create_token(session, user=ann, scopes=["write"])
             _, rita_token = create_token(session, user=rita, scopes=["read"])
-            frames = rng.integers(0, 256, (50, 72, 96, 3), dtype=np.uint8)
-            digest = store.put_frames(frames)
-            publish_clips(
-                session,
-                round_id=None,
-                clips=[{"frames_artifact": digest, "length": 50} for _ in range(CLIPS)],
-            )
+            publish_noise_clips(session, store, CLIPS)
     finally:
         engine.dispose()
     return ann_token, rita_token

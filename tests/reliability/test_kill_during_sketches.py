@@ -11,16 +11,15 @@ import time
 from pathlib import Path
 
 import httpx
-import numpy as np
 import pytest
 from support import SECRET_KEY
+from support.api import publish_noise_clips
 from support.server import start_server, stop_server
 
 from backend.accounts import create_token, create_user
 from backend.artifacts import ArtifactStore
 from backend.core.db import make_engine, make_sessionmaker, transaction
 from backend.migrate import upgrade
-from backend.store.clips import publish_clips
 from backend.tables import Role
 
 pytestmark = pytest.mark.slow
@@ -43,13 +42,7 @@ def _seed(url: str, data_dir: Path) -> tuple[list[str], str]:
                 tokens.append(create_token(session, user=user, scopes=["write"])[1])
             rita = create_user(session, username="rita", role=Role.researcher, password="p" * 12)
             reader = create_token(session, user=rita, scopes=["read"])[1]
-            frames = np.random.default_rng(0).integers(0, 256, (50, 72, 96, 3), dtype=np.uint8)
-            digest = store.put_frames(frames)
-            publish_clips(
-                session,
-                round_id=None,
-                clips=[{"frames_artifact": digest, "length": 50} for _ in range(CLIPS)],
-            )
+            publish_noise_clips(session, store, CLIPS)
     finally:
         engine.dispose()
     return tokens, reader

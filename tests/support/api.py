@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
+from sqlalchemy.orm import Session
 
 from backend.accounts import create_token, create_user
 from backend.artifacts import ArtifactStore
@@ -160,3 +161,12 @@ def assert_error(response, status: int, code: str | None = None) -> dict:  # noq
     if code is not None:
         assert body["error"]["code"] == code, body
     return body["error"]
+
+
+def publish_noise_clips(session: Session, store: ArtifactStore, n: int) -> None:
+    """``n`` clips outside any round, all of one 50-frame noise video (seeded, so the same in
+    every test)."""
+    frames = np.random.default_rng(0).integers(0, 256, (50, 72, 96, 3), dtype=np.uint8)
+    digest = store.put_frames(frames)
+    clips = [{"frames_artifact": digest, "length": 50} for _ in range(n)]
+    publish_clips(session, round_id=None, clips=clips)

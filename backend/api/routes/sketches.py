@@ -13,7 +13,7 @@ import io
 import json
 import os
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -96,15 +96,9 @@ class ProvenanceOut(Out):
     clip_provenance: dict[str, Any]
 
 
-class ResearchSketchOut(Out):
+class ResearchSketchOut(SketchOut):
     """A sketch with its provenance."""
 
-    id: int
-    clip_id: int
-    contractor_id: int
-    values: list[float]
-    time_spent_s: float | None
-    created_at: UtcDatetime
     provenance: ProvenanceOut
 
 
@@ -137,6 +131,29 @@ def _query(
 
 
 Filtered = Annotated[Select, Depends(_query)]
+
+
+def _csv_attachment(
+    columns: list[str], batches: Iterable[Iterable[list]], filename: str
+) -> StreamingResponse:
+    """A CSV download: the header, then each batch of rows as one chunk of the stream."""
+
+    def lines() -> Iterator[str]:
+        buf = io.StringIO()
+        writer = csv.writer(buf)
+        writer.writerow(columns)
+        for batch in batches:
+            writer.writerows(batch)
+            yield buf.getvalue()
+            buf.seek(0)
+            buf.truncate()
+        yield buf.getvalue()
+
+    return StreamingResponse(
+        lines(),
+        media_type="text/csv",
+        headers={"Content-Disposition": f'attachment; filename="{filename}"'},
+    )
 
 
 def _out(sketch: Sketch, clip: Clip, objective: str | None) -> ResearchSketchOut:
@@ -182,36 +199,23 @@ def export_csv(session: SessionDep, query: Filtered) -> StreamingResponse:
     """Every matching sketch as CSV, one row per frame (clip provenance: ``clips.csv``)."""
     rows = session.execute(query).all()
 
-    def lines() -> Iterator[str]:
-        buf = io.StringIO()
-        writer = csv.writer(buf)
-        writer.writerow(CSV_COLUMNS)
-        for sketch, clip, objective in rows:
-            created = _out(sketch, clip, objective).model_dump(mode="json")["created_at"]
-            for i, value in enumerate(sketch.values):
-                writer.writerow(
-                    [
-                        sketch.id,
-                        clip.id,
-                        clip.round_id if clip.round_id is not None else "",
-                        objective or "",
-                        sketch.contractor_id,
-                        created,
-                        "" if sketch.time_spent_s is None else sketch.time_spent_s,
-                        i,
-                        repr(float(value)),
-                    ]
-                )
-            yield buf.getvalue()
-            buf.seek(0)
-            buf.truncate()
-        yield buf.getvalue()
+    def frame_rows(sketch: Sketch, clip: Clip, objective: str | None) -> Iterator[list]:
+        created = _out(sketch, clip, objective).model_dump(mode="json")["created_at"]
+        for i, value in enumerate(sketch.values):
+            yield [
+                sketch.id,
+                clip.id,
+                clip.round_id if clip.round_id is not None else "",
+                objective or "",
+                sketch.contractor_id,
+                created,
+                "" if sketch.time_spent_s is None else sketch.time_spent_s,
+                i,
+                repr(float(value)),
+            ]
 
-    return StreamingResponse(
-        lines(),
-        media_type="text/csv",
-        headers={"Content-Disposition": 'attachment; filename="sketches.csv"'},
-    )
+    batches = (frame_rows(*row) for row in rows)
+    return _csv_attachment(CSV_COLUMNS, batches, "sketches.csv")
 
 
 @router.get(
@@ -235,19 +239,8 @@ def export_clips_csv(session: SessionDep, query: Filtered) -> StreamingResponse:
             json.dumps(clip.provenance, sort_keys=True),
         ]
 
-    def lines() -> Iterator[str]:
-        buf = io.StringIO()
-        writer = csv.writer(buf)
-        writer.writerow(CLIP_CSV_COLUMNS)
-        for clip_id in sorted(clips):
-            writer.writerow(clips[clip_id])
-        yield buf.getvalue()
-
-    return StreamingResponse(
-        lines(),
-        media_type="text/csv",
-        headers={"Content-Disposition": 'attachment; filename="clips.csv"'},
-    )
+    rows = [clips[clip_id] for clip_id in sorted(clips)]
+    return _csv_attachment(CLIP_CSV_COLUMNS, [rows], "clips.csv")
 
 
 @router.get(
