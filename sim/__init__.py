@@ -9,6 +9,8 @@ Public API (``sim/`` never imports ``backend/`` or ``models/``):
 * ``sim.controls``: :class:`~sim.controls.KeyState` (WASD, wire bitmask bit0 W, bit1 A,
   bit2 S, bit3 D) and the seeded :class:`~sim.controls.Controller`;
 * ``sim.agent.Agent`` (protocol) and ``sim.agent.run_episode``;
+* an episode's numbers from its infos: ``sim.violations.episode_counts`` (apples eaten,
+  violations, separate violations) and ``sim.behaviour.episode_behaviour`` (how it moved);
 * stand-ins: ``sim.explorer`` (``Explorer``, ``run_episode``, ``coverage``),
   ``sim.random_actions`` (``RandomActionsAgent``, ``action_stream``, ``sample_actions``),
   :func:`oracle_sketch` / :func:`oracle_sketch_clip` (``sim.sketch``).
