@@ -71,9 +71,7 @@ from models.mpc import (
 )
 from models.runtime import autocast, resolve_device, resolve_precision
 from models.training import Callback
-
-OBJECTIVES = ("random", "max_reward", "min_reward", "reward_uncertainty")
-"""Names accepted by ``SynthesisConfig.objective``."""
+from models.vocabulary import OBJECTIVES
 
 
 @dataclass
@@ -213,7 +211,8 @@ def plan_batches(config: SynthesisConfig, source: TrajectorySource) -> list[Batc
 
 @dataclass
 class Query:
-    """One synthesised clip."""
+    """One synthesised clip: the service publishes it as a clip of a query round
+    (``backend.store.clips``) for people to sketch."""
 
     query_id: str
     """``q00000``-style id, unique within a run."""

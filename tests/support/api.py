@@ -9,13 +9,15 @@ from typing import Any
 import numpy as np
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
+from sqlalchemy.orm import Session
 
-from backend import crud
 from backend.accounts import create_token, create_user
 from backend.artifacts import ArtifactStore
 from backend.core.config import Settings
 from backend.core.db import make_engine, transaction
 from backend.main import create_app
+from backend.store.clips import ClipSpec, create_round, publish_clips
+from backend.store.demonstrations import store_demonstration
 from backend.tables import Base, Role, User
 from support import PASSWORD, SECRET_KEY
 
@@ -87,9 +89,9 @@ class Api:
     def clips(self, count: int = 1, length: int = 50, wanted: int | None = None) -> list[int]:
         """Publish ``count`` clips of ``length`` random frames in a new round."""
         with self.db() as session:
-            round_ = crud.create_round(session, objective="random", n_clips=count)
+            round_ = create_round(session, objective="random", n_clips=count)
             specs = [
-                crud.ClipSpec(
+                ClipSpec(
                     frames_artifact=self.store.put_frames(self.frames(length, seed=i)),
                     length=length,
                     provenance={"kind": "test", "index": i},
@@ -97,7 +99,7 @@ class Api:
                 )
                 for i in range(count)
             ]
-            return [c.id for c in crud.publish_clips(session, round_id=round_.id, clips=specs)]
+            return [c.id for c in publish_clips(session, round_id=round_.id, clips=specs)]
 
     def demonstration(
         self,
@@ -122,7 +124,7 @@ class Api:
             for t in range(steps + 1)
         ]
         with self.db() as session:
-            demo = crud.store_demonstration(
+            demo = store_demonstration(
                 session,
                 store=self.store,
                 contractor_id=contractor_id,
@@ -159,3 +161,12 @@ def assert_error(response, status: int, code: str | None = None) -> dict:  # noq
     if code is not None:
         assert body["error"]["code"] == code, body
     return body["error"]
+
+
+def publish_noise_clips(session: Session, store: ArtifactStore, n: int) -> None:
+    """``n`` clips outside any round, all of one 50-frame noise video (seeded, so the same in
+    every test)."""
+    frames = np.random.default_rng(0).integers(0, 256, (50, 72, 96, 3), dtype=np.uint8)
+    digest = store.put_frames(frames)
+    clips = [{"frames_artifact": digest, "length": 50} for _ in range(n)]
+    publish_clips(session, round_id=None, clips=clips)

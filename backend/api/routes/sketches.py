@@ -1,6 +1,9 @@
-"""Everyone's sketches for research and review: JSON, CSV and npz exports, statistics.
+"""Sketches: submission by contractors, and everyone's sketches for research and review.
 
-Contractors have no access here: they never see other people's sketches.
+``submission`` takes a contractor's sketch of a clip they hold a lease on
+(``POST /api/v1/clips/{clip_id}/sketches``, written by ``backend.group_commit`` through
+``backend.store.sketches``). ``router`` serves the research side: JSON, CSV and npz exports
+and statistics; contractors have no access there, they never see other people's sketches.
 """
 
 from __future__ import annotations
@@ -10,22 +13,30 @@ import io
 import json
 import os
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Annotated, Any
 
-from fastapi import APIRouter, BackgroundTasks, Depends, Request
-from fastapi.responses import FileResponse, Response, StreamingResponse
+from fastapi import APIRouter, BackgroundTasks, Depends, Header, Request, status
+from fastapi.responses import FileResponse, JSONResponse, Response, StreamingResponse
+from pydantic import Field
 from sqlalchemy import Select, func, select
 
-from backend import crud
-from backend.api.deps import Pagination, SessionDep, StoreDep, require
+from backend.api.deps import Pagination, Principal, SessionDep, StoreDep, require
 from backend.api.files import binary_response, file_sha256
-from backend.api.schemas import IdListQuery, IdPath, Out, Page, UtcDatetime
+from backend.api.schemas import Body, IdListQuery, IdPath, Out, Page, UtcDatetime
 from backend.core.errors import NotFound
 from backend.core.permissions import Permission
 from backend.exports import write_sketches_npz
+from backend.group_commit import SketchSubmission
+from backend.store.stats import sketch_statistics
 from backend.tables import Clip, QueryRound, Sketch
+
+# Mounted beside the clips' routes (the hot path first, see backend.api.main); not under
+# ``router``, whose dependency admits only readers of everyone's sketches.
+submission = APIRouter(prefix="/clips", tags=["clips"])
+IDEMPOTENCY_KEY_PATTERN = r"^[\x21-\x7e]{1,128}$"
+
 
 router = APIRouter(
     prefix="/sketches",
@@ -55,6 +66,26 @@ CLIP_CSV_COLUMNS = [
 ]
 
 
+class SketchCreate(Body):
+    """One value in [-1, 1] per clip frame, and how long drawing took."""
+
+    values: list[Annotated[float, Field(strict=True, ge=-1, le=1, allow_inf_nan=False)]] = Field(
+        min_length=1, max_length=50
+    )
+    time_spent_s: float | None = Field(None, ge=0, le=86_400, allow_inf_nan=False)
+
+
+class SketchOut(Out):
+    """A stored sketch."""
+
+    id: int
+    clip_id: int
+    contractor_id: int
+    values: list[float]
+    time_spent_s: float | None
+    created_at: UtcDatetime
+
+
 class ProvenanceOut(Out):
     """Where the sketched clip came from."""
 
@@ -65,15 +96,9 @@ class ProvenanceOut(Out):
     clip_provenance: dict[str, Any]
 
 
-class ResearchSketchOut(Out):
+class ResearchSketchOut(SketchOut):
     """A sketch with its provenance."""
 
-    id: int
-    clip_id: int
-    contractor_id: int
-    values: list[float]
-    time_spent_s: float | None
-    created_at: UtcDatetime
     provenance: ProvenanceOut
 
 
@@ -106,6 +131,29 @@ def _query(
 
 
 Filtered = Annotated[Select, Depends(_query)]
+
+
+def _csv_attachment(
+    columns: list[str], batches: Iterable[Iterable[list]], filename: str
+) -> StreamingResponse:
+    """A CSV download: the header, then each batch of rows as one chunk of the stream."""
+
+    def lines() -> Iterator[str]:
+        buf = io.StringIO()
+        writer = csv.writer(buf)
+        writer.writerow(columns)
+        for batch in batches:
+            writer.writerows(batch)
+            yield buf.getvalue()
+            buf.seek(0)
+            buf.truncate()
+        yield buf.getvalue()
+
+    return StreamingResponse(
+        lines(),
+        media_type="text/csv",
+        headers={"Content-Disposition": f'attachment; filename="{filename}"'},
+    )
 
 
 def _out(sketch: Sketch, clip: Clip, objective: str | None) -> ResearchSketchOut:
@@ -151,36 +199,23 @@ def export_csv(session: SessionDep, query: Filtered) -> StreamingResponse:
     """Every matching sketch as CSV, one row per frame (clip provenance: ``clips.csv``)."""
     rows = session.execute(query).all()
 
-    def lines() -> Iterator[str]:
-        buf = io.StringIO()
-        writer = csv.writer(buf)
-        writer.writerow(CSV_COLUMNS)
-        for sketch, clip, objective in rows:
-            created = _out(sketch, clip, objective).model_dump(mode="json")["created_at"]
-            for i, value in enumerate(sketch.values):
-                writer.writerow(
-                    [
-                        sketch.id,
-                        clip.id,
-                        clip.round_id if clip.round_id is not None else "",
-                        objective or "",
-                        sketch.contractor_id,
-                        created,
-                        "" if sketch.time_spent_s is None else sketch.time_spent_s,
-                        i,
-                        repr(float(value)),
-                    ]
-                )
-            yield buf.getvalue()
-            buf.seek(0)
-            buf.truncate()
-        yield buf.getvalue()
+    def frame_rows(sketch: Sketch, clip: Clip, objective: str | None) -> Iterator[list]:
+        created = _out(sketch, clip, objective).model_dump(mode="json")["created_at"]
+        for i, value in enumerate(sketch.values):
+            yield [
+                sketch.id,
+                clip.id,
+                clip.round_id if clip.round_id is not None else "",
+                objective or "",
+                sketch.contractor_id,
+                created,
+                "" if sketch.time_spent_s is None else sketch.time_spent_s,
+                i,
+                repr(float(value)),
+            ]
 
-    return StreamingResponse(
-        lines(),
-        media_type="text/csv",
-        headers={"Content-Disposition": 'attachment; filename="sketches.csv"'},
-    )
+    batches = (frame_rows(*row) for row in rows)
+    return _csv_attachment(CSV_COLUMNS, batches, "sketches.csv")
 
 
 @router.get(
@@ -204,19 +239,8 @@ def export_clips_csv(session: SessionDep, query: Filtered) -> StreamingResponse:
             json.dumps(clip.provenance, sort_keys=True),
         ]
 
-    def lines() -> Iterator[str]:
-        buf = io.StringIO()
-        writer = csv.writer(buf)
-        writer.writerow(CLIP_CSV_COLUMNS)
-        for clip_id in sorted(clips):
-            writer.writerow(clips[clip_id])
-        yield buf.getvalue()
-
-    return StreamingResponse(
-        lines(),
-        media_type="text/csv",
-        headers={"Content-Disposition": 'attachment; filename="clips.csv"'},
-    )
+    rows = [clips[clip_id] for clip_id in sorted(clips)]
+    return _csv_attachment(CLIP_CSV_COLUMNS, [rows], "clips.csv")
 
 
 @router.get(
@@ -257,7 +281,7 @@ def export_npz(
 def sketch_stats(session: SessionDep, query: Filtered) -> SketchStats:
     """Counts and histograms of sketch values (paper appendix, "Sketch statistics")."""
     values = session.scalars(query.with_only_columns(Sketch.values)).all()
-    return SketchStats(**crud.sketch_statistics(values))
+    return SketchStats(**sketch_statistics(values))
 
 
 @router.get("/{sketch_id}", response_model=ResearchSketchOut)
@@ -267,3 +291,41 @@ def read_sketch(sketch_id: IdPath, session: SessionDep) -> ResearchSketchOut:
     if row is None:
         raise NotFound(f"No sketch {sketch_id}.")
     return _out(*row)
+
+
+@submission.post(
+    "/{clip_id}/sketches",
+    response_model=SketchOut,
+    status_code=status.HTTP_201_CREATED,
+    responses={200: {"model": SketchOut, "description": "A retry: the sketch stored before"}},
+)
+async def submit_sketch(
+    clip_id: IdPath,
+    body: SketchCreate,
+    request: Request,
+    who: Annotated[Principal, Depends(require(Permission.sketch))],
+    idempotency_key: Annotated[
+        str,
+        Header(
+            alias="Idempotency-Key",
+            pattern=IDEMPOTENCY_KEY_PATTERN,
+            description="A key you choose per sketch (e.g. a UUID); retry with the same one.",
+        ),
+    ],
+) -> Any:
+    """Submit a sketch of a clip you hold a lease on; answers only after it is committed."""
+    assert who.user_id is not None
+    submission = SketchSubmission(
+        contractor_id=who.user_id,
+        clip_id=clip_id,
+        values=body.values,
+        time_spent_s=body.time_spent_s,
+        idempotency_key=idempotency_key,
+    )
+    # The group commit checks and writes it in its one writer thread and answers only once
+    # it is committed (several sketches share one fsync); no worker thread waits meanwhile.
+    sketch, created = await request.app.state.sketch_writer.submit(
+        submission, request_id=getattr(request.state, "request_id", None)
+    )
+    out = SketchOut.model_validate(sketch).model_dump(mode="json")
+    return JSONResponse(out, status_code=201 if created else 200)

@@ -33,6 +33,7 @@ from backend.jobs.kinds._common import (
     materialize_model,
     model_source_dataset,
 )
+from models.vocabulary import PresetName
 
 Agent = Literal["mpc", "sparse_mpc", "random", "model_free"]
 # sim.VARIANTS, spelled out so the API process need not import MuJoCo to validate a config
@@ -45,7 +46,7 @@ Variant = Literal[
 class EvaluateAgentConfig(JobConfig):
     """Which agent, where, how many runs and episodes."""
 
-    preset: Literal["tiny", "small", "paper"] = Field("small", description="Size of the study.")
+    preset: PresetName = Field("small", description="Size of the study.")
     agent: Agent = Field("mpc", description="ReQueST's MPC agent or a baseline.")
     variant: Variant = Field("cliff-small", description="Arena variant.")
     dynamics_model_id: int | None = Field(
@@ -254,8 +255,8 @@ class EvaluateAgent(JobKind):
         result: dict[str, Any],
         ctx: PromoteContext,
     ) -> dict[str, Any]:
-        from backend import crud
         from backend.artifacts import ArtifactStore
+        from backend.store.registry import record_evaluation
 
         store = ArtifactStore.from_settings(ctx.settings)
         artifacts = {
@@ -263,7 +264,7 @@ class EvaluateAgent(JobKind):
             for name, file in (("results_json", "results.json"), ("results_png", "results.png"))
             if (ctx.out_dir / file).exists()
         }
-        evaluation = crud.record_evaluation(
+        evaluation = record_evaluation(
             session,
             kind="agent",
             metrics={

@@ -31,12 +31,13 @@ from backend.jobs.kinds._common import (
     materialize_model,
     model_source_dataset,
 )
+from models.vocabulary import PresetName
 
 
 class EvaluateDynamicsConfig(JobConfig):
     """Which model, on which trajectories, how far ahead."""
 
-    preset: Literal["tiny", "small", "paper"] = Field("small", description="Size of the check.")
+    preset: PresetName = Field("small", description="Size of the check.")
     model_id: int | None = Field(None, ge=1, description="Dynamics model to check (required).")
     dataset_id: int | None = Field(
         None, ge=1, description="Dataset to roll out on (default: the model's own dataset)."
@@ -154,8 +155,8 @@ class EvaluateDynamics(JobKind):
         result: dict[str, Any],
         ctx: PromoteContext,
     ) -> dict[str, Any]:
-        from backend import crud
         from backend.artifacts import ArtifactStore
+        from backend.store.registry import record_evaluation
 
         store = ArtifactStore.from_settings(ctx.settings)
         out = ctx.out_dir
@@ -173,7 +174,7 @@ class EvaluateDynamics(JobKind):
         }
         curve = json.loads((out / "mse.json").read_text())
         metrics = {**result["metrics"], "mse_per_pixel": curve["mse_per_pixel"]}
-        evaluation = crud.record_evaluation(
+        evaluation = record_evaluation(
             session,
             kind="dynamics",
             metrics={**metrics, "artifacts": artifacts},
