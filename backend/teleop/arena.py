@@ -572,7 +572,7 @@ def main(argv: list[str] | None = None) -> int:
 
     # What the storage thread imports: importing it at the first stored episode took about
     # a second of CPU under the import lock, in the middle of the sessions' ticks.
-    from backend import crud  # noqa: F401
+    from backend.store import demonstrations  # noqa: F401
     from backend.teleop.recorded import recorded_counts  # noqa: F401
 
     gc.collect()
