@@ -14,8 +14,8 @@ The loop, at ``teleop_tick_hz`` (60):
    latency stays near half a period), while the process wakes at most ``SLOTS`` times
    per period. Each wake-up costs a context switch and a step on cold caches, so a new
    session joins a slot with fewer than ``BURST`` sessions before an empty one is
-   opened, and the emptiest once all have ``BURST``. A burst's frames go to the web
-   process in one send.
+   opened, and the emptiest once all have ``BURST`` (1: spread at once). Each frame goes
+   to the web process as soon as it is made.
 2. For the due session: turn its held keys into an action with its seeded
    ``sim.controls.Controller``, step its arena once, record the step (action, keys, input
    seq, info, frame), encode the frame as JPEG and send it to the web process, which keeps
@@ -73,7 +73,10 @@ log = logging.getLogger("request3d.teleop")
 
 MAX_STORE_TRIES = 5
 SLOTS = 4  # tick phases per period
-BURST = 6  # sessions a slot takes before the next slot is opened (see _slot_for_new_session)
+BURST = 1  # sessions a slot takes before the next slot is opened (see _slot_for_new_session)
+# 1 spreads sessions over the slots at once. Bursts of 6 with one send per burst (tried for
+# issue 28) cut server CPU per frame by about 8% on a quiet machine but raised p50
+# input-to-frame by 1-2 ms and p99 from 20-25 to 25-32 ms at 30 contractors (docs/benchmarks.md).
 FREE_FRAME_BUFFERS = 4  # finished episodes' frame buffers kept for reuse (Arena.reuse_frames)
 
 
@@ -242,9 +245,10 @@ class Arena:
     def flush(self) -> None:
         """Send what :meth:`queue` collected, in order, in one ``sendall`` (thread-safe).
 
-        The tick loop queues the frames of a burst of due sessions and flushes once after
-        it: one system call and one wake-up of the web process per burst instead of per
-        frame (profiled at 9% of an arena process's samples with a ``sendall`` per frame).
+        The tick loop flushes after each session's tick, so a frame leaves as soon as it is
+        made; the storage thread's texts flush what is queued before them, so order stays.
+        (One send per burst of frames saved 9% of an arena process's samples on a busy
+        machine but delayed frames behind their burst: see ``BURST``.)
         """
         with self.send_lock:
             if not self._out:
@@ -533,7 +537,7 @@ class Arena:
             for session in due:
                 if session.sid in self.sessions:  # not closed meanwhile
                     self._tick(session)
-            self.flush()  # the burst's frames, in one send
+                    self.flush()  # each frame as soon as it is made (see BURST)
             realtime = [s for s in self.sessions.values() if not s.lockstep]
             wake = min((s.next_tick for s in realtime), default=time.monotonic() + 0.5)
             if self.idle_envs:

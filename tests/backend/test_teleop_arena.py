@@ -11,11 +11,16 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
+import pytest
 
 import sim
+from backend.teleop import arena as arena_module
 from backend.teleop import ipc
-from backend.teleop.arena import BURST, SLOTS, Arena
+from backend.teleop.arena import SLOTS, Arena
 from backend.teleop.protocol import encode_input
+
+BURST = 6
+"""The slot policy under test with bursts (the default ``arena.BURST`` is 1: spread)."""
 
 
 def _fill(count: int) -> list[int]:
@@ -36,6 +41,18 @@ def _fill(count: int) -> list[int]:
         theirs.close()
 
 
+@pytest.fixture
+def bursts(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(arena_module, "BURST", BURST)
+
+
+def test_by_default_sessions_spread_over_the_slots_at_once() -> None:
+    assert arena_module.BURST == 1
+    assert _fill(SLOTS) == [1] * SLOTS
+    assert _fill(SLOTS + 2) == [2, 2, 1, 1]
+
+
+@pytest.mark.usefixtures("bursts")
 def test_slots_fill_to_a_burst_before_the_next_opens_then_spread() -> None:
     assert _fill(1) == [1, 0, 0, 0]
     assert _fill(BURST) == [BURST, 0, 0, 0]
@@ -44,6 +61,7 @@ def test_slots_fill_to_a_burst_before_the_next_opens_then_spread() -> None:
     assert _fill(SLOTS * BURST + 5) == [BURST + 2, BURST + 1, BURST + 1, BURST + 1]
 
 
+@pytest.mark.usefixtures("bursts")
 def test_lockstep_sessions_take_no_place_in_a_slot() -> None:
     ours, theirs = socket.socketpair()
     try:
@@ -56,6 +74,7 @@ def test_lockstep_sessions_take_no_place_in_a_slot() -> None:
         theirs.close()
 
 
+@pytest.mark.usefixtures("bursts")
 def test_a_slot_emptied_by_leaving_sessions_is_filled_first() -> None:
     ours, theirs = socket.socketpair()
     try:
