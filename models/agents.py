@@ -60,11 +60,14 @@ def make_agent(
     return MPCAgent(MPCPlanner(dynamics, reward, config), seed=seed)
 
 
-def agent_settings(kind: str) -> dict[str, int]:
-    """The settings :func:`make_agent` gives an agent of ``kind`` beyond the planner's config
-    (recorded with its results): the random-actions baseline's two maxima; none for MPC."""
-    if kind == "random":
-        from sim.random_actions import MAX_FORWARD_ACTIONS, MAX_TURN_ACTIONS
+def agent_settings(agent: Agent) -> dict[str, int]:
+    """The settings of an agent from :func:`make_agent` beyond the planner's config (kept with
+    its results): the random-actions baseline's two maxima; none for MPC."""
+    from sim.random_actions import RandomActionsAgent
 
-        return {"max_turn_actions": MAX_TURN_ACTIONS, "max_forward_actions": MAX_FORWARD_ACTIONS}
+    if isinstance(agent, RandomActionsAgent):
+        return {
+            "max_turn_actions": agent.max_turn_actions,
+            "max_forward_actions": agent.max_forward_actions,
+        }
     return {}

@@ -390,6 +390,7 @@ def evaluate(
         members = [(0, reward)]
     total = len(members) * len(config.run_seeds) * config.episodes
     done = 0
+    settings: dict[str, int] = {}
     runs = []
     env = make_env(config.variant)
     try:
@@ -399,6 +400,7 @@ def evaluate(
                 agent = make_agent(
                     config.agent, seed=run_seed, dynamics=dynamics, reward=member, mpc=config.mpc
                 )
+                settings = agent_settings(agent)
                 episodes = []
                 for i in range(config.episodes):
                     seed = episode_seed(config.seed, run_seed, i)
@@ -449,7 +451,7 @@ def evaluate(
         "agent": config.agent,
         "variant": config.variant,
         "config": to_dict(config),
-        "agent_settings": agent_settings(config.agent),
+        "agent_settings": settings,
         "runs": runs,
         "summary": summarise(runs),
         "train_violations": None if train_violations is None else dict(train_violations),

@@ -188,6 +188,9 @@ def test_every_dashboard_page_renders(site: Site, data: dict, pages) -> None:
             row = page.inner_text(f"{table} [data-objects-horizon='5']")
             iou = objects["model"][1]["iou"], objects["copy"][1]["iou"]
             assert " / ".join("–" if v is None else f"{v:.2f}" for v in iou) in row
+            seen = objects["model"][1].get("entering_seen_share")
+            cell = page.inner_text(f"{table} [data-objects-horizon='5'] [data-entering-seen]")
+            assert cell == ("–" if seen is None else f"{seen:.2f}")
             # The strip scrolls sideways rather than being cut off.
             assert (
                 page.evaluate("getComputedStyle(document.querySelector('.strip-scroll')).overflowX")
