@@ -258,6 +258,11 @@ def test_a_fall_ends_the_episode_with_a_notice_that_stays_and_keys_released(
                 down: document.querySelectorAll('[data-key].down').length}; }"""
     )
     assert state["keys"] == 0 and state["held"] == 0 and state["down"] == 0, state
+    # The info window's count follows the frame that carried the fall (it can paint a frame
+    # after the notice): wait for it, briefly.
+    page.wait_for_function(
+        "Number(document.querySelector('[data-violations]').textContent) >= 1", timeout=3000
+    )
     assert int(page.inner_text("[data-violations]")) >= 1
     screenshot(page, "record-fall-notice")
     # W is still held down: the notice stays, and no new episode starts behind it.
