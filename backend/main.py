@@ -16,7 +16,7 @@ from fastapi.templating import Jinja2Templates
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 import frontend
-from backend import __version__
+from backend import __version__, inference
 from backend.api.main import api_router
 from backend.api.principal_cache import PrincipalCache
 from backend.api_docs import install_api_docs
@@ -193,8 +193,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
 def create_served_app() -> FastAPI:
     """The app as ``request3d serve`` runs it: :func:`create_app`, SQLite's WAL checkpoints
-    moved off the commit path (:class:`~backend.core.db.WalCheckpointer`), and the start-up
-    heap frozen out of the garbage collector.
+    moved off the commit path (:class:`~backend.core.db.WalCheckpointer`), PyTorch's threads
+    for the dashboard's learned models capped (``inference_threads``,
+    :func:`backend.inference.limit_threads`), and the start-up heap frozen out of the garbage
+    collector.
 
     What is alive once the app is built (modules, FastAPI's routes and models, SQLAlchemy's
     mappers: a few hundred thousand objects) stays alive for the life of the process. Left in
@@ -207,6 +209,7 @@ def create_served_app() -> FastAPI:
     app = create_app()
     if is_sqlite(app.state.settings.resolved_database_url):
         app.state.wal_checkpointer = WalCheckpointer(app.state.engine).start()
+    inference.limit_threads(app.state.settings.inference_threads)
     gc.collect()
     gc.freeze()
     return app

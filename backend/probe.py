@@ -29,8 +29,10 @@ from typing import Any
 import numpy as np
 from sqlalchemy.orm import Session
 
+from backend import episodes
 from backend.artifacts import ArtifactStore
 from backend.core.errors import ApiError, NotFound
+from backend.inference import LearnedSimulator, Reward
 from backend.tables import Demonstration, Evaluation
 
 PROBE_VERSION = 1
@@ -103,24 +105,20 @@ def from_evaluation(
     folder (``models.evaluation``: actions, infos and, if saved, frames; ``sim.replay``
     rebuilds the frames otherwise). ``run`` defaults to the evaluation's first run.
     """
-    from backend import dashboard
-
     evaluation = session.get(Evaluation, evaluation_id)
     if evaluation is None:
         raise NotFound(f"No evaluation {evaluation_id}.")
-    episodes = [
-        e for e in dashboard.evaluation_episodes(store, settings, evaluation) if e["trajectory"]
-    ]
-    if run is None and episodes:
-        run = episodes[0]["run"]
-    if not any(e["run"] == run and e["episode"] == episode for e in episodes):
+    kept = [e for e in episodes.evaluation_episodes(store, settings, evaluation) if e["trajectory"]]
+    if run is None and kept:
+        run = kept[0]["run"]
+    if not any(e["run"] == run and e["episode"] == episode for e in kept):
         raise ApiError(
             f"Evaluation {evaluation_id} kept no trajectory for run {run!r} episode {episode}; "
             "evaluate with save_trajectories to probe from its states.",
             status=404,
             code="no_trajectory",
         )
-    arrays = dashboard.episode_arrays(settings, evaluation, run, episode)
+    arrays = episodes.episode_arrays(settings, evaluation, run, episode)
     frames, actions = arrays["frames"], arrays["actions"]
     step = t if t is not None else _failed_step(arrays["infos"])
     if step is None:
@@ -144,56 +142,32 @@ def from_evaluation(
 class ProbeSession:
     """One person driving the learned simulator (call from one thread at a time)."""
 
-    def __init__(self, dynamics: Any, ensemble: Any | None, start: StartState, seed: int) -> None:
+    def __init__(self, simulator: LearnedSimulator, start: StartState, seed: int) -> None:
         from sim.controls import Controller
 
-        self.dynamics = dynamics
-        self.ensemble = ensemble
+        self.simulator = simulator
         self.start = start
         self.seed = seed
         self.controller = Controller(seed)
-        self.latent: Any = None
         self.step_index = 0
 
-    def _reward(self, frame: Any) -> tuple[float, float, float]:
-        if self.ensemble is None:
-            return float("nan"), float("nan"), float("nan")
-        preds = self.ensemble(frame)  # (M, 1)
-        values = preds[:, 0]
-        return (
-            float(values.mean()),
-            float(values.std(correction=0)),
-            float(values.max() - values.min()),
-        )
+    @property
+    def reward_members(self) -> int:
+        """Reward models in the ensemble (0 without one: the rewards are NaN)."""
+        return self.simulator.reward_members
 
-    def reset(self) -> tuple[np.ndarray, tuple[float, float, float]]:
+    def reset(self) -> tuple[np.ndarray, Reward]:
         """Encode the start state; returns the real start frame and its predicted reward."""
-        import torch
-
-        from models.frames import to_tensor
-
         self.controller.reset(self.seed)
         self.step_index = 0
-        with torch.inference_mode():
-            observed = to_tensor(self.start.frames)[None]
-            actions = torch.as_tensor(self.start.actions)[None]
-            self.latent = self.dynamics.encode(observed, actions if len(actions[0]) else None)
-            reward = self._reward(observed[0, -1:])
+        reward = self.simulator.start(self.start.frames, self.start.actions)
         return self.start.frames[-1], reward
 
-    def step(self, keys: int) -> tuple[np.ndarray, tuple[float, float, float]]:
+    def step(self, keys: int) -> tuple[np.ndarray, Reward]:
         """One step with the held keys: the predicted frame and its predicted reward."""
-        import torch
-
-        from models.frames import to_uint8
-
-        action = self.controller.action(keys)
-        with torch.inference_mode():
-            self.latent = self.dynamics.next(self.latent, torch.as_tensor(action)[None])
-            frame = self.dynamics.decode(self.latent)
-            reward = self._reward(frame)
+        frame, reward = self.simulator.step(self.controller.action(keys))
         self.step_index += 1
-        return to_uint8(frame[0]), reward
+        return frame, reward
 
 
 def encode_message(

@@ -279,6 +279,30 @@ class Settings(BaseSettings):
         "(/admin/probe); each step decodes a frame and runs the reward models.",
     )
 
+    # Learned models in the web process (backend/inference.py).
+    inference_slots: int = Field(
+        2,
+        ge=1,
+        le=64,
+        description="Learned-model calls the web process runs at once (open-loop strips, "
+        "the sketch ranking, probe steps); more wait for a free slot.",
+    )
+    inference_wait_seconds: float = Field(
+        30.0,
+        gt=0,
+        le=600,
+        description="How long a learned-model call waits for a free slot before the request "
+        "is refused with HTTP 503 inference_busy (try again later).",
+    )
+    inference_threads: int | None = Field(
+        1,
+        ge=1,
+        le=256,
+        description="PyTorch intra-op threads of a process started by `request3d serve` "
+        "(each inference slot uses up to this many cores); unset for PyTorch's default "
+        "(every core).",
+    )
+
     @field_validator("secret_key")
     @classmethod
     def _refuse_placeholder_secret(cls, value: SecretStr | None) -> SecretStr | None:

@@ -9,7 +9,8 @@ and one that hides a circle). Lower layers never import higher ones:
     everything else in backend/                 the domain: storage, jobs, teleop, pipeline
     backend.core.*, backend.tables              the foundation: settings, db, errors, schema
 
-and no two backend modules import each other, directly or around a circle.
+and no two backend modules import each other, directly or around a circle. In the web
+process, only ``backend.inference`` imports PyTorch or a learned model.
 """
 
 from __future__ import annotations
@@ -30,6 +31,13 @@ ENTRY_POINTS = ("backend.main", "backend.cli")
 FOUNDATION = ("backend.core", "backend.tables")
 """What every layer may use; it uses nothing above itself."""
 FASTAPI = ("fastapi", "starlette")
+WORKER_SIDE = ("backend.jobs", "backend.worker", "backend.pipeline", "backend.cli")
+"""What runs jobs (and the job kinds, which name their models' configs); the rest of backend/
+is the web process and what it uses."""
+INFERENCE = "backend.inference"
+"""The one module of the web process that runs learned models."""
+TORCH_FREE_MODELS = ("models.vocabulary",)
+"""What the web process may read from ``models`` without loading PyTorch."""
 FASTAPI_OUTSIDE_WEB = {"backend.core.errors"}
 """The one error shape (``ApiError`` is plain Python) also installs its handlers on the app."""
 
@@ -129,6 +137,21 @@ def test_fastapi_is_used_only_by_the_web_layer() -> None:
     assert not wrong, (
         "domain modules must not import FastAPI or Starlette; put request handling in "
         "backend/api/ and call the domain from there: " + "; ".join(wrong)
+    )
+
+
+def test_only_inference_runs_learned_models_in_the_web_process() -> None:
+    wrong = sorted(
+        f"{_where(name, line)} ({name} imports {target})"
+        for name, path in _modules("backend").items()
+        if not _within(name, WORKER_SIDE) and name != INFERENCE
+        for target, line in _imported(name, path)
+        if _within(target, ("torch",))
+        or (_within(target, ("models",)) and not _within(target, TORCH_FREE_MODELS))
+    )
+    assert not wrong, (
+        "the web process loads and runs learned models only through backend.inference (its "
+        "slots bound what they cost); call it instead: " + "; ".join(wrong)
     )
 
 

@@ -13,7 +13,7 @@ from fastapi import APIRouter, Depends, Path, Query, Request, status
 from fastapi.responses import Response
 from sqlalchemy import select
 
-from backend import dashboard
+from backend import dashboard, episodes, inference
 from backend.api.deps import Principal, SessionDep, SettingsDep, StoreDep, require
 from backend.api.files import binary_response, immutable_file
 from backend.api.routes.demonstrations import Filter
@@ -113,7 +113,7 @@ def demonstration_video(
     demo = session.get(Demonstration, demonstration_id)
     if demo is None:
         raise NotFound(f"No demonstration {demonstration_id}.")
-    path = dashboard.demonstration_video(store, demo.frames_artifact)
+    path = episodes.demonstration_video(store, demo.frames_artifact)
     return immutable_file(request, path, etag=path.name, media_type="video/mp4")
 
 
@@ -141,7 +141,6 @@ def model_rollout(
     model_id: IdPath,
     request: Request,
     session: SessionDep,
-    store: StoreDep,
     demonstration_id: Annotated[int, Query(ge=1, le=MAX_ID)],
     start: Annotated[int, Query(ge=0, le=100_000, description="Last observed step.")] = 10,
     context: Annotated[int, Query(ge=1, le=100, description="Frames observed.")] = 5,
@@ -164,9 +163,8 @@ def model_rollout(
                 code="validation_error",
             )
     every = min(every, horizon)
-    cache = dashboard.model_cache(request.app.state)
-    path = dashboard.rollout_strip(
-        store, cache, model, demo, start=start, context=context, horizon=horizon, every=every
+    path = inference.for_app(request.app.state).rollout_strip(
+        model, demo, start=start, context=context, horizon=horizon, every=every
     )
     return immutable_file(request, path, etag=path.name, media_type="image/png")
 
@@ -179,7 +177,6 @@ def model_rollout(
 def rank_sketches(
     request: Request,
     session: SessionDep,
-    store: StoreDep,
     model_id: Annotated[int, Query(ge=1, le=MAX_ID, description="A reward model.")],
     round_id: IdListQuery = None,
     limit: Annotated[int, Query(ge=1, le=MAX_RANKED_SKETCHES)] = 100,
@@ -190,7 +187,7 @@ def rank_sketches(
     if round_id:
         query = query.where(Clip.round_id.in_(round_id))
     rows = session.execute(query.order_by(Sketch.id.desc()).limit(MAX_RANKED_SKETCHES)).all()
-    ranked = dashboard.sketch_losses(store, dashboard.model_cache(request.app.state), model, rows)
+    ranked = inference.for_app(request.app.state).sketch_losses(model, rows)
     marks = dashboard.resketch_marks(session, [r["sketch_id"] for r in ranked])
     for row in ranked:
         row["resketch_clip_id"] = marks.get(row["sketch_id"])
@@ -297,7 +294,7 @@ def evaluation_episodes(
     evaluation_id: IdPath, session: SessionDep, settings: SettingsDep, store: StoreDep
 ) -> list[dict[str, Any]]:
     """The episodes of an evaluation, with which videos and counterfactuals exist."""
-    return dashboard.evaluation_episodes(store, settings, _evaluation(session, evaluation_id))
+    return episodes.evaluation_episodes(store, settings, _evaluation(session, evaluation_id))
 
 
 @router.get(
@@ -318,7 +315,7 @@ def evaluation_episode_video(
     """A deployed agent's episode as a video."""
     evaluation = _evaluation(session, evaluation_id)
     try:
-        path = dashboard.episode_video(store, settings, evaluation, run, episode)
+        path = episodes.episode_video(store, settings, evaluation, run, episode)
     except FileNotFoundError as exc:
         raise _missing(exc) from exc
     return immutable_file(request, path, etag=path.name, media_type="video/mp4")
@@ -339,7 +336,7 @@ def evaluation_counterfactuals(
     """Every replan of an MPC episode with the candidates it kept and their predicted rewards."""
     evaluation = _evaluation(session, evaluation_id)
     try:
-        return dashboard.counterfactuals(settings, evaluation, run, episode)
+        return episodes.counterfactuals(settings, evaluation, run, episode)
     except FileNotFoundError as exc:
         raise _missing(exc) from exc
 
@@ -363,7 +360,7 @@ def evaluation_counterfactual_strip(
     """The imagined frames of a replan's kept candidates (rank 0, the plan taken, on top)."""
     evaluation = _evaluation(session, evaluation_id)
     try:
-        path = dashboard.counterfactual_strip(store, settings, evaluation, run, episode, replan)
+        path = episodes.counterfactual_strip(store, settings, evaluation, run, episode, replan)
     except FileNotFoundError as exc:
         raise _missing(exc) from exc
     except IndexError as exc:

@@ -21,7 +21,7 @@ from fastapi.responses import JSONResponse
 from starlette.concurrency import run_in_threadpool
 from starlette.websockets import WebSocketDisconnect
 
-from backend import dashboard, probe
+from backend import inference, probe
 from backend.api.deps import Principal, origin_allowed, require
 from backend.core.errors import ApiError, ErrorBody, ErrorResponse
 from backend.core.permissions import Permission
@@ -65,7 +65,7 @@ def _open(websocket: WebSocket) -> probe.ProbeSession:
     demonstration = _int(websocket, "demonstration")
     evaluation = _int(websocket, "evaluation")
     t = _int(websocket, "t")
-    cache = dashboard.model_cache(state)
+    models = inference.for_app(state)
     with state.sessionmaker() as session:
         dyn = session.get(TrainedModel, dynamics_id)
         if dyn is None or dyn.kind != "dynamics":
@@ -94,9 +94,8 @@ def _open(websocket: WebSocket) -> probe.ProbeSession:
                 status=422,
                 code="validation_error",
             )
-        dynamics_model = cache.dynamics(dyn)
-        ensemble = cache.reward(rew) if rew is not None else None
-    return probe.ProbeSession(dynamics_model, ensemble, start, seed=secrets.randbits(31))
+        simulator = models.simulator(dyn, rew)
+    return probe.ProbeSession(simulator, start, seed=secrets.randbits(31))
 
 
 @router.websocket("/ws/probe")
@@ -133,7 +132,7 @@ async def probe_stream(
                 "tick_hz": settings.probe_tick_hz,
                 "header_bytes": probe.HEADER_BYTES,
                 "start": session.start.description,
-                "reward_members": len(session.ensemble) if session.ensemble is not None else 0,
+                "reward_members": session.reward_members,
             }
         )
     )
