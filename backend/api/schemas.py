@@ -94,6 +94,7 @@ ERROR_RESPONSES: dict[int | str, dict[str, Any]] = {
         415: "The body is not JSON (send Content-Type: application/json)",
         422: "Invalid request (body, query or path)",
         429: "Too many requests; see Retry-After",
+        503: "Busy (the learned models of the dashboard, teleop capacity); see Retry-After",
     }.items()
 }
 """Documented on every API route, so the OpenAPI schema says what errors look like."""
