@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 import torch
 from PIL import Image
+from support.api import Api, assert_error, build_api
 
 from backend.core.errors import ApiError
 from backend.inference import Inference, LearnedSimulator, ModelCache, for_app
@@ -23,7 +24,6 @@ from models import checkpoint, presets
 from models.dynamics import DynamicsModel
 from models.frames import to_tensor, to_uint8
 from models.reward import RewardModel
-from support.api import Api, assert_error, build_api
 
 ROOT = Path(__file__).resolve().parents[2]
 
