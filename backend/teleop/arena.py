@@ -439,15 +439,14 @@ class Arena:
             frames=frames,
             infos=[info],
         )
+        seeds = {"episode": session.episodes, "seed": seed, "controller_seed": controller_seed}
+        # The web process keeps what it needs to store this episode if we die
+        # (backend.teleop.journal).
+        self.queue(ipc.EPISODE, session.sid, json.dumps(seeds).encode())
         if session.lockstep:
             # Scripted clients (the pipeline's simulated contractors) plan their keys in a
             # local copy of this arena: they need its seeds (docs/teleop.md, episode_start).
-            start = {
-                "type": "episode_start",
-                "episode": session.episodes,
-                "seed": seed,
-                "controller_seed": controller_seed,
-            }
+            start = {"type": "episode_start", **seeds}
             self.queue(ipc.TEXT, session.sid, json.dumps(start).encode())
         self._send_frame(session, observation, episode_start=True)
 

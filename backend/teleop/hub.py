@@ -23,7 +23,8 @@ from typing import Any
 
 from backend.core.config import Settings
 from backend.teleop import ipc
-from backend.teleop.protocol import FLAG_EPISODE_END, FLAG_EPISODE_START
+from backend.teleop.journal import EpisodeJournal, salvage
+from backend.teleop.protocol import FLAG_EPISODE_END, FLAG_EPISODE_START, INPUT
 
 log = logging.getLogger("request3d.teleop")
 
@@ -33,9 +34,10 @@ _BOUNDARY = FLAG_EPISODE_START | FLAG_EPISODE_END  # header byte 1: never droppe
 class Channel:
     """What the arena sent for one client, waiting to be sent."""
 
-    def __init__(self, sid: int, *, lockstep: bool) -> None:
+    def __init__(self, sid: int, *, lockstep: bool, journal: EpisodeJournal | None = None) -> None:
         self.sid = sid
         self.lockstep = lockstep
+        self.journal = journal  # the episode in progress, kept in case the arena dies
         self.frames: deque[bytes] = deque()
         self.texts: deque[str] = deque()
         self.dropped = 0
@@ -67,12 +69,14 @@ class Channel:
 class ArenaProcess:
     """One ``python -m backend.teleop.arena`` child and the socket to it."""
 
-    def __init__(self, settings: Settings) -> None:
+    def __init__(self, settings: Settings, storage: tuple[Any, Any] | None = None) -> None:
         self.settings = settings
+        self.storage = storage  # (sessionmaker, artifact store): where a dead one's episodes go
         self.channels: dict[int, Channel] = {}
         self.process: subprocess.Popen[bytes] | None = None
         self.writer: asyncio.StreamWriter | None = None
         self.alive = False
+        self.closing = False  # we closed it: it stores its own episodes
 
     async def start(self) -> None:
         ours, theirs = socket.socketpair(socket.AF_UNIX, socket.SOCK_STREAM)
@@ -118,9 +122,20 @@ class ArenaProcess:
                 if channel is None:
                     continue  # the client left; e.g. its last episode_end
                 if kind == ipc.FRAME:
+                    if channel.journal is not None:
+                        channel.journal.frame(payload)
                     channel.put_frame(payload)
                 elif kind == ipc.TEXT:
-                    channel.put_text(payload.decode())
+                    text = payload.decode()
+                    if channel.journal is not None:
+                        channel.journal.text(text)
+                    channel.put_text(text)
+                elif kind == ipc.EPISODE:
+                    if channel.journal is not None:
+                        seeds = json.loads(payload)
+                        channel.journal.started(
+                            int(seeds["episode"]), int(seeds["seed"]), int(seeds["controller_seed"])
+                        )
                 elif kind == ipc.END:
                     info = json.loads(payload)
                     channel.end(int(info.get("code", 1011)), str(info.get("reason", "")))
@@ -130,10 +145,24 @@ class ArenaProcess:
             self.alive = False
             log.warning("teleop: an arena process exited; its sessions end")
             for channel in list(self.channels.values()):
-                channel.end(1011, "the arena process stopped")
+                episode = channel.journal.in_progress() if channel.journal is not None else None
+                if episode is None or self.closing or self.storage is None:
+                    channel.end(1011, "the arena process stopped")
+                else:
+                    asyncio.get_running_loop().create_task(self._salvage(channel, episode))
+
+    async def _salvage(self, channel: Channel, episode: Any) -> None:
+        """Store the episode in progress of a channel whose arena died, then end it."""
+        assert self.storage is not None and channel.journal is not None
+        try:
+            message = await asyncio.to_thread(salvage, *self.storage, channel.journal, episode)
+            channel.put_text(json.dumps(message))
+        finally:
+            channel.end(1011, "the arena process stopped")
 
     def close(self) -> None:
         self.alive = False
+        self.closing = True
         if self.writer is not None:
             self.writer.close()
 
@@ -147,8 +176,9 @@ class ArenaProcess:
 class TeleopHub:
     """The arena processes of this server and the sessions on them."""
 
-    def __init__(self, settings: Settings) -> None:
+    def __init__(self, settings: Settings, storage: tuple[Any, Any] | None = None) -> None:
         self.settings = settings
+        self.storage = storage  # (sessionmaker, artifact store), see ArenaProcess
         self.processes: list[ArenaProcess] = []
         self.lock = asyncio.Lock()
         self.next_sid = 1
@@ -172,7 +202,7 @@ class TeleopHub:
         if free:
             return free[0]
         if len(self.processes) < self.size:
-            process = ArenaProcess(self.settings)
+            process = ArenaProcess(self.settings, self.storage)
             await process.start()
             self.processes.append(process)
             return process
@@ -213,7 +243,8 @@ class TeleopHub:
             process = await self._choose()
             sid = self.next_sid
             self.next_sid += 1
-        channel = Channel(sid, lockstep=mode == "lockstep")
+        journal = EpisodeJournal(variant=variant, user_id=user_id)
+        channel = Channel(sid, lockstep=mode == "lockstep", journal=journal)
         process.channels[sid] = channel
         self.where[sid] = process
         spec: dict[str, Any] = {
@@ -230,6 +261,8 @@ class TeleopHub:
         """Forward a checked input message."""
         process = self.where.get(channel.sid)
         if process is not None:
+            if channel.journal is not None:
+                channel.journal.input(*INPUT.unpack(data))
             process.send(ipc.INPUT, channel.sid, data)
 
     def close(self, channel: Channel) -> None:
@@ -250,5 +283,5 @@ def hub_of(state: Any) -> TeleopHub:
     """The app's hub (``app.state.teleop_hub``), made on first use."""
     hub = getattr(state, "teleop_hub", None)
     if hub is None:
-        hub = state.teleop_hub = TeleopHub(state.settings)
+        hub = state.teleop_hub = TeleopHub(state.settings, (state.sessionmaker, state.artifacts))
     return hub

@@ -22,6 +22,7 @@ PREPARE = 4  # JSON {"variant"}: build a spare arena of it now (a record page op
 FRAME = 10  # a frame message, ready to send to the client as is
 TEXT = 11  # a JSON text message for the client
 END = 12  # JSON {"code", "reason"}: the arena ended this session
+EPISODE = 13  # JSON {"episode", "seed", "controller_seed"}: an episode started (not for the client)
 
 
 def pack(kind: int, session_id: int, payload: bytes = b"") -> bytes:

@@ -294,6 +294,56 @@ def test_a_dead_arena_process_ends_its_sessions_and_a_new_one_serves_the_next(
     assert pid not in fresh.arena_pids()
 
 
+def test_the_episode_in_progress_of_a_killed_arena_process_is_stored_incomplete(
+    fresh: Teleop,
+) -> None:
+    """SIGKILL stores nothing in the arena; the web process rebuilds the episode from what it
+    relayed (seeds, inputs, which input each frame applied) and stores it, flagged
+    incomplete, telling the contractor before the 1011 close (backend/teleop/journal.py)."""
+    seen: dict[int, tuple] = {}
+    texts: list[dict] = []
+    with fresh.connect() as ws:
+        assert _recv(ws, 30)["type"] == "hello"
+        header, jpeg = _recv(ws, 30)
+        seen[0] = (header, jpeg)
+        seq, start = 0, time.monotonic()
+        plan = [0b0001, 0b0011, 0b1001, 0b0010, 0b0000]  # W, WA, WD, A, none
+        while max(seen) < 90:
+            seq += 1
+            ws.send(encode_input(seq, plan[(seq // 3) % len(plan)]))
+            deadline = time.monotonic() + 0.05
+            while time.monotonic() < deadline:
+                try:
+                    message = _recv(ws, 0.02)
+                except TimeoutError:
+                    continue
+                if isinstance(message, dict):
+                    texts.append(message)
+                    continue
+                header, jpeg = message
+                if header.episode == 1:
+                    seen[header.step] = (header, jpeg)
+            assert time.monotonic() - start < 30
+        (pid,) = fresh.arena_pids()
+        os.kill(pid, signal.SIGKILL)
+        with pytest.raises(ConnectionClosed) as closed:
+            while True:
+                message = _recv(ws)
+                if isinstance(message, dict):
+                    texts.append(message)
+                elif message[0].episode == 1:
+                    seen[message[0].step] = message
+    assert closed.value.rcvd is not None and closed.value.rcvd.code == 1011
+    (end,) = [t for t in texts if t["type"] == "episode_end"]
+    assert end["stored"] is True, end
+    assert (end["incomplete"], end["reason"], end["episode"]) == (True, "arena_failed", 1)
+    (demo,) = fresh.wait_demonstrations(1)
+    assert end["demonstration_id"] == demo.id and demo.incomplete
+    # Every step the contractor saw, and none it did not (the kill came after the last).
+    assert demo.length == max(seen) == end["steps"]
+    _check_recording(fresh, demo, seen)
+
+
 def test_origin_is_checked(teleop: Teleop) -> None:
     status, error = _refused(teleop, "contractor", origin="https://evil.example")
     assert (status, error["code"]) == (403, "origin_not_allowed")
