@@ -9,14 +9,14 @@ from __future__ import annotations
 import dataclasses
 import os
 import shutil
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any, ClassVar, Literal
 
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from backend.jobs.context import JobContext
+from backend.jobs.context import JobContext, PromoteContext
 from backend.jobs.errors import InvalidJobConfig
 from backend.jobs.kinds import JobKind
 from models.vocabulary import PRESET_NAMES
@@ -92,6 +92,12 @@ class TrainingKind(JobKind):
     """The ``models.presets.Preset`` attribute with the training config (``reward_train``)."""
     knobs: ClassVar[tuple[str, ...]]
     """Fields of the job config that override the preset's field of the same name."""
+    model_kind: ClassVar[str]
+    """The registry kind of the trained model (``dynamics``)."""
+    model_name: ClassVar[str]
+    """The model's registry name when the config names none: ``"<model_name> (job <id>)"``."""
+    result_keys: ClassVar[tuple[str, ...]] = ()
+    """Entries of the run's result that ``job.result`` repeats after the model id and metrics."""
 
     def _base(self, config: Any) -> Any:
         return getattr(models_preset(config.preset), self.preset_part)
@@ -114,6 +120,95 @@ class TrainingKind(JobKind):
 
     def check(self, config: Any) -> None:
         self._train_config(config)
+
+    def _fit(
+        self,
+        trainer: Callable[..., Any],
+        config: Any,
+        ctx: JobContext,
+        *,
+        callback: Callable[[dict[str, Any]], None] | None = None,
+        **data: Any,
+    ) -> dict[str, Any]:
+        """Run ``trainer`` (a ``models`` module's ``train``) on ``data`` (its sources) into
+        ``out/model``, the checkpoint ``promote`` registers, resuming from an earlier attempt's;
+        progress goes to ``callback`` (default: the job's). Returns the trainer's metrics."""
+        report = callback or ctx.report
+        return trainer(config, **data, out_dir=ctx.out_dir / "model", callback=report, resume=True)
+
+    def sources(self, config: Any, result: dict[str, Any]) -> dict[str, Any]:
+        """What the model was trained on: ``register_checkpoint``'s ``source_dataset_id`` and
+        ``source_sketches``."""
+        return {}
+
+    def promote(
+        self, session: Session, config: Any, result: dict[str, Any], ctx: PromoteContext
+    ) -> dict[str, Any]:
+        metrics = result.get("metrics") or {}
+        model = register_checkpoint(
+            session,
+            ctx,
+            config,
+            kind=self.model_kind,
+            name=self.model_name,
+            metrics=metrics,
+            **self.sources(config, result),
+        )
+        return {
+            "model_id": model.id,
+            "metrics": metrics,
+            **{key: result.get(key) for key in self.result_keys},
+        }
+
+
+class EvaluationKind(JobKind):
+    """A job kind whose outputs are files in ``out/``, kept as artifacts, and one
+    ``evaluations`` row whose ``metrics.artifacts`` names them."""
+
+    evaluation_kind: ClassVar[str]
+    """The row's ``kind`` (``agent``)."""
+    files: ClassVar[tuple[tuple[str, str], ...]]
+    """(artifact name, file in ``out/``) pairs."""
+    required_files: ClassVar[bool] = False
+    """Whether a file missing from ``out/`` fails the promotion (else it is left out)."""
+    result_keys: ClassVar[tuple[str, ...]] = ()
+    """Entries of the run's result that ``job.result`` repeats between the evaluation id and
+    the artifacts."""
+
+    def evaluation(
+        self, config: Any, result: dict[str, Any], ctx: PromoteContext
+    ) -> dict[str, Any]:
+        """The row's ``metrics`` (but the artifacts) and any other ``record_evaluation`` field
+        (``model_id``, ``policy``, ``variant``; ``config`` is the job's unless given)."""
+        raise NotImplementedError
+
+    def promote(
+        self, session: Session, config: Any, result: dict[str, Any], ctx: PromoteContext
+    ) -> dict[str, Any]:
+        from backend.artifacts import ArtifactStore
+        from backend.store.registry import record_evaluation
+
+        store = ArtifactStore.from_settings(ctx.settings)
+        artifacts = {
+            name: store.put_file(ctx.out_dir / file)
+            for name, file in self.files
+            if self.required_files or (ctx.out_dir / file).exists()
+        }
+        fields = {"config": config.model_dump(mode="json"), **self.evaluation(config, result, ctx)}
+        metrics = fields.pop("metrics")
+        evaluation = record_evaluation(
+            session,
+            kind=self.evaluation_kind,
+            metrics={**metrics, "artifacts": artifacts},
+            job_id=ctx.job_id,
+            created_by=ctx.created_by,
+            **fields,
+        )
+        return {
+            "evaluation_id": evaluation.id,
+            **{key: result.get(key) for key in self.result_keys},
+            "artifacts": artifacts,
+        }
 
 
 # -- reference checks at launch (API process) -----------------------------------------------

@@ -23,9 +23,10 @@ from pydantic import Field
 from sqlalchemy.orm import Session
 
 from backend.jobs.context import JobContext, PromoteContext
-from backend.jobs.kinds import JobConfig, JobKind, register
+from backend.jobs.kinds import JobConfig, register
 from backend.jobs.kinds._common import (
     Device,
+    EvaluationKind,
     Service,
     check_model,
     export_dataset,
@@ -79,7 +80,7 @@ class EvaluateAgentConfig(JobConfig):
     label: str | None = Field(None, max_length=128, description="Name in results and plots.")
 
 
-class EvaluateAgent(JobKind):
+class EvaluateAgent(EvaluationKind):
     name = "evaluate_agent"
     title = "Evaluate an agent (ReQueST's MPC or a baseline) in the real arena"
     Config = EvaluateAgentConfig
@@ -111,6 +112,10 @@ class EvaluateAgent(JobKind):
         "small": {"run_seeds": [0, 1], "episodes": 10, "num_samples": 32, "horizon": 30},
         "paper": {},  # the defaults are the paper's numbers
     }
+
+    evaluation_kind = "agent"
+    files = (("results_json", "results.json"), ("results_png", "results.png"))
+    result_keys = ("summary",)
 
     def check(self, config: EvaluateAgentConfig) -> None:
         if config.agent in ("mpc", "sparse_mpc"):
@@ -248,40 +253,19 @@ class EvaluateAgent(JobKind):
             "label": results["label"],
         }
 
-    def promote(
-        self,
-        session: Session,
-        config: EvaluateAgentConfig,
-        result: dict[str, Any],
-        ctx: PromoteContext,
+    def evaluation(
+        self, config: EvaluateAgentConfig, result: dict[str, Any], ctx: PromoteContext
     ) -> dict[str, Any]:
-        from backend.artifacts import ArtifactStore
-        from backend.store.registry import record_evaluation
-
-        store = ArtifactStore.from_settings(ctx.settings)
-        artifacts = {
-            name: store.put_file(ctx.out_dir / file)
-            for name, file in (("results_json", "results.json"), ("results_png", "results.png"))
-            if (ctx.out_dir / file).exists()
-        }
-        evaluation = record_evaluation(
-            session,
-            kind="agent",
-            metrics={
+        return {
+            "metrics": {
                 "summary": result.get("summary"),
                 "train_violations": result.get("train_violations"),
                 "label": result.get("label"),
-                "artifacts": artifacts,
             },
-            model_id=config.reward_model_id,
-            policy=config.agent,
-            variant=config.variant,
-            config=config.model_dump(mode="json"),
-            job_id=ctx.job_id,
-            created_by=ctx.created_by,
-        )
-        summary = result.get("summary")
-        return {"evaluation_id": evaluation.id, "summary": summary, "artifacts": artifacts}
+            "model_id": config.reward_model_id,
+            "policy": config.agent,
+            "variant": config.variant,
+        }
 
 
 register(EvaluateAgent())

@@ -20,9 +20,10 @@ from pydantic import Field
 from sqlalchemy.orm import Session
 
 from backend.jobs.context import JobContext, PromoteContext
-from backend.jobs.kinds import JobConfig, JobKind, register
+from backend.jobs.kinds import JobConfig, register
 from backend.jobs.kinds._common import (
     Device,
+    EvaluationKind,
     Service,
     check_dataset,
     check_model,
@@ -57,7 +58,7 @@ class EvaluateDynamicsConfig(JobConfig):
     device: Device = Field("auto", description="'auto' (CUDA if present), 'cpu' or 'cuda'.")
 
 
-class EvaluateDynamics(JobKind):
+class EvaluateDynamics(EvaluationKind):
     name = "evaluate_dynamics"
     title = "Check a dynamics model: open-loop rollouts against the truth"
     Config = EvaluateDynamicsConfig
@@ -76,6 +77,17 @@ class EvaluateDynamics(JobKind):
         "small": {"rollouts": 8, "horizon": 50},
         "paper": {"rollouts": 16, "horizon": 300},  # the appendix shows 300-step rollouts
     }
+
+    evaluation_kind = "dynamics"
+    files = (
+        ("strip_png", "rollouts.png"),
+        ("video_mp4", "rollouts.mp4"),
+        ("mse_png", "mse.png"),
+        ("mse_json", "mse.json"),
+        ("rollouts_npz", "rollouts.npz"),
+        ("objects_json", "objects.json"),
+    )
+    result_keys = ("metrics",)
 
     def check(self, config: EvaluateDynamicsConfig) -> None:
         if config.model_id is None:
@@ -148,43 +160,15 @@ class EvaluateDynamics(JobKind):
         ctx.report({"step": 2, "total_steps": 2, "metrics": {"losses/mse": mse}})
         return {"metrics": metrics, "dataset_id": dataset_id}
 
-    def promote(
-        self,
-        session: Session,
-        config: EvaluateDynamicsConfig,
-        result: dict[str, Any],
-        ctx: PromoteContext,
+    def evaluation(
+        self, config: EvaluateDynamicsConfig, result: dict[str, Any], ctx: PromoteContext
     ) -> dict[str, Any]:
-        from backend.artifacts import ArtifactStore
-        from backend.store.registry import record_evaluation
-
-        store = ArtifactStore.from_settings(ctx.settings)
-        out = ctx.out_dir
-        artifacts = {
-            name: store.put_file(out / file)
-            for name, file in (
-                ("strip_png", "rollouts.png"),
-                ("video_mp4", "rollouts.mp4"),
-                ("mse_png", "mse.png"),
-                ("mse_json", "mse.json"),
-                ("rollouts_npz", "rollouts.npz"),
-                ("objects_json", "objects.json"),
-            )
-            if (out / file).exists()
+        curve = json.loads((ctx.out_dir / "mse.json").read_text())
+        return {
+            "metrics": {**result["metrics"], "mse_per_pixel": curve["mse_per_pixel"]},
+            "model_id": config.model_id,
+            "config": {**config.model_dump(mode="json"), "dataset_id": result.get("dataset_id")},
         }
-        curve = json.loads((out / "mse.json").read_text())
-        metrics = {**result["metrics"], "mse_per_pixel": curve["mse_per_pixel"]}
-        evaluation = record_evaluation(
-            session,
-            kind="dynamics",
-            metrics={**metrics, "artifacts": artifacts},
-            model_id=config.model_id,
-            config={**config.model_dump(mode="json"), "dataset_id": result.get("dataset_id")},
-            job_id=ctx.job_id,
-            created_by=ctx.created_by,
-        )
-        metrics = result["metrics"]
-        return {"evaluation_id": evaluation.id, "metrics": metrics, "artifacts": artifacts}
 
 
 register(EvaluateDynamics())

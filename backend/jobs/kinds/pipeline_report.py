@@ -16,8 +16,8 @@ from pydantic import Field
 from sqlalchemy.orm import Session
 
 from backend.jobs.context import JobContext, PromoteContext
-from backend.jobs.kinds import JobConfig, JobKind, register
-from backend.jobs.kinds._common import Service
+from backend.jobs.kinds import JobConfig, register
+from backend.jobs.kinds._common import EvaluationKind, Service
 from models.vocabulary import PRESET_NAMES
 
 FILES = (
@@ -41,7 +41,7 @@ class PipelineReportConfig(JobConfig):
     )
 
 
-class PipelineReport(JobKind):
+class PipelineReport(EvaluationKind):
     name = "pipeline_report"
     title = "Report: the results table and figures of a pipeline run"
     Config = PipelineReportConfig
@@ -53,6 +53,10 @@ class PipelineReport(JobKind):
         - `job.result`: `{"evaluation_id", "artifacts"}`.
         - Working folder `out/`: `report.md`, `results.png`, `results.json`.
     """
+
+    evaluation_kind = "report"
+    files = FILES
+    required_files = True  # write_report writes all three
 
     def check(self, config: PipelineReportConfig) -> None:
         from backend.jobs.kinds._common import invalid
@@ -87,33 +91,14 @@ class PipelineReport(JobKind):
             "variant": (config.run.get("config") or {}).get("variant"),
         }
 
-    def promote(
-        self,
-        session: Session,
-        config: PipelineReportConfig,
-        result: dict[str, Any],
-        ctx: PromoteContext,
+    def evaluation(
+        self, config: PipelineReportConfig, result: dict[str, Any], ctx: PromoteContext
     ) -> dict[str, Any]:
-        from backend.artifacts import ArtifactStore
-        from backend.store.registry import record_evaluation
-
-        store = ArtifactStore.from_settings(ctx.settings)
-        artifacts = {name: store.put_file(ctx.out_dir / file) for name, file in FILES}
-        evaluation = record_evaluation(
-            session,
-            kind="report",
-            metrics={
-                "table": result["table"],
-                "problems": result["problems"],
-                "artifacts": artifacts,
-            },
-            policy="pipeline",
-            variant=result.get("variant"),
-            config=config.model_dump(mode="json"),
-            job_id=ctx.job_id,
-            created_by=ctx.created_by,
-        )
-        return {"evaluation_id": evaluation.id, "artifacts": artifacts}
+        return {
+            "metrics": {"table": result["table"], "problems": result["problems"]},
+            "policy": "pipeline",
+            "variant": result.get("variant"),
+        }
 
 
 register(PipelineReport())

@@ -13,7 +13,7 @@ from typing import Any
 from pydantic import Field
 from sqlalchemy.orm import Session
 
-from backend.jobs.context import JobContext, PromoteContext
+from backend.jobs.context import JobContext
 from backend.jobs.kinds import JobConfig, register
 from backend.jobs.kinds._common import (
     Device,
@@ -21,7 +21,6 @@ from backend.jobs.kinds._common import (
     TrainingKind,
     check_dataset,
     export_dataset,
-    register_checkpoint,
 )
 from models.vocabulary import PresetName
 
@@ -88,6 +87,8 @@ class TrainDynamics(TrainingKind):
     """
     preset_part = "dynamics_train"
     knobs = KNOBS
+    model_kind = "dynamics"
+    model_name = "dynamics"
 
     def check_references(self, session: Session, config: TrainDynamicsConfig) -> None:
         check_dataset(session, config.dataset_id)
@@ -108,33 +109,13 @@ class TrainDynamics(TrainingKind):
             if counts["test"]
             else None
         )
-        metrics = train_dynamics.train(
-            self._train_config(config),
-            train=train,
-            test=test,
-            out_dir=ctx.out_dir / "model",
-            callback=ctx.report,
-            resume=True,
+        metrics = self._fit(
+            train_dynamics.train, self._train_config(config), ctx, train=train, test=test
         )
         return {"metrics": metrics, "dataset": counts}
 
-    def promote(
-        self,
-        session: Session,
-        config: TrainDynamicsConfig,
-        result: dict[str, Any],
-        ctx: PromoteContext,
-    ) -> dict[str, Any]:
-        model = register_checkpoint(
-            session,
-            ctx,
-            config,
-            kind="dynamics",
-            name="dynamics",
-            metrics=result.get("metrics") or {},
-            source_dataset_id=config.dataset_id,
-        )
-        return {"model_id": model.id, "metrics": result.get("metrics") or {}}
+    def sources(self, config: TrainDynamicsConfig, result: dict[str, Any]) -> dict[str, Any]:
+        return {"source_dataset_id": config.dataset_id}
 
 
 register(TrainDynamics())

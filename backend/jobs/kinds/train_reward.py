@@ -16,13 +16,12 @@ from typing import Any
 from pydantic import Field
 from sqlalchemy.orm import Session
 
-from backend.jobs.context import JobContext, PromoteContext
+from backend.jobs.context import JobContext
 from backend.jobs.kinds import JobConfig, register
 from backend.jobs.kinds._common import (
     Device,
     TrainingKind,
     check_rounds,
-    register_checkpoint,
     sketch_rows,
 )
 from models.vocabulary import PresetName
@@ -113,6 +112,9 @@ class TrainReward(TrainingKind):
     """
     preset_part = "reward_train"
     knobs = KNOBS
+    model_kind = "reward"
+    model_name = "reward ensemble"
+    result_keys = ("sketches",)
 
     def parts(self, config: dict[str, Any]) -> tuple[str, int] | None:
         members = config.get("num_seeds")
@@ -144,39 +146,22 @@ class TrainReward(TrainingKind):
                 tmp.replace(path)
             sketch_ids = [s.id for s, _ in rows]
         ctx.log(f"{len(sketch_ids)} sketches from rounds {config.round_ids or 'all'}")
-        metrics = train_reward.train(
+        metrics = self._fit(
+            train_reward.train,
             self._train_config(config),
+            ctx,
             train=SketchSource.from_files([path]),
-            out_dir=ctx.out_dir / "model",
             callback=across_members(ctx.report),
-            resume=True,
         )
         return {"metrics": metrics, "sketches": len(sketch_ids), "last_sketch_id": sketch_ids[-1]}
 
-    def promote(
-        self,
-        session: Session,
-        config: TrainRewardConfig,
-        result: dict[str, Any],
-        ctx: PromoteContext,
-    ) -> dict[str, Any]:
-        model = register_checkpoint(
-            session,
-            ctx,
-            config,
-            kind="reward",
-            name="reward ensemble",
-            metrics=result.get("metrics") or {},
-            source_sketches={
+    def sources(self, config: TrainRewardConfig, result: dict[str, Any]) -> dict[str, Any]:
+        return {
+            "source_sketches": {
                 "round_ids": config.round_ids,
                 "sketches": result.get("sketches"),
                 "last_sketch_id": result.get("last_sketch_id"),
-            },
-        )
-        return {
-            "model_id": model.id,
-            "metrics": result.get("metrics") or {},
-            "sketches": result.get("sketches"),
+            }
         }
 
 

@@ -21,7 +21,7 @@ from typing import Any, Literal
 from pydantic import Field
 from sqlalchemy.orm import Session
 
-from backend.jobs.context import JobContext, PromoteContext
+from backend.jobs.context import JobContext
 from backend.jobs.kinds import JobConfig, register
 from backend.jobs.kinds._common import (
     Device,
@@ -31,7 +31,6 @@ from backend.jobs.kinds._common import (
     check_rounds,
     export_dataset,
     invalid,
-    register_checkpoint,
     sketch_rows,
 )
 from models.vocabulary import PresetName
@@ -87,6 +86,8 @@ class TrainSparseReward(TrainingKind):
     """
     preset_part = "sparse_train"
     knobs = KNOBS
+    model_kind = "sparse_reward"
+    model_name = "sparse-feedback classifier"
 
     def check(self, config: TrainSparseRewardConfig) -> None:
         if config.labels_from == "demonstrations" and config.dataset_id is None:
@@ -172,34 +173,15 @@ class TrainSparseReward(TrainingKind):
             raise ValueError("no label clips: the source has no usable demonstrations or sketches")
         ctx.log(f"{clips} label clips ({config.labels_from})")
         labels = LabelSource.from_dir(ctx.inputs_dir / "labels", stack=train_config.model.stack)
-        metrics = train_sparse_reward.train(
-            train_config,
-            train=labels,
-            out_dir=ctx.out_dir / "model",
-            callback=ctx.report,
-            resume=True,
-        )
+        metrics = self._fit(train_sparse_reward.train, train_config, ctx, train=labels)
         return {"metrics": metrics, "label_clips": clips}
 
-    def promote(
-        self,
-        session: Session,
-        config: TrainSparseRewardConfig,
-        result: dict[str, Any],
-        ctx: PromoteContext,
-    ) -> dict[str, Any]:
+    def sources(self, config: TrainSparseRewardConfig, result: dict[str, Any]) -> dict[str, Any]:
         from_sketches = config.labels_from == "sketches"
-        model = register_checkpoint(
-            session,
-            ctx,
-            config,
-            kind="sparse_reward",
-            name="sparse-feedback classifier",
-            metrics=result.get("metrics") or {},
-            source_dataset_id=None if from_sketches else config.dataset_id,
-            source_sketches={"round_ids": config.round_ids} if from_sketches else None,
-        )
-        return {"model_id": model.id, "metrics": result.get("metrics") or {}}
+        return {
+            "source_dataset_id": None if from_sketches else config.dataset_id,
+            "source_sketches": {"round_ids": config.round_ids} if from_sketches else None,
+        }
 
 
 register(TrainSparseReward())
