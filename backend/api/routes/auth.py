@@ -93,8 +93,15 @@ def count_sign_in(limiter: LoginRateLimiter, username: str, ip: str) -> LoginAtt
 
 
 def _start_session(
-    request: Request, response: Response, session: SessionDep, settings: SettingsDep, user: User
+    request: Request,
+    response: Response,
+    session: SessionDep,
+    settings: SettingsDep,
+    user: User,
+    attempt: LoginAttemptRecord,
 ) -> LoginResult:
+    """Sign ``user`` in (``attempt``, the counted sign-in, succeeded): a new session, its
+    cookie and CSRF token."""
     _, token = create_session(
         session, user=user, hours=settings.session_hours, ip=client_ip(request)
     )
@@ -110,6 +117,9 @@ def _start_session(
         path="/",
     )
     csrf = csrf_token_for(request.app.state.signing_key, token)
+    # After the session's commit: the limiter writes in a transaction of its own, and on
+    # SQLite a second write transaction would wait for this request's.
+    request.app.state.login_limiter.succeeded(attempt)
     return LoginResult(user=UserOut.model_validate(user), csrf_token=csrf)
 
 
@@ -131,11 +141,7 @@ def login(
     if not ok or user is None or not user.is_active:
         log.warning("failed sign-in for %r from %s", body.username, ip)
         raise Unauthorized("Wrong username or password.", code="bad_credentials")
-    result = _start_session(request, response, session, settings, user)
-    # After the session's commit: the limiter writes in a transaction of its own, and on
-    # SQLite a second write transaction would wait for this request's.
-    limiter.succeeded(attempt)
-    return result
+    return _start_session(request, response, session, settings, user, attempt)
 
 
 @router.post("/login-link", response_model=LoginResult)
@@ -158,11 +164,7 @@ def login_with_link(
             "This login link is invalid, expired or used already; ask an admin for a new one.",
             code="bad_login_link",
         )
-    result = _start_session(request, response, session, settings, user)
-    # After the session's commit: the limiter writes in a transaction of its own, and on
-    # SQLite a second write transaction would wait for this request's.
-    limiter.succeeded(attempt)
-    return result
+    return _start_session(request, response, session, settings, user, attempt)
 
 
 @router.post("/logout", response_model=LogoutResult)

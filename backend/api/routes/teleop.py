@@ -74,6 +74,13 @@ async def _deny(websocket: WebSocket, status: int, code: str, message: str, **de
         await websocket.close(code=CLOSE_POLICY, reason=message[:120])
 
 
+async def _unknown(websocket: WebSocket, name: str, value: str, use: str, **details) -> None:
+    """Refuse an unknown value of the query parameter ``name`` (422); ``use`` says what works."""
+    await _deny(
+        websocket, 422, "validation_error", f"Unknown {name} {value!r}; use {use}.", **details
+    )
+
+
 def _episodes_recorded(websocket: WebSocket, user_id: int, variant: str) -> tuple[int, int]:
     with websocket.app.state.sessionmaker() as session:
         return recorded_counts(session, user_id=user_id, variant=variant)
@@ -136,31 +143,17 @@ async def _check(websocket: WebSocket) -> tuple[Principal, str, str, str] | None
     variant = params.get("variant", "")
     variants = await run_in_threadpool(_variants)
     if variant not in variants:
-        await _deny(
-            websocket,
-            422,
-            "validation_error",
-            f"Unknown variant {variant!r}; use ?variant= one of {', '.join(variants)}.",
-            variants=list(variants),
-        )
+        use = f"?variant= one of {', '.join(variants)}"
+        await _unknown(websocket, "variant", variant, use, variants=list(variants))
         return None
     mode = params.get("mode", "realtime")
     if mode not in MODES:
-        await _deny(
-            websocket,
-            422,
-            "validation_error",
-            f"Unknown mode {mode!r}; use ?mode=realtime (default) or ?mode=lockstep.",
-        )
+        await _unknown(websocket, "mode", mode, "?mode=realtime (default) or ?mode=lockstep")
         return None
     on_fall = params.get("on_fall", "continue")
     if on_fall not in ON_FALL:
-        await _deny(
-            websocket,
-            422,
-            "validation_error",
-            f"Unknown on_fall {on_fall!r}; use ?on_fall=continue (default) or ?on_fall=wait.",
-        )
+        use = "?on_fall=continue (default) or ?on_fall=wait"
+        await _unknown(websocket, "on_fall", on_fall, use)
         return None
     if mode == "lockstep" and not (
         principal.via == "token"

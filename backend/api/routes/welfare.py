@@ -94,6 +94,19 @@ def _start_of_day(now: datetime) -> datetime:
     return now.astimezone(UTC).replace(hour=0, minute=0, second=0, microsecond=0)
 
 
+def _counts_since(
+    session: SessionDep, table: type[Demonstration | Sketch], since: datetime
+) -> dict[int, int]:
+    """Rows of ``table`` made since ``since``, per contractor."""
+    return dict(
+        session.execute(
+            select(table.contractor_id, func.count())
+            .where(table.created_at >= since)
+            .group_by(table.contractor_id)
+        ).all()
+    )
+
+
 @router.get("/contractors", response_model=list[ContractorOut])
 def list_contractors(session: SessionDep, settings: SettingsDep, who: Manager) -> list[dict]:
     """Everyone who records or sketches: time on task today and this week, caps, output."""
@@ -101,20 +114,8 @@ def list_contractors(session: SessionDep, settings: SettingsDep, who: Manager) -
     days = [welfare.day_of(now - timedelta(days=i)) for i in range(HISTORY_DAYS)]
     hours = welfare.hours_by_user(session, days=days)
     since = _start_of_day(now)
-    demos = dict(
-        session.execute(
-            select(Demonstration.contractor_id, func.count())
-            .where(Demonstration.created_at >= since)
-            .group_by(Demonstration.contractor_id)
-        ).all()
-    )
-    sketches = dict(
-        session.execute(
-            select(Sketch.contractor_id, func.count())
-            .where(Sketch.created_at >= since)
-            .group_by(Sketch.contractor_id)
-        ).all()
-    )
+    demos = _counts_since(session, Demonstration, since)
+    sketches = _counts_since(session, Sketch, since)
     rows = {r.user_id: r for r in session.scalars(select(ContractorWelfare))}
     users = session.scalars(
         select(User)
