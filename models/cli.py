@@ -87,13 +87,8 @@ def _preset(name: str) -> Preset:
 
 def _overrides(steps, seed, device, amp, threads, progress, data_version, **more) -> dict:
     changes = {"seed": seed, "device": device, "num_threads": threads, "progress": progress}
-    if steps is not None:
-        changes["total_steps"] = steps
-    if amp is not None:
-        changes["amp"] = amp
-    if data_version is not None:
-        changes["data_version"] = data_version
-    changes.update({k: v for k, v in more.items() if v is not None})
+    optional = {"total_steps": steps, "amp": amp, "data_version": data_version, **more}
+    changes.update({k: v for k, v in optional.items() if v is not None})  # None: the preset's
     return changes
 
 
