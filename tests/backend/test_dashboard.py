@@ -2,25 +2,14 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-from pathlib import Path
-
 import numpy as np
-import pytest
-from support.api import Api, build_api
+from support.api import Api
 
 from backend import dashboard
 from backend.store.clips import create_round, publish_clips
 from backend.store.demonstrations import store_demonstration
 from backend.store.registry import record_evaluation
 from backend.tables import Demonstration, Sketch
-
-
-@pytest.fixture
-def api(tmp_path: Path, database_url: str) -> Iterator[Api]:
-    api = build_api(tmp_path, database_url)
-    yield api
-    api.app.state.engine.dispose()
 
 
 def _walk(

@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import io
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
 from PIL import Image
-from support.api import Api, build_api
+from support.api import Api
 
 import sim
 from backend import episodes
@@ -22,10 +21,9 @@ JOB_ID = 41
 
 
 @pytest.fixture
-def api(tmp_path: Path, sqlite_url: str) -> Iterator[Api]:
-    api = build_api(tmp_path, sqlite_url)
-    yield api
-    api.app.state.engine.dispose()
+def api(sqlite_api: Api) -> Api:
+    """SQLite only: nothing here depends on the database."""
+    return sqlite_api
 
 
 @pytest.fixture

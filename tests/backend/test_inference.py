@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import contextlib
 import io
 import subprocess
 import sys
 import tempfile
 import threading
 from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
@@ -172,12 +174,15 @@ def test_the_learned_simulator_steps_as_the_dynamics_model_does(
     assert all(np.isnan(without.start(frames, past)))
 
 
-def test_a_call_waits_for_a_slot_then_is_refused(api: Api) -> None:
-    inference = Inference(api.store, slots=1, wait_seconds=0.2)
+@contextmanager
+def _every_slot_held(inference: Inference) -> Iterator[None]:
+    """Another thread holds every slot of ``inference`` while the block runs."""
     held, release = threading.Event(), threading.Event()
 
     def hold() -> None:
-        with inference.slot():
+        with contextlib.ExitStack() as stack:
+            for _ in range(inference.slots):
+                stack.enter_context(inference.slot())
             held.set()
             release.wait(10)
 
@@ -185,13 +190,19 @@ def test_a_call_waits_for_a_slot_then_is_refused(api: Api) -> None:
     thread.start()
     try:
         assert held.wait(10)
+        yield
+    finally:
+        release.set()
+        thread.join()
+
+
+def test_a_call_waits_for_a_slot_then_is_refused(api: Api) -> None:
+    inference = Inference(api.store, slots=1, wait_seconds=0.2)
+    with _every_slot_held(inference):
         with pytest.raises(ApiError) as refused, inference.slot():
             pass
         assert refused.value.status == 503 and refused.value.code == "inference_busy"
         assert refused.value.headers == {"Retry-After": "5"}
-    finally:
-        release.set()
-        thread.join()
     with inference.slot():  # free again
         assert torch.is_inference_mode_enabled()
 
@@ -208,23 +219,10 @@ def test_a_busy_web_process_answers_503_and_serves_once_free(
     inference = for_app(api.app.state)
     assert for_app(api.app.state) is inference  # one per app
     assert (inference.slots, inference.wait_seconds) == (1, 0.3)  # from the settings
-    held, release = threading.Event(), threading.Event()
-
-    def hold() -> None:
-        with inference.slot():
-            held.set()
-            release.wait(10)
-
-    thread = threading.Thread(target=hold)
-    thread.start()
-    try:
-        assert held.wait(10)
+    with _every_slot_held(inference):
         busy = otto.get(url)
         assert_error(busy, 503, "inference_busy")
         assert busy.headers["retry-after"] == "5"
-    finally:
-        release.set()
-        thread.join()
     served = otto.get(url)
     assert served.status_code == 200 and served.headers["content-type"] == "image/png"
 

@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import tempfile
-from collections.abc import Iterator
 from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 import torch
-from support.api import Api, build_api
+from support.api import Api
 
 from backend import probe
 from backend.core.errors import ApiError, NotFound
@@ -24,10 +23,9 @@ from sim.controls import Controller
 
 
 @pytest.fixture
-def api(tmp_path: Path, sqlite_url: str) -> Iterator[Api]:
-    api = build_api(tmp_path, sqlite_url)
-    yield api
-    api.app.state.engine.dispose()
+def api(sqlite_api: Api) -> Api:
+    """SQLite only: nothing here depends on the database."""
+    return sqlite_api
 
 
 def test_a_start_state_from_a_demonstration_is_its_last_context_frames(api: Api) -> None:

@@ -3,12 +3,10 @@
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator
-from pathlib import Path
 
 import numpy as np
 import pytest
-from support.api import Api, build_api
+from support.api import Api
 
 import sim
 from backend.tables import Demonstration
@@ -19,24 +17,10 @@ from sim.controls import Controller
 VARIANT = "cliff-small"
 
 
-def _frame(
-    step: int,
-    last_seq: int,
-    *,
-    episode: int = 1,
-    flags: int = 0,
-    apples: int = 0,
-    violations: int = 0,
-) -> bytes:
-    header = pack_header(
-        flags=flags,
-        episode=episode,
-        step=step,
-        last_seq=last_seq,
-        apples=apples,
-        violations=violations,
-    )
-    return header + b"\xff\xd8jpeg"
+def _frame(step: int, last_seq: int, **fields: int) -> bytes:
+    """A frame message as the arena sends it (``fields``: flags, episode, apples, ...)."""
+    header = {"flags": 0, "episode": 1, "apples": 0, "violations": 0, **fields}
+    return pack_header(step=step, last_seq=last_seq, **header) + b"\xff\xd8jpeg"
 
 
 def _played(
@@ -105,13 +89,6 @@ def test_the_rebuild_is_the_arenas_episode_bit_for_bit() -> None:
     wrong = JournalEpisode(1, 11, 5, list(keys), list(episode.seqs), apples=3, violations=0)
     with pytest.raises(ValueError, match="the contractor saw"):
         rebuild(VARIANT, wrong)
-
-
-@pytest.fixture
-def api(tmp_path: Path, database_url: str) -> Iterator[Api]:
-    api = build_api(tmp_path, database_url)
-    yield api
-    api.app.state.engine.dispose()
 
 
 def test_salvage_stores_it_incomplete_and_says_so(api: Api) -> None:
