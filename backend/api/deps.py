@@ -19,7 +19,7 @@ from collections.abc import AsyncIterator, Awaitable, Callable
 from dataclasses import dataclass, field
 from datetime import UTC, datetime, timedelta
 from functools import partial
-from typing import Annotated, Literal
+from typing import Annotated, Literal, TypeVar
 
 import anyio.to_thread
 from fastapi import Depends, Query, Request
@@ -34,7 +34,7 @@ from backend.api.principal_cache import PrincipalCache
 from backend.artifacts import ArtifactStore
 from backend.core.config import Settings
 from backend.core.db import READ_ONLY
-from backend.core.errors import Forbidden, Unauthorized
+from backend.core.errors import Forbidden, NotFound, Unauthorized
 from backend.core.permissions import Permission, role_allows, token_allows
 from backend.core.security import (
     CSRF_HEADER,
@@ -45,6 +45,8 @@ from backend.core.security import (
     secret_hash,
 )
 from backend.tables import ApiToken, Role, User
+
+T = TypeVar("T")
 
 TOKEN_TOUCH_INTERVAL = timedelta(minutes=5)
 MAX_PAGE_SIZE = 500
@@ -379,6 +381,14 @@ CurrentUser = Annotated[User, Depends(current_user)]
 def active_user_by_username(session: Session, username: str) -> User | None:
     """The user with this username (case-sensitive), active or not."""
     return session.scalar(select(User).where(User.username == username))
+
+
+def get_or_404(session: Session, table: type[T], row_id: int, what: str) -> T:
+    """The row of ``table`` with this primary key, or 404 ``No <what> <id>.``"""
+    row = session.get(table, row_id)
+    if row is None:
+        raise NotFound(f"No {what} {row_id}.")
+    return row
 
 
 def paginate(session: Session, query: Select, page: PageParams, convert: Callable) -> dict:

@@ -14,7 +14,7 @@ from fastapi.responses import Response
 from sqlalchemy import select
 
 from backend import dashboard, episodes, inference
-from backend.api.deps import Principal, SessionDep, SettingsDep, StoreDep, require
+from backend.api.deps import Principal, SessionDep, SettingsDep, StoreDep, get_or_404, require
 from backend.api.files import binary_response, immutable_file
 from backend.api.routes.demonstrations import Filter
 from backend.api.schemas import MAX_ID, IdListQuery, IdPath, Out
@@ -110,17 +110,13 @@ def demonstration_video(
     demonstration_id: IdPath, request: Request, session: SessionDep, store: StoreDep
 ) -> Response:
     """A demonstration as a video for the inspection grid (real time at playback rate 1)."""
-    demo = session.get(Demonstration, demonstration_id)
-    if demo is None:
-        raise NotFound(f"No demonstration {demonstration_id}.")
+    demo = get_or_404(session, Demonstration, demonstration_id, "demonstration")
     path = episodes.demonstration_video(store, demo.frames_artifact)
     return immutable_file(request, path, etag=path.name, media_type="video/mp4")
 
 
 def _model(session: SessionDep, model_id: int, kind: str) -> TrainedModel:
-    model = session.get(TrainedModel, model_id)
-    if model is None:
-        raise NotFound(f"No model {model_id}.")
+    model = get_or_404(session, TrainedModel, model_id, "model")
     if model.kind != kind:
         raise ApiError(
             f"Model {model_id} is a {model.kind!r} model; this needs a {kind!r} model.",
@@ -149,9 +145,7 @@ def model_rollout(
 ) -> Response:
     """An open-loop rollout strip of a dynamics model on a (held-out) demonstration."""
     model = _model(session, model_id, "dynamics")
-    demo = session.get(Demonstration, demonstration_id)
-    if demo is None:
-        raise NotFound(f"No demonstration {demonstration_id}.")
+    demo = get_or_404(session, Demonstration, demonstration_id, "demonstration")
     start = max(start, context - 1)
     if start + horizon > demo.length:
         horizon = demo.length - start
@@ -209,9 +203,7 @@ def mark_for_resketch(
     Sketches are immutable: the old one stays (with its provenance) and the new clip's
     provenance names it (``resketch_of``), so training can prefer the newer sketch.
     """
-    sketch = session.get(Sketch, sketch_id)
-    if sketch is None:
-        raise NotFound(f"No sketch {sketch_id}.")
+    sketch = get_or_404(session, Sketch, sketch_id, "sketch")
     clip = session.get(Clip, sketch.clip_id)
     marks = dashboard.resketch_marks(session, [sketch_id])
     if sketch_id in marks:
@@ -275,9 +267,7 @@ class Replan(Out):
 
 
 def _evaluation(session: SessionDep, evaluation_id: int) -> Evaluation:
-    evaluation = session.get(Evaluation, evaluation_id)
-    if evaluation is None:
-        raise NotFound(f"No evaluation {evaluation_id}.")
+    evaluation = get_or_404(session, Evaluation, evaluation_id, "evaluation")
     return evaluation
 
 

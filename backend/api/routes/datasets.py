@@ -9,10 +9,17 @@ from fastapi.responses import Response
 from pydantic import Field
 from sqlalchemy import select
 
-from backend.api.deps import Pagination, Principal, SessionDep, StoreDep, paginate, require
+from backend.api.deps import (
+    Pagination,
+    Principal,
+    SessionDep,
+    StoreDep,
+    get_or_404,
+    paginate,
+    require,
+)
 from backend.api.files import binary_response, immutable_file
 from backend.api.schemas import Body, DbId, IdPath, Out, Page, UtcDatetime
-from backend.core.errors import NotFound
 from backend.core.permissions import Permission
 from backend.exports import dataset_path
 from backend.store.datasets import create_dataset
@@ -108,9 +115,7 @@ def add_dataset(
 
 
 def _get(session: SessionDep, dataset_id: IdPath) -> Dataset:
-    dataset = session.get(Dataset, dataset_id)
-    if dataset is None:
-        raise NotFound(f"No dataset {dataset_id}.")
+    dataset = get_or_404(session, Dataset, dataset_id, "dataset")
     return dataset
 
 

@@ -8,10 +8,9 @@ from fastapi import APIRouter, Depends, Query, Request
 from fastapi.responses import Response
 from sqlalchemy import select
 
-from backend.api.deps import Pagination, SessionDep, StoreDep, paginate, require
+from backend.api.deps import Pagination, SessionDep, StoreDep, get_or_404, paginate, require
 from backend.api.files import binary_response, immutable_file
 from backend.api.schemas import IdListQuery, IdPath, Out, Page, UtcDatetime
-from backend.core.errors import NotFound
 from backend.core.permissions import Permission
 from backend.exports import trajectory_path
 from backend.store.demonstrations import DemonstrationFilter
@@ -131,9 +130,7 @@ def demonstration_stats(session: SessionDep, selection: Filter) -> Demonstration
 
 
 def _get(session: SessionDep, demonstration_id: IdPath) -> Demonstration:
-    demo = session.get(Demonstration, demonstration_id)
-    if demo is None:
-        raise NotFound(f"No demonstration {demonstration_id}.")
+    demo = get_or_404(session, Demonstration, demonstration_id, "demonstration")
     return demo
 
 

@@ -7,9 +7,8 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Depends, Query
 from sqlalchemy import select
 
-from backend.api.deps import Pagination, SessionDep, paginate, require
+from backend.api.deps import Pagination, SessionDep, get_or_404, paginate, require
 from backend.api.schemas import IdPath, IdQuery, Out, Page, UtcDatetime
-from backend.core.errors import NotFound
 from backend.core.permissions import Permission
 from backend.tables import Evaluation
 
@@ -61,7 +60,5 @@ def list_evaluations(
 @router.get("/{evaluation_id}", response_model=EvaluationOut)
 def read_evaluation(evaluation_id: IdPath, session: SessionDep) -> EvaluationOut:
     """One evaluation."""
-    evaluation = session.get(Evaluation, evaluation_id)
-    if evaluation is None:
-        raise NotFound(f"No evaluation {evaluation_id}.")
+    evaluation = get_or_404(session, Evaluation, evaluation_id, "evaluation")
     return EvaluationOut.model_validate(evaluation)

@@ -9,7 +9,15 @@ from fastapi import APIRouter, Depends, Path, Query, status
 from pydantic import Field, StrictBool
 from sqlalchemy import select
 
-from backend.api.deps import Pagination, Principal, SessionDep, SettingsDep, paginate, require
+from backend.api.deps import (
+    Pagination,
+    Principal,
+    SessionDep,
+    SettingsDep,
+    get_or_404,
+    paginate,
+    require,
+)
 from backend.api.schemas import MAX_ID, Body, Out, Page, UtcDatetime
 from backend.core.config import Settings
 from backend.core.errors import ApiError, Conflict, Forbidden, NotFound
@@ -226,9 +234,7 @@ def _detail(session: SessionDep, job: Job, *, log_lines: int, metric_points: int
 
 
 def _get(session: SessionDep, job_id: int) -> Job:
-    job = session.get(Job, job_id)
-    if job is None:
-        raise NotFound(f"No job {job_id}.")
+    job = get_or_404(session, Job, job_id, "job")
     return job
 
 

@@ -8,7 +8,7 @@ from fastapi import APIRouter, Depends, Query, Request
 from fastapi.responses import Response
 from sqlalchemy import select
 
-from backend.api.deps import Pagination, SessionDep, StoreDep, paginate, require
+from backend.api.deps import Pagination, SessionDep, StoreDep, get_or_404, paginate, require
 from backend.api.files import binary_response, immutable_file
 from backend.api.schemas import IdPath, IdQuery, Out, Page, UtcDatetime
 from backend.core.errors import NotFound
@@ -56,9 +56,7 @@ def list_models(
 
 
 def _get(session: SessionDep, model_id: IdPath) -> TrainedModel:
-    model = session.get(TrainedModel, model_id)
-    if model is None:
-        raise NotFound(f"No model {model_id}.")
+    model = get_or_404(session, TrainedModel, model_id, "model")
     return model
 
 

@@ -8,9 +8,8 @@ from fastapi import APIRouter, Depends, status
 from pydantic import Field
 from sqlalchemy import func, select
 
-from backend.api.deps import Pagination, Principal, SessionDep, paginate, require
+from backend.api.deps import Pagination, Principal, SessionDep, get_or_404, paginate, require
 from backend.api.schemas import Body, DbId, IdPath, Out, Page, UtcDatetime
-from backend.core.errors import NotFound
 from backend.core.permissions import Permission
 from backend.store.clips import create_round
 from backend.tables import Clip, QueryRound, Sketch
@@ -87,7 +86,5 @@ def add_round(
 @router.get("/{round_id}", response_model=RoundOut, dependencies=[Reader])
 def read_round(round_id: IdPath, session: SessionDep) -> RoundOut:
     """One query round with its progress."""
-    round_ = session.get(QueryRound, round_id)
-    if round_ is None:
-        raise NotFound(f"No query round {round_id}.")
+    round_ = get_or_404(session, QueryRound, round_id, "query round")
     return _out(session, round_)

@@ -23,11 +23,12 @@ from backend.api.deps import (
     SessionDep,
     SettingsDep,
     credentials_changed,
+    get_or_404,
     paginate,
     require,
 )
 from backend.api.schemas import Body, IdPath, Out, Page, UserOut
-from backend.core.errors import Conflict, NotFound
+from backend.core.errors import Conflict
 from backend.core.permissions import Permission
 from backend.core.security import create_login_link
 from backend.store.audit import audit
@@ -98,9 +99,7 @@ def add_user(body: UserCreate, session: SessionDep, who: Admin) -> UserCreated:
 
 
 def _get_user(session: SessionDep, user_id: IdPath) -> User:
-    user = session.get(User, user_id)
-    if user is None:
-        raise NotFound(f"No user {user_id}.")
+    user = get_or_404(session, User, user_id, "user")
     return user
 
 

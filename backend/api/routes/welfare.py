@@ -10,9 +10,8 @@ from pydantic import Field
 from sqlalchemy import func, select
 
 from backend import welfare
-from backend.api.deps import Principal, SessionDep, SettingsDep, require
+from backend.api.deps import Principal, SessionDep, SettingsDep, get_or_404, require
 from backend.api.schemas import Body, IdPath, Out
-from backend.core.errors import NotFound
 from backend.core.permissions import Permission
 from backend.tables import ContractorWelfare, Demonstration, Role, Sketch, User
 
@@ -152,9 +151,7 @@ def set_cap(
     user_id: IdPath, body: CapBody, session: SessionDep, settings: SettingsDep, who: Manager
 ) -> dict:
     """Cap a person's daily hours on task (null: back to the default)."""
-    user = session.get(User, user_id)
-    if user is None:
-        raise NotFound(f"No user {user_id}.")
+    user = get_or_404(session, User, user_id, "user")
     welfare.set_cap(session, user_id=user_id, daily_hours=body.daily_hours, set_by=who.user_id)
     session.commit()
     for row in list_contractors(session, settings, who):
