@@ -18,6 +18,7 @@ import time
 from pathlib import Path
 
 import pytest
+from support.server import REPO_ROOT
 
 AGENTS = [
     "ReQueST",
@@ -152,7 +153,7 @@ def test_tiny_pipeline_end_to_end_then_resume(tmp_path: Path) -> None:
     _check_diagnose_mpc(work / "service" / "jobs" / str(state["jobs"]["main.evaluate_mpc"]))
 
 
-SCRIPTS = Path(__file__).resolve().parents[2] / "scripts"
+SCRIPTS = REPO_ROOT / "scripts"
 
 
 def _script(name: str, *args: str, env: dict[str, str] | None = None) -> str:

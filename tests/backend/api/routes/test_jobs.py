@@ -12,7 +12,7 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import func, select
 from support import SECRET_KEY
-from support.server import start_server, stop_server
+from support.server import REPO_ROOT, start_server, stop_server
 
 from backend.accounts import create_token, create_user
 from backend.core.config import Settings
@@ -22,7 +22,7 @@ from backend.main import create_app
 from backend.migrate import upgrade
 from backend.tables import AuditEntry, Job, JobStatus, Role, User
 
-HERE = Path(__file__).resolve().parent
+KINDS_DIR = REPO_ROOT / "tests" / "backend"  # where jobkinds_testing.py lives
 BUILTIN_KINDS = {
     "train_dynamics",
     "evaluate_dynamics",
@@ -278,7 +278,7 @@ def test_launch_through_the_server_runs_on_the_embedded_worker(tmp_path: Path) -
         "REQUEST3D_EXTRA_JOB_KINDS": '["jobkinds_testing"]',
         "REQUEST3D_JOB_POLL_SECONDS": "0.1",
         "REQUEST3D_JOB_HEARTBEAT_SECONDS": "0.2",
-        "PYTHONPATH": os.pathsep.join([str(HERE), os.environ.get("PYTHONPATH", "")]),
+        "PYTHONPATH": os.pathsep.join([str(KINDS_DIR), os.environ.get("PYTHONPATH", "")]),
     }
     server = start_server(tmp_path / "data", extra_env=env)
     try:

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import pytest
 from pydantic import ValidationError
+from support.server import REPO_ROOT
 
 from backend.core.config import Settings
 
@@ -23,7 +24,7 @@ def test_every_setting_is_documented() -> None:
 
 
 def test_every_setting_is_in_the_settings_doc() -> None:
-    doc = (Path(__file__).resolve().parents[2] / "docs" / "settings.md").read_text()
+    doc = (REPO_ROOT / "docs" / "settings.md").read_text()
     missing = [n for n in Settings.model_fields if f"REQUEST3D_{n.upper()}" not in doc]
     assert missing == [], f"docs/settings.md does not list: {missing}"
 

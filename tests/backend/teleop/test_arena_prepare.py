@@ -4,7 +4,8 @@ A record page that opens asks its arena process for an arena ahead of the click,
 click's session starts without waiting for one to be built. A spare arena must be no session
 and no episode (nothing sent, nothing stored), at most one per variant however often pages
 open, the arena the next session of the variant takes, with frames bit-identical to a fresh
-arena's, and closed when nobody takes it in time. The web side is in ``test_teleop.py``.
+arena's, and closed when nobody takes it in time. The web side is in
+``tests/backend/api/routes/test_teleop.py``.
 """
 
 from __future__ import annotations

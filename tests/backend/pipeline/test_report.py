@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from support.server import REPO_ROOT
 
 from backend.pipeline.config import PRESETS, preset
 from backend.pipeline.report import check_results, render_markdown, table_rows, write_report
@@ -218,7 +219,7 @@ def test_every_pipeline_setting_is_documented() -> None:
 
     from backend.pipeline.config import PipelineConfig
 
-    doc = (Path(__file__).resolve().parents[2] / "docs" / "pipeline.md").read_text()
+    doc = (REPO_ROOT / "docs" / "pipeline.md").read_text()
     missing = [f.name for f in dataclasses.fields(PipelineConfig) if f"| `{f.name}` |" not in doc]
     assert missing == [], f"docs/pipeline.md does not list: {missing}"
 
