@@ -6,12 +6,10 @@ import math
 from pathlib import Path
 
 import httpx
-from support.api import TEST_SECRET, publish_noise_clips
+from support.api import TEST_SECRET, users_with_tokens
 from support.server import start_server, stop_server
 
-from backend.accounts import create_token, create_user
 from backend.artifacts import ArtifactStore
-from backend.core.db import make_engine, make_sessionmaker, transaction
 from backend.migrate import upgrade
 from backend.tables import Role
 
@@ -20,17 +18,13 @@ CLIPS = 12
 
 def _seed(database_url: str, data_dir: Path) -> tuple[str, str]:
     """A contractor and a researcher with tokens, and CLIPS clips; returns both tokens."""
-    store = ArtifactStore(data_dir / "artifacts")
-    engine = make_engine(database_url)
-    try:
-        with transaction(make_sessionmaker(engine)) as session:
-            ann = create_user(session, username="ann", role=Role.contractor, password="p" * 12)
-            rita = create_user(session, username="rita", role=Role.researcher, password="p" * 12)
-            _, ann_token = create_token(session, user=ann, scopes=["write"])
-            _, rita_token = create_token(session, user=rita, scopes=["read"])
-            publish_noise_clips(session, store, CLIPS)
-    finally:
-        engine.dispose()
+    made = users_with_tokens(
+        database_url,
+        [("ann", Role.contractor, ["write"]), ("rita", Role.researcher, ["read"])],
+        store=ArtifactStore(data_dir / "artifacts"),
+        noise_clips=CLIPS,
+    )
+    (_, ann_token), (_, rita_token) = made["ann"], made["rita"]
     return ann_token, rita_token
 
 

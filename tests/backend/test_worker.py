@@ -21,6 +21,7 @@ import pytest
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 from support import SECRET_KEY
+from support.processes import alive
 
 from backend.core.db import transaction
 from backend.jobs import queue
@@ -110,14 +111,6 @@ def _runs(tmp_path: Path, job_id: int) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines()] if path.exists() else []
 
 
-def _alive(pid: int) -> bool:
-    try:
-        state = Path(f"/proc/{pid}/status").read_text()
-    except FileNotFoundError:
-        return False
-    return "\nState:\tZ" not in state  # a zombie has exited
-
-
 def _pid(tmp_path: Path, job_id: int, attempt: int) -> int:
     path = _out(tmp_path, job_id) / f"pid.{attempt}"
     _wait(path.exists, 20, f"pid file of attempt {attempt}")
@@ -193,7 +186,7 @@ def test_killed_worker_job_resumes_from_its_checkpoint_on_another_worker(
     first.wait()
     killed_at = time.time()
     # The job's subprocess dies with its worker (PR_SET_PDEATHSIG), so nothing runs on.
-    _wait(lambda: not _alive(child), 5, "the orphaned job subprocess to die")
+    _wait(lambda: not alive(child), 5, "the orphaned job subprocess to die")
     checkpoint = json.loads((_out(tmp_path, job_id) / "counter.json").read_text())["count"]
     assert _job(sessions, job_id).status == JobStatus.running  # until the lease expires
     workers("second")
@@ -218,7 +211,7 @@ def test_cancel_stops_the_subprocess(
         assert queue.cancel(s, job_id).status == JobStatus.cancelling
     job = _wait_status(sessions, job_id, "cancelled", timeout=10)
     assert job.finished_at is not None and job.lease_token is None
-    _wait(lambda: not _alive(child), 5, "the cancelled subprocess to exit")  # SIGKILL after grace
+    _wait(lambda: not alive(child), 5, "the cancelled subprocess to exit")  # SIGKILL after grace
     with sessions() as s:
         assert s.scalars(select(AuditEntry).where(AuditEntry.action == "test.promote")).all() == []
 

@@ -15,9 +15,9 @@ from __future__ import annotations
 import re
 from typing import Any
 
-import fastapi.routing
 from fastapi.routing import APIRoute
 from support.api import Api
+from support.routes import declared_permissions, flat_routes
 
 from backend.core.permissions import Permission, role_allows, token_allows
 from backend.tables import Role
@@ -54,26 +54,13 @@ def _concrete(path: str, value: str = "1") -> str:
     return re.sub(r"\{[^}]+\}", value, path)
 
 
-def _declared(route: Any) -> set[Permission]:
-    """Every permission a route's dependant tree declares (``require``/``declares``)."""
-    found: set[Permission] = set()
-    stack = [route.dependant]
-    while stack:
-        dependant = stack.pop()
-        found.update(getattr(dependant.call, "permissions", ()))
-        stack.extend(dependant.dependencies)
-    return found
-
-
 def _route_permissions(api: Api) -> dict[tuple[str, str], set[Permission]]:
     """(METHOD, OpenAPI path) -> the permissions the route declares."""
-    iterate = getattr(fastapi.routing, "iter_route_contexts", None)
-    routes = list(iterate(api.app.routes)) if iterate else list(api.app.routes)
     table = {}
-    for route in routes:
+    for route in flat_routes(api.app):
         if isinstance(getattr(route, "original_route", route), APIRoute):
             for method in route.methods - {"HEAD"}:
-                table[(method, route.path_format)] = _declared(route)
+                table[(method, route.path_format)] = declared_permissions(route)
     return table
 
 

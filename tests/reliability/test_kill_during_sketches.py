@@ -13,12 +13,10 @@ from pathlib import Path
 import httpx
 import pytest
 from support import SECRET_KEY
-from support.api import publish_noise_clips
+from support.api import users_with_tokens
 from support.server import start_server, stop_server
 
-from backend.accounts import create_token, create_user
 from backend.artifacts import ArtifactStore
-from backend.core.db import make_engine, make_sessionmaker, transaction
 from backend.migrate import upgrade
 from backend.tables import Role
 
@@ -30,21 +28,17 @@ CLIPS = 60
 
 
 def _seed(url: str, data_dir: Path) -> tuple[list[str], str]:
-    store = ArtifactStore(data_dir / "artifacts")
-    engine = make_engine(url)
-    try:
-        with transaction(make_sessionmaker(engine)) as session:
-            tokens = []
-            for i in range(CONTRACTORS):
-                user = create_user(
-                    session, username=f"c{i}", role=Role.contractor, password="p" * 12
-                )
-                tokens.append(create_token(session, user=user, scopes=["write"])[1])
-            rita = create_user(session, username="rita", role=Role.researcher, password="p" * 12)
-            reader = create_token(session, user=rita, scopes=["read"])[1]
-            publish_noise_clips(session, store, CLIPS)
-    finally:
-        engine.dispose()
+    made = users_with_tokens(
+        url,
+        [
+            *((f"c{i}", Role.contractor, ["write"]) for i in range(CONTRACTORS)),
+            ("rita", Role.researcher, ["read"]),
+        ],
+        store=ArtifactStore(data_dir / "artifacts"),
+        noise_clips=CLIPS,
+    )
+    tokens = [made[f"c{i}"][1] for i in range(CONTRACTORS)]
+    reader = made["rita"][1]
     return tokens, reader
 
 

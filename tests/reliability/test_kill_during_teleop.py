@@ -17,13 +17,14 @@ import numpy as np
 import pytest
 from sqlalchemy import select
 from support import SECRET_KEY
+from support.api import users_with_tokens
+from support.processes import alive, children
 from support.server import start_server, stop_server
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.client import connect
 
-from backend.accounts import create_token, create_user
 from backend.artifacts import ArtifactStore
-from backend.core.db import make_engine, make_sessionmaker, transaction
+from backend.core.db import make_engine, make_sessionmaker
 from backend.migrate import upgrade
 from backend.tables import Demonstration, Role
 from backend.teleop.protocol import decode_frame, encode_input
@@ -36,42 +37,11 @@ VARIANT = "cliff-small"
 MAX_INPUTS = 20_000  # per client: a bound, the kill comes long before
 
 
-def _children(pid: int, name: bytes) -> list[int]:
-    pids = []
-    for proc in Path("/proc").iterdir():
-        try:
-            ppid = int((proc / "stat").read_text().rsplit(")", 1)[1].split()[1])
-            cmdline = (proc / "cmdline").read_bytes()
-        except (OSError, ValueError, IndexError):
-            continue
-        if ppid == pid and name in cmdline:
-            pids.append(int(proc.name))
-    return pids
-
-
-def _alive(pid: int) -> bool:
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-    except OSError:
-        return False
-    return stat.rsplit(")", 1)[1].split()[0] != "Z"
-
-
 def _seed_users(url: str) -> list[tuple[int, str]]:
-    engine = make_engine(url)
-    try:
-        with transaction(make_sessionmaker(engine)) as session:
-            out = []
-            for i in range(CLIENTS):
-                user = create_user(
-                    session, username=f"svc{i}", role=Role.operator, password="p" * 12
-                )
-                out.append(
-                    (user.id, create_token(session, user=user, scopes=["teleop:lockstep"])[1])
-                )
-            return out
-    finally:
-        engine.dispose()
+    made = users_with_tokens(
+        url, [(f"svc{i}", Role.operator, ["teleop:lockstep"]) for i in range(CLIENTS)]
+    )
+    return [made[f"svc{i}"] for i in range(CLIENTS)]
 
 
 def _client(ws_url: str, token: str, seed: int, acked: dict, stats: dict) -> None:
@@ -126,16 +96,16 @@ def test_kill_9_during_recorded_teleop_episodes(
         while len(acked) < 2 and time.monotonic() < deadline:
             time.sleep(0.05)
         time.sleep(random.Random(run).uniform(0.1, 1.0))
-        arenas = _children(server.process.pid, b"backend.teleop.arena")
+        arenas = children(server.process.pid, b"backend.teleop.arena")
         server.process.kill()  # SIGKILL mid-episode
         server.process.wait(timeout=30)
         for t in threads:
             t.join(timeout=60)
         # The arena processes get SIGTERM (PR_SET_PDEATHSIG) and store the cut episodes.
         deadline = time.monotonic() + 90
-        while any(_alive(p) for p in arenas) and time.monotonic() < deadline:
+        while any(alive(p) for p in arenas) and time.monotonic() < deadline:
             time.sleep(0.1)
-        assert not any(_alive(p) for p in arenas), "an arena process outlived its server"
+        assert not any(alive(p) for p in arenas), "an arena process outlived its server"
     finally:
         stop_server(server, kill=True)
     acknowledged = dict(acked)

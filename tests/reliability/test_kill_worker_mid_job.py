@@ -18,6 +18,7 @@ from pathlib import Path
 
 import pytest
 from sqlalchemy import select
+from support.processes import alive
 
 from backend.tables import AuditEntry, JobStatus
 
@@ -56,7 +57,7 @@ def test_kill_9_of_a_worker_mid_job_resumes_runs_once_promotes_once(
     first.send_signal(signal.SIGKILL)
     first.wait()
     killed_at = time.time()
-    _w._wait(lambda: not _w._alive(child), 10, "the orphaned job subprocess to die")
+    _w._wait(lambda: not alive(child), 10, "the orphaned job subprocess to die")
     checkpoint = json.loads((_w._out(tmp_path, job_id) / "counter.json").read_text())["count"]
     workers("second")
     job = _w._wait_status(sessions, job_id, "succeeded", "failed", timeout=90)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -14,7 +15,7 @@ from sqlalchemy.orm import Session
 from backend.accounts import create_token, create_user
 from backend.artifacts import ArtifactStore
 from backend.core.config import Settings
-from backend.core.db import make_engine, transaction
+from backend.core.db import make_engine, make_sessionmaker, transaction
 from backend.main import create_app
 from backend.store.clips import ClipSpec, create_round, publish_clips
 from backend.store.demonstrations import store_demonstration
@@ -170,3 +171,28 @@ def publish_noise_clips(session: Session, store: ArtifactStore, n: int) -> None:
     digest = store.put_frames(frames)
     clips = [{"frames_artifact": digest, "length": 50} for _ in range(n)]
     publish_clips(session, round_id=None, clips=clips)
+
+
+def users_with_tokens(
+    database_url: str,
+    people: Iterable[tuple[str, Role | str, list[str]]],
+    *,
+    store: ArtifactStore | None = None,
+    noise_clips: int = 0,
+) -> dict[str, tuple[int, str]]:
+    """Users (the test password) with a bearer token each, made on a migrated database in one
+    transaction, ``{username: (user id, token)}``; with ``store``, ``noise_clips`` clips too
+    (:func:`publish_noise_clips`)."""
+    engine = make_engine(database_url)
+    try:
+        with transaction(make_sessionmaker(engine)) as session:
+            made = {}
+            for username, role, scopes in people:
+                user = create_user(session, username=username, role=Role(role), password=PASSWORD)
+                made[username] = (user.id, create_token(session, user=user, scopes=scopes)[1])
+            if noise_clips:
+                assert store is not None, "noise clips need the artifact store"
+                publish_noise_clips(session, store, noise_clips)
+        return made
+    finally:
+        engine.dispose()

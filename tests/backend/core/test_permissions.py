@@ -15,6 +15,7 @@ import pytest
 from fastapi.routing import APIRoute, APIWebSocketRoute
 from starlette.routing import Mount, Route
 from support.api import Api
+from support.routes import declared_permissions, flat_routes
 
 from backend.core.permissions import (
     ROLE_PERMISSIONS,
@@ -31,27 +32,9 @@ from backend.tables import Role
 FRAMEWORK_PUBLIC = {"/openapi.json", "/static", "/static/api-docs"}
 
 
-def declared_permissions(route) -> set[Permission]:  # noqa: ANN001
-    """Every permission a route's dependency tree requires via ``require(...)``."""
-    found: set[Permission] = set()
-    stack = [route.dependant]
-    while stack:
-        dependant = stack.pop()
-        found.update(getattr(dependant.call, "permissions", ()))
-        stack.extend(dependant.dependencies)
-    return found
-
-
-def _flat_routes(app):  # noqa: ANN001, ANN202
-    # FastAPI >= 0.16x keeps included routers lazily; iter_route_contexts flattens them with
-    # the prefixes and router-level dependencies applied.
-    iterate = getattr(fastapi.routing, "iter_route_contexts", None)
-    return list(iterate(app.routes)) if iterate else list(app.routes)
-
-
 def _routes(api: Api) -> list:
     routes = []
-    for route in _flat_routes(api.app):
+    for route in flat_routes(api.app):
         original = getattr(route, "original_route", route)
         if isinstance(original, APIRoute | APIWebSocketRoute):
             routes.append(route)

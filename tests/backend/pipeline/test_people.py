@@ -6,11 +6,10 @@ import io
 
 import numpy as np
 import pytest
+from support.api import users_with_tokens
 from support.server import start_server, stop_server
 
 import sim
-from backend.accounts import create_token, create_user
-from backend.core.db import make_engine, make_sessionmaker, transaction
 from backend.migrate import upgrade
 from backend.pipeline.client import ServiceClient, ServiceError
 from backend.pipeline.people import ClipOracle, record_demonstrations
@@ -18,13 +17,7 @@ from backend.tables import Role
 
 
 def _token(database_url: str, username: str, role: Role, scopes: list[str]) -> str:
-    engine = make_engine(database_url)
-    try:
-        with transaction(make_sessionmaker(engine)) as session:
-            user = create_user(session, username=username, role=role, password="x" * 12)
-            return create_token(session, user=user, scopes=scopes)[1]
-    finally:
-        engine.dispose()
+    return users_with_tokens(database_url, [(username, role, scopes)])[username][1]
 
 
 @pytest.fixture(scope="module")

@@ -21,15 +21,16 @@ import numpy as np
 import pytest
 from sqlalchemy import select
 from support import SECRET_KEY
+from support.api import users_with_tokens
+from support.processes import children
 from support.server import start_server, stop_server
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import ClientConnection, connect
 
 import sim
-from backend.accounts import create_token, create_user
 from backend.artifacts import ArtifactStore
 from backend.core.config import Settings
-from backend.core.db import make_engine, make_sessionmaker, transaction
+from backend.core.db import make_engine, make_sessionmaker
 from backend.migrate import upgrade
 from backend.tables import Demonstration, Role
 from backend.teleop.protocol import decode_frame, encode_input
@@ -50,16 +51,7 @@ class Teleop:
 
     def arena_pids(self) -> list[int]:
         """The server's arena processes (its children running ``backend.teleop.arena``)."""
-        pids = []
-        for proc in Path("/proc").iterdir():
-            try:
-                ppid = int((proc / "stat").read_text().rsplit(")", 1)[1].split()[1])
-                cmdline = (proc / "cmdline").read_bytes()
-            except (OSError, ValueError, IndexError):
-                continue
-            if ppid == self.pid and b"backend.teleop.arena" in cmdline:
-                pids.append(int(proc.name))
-        return pids
+        return children(self.pid, b"backend.teleop.arena")
 
     def ws_url(self, query: str = f"variant={VARIANT}") -> str:
         return self.url.replace("http://", "ws://") + "/ws/teleop?" + query
@@ -111,18 +103,16 @@ def _serve(data_dir: Path, database_url: str | None = None) -> Iterator[Teleop]:
             database_url=database_url,
             secret_key=SECRET_KEY,
         )
-        engine = make_engine(settings.resolved_database_url)
-        tokens = {}
-        with transaction(make_sessionmaker(engine)) as s:
-            for name, role, scopes in [
+        made = users_with_tokens(
+            settings.resolved_database_url,
+            [
                 ("contractor", Role.contractor, ["write"]),
                 ("researcher", Role.researcher, ["read", "jobs"]),
                 ("service", Role.operator, ["teleop:lockstep"]),
                 ("operator", Role.operator, ["read", "write"]),
-            ]:
-                user = create_user(s, username=name, role=role, password=PASSWORD)
-                _, tokens[name] = create_token(s, user=user, scopes=scopes)
-        engine.dispose()
+            ],
+        )
+        tokens = {name: token for name, (_, token) in made.items()}
         yield Teleop(server.url, settings, tokens, server.process.pid)
     finally:
         stop_server(server)
