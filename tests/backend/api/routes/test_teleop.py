@@ -20,7 +20,7 @@ import httpx
 import numpy as np
 import pytest
 from sqlalchemy import select
-from support import SECRET_KEY
+from support import PASSWORD, SECRET_KEY
 from support.api import users_with_tokens
 from support.processes import children
 from support.server import start_server, stop_server
@@ -36,7 +36,6 @@ from backend.tables import Demonstration, Role
 from backend.teleop.protocol import decode_frame, encode_input
 from sim.controls import Controller
 
-PASSWORD = "teleop-password-1"
 VARIANT = "cliff-small"
 
 
