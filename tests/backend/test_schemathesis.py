@@ -9,18 +9,14 @@ from __future__ import annotations
 from pathlib import Path
 
 from support.api import build_api
-from support.schema_checks import check_every_operation, seed
+from support.schema_checks import check_every_operation
 
 EXAMPLES_PER_OPERATION = 10
 
 
 def test_api_conforms_to_its_schema(tmp_path: Path) -> None:
     api = build_api(tmp_path, f"sqlite:///{tmp_path / 'request3d.db'}")
-    try:
-        seed(api)
-        operations, failures, statuses = check_every_operation(api, examples=EXAMPLES_PER_OPERATION)
-    finally:
-        api.app.state.engine.dispose()
+    operations, failures, statuses = check_every_operation(api, examples=EXAMPLES_PER_OPERATION)
     assert len(operations) > 40
     assert not failures, "\n\n".join(failures)
     # The run exercised the handlers, not just authentication.

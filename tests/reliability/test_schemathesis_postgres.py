@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 from support.api import build_api
-from support.schema_checks import check_every_operation, seed
+from support.schema_checks import check_every_operation
 
 pytestmark = [pytest.mark.slow, pytest.mark.postgres]
 RUNS = int(os.environ.get("REQUEST3D_RELIABILITY_RUNS", "1"))
@@ -22,11 +22,7 @@ EXAMPLES = 3 if RUNS <= 1 else 10
 
 def test_api_conforms_to_its_schema_on_postgresql(tmp_path: Path, postgres_url: str) -> None:
     api = build_api(tmp_path, postgres_url)
-    try:
-        seed(api)
-        operations, failures, statuses = check_every_operation(api, examples=EXAMPLES)
-    finally:
-        api.app.state.engine.dispose()
+    operations, failures, statuses = check_every_operation(api, examples=EXAMPLES)
     assert len(operations) > 40
     tried = sum(statuses.values())
     server_errors = sum(n for code, n in statuses.items() if code >= 500)

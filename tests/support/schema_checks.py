@@ -65,20 +65,26 @@ def check_operation(
 
 
 def check_every_operation(api: Api, *, examples: int) -> tuple[list, list[str], dict[int, int]]:
-    """Every operation of the app's schema, on ``api`` (seeded: the user ``root``): the
-    operations, one failure message per failing operation, and the count of each status."""
-    schema = schemathesis.openapi.from_asgi("/openapi.json", api.app)
-    operations = [result.ok() for result in schema.get_all_operations()]
-    failures = []
-    statuses: dict[int, int] = {}
-    for operation in operations:
-        # A fresh token per operation: generated requests may revoke the one before.
-        token = api.token("root", SCOPES, days=30)
-        try:
-            check_operation(
-                operation, {"Authorization": f"Bearer {token}"}, statuses, examples=examples
-            )
-        except Exception as exc:  # noqa: BLE001  # collect every operation's failure
-            inner = "; ".join(repr(e)[:500] for e in getattr(exc, "exceptions", ()))
-            failures.append(f"{operation.label}: {exc} {inner}".rstrip())
+    """Seed ``api`` (:func:`seed`), then check every operation of its schema with ``examples``
+    requests each, signed in as ``root`` with every scope; disposes of the app's engine.
+    Returns the operations, one failure message per failing operation, and how many answers
+    had each status."""
+    try:
+        seed(api)
+        schema = schemathesis.openapi.from_asgi("/openapi.json", api.app)
+        operations = [result.ok() for result in schema.get_all_operations()]
+        failures = []
+        statuses: dict[int, int] = {}
+        for operation in operations:
+            # A fresh token per operation: generated requests may revoke the one before.
+            token = api.token("root", SCOPES, days=30)
+            try:
+                check_operation(
+                    operation, {"Authorization": f"Bearer {token}"}, statuses, examples=examples
+                )
+            except Exception as exc:  # noqa: BLE001  # collect every operation's failure
+                inner = "; ".join(repr(e)[:500] for e in getattr(exc, "exceptions", ()))
+                failures.append(f"{operation.label}: {exc} {inner}".rstrip())
+    finally:
+        api.app.state.engine.dispose()
     return operations, failures, statuses
