@@ -17,6 +17,7 @@ import pytest
 import torch
 from PIL import Image
 from support.api import Api, assert_error, build_api
+from support.server import REPO_ROOT
 
 from backend.core.errors import ApiError
 from backend.inference import Inference, LearnedSimulator, ModelCache, for_app
@@ -27,7 +28,7 @@ from models.dynamics import DynamicsModel
 from models.frames import to_tensor, to_uint8
 from models.reward import RewardModel
 
-ROOT = Path(__file__).resolve().parents[2]
+ROOT = REPO_ROOT
 
 
 @pytest.fixture
