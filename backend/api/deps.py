@@ -300,7 +300,7 @@ def require(*permissions: Permission) -> Callable[[HTTPConnection], Awaitable[Pr
             raise Forbidden(message, details={"needs": [p.value for p in permissions]})
         return principal
 
-    # Read by the role x route matrix test (tests/backend/test_permissions.py).
+    # Read by the role x route matrix test (tests/backend/core/test_permissions.py).
     dependency.permissions = permissions  # type: ignore[attr-defined]
     dependency.__name__ = "require_" + "_or_".join(p.name for p in permissions)
     return dependency

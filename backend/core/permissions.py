@@ -1,7 +1,7 @@
 """The one permission table: what each role may do, and which token scope unlocks what.
 
 Every route declares the permission it needs with ``require(Permission.X)`` (see
-``backend.api.deps``); ``tests/backend/test_permissions.py`` walks ``app.routes`` and fails
+``backend.api.deps``); ``tests/backend/core/test_permissions.py`` walks ``app.routes`` and fails
 on a route that declares none, then checks every role against this table.
 
 A request made with an API token is allowed a permission only if the owner's role has it

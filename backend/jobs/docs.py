@@ -1,7 +1,7 @@
 """Write ``docs/jobs/<kind>.md`` from the kinds themselves: ``python -m backend.jobs.docs``.
 
 Each page is the kind's module docstring, a table of its config fields with the resolved value
-under every preset, and its ``outputs``. ``tests/backend/test_jobs_docs.py`` fails when a page
+under every preset, and its ``outputs``. ``tests/backend/jobs/test_docs.py`` fails when a page
 differs from what this writes, so the pages cannot drift from the code.
 """
 

@@ -4,7 +4,7 @@ request answers 5xx, and no role reaches a route its permission table denies
 
 The matrix reads the permission each operation requires from the route itself (the
 ``require(Permission.X)`` / ``declares(...)`` dependency somewhere in its dependant tree,
-as ``tests/backend/test_permissions.py`` does) and compares every role's answer with
+as ``tests/backend/core/test_permissions.py`` does) and compares every role's answer with
 ``backend.core.permissions``: a role without the permission must get the JSON 403 that
 blames the role; a role with it must not get 401/403 for a well-formed request (404, 409,
 422 and the like are fine), except a 403 that blames the token's scopes when the scopes

@@ -38,7 +38,7 @@ from models.vocabulary import PresetName
 
 Agent = Literal["mpc", "sparse_mpc", "random", "model_free"]
 # sim.VARIANTS, spelled out so the API process need not import MuJoCo to validate a config
-# (tests/backend/test_jobs_docs.py checks that they agree).
+# (tests/backend/jobs/test_docs.py checks that they agree).
 Variant = Literal[
     "cliff-small", "cliff-medium", "cliff-large", "blocks-small", "blocks-medium", "blocks-large"
 ]
