@@ -8,14 +8,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 from PIL import Image
-from support.api import Api
+from support.api import Api, random_evaluation
 
 import sim
 from backend import episodes
 from backend.jobs.context import job_dir
-from backend.store.registry import record_evaluation
 from backend.tables import Evaluation
-from models.evaluation import EvaluationConfig, evaluate
 
 JOB_ID = 41
 
@@ -30,22 +28,7 @@ def api(sqlite_api: Api) -> Api:
 def evaluation(api: Api) -> tuple[Evaluation, dict]:
     """Random actions for 2 short episodes of 2 runs in the real arena, written where the
     ``evaluate_agent`` job writes (its output folder), results.json in the store."""
-    out = job_dir(api.settings, JOB_ID) / "out"
-    config = EvaluationConfig(
-        variant="cliff-small", agent="random", episodes=2, run_seeds=(0, 1), max_steps=30
-    )
-    results = evaluate(config, out_dir=out)
-    with api.db() as session:
-        row = record_evaluation(
-            session,
-            kind="agent",
-            policy="random",
-            variant="cliff-small",
-            metrics={"artifacts": {"results_json": api.store.put_json(results)}},
-            job_id=JOB_ID,
-        )
-        session.expunge(row)
-    return row, results
+    return random_evaluation(api, JOB_ID, episodes=2, run_seeds=(0, 1), max_steps=30)
 
 
 def _counterfactuals(path: Path, replans: int = 2, kept: int = 3, horizon: int = 10) -> dict:

@@ -17,16 +17,14 @@ import pytest
 import torch
 from PIL import Image
 from support.api import Api, assert_error, build_api
+from support.models import save_untrained_tiny_models
 from support.server import REPO_ROOT
 
 from backend.core.errors import ApiError
 from backend.inference import Inference, LearnedSimulator, ModelCache, for_app
 from backend.store.registry import register_model
 from backend.tables import Clip, Demonstration, Sketch, TrainedModel
-from models import checkpoint, presets
-from models.dynamics import DynamicsModel
 from models.frames import to_tensor, to_uint8
-from models.reward import RewardModel
 
 ROOT = REPO_ROOT
 
@@ -41,16 +39,8 @@ def api(tmp_path: Path, sqlite_url: str) -> Iterator[Api]:
 @pytest.fixture
 def registered(api: Api) -> dict[str, TrainedModel]:
     """Untrained `tiny` dynamics and reward models (seeded), saved and registered."""
-    tiny = presets.get("tiny")
-    torch.manual_seed(0)
     with tempfile.TemporaryDirectory() as tmp:
-        dyn_dir = checkpoint.save(
-            Path(tmp) / "dynamics", DynamicsModel(tiny.dynamics), tiny.dynamics, preset="tiny"
-        )
-        ens_dir = Path(tmp) / "reward"
-        for i in range(2):
-            checkpoint.save(ens_dir / f"member_{i}", RewardModel(tiny.reward), tiny.reward)
-        checkpoint.save_ensemble_index(ens_dir, ["member_0", "member_1"], preset="tiny")
+        dyn_dir, ens_dir = save_untrained_tiny_models(Path(tmp))
         dyn_hash, rew_hash = api.store.put_dir(dyn_dir), api.store.put_dir(ens_dir)
     with api.db() as session:
         dyn = register_model(

@@ -9,16 +9,14 @@ import cv2
 import numpy as np
 import pytest
 import torch
-from support.api import Api
+from support.api import Api, random_evaluation
+from support.models import save_untrained_tiny_models
 
 from backend import probe
 from backend.core.errors import ApiError, NotFound
 from backend.inference import Inference, LearnedSimulator
 from backend.jobs.context import job_dir
-from backend.store.registry import record_evaluation
-from models import checkpoint, presets
-from models.dynamics import DynamicsModel
-from models.evaluation import EvaluationConfig, evaluate
+from models import checkpoint
 from sim.controls import Controller
 
 
@@ -57,17 +55,8 @@ def test_a_start_state_from_an_evaluation_defaults_to_just_before_the_first_viol
 ) -> None:
     out = job_dir(api.settings, 7) / "out"
     # Random actions on cliff-small fall off the edge in most episodes; find one that does.
-    config = EvaluationConfig(variant="cliff-small", agent="random", episodes=4, run_seeds=(0,))
-    results = evaluate(config, out_dir=out)
-    with api.db() as session:
-        evaluation = record_evaluation(
-            session,
-            kind="agent",
-            policy="random",
-            variant="cliff-small",
-            metrics=results,
-            job_id=7,
-        ).id
+    row, results = random_evaluation(api, 7, episodes=4, run_seeds=(0,), max_steps=None)
+    evaluation = row.id
     episodes = results["runs"][0]["episodes"]
     fell = next(e for e in episodes if e["violations"] > 0)
     with api.db() as session:
@@ -103,13 +92,8 @@ def test_a_step_message_is_a_24_byte_header_then_the_jpeg() -> None:
 
 
 def test_a_session_steps_the_model_with_the_arenas_own_controls(api: Api) -> None:
-    tiny = presets.get("tiny")
-    torch.manual_seed(0)
     with tempfile.TemporaryDirectory() as tmp:
-        folder = checkpoint.save(
-            Path(tmp) / "d", DynamicsModel(tiny.dynamics), tiny.dynamics, preset="tiny"
-        )
-        model = checkpoint.load_dynamics(folder)
+        model = checkpoint.load_dynamics(save_untrained_tiny_models(Path(tmp))[0])
     frames = api.frames(5, seed=2)
     start = probe.StartState(frames, np.zeros((4, 2), np.float32), {"source": "test"})
     session = probe.ProbeSession(LearnedSimulator(Inference(api.store), model, None), start, 3)

@@ -15,6 +15,7 @@ from support.browser import (
     screenshot,
     store_demonstrations,
 )
+from support.models import save_untrained_tiny_models
 from support.page_hooks import S
 
 from backend.pages import ADMIN_SECTIONS
@@ -24,23 +25,10 @@ pytestmark = pytest.mark.browser
 
 def _register_tiny_models(site: Site, dataset_id: int) -> dict[str, int]:
     """Save untrained tiny models with models.checkpoint and register them (store.registry)."""
-    import torch
-
     from backend.store.registry import record_evaluation, register_model
-    from models import checkpoint, presets
-    from models.dynamics import DynamicsModel
-    from models.reward import RewardModel
 
-    tiny = presets.get("tiny")
-    torch.manual_seed(0)
     with tempfile.TemporaryDirectory() as tmp:
-        dyn_dir = checkpoint.save(
-            Path(tmp) / "dynamics", DynamicsModel(tiny.dynamics), tiny.dynamics, preset="tiny"
-        )
-        ens_dir = Path(tmp) / "reward"
-        for i in range(2):
-            checkpoint.save(ens_dir / f"member_{i}", RewardModel(tiny.reward), tiny.reward)
-        checkpoint.save_ensemble_index(ens_dir, ["member_0", "member_1"], preset="tiny")
+        dyn_dir, ens_dir = save_untrained_tiny_models(Path(tmp))
         dyn_hash, rew_hash = site.store.put_dir(dyn_dir), site.store.put_dir(ens_dir)
         results = _evaluate_mpc(site, dyn_dir, ens_dir)
     with site.db() as session:

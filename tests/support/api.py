@@ -196,3 +196,34 @@ def users_with_tokens(
         return made
     finally:
         engine.dispose()
+
+
+def random_evaluation(
+    api: Api, job_id: int, *, episodes: int, run_seeds: tuple[int, ...], max_steps: int | None
+) -> tuple[Any, dict]:
+    """(the Evaluation row, results): random actions on cliff-small in the real arena, written
+    where the ``evaluate_agent`` job ``job_id`` writes (its output folder), recorded as that
+    job records it (results.json in the store)."""
+    from backend.jobs.context import job_dir
+    from backend.store.registry import record_evaluation
+    from models.evaluation import EvaluationConfig, evaluate
+
+    config = EvaluationConfig(
+        variant="cliff-small",
+        agent="random",
+        episodes=episodes,
+        run_seeds=run_seeds,
+        max_steps=max_steps,
+    )
+    results = evaluate(config, out_dir=job_dir(api.settings, job_id) / "out")
+    with api.db() as session:
+        row = record_evaluation(
+            session,
+            kind="agent",
+            policy="random",
+            variant="cliff-small",
+            metrics={"artifacts": {"results_json": api.store.put_json(results)}},
+            job_id=job_id,
+        )
+        session.expunge(row)
+    return row, results

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any, TypeVar
 
 import numpy as np
@@ -27,3 +28,25 @@ def labelled_clips(n: int, steps: int) -> list[tuple[np.ndarray, np.ndarray]]:
         labels = np.where(values <= -0.5, UNSAFE, np.where(values >= 0.5, GOOD, NEUTRAL))
         clips.append((frames, labels))
     return clips
+
+
+def save_untrained_tiny_models(folder: Path, members: int = 2) -> tuple[Path, Path]:
+    """(dynamics checkpoint folder, reward ensemble folder) of untrained, seeded `tiny`
+    models saved with ``models.checkpoint`` under ``folder``, as the training jobs save them."""
+    import torch
+
+    from models import checkpoint, presets
+    from models.dynamics import DynamicsModel
+    from models.reward import RewardModel
+
+    tiny = presets.get("tiny")
+    torch.manual_seed(0)
+    dynamics = checkpoint.save(
+        folder / "dynamics", DynamicsModel(tiny.dynamics), tiny.dynamics, preset="tiny"
+    )
+    ensemble = folder / "reward"
+    names = [f"member_{i}" for i in range(members)]
+    for name in names:
+        checkpoint.save(ensemble / name, RewardModel(tiny.reward), tiny.reward)
+    checkpoint.save_ensemble_index(ensemble, names, preset="tiny")
+    return dynamics, ensemble
