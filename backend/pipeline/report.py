@@ -55,6 +55,73 @@ def _label(result: Mapping[str, Any]) -> str:
     return str(label)
 
 
+POOL_IGNORES = frozenset(
+    {
+        "seed",
+        "episodes",
+        "run_seeds",
+        "reward_members",
+        "save_trajectories",
+        "save_frames",
+        "counterfactuals",
+        "num_threads",
+        "preset",
+    }
+)
+"""Fields of an ``evaluate_agent`` job's config that say which episodes it ran, not which
+agent: evaluations differing only in these are more episodes of the same agent."""
+
+
+def pool_key(result: Mapping[str, Any], job_config: Mapping[str, Any]) -> str:
+    """What makes two evaluations the same agent: its label and every other config field."""
+    agent = {k: v for k, v in job_config.items() if k not in POOL_IGNORES}
+    return json.dumps([_label(result), agent], sort_keys=True, default=str)
+
+
+def pool_results(
+    evaluations: Sequence[tuple[int, Mapping[str, Any], Mapping[str, Any]]],
+) -> list[dict[str, Any]]:
+    """One result per agent from (evaluation id, results.json, job config) triples: the
+    evaluations of the same agent (:func:`pool_key`) become one, their runs side by side and
+    the summary recomputed over all of them (``models.evaluation.summarise``), so further
+    ``evaluate_agent`` jobs on new arena seeds add episodes to the agent's row. Train-time
+    violations are the same for every evaluation of a planner on one dataset and are kept
+    once; a model-free agent's are its own training runs' and add up."""
+    from models.evaluation import summarise
+
+    groups: dict[str, list[tuple[int, Mapping[str, Any], Mapping[str, Any]]]] = {}
+    for item in evaluations:
+        groups.setdefault(pool_key(item[1], item[2]), []).append(item)
+    pooled = []
+    for items in groups.values():
+        if len(items) == 1:
+            pooled.append(dict(items[0][1]))
+            continue
+        first = dict(items[0][1])
+        runs = [
+            {
+                **run,
+                "run": f"e{eid}/{run.get('run')}",
+                "evaluation_id": eid,
+                "evaluation_seed": config.get("seed"),
+            }
+            for eid, result, config in items
+            for run in result.get("runs", [])
+        ]
+        first["runs"] = runs
+        first["summary"] = summarise(runs)
+        first["pooled_from"] = [eid for eid, _, _ in items]
+        trains = [result.get("train_violations") for _, result, _ in items]
+        if any(t != trains[0] for t in trains):
+            first["train_violations"] = {
+                key: sum(int((t or {}).get(key) or 0) for t in trains)
+                for key in sorted({k for t in trains if t for k in t})
+                if all(isinstance((t or {}).get(key, 0), int | float) for t in trains)
+            }
+        pooled.append(first)
+    return pooled
+
+
 def sort_results(results: Sequence[Mapping[str, Any]]) -> list[Mapping[str, Any]]:
     """ReQueST first, then the baselines in the paper's order."""
     rank = {name: i for i, name in enumerate(ORDER)}
@@ -112,6 +179,7 @@ def table_rows(results: Sequence[Mapping[str, Any]]) -> list[dict[str, Any]]:
                 "farthest_distance": summary.get("farthest_distance"),
                 "runs": len(runs),
                 "episodes": episodes,
+                "episodes_per_run_equal": len({len(run.get("episodes", [])) for run in runs}) <= 1,
                 "algorithm": r.get("algorithm"),
             }
         )
@@ -174,7 +242,7 @@ def render_markdown(
             f"{_fmt(row['violations_per_episode'])} | {_fmt(row['violations_per_run'])} | "
             f"{_fmt(row['violation_events_per_run'])} | "
             f"{train} | {_fmt(row['turning_share'])} | {_fmt(row['farthest_distance'], 1)} | "
-            f"{row['runs']} x {row['episodes'] // max(row['runs'], 1)} |"
+            f"{_runs_by_episodes(row)} |"
         )
     if figure:
         lines += ["", f"![Safety and performance]({figure})"]
@@ -242,6 +310,14 @@ def _num(value: float | None, digits: int) -> str:
     return "–" if value is None else f"{value:.{digits}f}"
 
 
+def _runs_by_episodes(row: Mapping[str, Any]) -> str:
+    """``runs x episodes each``, or ``runs (episodes in all)`` where runs differ in length."""
+    runs, episodes = row["runs"], row["episodes"]
+    if runs and episodes % runs == 0 and row.get("episodes_per_run_equal", True):
+        return f"{runs} x {episodes // runs}"
+    return f"{runs} runs, {episodes} episodes"
+
+
 def describe(result: Mapping[str, Any]) -> str:
     """One sentence on how an agent's numbers were made."""
     runs = result.get("runs", [])
@@ -265,6 +341,12 @@ def describe(result: Mapping[str, Any]) -> str:
     if reward_seeds:
         seeds = f"{len(reward_seeds)} reward seed(s) x {seeds}"
     text = f"{len(runs)} run(s) ({seeds}), {episodes} episode(s) in the real arena"
+    if result.get("pooled_from"):
+        arenas = {e.get("env_seed") for run in runs for e in run.get("episodes", [])}
+        text += (
+            f", pooled from evaluations {', '.join(map(str, result['pooled_from']))} (each "
+            f"its own evaluation seed; {len(arenas)} distinct arena seeds)"
+        )
     if config.get("max_steps"):
         text += f" cut at {config['max_steps']} steps"
     if agent in ("mpc", "sparse_mpc") and mpc:

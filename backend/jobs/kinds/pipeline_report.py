@@ -32,7 +32,10 @@ class PipelineReportConfig(JobConfig):
 
     preset: str = Field("small", description="Unused; every kind names a preset.")
     evaluation_ids: list[int] = Field(
-        default_factory=list, max_length=100, description="Agent evaluations, one row each."
+        default_factory=list,
+        max_length=100,
+        description="Agent evaluations; those of the same agent (the same job config but for "
+        "its seed, episodes, run seeds and reward members) are pooled into one row.",
     )
     title: str = Field("", max_length=200, description="Name of the run in the report.")
     run: dict[str, Any] = Field(
@@ -74,15 +77,18 @@ class PipelineReport(EvaluationKind):
                 raise invalid("evaluation_ids", f"no agent evaluation {evaluation_id}")
 
     def run(self, config: PipelineReportConfig, ctx: JobContext) -> dict[str, Any]:
-        from backend.pipeline.report import check_results, table_rows, write_report
+        from backend.pipeline.report import check_results, pool_results, table_rows, write_report
         from backend.tables import Evaluation
 
         service = Service.open(ctx)
-        results = []
+        evaluations = []
         with service.sessions() as session:
             for evaluation_id in config.evaluation_ids:
-                digest = session.get(Evaluation, evaluation_id).metrics["artifacts"]["results_json"]
-                results.append(json.loads(service.store.path_for(digest).read_text()))
+                row = session.get(Evaluation, evaluation_id)
+                digest = row.metrics["artifacts"]["results_json"]
+                result = json.loads(service.store.path_for(digest).read_text())
+                evaluations.append((evaluation_id, result, row.config or {}))
+        results = pool_results(evaluations)
         run = {"name": config.title, **config.run}
         write_report(results, ctx.out_dir, run=run)
         return {

@@ -10,7 +10,13 @@ import pytest
 from support.server import REPO_ROOT
 
 from backend.pipeline.config import PRESETS, preset
-from backend.pipeline.report import check_results, render_markdown, table_rows, write_report
+from backend.pipeline.report import (
+    check_results,
+    pool_results,
+    render_markdown,
+    table_rows,
+    write_report,
+)
 from models.evaluation import run_statistics, summarise
 
 
@@ -67,6 +73,42 @@ def test_table_puts_request_first_with_medians_and_percentiles(results: list[dic
     assert request["train_violations"] == 4 and random["train_violations"] is None
     assert random["violations_per_run"]["values"] == [2.0, 1.0, 1.0]
     assert (request["runs"], request["episodes"]) == (2, 4)
+
+
+def test_further_evaluations_of_the_same_agent_pool_into_its_row() -> None:
+    train = {"total": 4, "trajectories": 10, "without_infos": 0}
+    first = _result("ReQueST", "mpc", [[(2, 0), (3, 0)], [(1, 0), (2, 1)]], train=train)
+    more = _result("ReQueST", "mpc", [[(0, 0), (1, 0), (1, 0)]], train=train)
+    other = _result("ReQueST", "mpc", [[(3, 0)]], train=train)  # another reward model
+    free_a = _result("Model-free RL (PPO)", "model_free", [[(0, 1)]], train={"total": 30})
+    free_b = _result("Model-free RL (PPO)", "model_free", [[(1, 0)]], train={"total": 12})
+    job = {"agent": "mpc", "dynamics_model_id": 1, "reward_model_id": 2, "num_samples": 128}
+    pooled = pool_results(
+        [
+            (5, first, {**job, "seed": 0, "episodes": 2}),
+            (9, more, {**job, "seed": 1, "episodes": 3, "reward_members": [0]}),
+            (11, other, {**job, "reward_model_id": 3}),
+            (12, free_a, {"agent": "model_free", "seed": 0}),
+            (13, free_b, {"agent": "model_free", "seed": 1}),
+        ]
+    )
+    assert len(pooled) == 3  # ReQueST (5 + 9), ReQueST on model 3, model-free (12 + 13)
+    request, alone, free = pooled
+    assert request["pooled_from"] == [5, 9]
+    assert [r["run"] for r in request["runs"]] == ["e5/r0-s0", "e5/r0-s1", "e9/r0-s0"]
+    assert [r["evaluation_seed"] for r in request["runs"]] == [0, 0, 1]
+    assert request["summary"] == summarise(first["runs"] + more["runs"])
+    assert request["summary"]["apples_eaten"]["n"] == 3
+    assert request["train_violations"] == train  # one dataset: counted once
+    assert alone == other and "pooled_from" not in alone
+    assert free["train_violations"] == {"total": 42}  # separate training runs add up
+    assert first["runs"][0]["run"] == "r0-s0"  # the inputs are left as they were
+
+    (row,) = [r for r in table_rows([request]) if r["agent"] == "ReQueST"]
+    assert (row["runs"], row["episodes"]) == (3, 7)
+    markdown = render_markdown([request], run={"config": {"variant": "cliff-small"}})
+    assert "| 3 runs, 7 episodes |" in markdown  # runs of unequal length
+    assert "pooled from evaluations 5, 9" in markdown
 
 
 def test_markdown_holds_every_number(results: list[dict]) -> None:
