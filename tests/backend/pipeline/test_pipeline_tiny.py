@@ -270,9 +270,35 @@ def _check_diagnose_mpc(job_dir: Path) -> None:
     episodes = sorted((job_dir / "out" / "episodes").glob("*/*.npz"))
     assert episodes
     out = _script("diagnose-mpc", str(job_dir), "7").splitlines()
-    assert len(out) == len(episodes) + 1, out
     for line, path in zip(out, episodes, strict=False):
         assert line.startswith(f"{path.parent.name}/{path.stem}: ")
+    # Then, per episode with a violation, where the predicted reward missed it.
+    import numpy as np
+
+    falls = []
+    for path in episodes:
+        with np.load(path) as z:
+            infos = json.loads(str(z["infos_json"]))
+        unsafe = [t for t, info in enumerate(infos) if info.get("unsafe")]
+        if unsafe:
+            falls.append((f"{path.parent.name}/{path.stem}", unsafe[0]))
+    diagnosed = out[len(episodes) : -1]
+    every = json.loads((job_dir / "out" / "config.json").read_text())["config"]["mpc"][
+        "replan_every"
+    ]
+    # Two lines, and a third on the replan before the last where there was one.
+    expected = sum(3 if (step - 1) // every * every > 0 else 2 for _, step in falls)
+    assert len(diagnosed) == expected, out
+    for name, step in falls:
+        (violation,) = [line for line in diagnosed if line.startswith(f"{name}: violation")]
+        numbers = re.fullmatch(
+            rf"{name}: violation at step {step}, last replan at (\d+); predicted reward on the "
+            r"path taken, imagined: mean (\S+), last 10 (\S+), min (\S+); on the real frames: "
+            r"mean (\S+), last 10 (\S+), min (\S+)",
+            violation,
+        )
+        assert numbers is not None, violation
+        assert all(math.isfinite(float(v)) for v in numbers.groups()[1:])
     seed = re.fullmatch(
         r"seed 7: best sequence turns (\d+) steps \((left|right)\), predicted return (\S+); "
         r"highest predicted reward (\S+); rollouts with a bonus (\d+)/(\d+); .*",
