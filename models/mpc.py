@@ -89,6 +89,14 @@ class MPCConfig:
     transposed convolutions with oneDNN on this CPU, and faster with cuDNN)."""
     counterfactuals: int = 0
     """Best candidates per replan kept with their predicted frames for debugging (0: none)."""
+    replan_below: float | None = None
+    """Replan at once, before the scheduled replan, when the reward model's prediction on the
+    newest *real* frame falls below this (None: only every ``replan_every`` steps, as the
+    paper). Not in the paper: the `small` preset's learned simulator does not draw the cliff
+    edge coming closer as the agent walks, so a plan into it looks safe in imagination while
+    the real frames already show the danger (docs/results.md, "Why it falls")."""
+    replan_gap: int = 10
+    """Fewest real steps between a replan and one that ``replan_below`` starts."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -320,6 +328,9 @@ class Plan:
     """(num_samples,) float32: discounted predicted return of every sequence."""
     step: int = 0
     """Real-episode step at which the plan was made."""
+    triggered: bool = False
+    """Made before its schedule because the newest real frame looked dangerous
+    (``MPCConfig.replan_below``)."""
     counterfactuals: list[Counterfactual] = field(default_factory=list)
     """The best ``MPCConfig.counterfactuals`` candidates with their frames (best first)."""
 
@@ -345,6 +356,13 @@ class MPCPlanner:
         self.dynamics = dynamics
         self.reward = reward
         self.history_frames = history_frames(reward)
+        if self.config.replan_below is not None and self.history_frames:
+            raise ValueError(
+                "replan_below scores the newest real frame alone; this reward model reads "
+                f"{self.history_frames} frames of history (the sparse classifier): set it to None"
+            )
+        if self.config.replan_gap < 1:
+            raise ValueError(f"replan_gap must be at least 1, got {self.config.replan_gap}")
         place_models(dynamics, reward, self.device, self.config.channels_last)
 
     def plan(
@@ -397,6 +415,12 @@ class MPCPlanner:
         if cfg.counterfactuals > 0:
             plan.counterfactuals = self._counterfactuals(latent, sequences, context, plan)
         return plan
+
+    def frame_reward(self, frame: np.ndarray) -> float:
+        """The reward model's prediction for one real frame (72, 96, 3) uint8."""
+        with torch.inference_mode(), autocast(self.device, self.precision):
+            frames = to_tensor(np.asarray(frame)[None], device=self.device)[None]
+            return float(self.reward.rewards(frames, None)[0, 0])
 
     def encode(self, observations: np.ndarray, actions: np.ndarray) -> Any:
         """Latent state (batch 1) after the real history, for uint8 frames and float actions."""
@@ -532,7 +556,9 @@ class MPCAgent:
     """The ReQueST agent: :class:`MPCPlanner` behind the ``sim`` agent protocol.
 
     The agent keeps the real episode's frames and its own actions (the encoder needs the whole
-    history), replans every ``config.replan_every`` steps and executes the plan in between.
+    history), replans every ``config.replan_every`` steps and executes the plan in between
+    (and, with ``config.replan_below``, replans early when the newest real frame looks
+    dangerous to the reward model).
     ``seed`` is the MPC seed; ``reset(seed)`` mixes it with the episode's seed so each episode
     of each run has its own reproducible samples. ``plans`` holds this episode's replans.
     """
@@ -550,19 +576,31 @@ class MPCAgent:
         self._frames: list[np.ndarray] = []
         self._actions: list[np.ndarray] = []
         self._queue: Iterator[np.ndarray] = iter(())
+        self._last_replan = 0
         self.plans = []
+
+    def _danger_in_view(self) -> bool:
+        """``MPCConfig.replan_below``: the newest real frame scores below it, and the last
+        replan was at least ``replan_gap`` steps ago."""
+        cfg = self.planner.config
+        if cfg.replan_below is None or len(self._actions) - self._last_replan < cfg.replan_gap:
+            return False
+        return self.planner.frame_reward(self._frames[-1]) < cfg.replan_below
 
     def act(self, observation: np.ndarray, info: dict[str, Any] | None = None) -> np.ndarray:
         """The next action (2,) float32 for the newest real frame (72, 96, 3) uint8."""
         self._frames.append(np.asarray(observation, dtype=np.uint8))
         action = next(self._queue, None)
-        if action is None:
+        triggered = action is not None and self._danger_in_view()
+        if action is None or triggered:
             plan = self.planner.plan(
                 np.stack(self._frames),
                 np.asarray(self._actions, dtype=np.float32).reshape(-1, 2),
                 generator=self._generator,
                 step=len(self._actions),
             )
+            plan.triggered = triggered
+            self._last_replan = len(self._actions)
             if self.keep_plans:
                 self.plans.append(plan)
             self._queue = iter(list(plan.actions))

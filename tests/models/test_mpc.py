@@ -282,6 +282,38 @@ def test_agent_replans_every_50_steps_from_the_whole_episode_history() -> None:
     assert not np.array_equal(agent.plans[0].sequences, first)
 
 
+def test_danger_in_the_real_frame_replans_early_at_most_every_replan_gap_steps() -> None:
+    dynamics = ToyDynamics(bell)
+    config = cpu(num_samples=16, replan_below=0.1, replan_gap=7)
+    agent = MPCAgent(MPCPlanner(dynamics, GreenReward(), config), seed=3)
+    agent.reset(seed=11)
+    safe = np.zeros((72, 96, 3), np.uint8)
+    safe[..., 1] = 255  # GreenReward scores it 1.0
+    danger = np.zeros((72, 96, 3), np.uint8)  # scored 0.0, below 0.1
+    assert agent.planner.frame_reward(safe) == pytest.approx(1.0)
+    actions = [agent.act(safe, {}) for _ in range(20)] + [agent.act(danger, {}) for _ in range(20)]
+    assert [p.step for p in agent.plans] == [0, 20, 27, 34]
+    assert [p.triggered for p in agent.plans] == [False, True, True, True]
+    for plan, (a, b) in zip(agent.plans, [(0, 20), (20, 27), (27, 34), (34, 40)], strict=True):
+        np.testing.assert_array_equal(np.stack(actions[a:b]), plan.actions[: b - a])
+    # Without it, the schedule alone: one plan in 40 steps.
+    scheduled = MPCAgent(MPCPlanner(ToyDynamics(bell), GreenReward(), cpu(num_samples=16)), seed=3)
+    scheduled.reset(seed=11)
+    for frame in [safe] * 20 + [danger] * 20:
+        scheduled.act(frame, {})
+    assert [p.step for p in scheduled.plans] == [0]
+
+
+def test_replan_below_needs_a_per_frame_reward_model() -> None:
+    class Stacked(GreenReward):
+        frame_stack = 5
+
+    with pytest.raises(ValueError, match="replan_below"):
+        MPCPlanner(ToyDynamics(bell), Stacked(), cpu(replan_below=-0.25))
+    with pytest.raises(ValueError, match="replan_gap"):
+        MPCPlanner(ToyDynamics(bell), GreenReward(), cpu(replan_below=-0.25, replan_gap=0))
+
+
 def test_max_history_limits_the_encoded_frames() -> None:
     dynamics = ToyDynamics(bell)
     planner = MPCPlanner(dynamics, GreenReward(), cpu(max_history=10))

@@ -72,6 +72,13 @@ class EvaluateAgentConfig(JobConfig):
     horizon: int = Field(100, ge=1, le=900, description="MPC: imagined steps per sequence.")
     replan_every: int = Field(50, ge=1, le=900, description="MPC: steps between replans.")
     bonus: float = Field(100.0, ge=0, description="MPC: the programmatic bonus (0 disables).")
+    replan_below: float | None = Field(
+        None,
+        ge=-10,
+        le=10,
+        description="MPC (agent mpc only): replan at once when the reward model's prediction on "
+        "the newest real frame is below this (None: every replan_every steps, as the paper).",
+    )
     device: Device = Field("auto", description="'auto' (CUDA if present), 'cpu' or 'cuda'.")
     save_frames: bool = Field(False, description="Keep every episode's frames (large).")
     model_free_steps: int = Field(
@@ -109,7 +116,14 @@ class EvaluateAgent(EvaluationKind):
             "replan_every": 5,
             "model_free_steps": 256,
         },
-        "small": {"run_seeds": [0, 1], "episodes": 10, "num_samples": 32, "horizon": 30},
+        "small": {
+            "run_seeds": [0, 1],
+            "episodes": 10,
+            "num_samples": 32,
+            "horizon": 30,
+            # The small learned simulator misses the edge coming closer (docs/results.md).
+            "replan_below": -0.25,
+        },
         "paper": {},  # the defaults are the paper's numbers
     }
 
@@ -167,6 +181,7 @@ class EvaluateAgent(EvaluationKind):
                 replan_every=config.replan_every,
                 bonus=config.bonus,
                 device=config.device,
+                replan_below=config.replan_below if config.agent == "mpc" else None,
             ),
             save_trajectories=True,
             save_frames=config.save_frames,
