@@ -73,8 +73,9 @@ agent: evaluations differing only in these are more episodes of the same agent."
 
 
 def pool_key(result: Mapping[str, Any], job_config: Mapping[str, Any]) -> str:
-    """What makes two evaluations the same agent: its label and every other config field."""
-    agent = {k: v for k, v in job_config.items() if k not in POOL_IGNORES}
+    """What makes two evaluations the same agent: its label and every other config field
+    (a field left unset, None, is the same as one the config did not have yet)."""
+    agent = {k: v for k, v in job_config.items() if k not in POOL_IGNORES and v is not None}
     return json.dumps([_label(result), agent], sort_keys=True, default=str)
 
 

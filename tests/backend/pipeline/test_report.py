@@ -86,7 +86,8 @@ def test_further_evaluations_of_the_same_agent_pool_into_its_row() -> None:
     pooled = pool_results(
         [
             (5, first, {**job, "seed": 0, "episodes": 2}),
-            (9, more, {**job, "seed": 1, "episodes": 3, "reward_members": [0]}),
+            # Launched after a new field (default None) was added to the job's config.
+            (9, more, {**job, "seed": 1, "episodes": 3, "reward_members": [0], "added": None}),
             (11, other, {**job, "reward_model_id": 3}),
             (12, free_a, {"agent": "model_free", "seed": 0}),
             (13, free_b, {"agent": "model_free", "seed": 1}),
