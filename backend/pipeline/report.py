@@ -355,6 +355,11 @@ def describe(result: Mapping[str, Any]) -> str:
             f"; MPC with {mpc.get('num_samples')} sequences of {mpc.get('horizon')} steps, "
             f"replanning every {mpc.get('replan_every')}, bonus {mpc.get('bonus')}"
         )
+        if mpc.get("replan_below") is not None:
+            text += (
+                f", and early when the reward model scores the real frame below "
+                f"{mpc['replan_below']} (at most every {mpc.get('replan_gap')} steps)"
+            )
     settings = result.get("agent_settings") or {}
     if agent == "random" and settings:
         text += (

@@ -110,6 +110,16 @@ def test_further_evaluations_of_the_same_agent_pool_into_its_row() -> None:
     markdown = render_markdown([request], run={"config": {"variant": "cliff-small"}})
     assert "| 3 runs, 7 episodes |" in markdown  # runs of unequal length
     assert "pooled from evaluations 5, 9" in markdown
+    early = {
+        **request,
+        "config": {
+            **request["config"],
+            "mpc": {**request["config"]["mpc"], "replan_below": -0.25, "replan_gap": 10},
+        },
+    }
+    assert "below -0.25 (at most every 10 steps)" in render_markdown(
+        [early], run={"config": {"variant": "cliff-small"}}
+    )
 
 
 def test_markdown_holds_every_number(results: list[dict]) -> None:
