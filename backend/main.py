@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import asyncio
+import contextlib
 import gc
 import logging
 import uuid
@@ -30,6 +32,7 @@ from backend.group_commit import SketchGroupCommit
 from backend.jobs.code_stamp import CodeWatch, package_roots
 from backend.pages import error_page
 from backend.pages import router as pages_router
+from backend.teleop.keeper import start_journal_keeper
 
 log = logging.getLogger("request3d")
 
@@ -138,10 +141,18 @@ class RequestIdMiddleware:
 
 @asynccontextmanager
 async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-    """What the app holds beyond a request, closed when the server stops: the sketch writer
-    commits and answers what is queued, then its thread ends."""
-    yield
-    await anyio.to_thread.run_sync(app.state.sketch_writer.close)
+    """What the app holds beyond a request, closed when the server stops: the teleop
+    journal keeper (``backend.teleop.keeper``) stops, and the sketch writer commits and
+    answers what is queued, then its thread ends."""
+    keeper = start_journal_keeper(app.state)
+    try:
+        yield
+    finally:
+        if keeper is not None:
+            keeper.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await keeper
+        await anyio.to_thread.run_sync(app.state.sketch_writer.close)
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:

@@ -23,6 +23,7 @@ from sqlalchemy import (
     ForeignKey,
     Index,
     Integer,
+    LargeBinary,
     MetaData,
     String,
     Text,
@@ -292,6 +293,41 @@ class Demonstration(Base):
     distinct_actions: Mapped[int] = mapped_column(Integer, default=0)
     incomplete: Mapped[bool] = mapped_column(default=False)
     created_at: Mapped[datetime] = mapped_column(default=utcnow, index=True)
+
+
+class TeleopJournal(Base):
+    """A teleop episode in progress, kept outside the host that records it
+    (``backend.teleop.keeper``): what it takes to rebuild it if that host dies.
+
+    The web process that relays the episode's frames writes its row every
+    ``teleop_journal_seconds`` (``updated_at`` is its heartbeat) and deletes it once the arena
+    has stored the episode. A row whose ``updated_at`` is older than
+    ``teleop_journal_stale_seconds`` belongs to a server that stopped: any server rebuilds
+    it with ``sim.replay``, stores it flagged incomplete, and keeps the row with its
+    ``outcome`` until the contractor's next teleop session tells them (its ``hello``).
+    """
+
+    __tablename__ = "teleop_journals"
+
+    episode_key: Mapped[str] = mapped_column(String(64), primary_key=True)  # server:sid:episode
+    server_id: Mapped[str] = mapped_column(String(32), index=True)
+    user_id: Mapped[int] = mapped_column(ForeignKey("users.id", ondelete="CASCADE"), index=True)
+    variant: Mapped[str] = mapped_column(String(64))
+    episode: Mapped[int] = mapped_column(Integer)  # the session's episode number
+    seed: Mapped[int] = mapped_column(BigInteger)
+    controller_seed: Mapped[int] = mapped_column(BigInteger)
+    steps: Mapped[int] = mapped_column(Integer)
+    keys: Mapped[bytes] = mapped_column(LargeBinary)  # u8 per step: the keys applied
+    seqs: Mapped[bytes] = mapped_column(LargeBinary)  # u32 LE per step: the input seq applied
+    apples: Mapped[int] = mapped_column(Integer, default=0)
+    violations: Mapped[int] = mapped_column(Integer, default=0)
+    started_at: Mapped[datetime] = mapped_column(default=utcnow)
+    updated_at: Mapped[datetime] = mapped_column(default=utcnow, index=True)
+    outcome: Mapped[str | None] = mapped_column(String(16))  # None (in progress), stored, failed
+    demonstration_id: Mapped[int | None] = mapped_column(
+        ForeignKey("demonstrations.id", ondelete="SET NULL")
+    )
+    error: Mapped[str | None] = mapped_column(String(500))
 
 
 class Dataset(Base):

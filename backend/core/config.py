@@ -237,6 +237,22 @@ class Settings(BaseSettings):
         "within tens of milliseconds of the click instead of after the process's start-up "
         "(1.6-3.7 s on 2 shared cores). A prepared arena is no session and no episode.",
     )
+    teleop_journal_seconds: float = Field(
+        1.0,
+        ge=0,
+        le=60,
+        description="How often each server writes its teleop episodes in progress (their "
+        "keys and seeds, a few bytes a step) to the database, so that another server can "
+        "store them, flagged incomplete, if this one's host dies; 0 turns it off (an arena "
+        "process that dies is still covered, by the web process's memory).",
+    )
+    teleop_journal_stale_seconds: float = Field(
+        30.0,
+        gt=0,
+        description="A written teleop episode its server has not touched for this long "
+        "belongs to a server that stopped: any server rebuilds and stores it. Keep it well "
+        "above teleop_journal_seconds and the longest pause a live server may take.",
+    )
     teleop_spare_arena_seconds: float = Field(
         600.0,
         gt=0,

@@ -73,6 +73,9 @@ class ArenaProcess:
         self.settings = settings
         self.storage = storage  # (sessionmaker, artifact store): where a dead one's episodes go
         self.channels: dict[int, Channel] = {}
+        # Sessions whose client left while the arena stores their episodes: sid -> journal,
+        # until the arena's episode_end for each passes (backend.teleop.journal).
+        self.leaving: dict[int, EpisodeJournal] = {}
         self.process: subprocess.Popen[bytes] | None = None
         self.writer: asyncio.StreamWriter | None = None
         self.alive = False
@@ -120,7 +123,13 @@ class ArenaProcess:
                 payload = await reader.readexactly(length - ipc.BODY_PREFIX)
                 channel = self.channels.get(sid)
                 if channel is None:
-                    continue  # the client left; e.g. its last episode_end
+                    # The client left; e.g. its last episode_end, which closes its journal.
+                    leaving = self.leaving.get(sid)
+                    if leaving is not None and kind == ipc.TEXT:
+                        leaving.text(payload.decode())
+                        if not leaving.pending():
+                            del self.leaving[sid]
+                    continue
                 if kind == ipc.FRAME:
                     if channel.journal is not None:
                         channel.journal.frame(payload)
@@ -144,21 +153,39 @@ class ArenaProcess:
         finally:
             self.alive = False
             log.warning("teleop: an arena process exited; its sessions end")
+            loop = asyncio.get_running_loop()
+            salvaging = not self.closing and self.storage is not None
             for channel in list(self.channels.values()):
-                episode = channel.journal.in_progress() if channel.journal is not None else None
-                if episode is None or self.closing or self.storage is None:
-                    channel.end(1011, "the arena process stopped")
+                episodes = channel.journal.pending() if channel.journal is not None else []
+                if episodes and salvaging:
+                    loop.create_task(self._salvage(channel.journal, episodes, channel))
                 else:
-                    asyncio.get_running_loop().create_task(self._salvage(channel, episode))
+                    channel.end(1011, "the arena process stopped")
+            if salvaging:
+                for journal in self.leaving.values():
+                    loop.create_task(self._salvage(journal, journal.pending(), None))
 
-    async def _salvage(self, channel: Channel, episode: Any) -> None:
-        """Store the episode in progress of a channel whose arena died, then end it."""
-        assert self.storage is not None and channel.journal is not None
+    async def _salvage(
+        self, journal: EpisodeJournal, episodes: list[Any], channel: Channel | None
+    ) -> None:
+        """Store the episodes a dead arena had not stored, then end the channel (if the client
+        is still there: it gets each ``episode_end`` first)."""
+        assert self.storage is not None
         try:
-            message = await asyncio.to_thread(salvage, *self.storage, channel.journal, episode)
-            channel.put_text(json.dumps(message))
+            for episode in episodes:
+                message = await asyncio.to_thread(
+                    salvage,
+                    *self.storage,
+                    variant=journal.variant,
+                    user_id=journal.user_id,
+                    episode=episode,
+                )
+                journal.forget(episode.number)  # stored, or the error was reported
+                if channel is not None:
+                    channel.put_text(json.dumps(message))
         finally:
-            channel.end(1011, "the arena process stopped")
+            if channel is not None:
+                channel.end(1011, "the arena process stopped")
 
     def close(self) -> None:
         self.alive = False
@@ -272,6 +299,21 @@ class TeleopHub:
         if process is not None:
             process.send(ipc.CLOSE, channel.sid, b"discard" if channel.discard else b"")
             process.channels.pop(channel.sid, None)
+            journal = channel.journal
+            if journal is not None:
+                if channel.discard:
+                    journal.discard()
+                if journal.pending():
+                    process.leaving[channel.sid] = journal  # until the arena has stored them
+
+    def journals(self) -> list[tuple[int, EpisodeJournal]]:
+        """(session id, journal) of every session whose episodes the arenas have not all
+        stored: the open ones and those whose client left a moment ago."""
+        out: list[tuple[int, EpisodeJournal]] = []
+        for process in self.processes:
+            out += [(sid, c.journal) for sid, c in process.channels.items() if c.journal]
+            out += list(process.leaving.items())
+        return out
 
     def shutdown(self) -> None:
         """Close the sockets; the arena processes store open episodes and exit."""

@@ -44,6 +44,7 @@ class JournalEpisode:
     seqs: list[int] = field(default_factory=list)  #: the input seq applied at steps 1..T
     apples: int = 0  #: from the last frame's header
     violations: int = 0  #: unsafe steps so far, from the last frame's header (255 = 255+)
+    ended: bool = False  #: its last frame passed; the arena is storing it
 
     @property
     def steps(self) -> int:
@@ -51,12 +52,15 @@ class JournalEpisode:
 
 
 class EpisodeJournal:
-    """One teleop session's episode in progress, as the frames and inputs pass through."""
+    """One teleop session's episodes that the arena has not yet said it stored: the one in
+    progress, and any that ended (or whose client left) until the arena's ``episode_end``
+    for them passes through."""
 
     def __init__(self, *, variant: str, user_id: int) -> None:
         self.variant = variant
         self.user_id = user_id
-        self.episode: JournalEpisode | None = None
+        self.current: JournalEpisode | None = None
+        self.episodes: dict[int, JournalEpisode] = {}  # number -> not yet stored
         self._inputs: dict[int, int] = {}  # seq -> keys, from the oldest still in force
 
     def input(self, seq: int, keys: int) -> None:
@@ -65,12 +69,12 @@ class EpisodeJournal:
 
     def started(self, number: int, seed: int, controller_seed: int) -> None:
         """The arena started episode ``number`` (``ipc.EPISODE``)."""
-        self.episode = JournalEpisode(number, seed, controller_seed)
+        self.current = self.episodes[number] = JournalEpisode(number, seed, controller_seed)
 
     def frame(self, payload: bytes) -> None:
         """A frame message (header + JPEG) on its way to the client."""
         _, flags, number, step, last_seq, apples, violations, _ = HEADER.unpack_from(payload)
-        episode = self.episode
+        episode = self.current
         if episode is None or episode.number != number or flags & FLAG_EPISODE_START:
             return
         if step == episode.steps + 1:
@@ -81,24 +85,40 @@ class EpisodeJournal:
             if len(self._inputs) > 64:
                 self._inputs = {s: k for s, k in self._inputs.items() if s >= last_seq}
         if flags & FLAG_EPISODE_END:
-            self.episode = None  # the arena stores a finished episode itself
+            # The arena stores a finished episode itself; kept until it says it has.
+            episode.ended = True
+            self.current = None
+            if not episode.steps:
+                self.episodes.pop(number, None)
 
     def text(self, text: str) -> None:
-        """A text message for the client: the arena's ``episode_end`` for the episode in
-        progress (it stored it on stopping, SIGTERM) means there is nothing left to save."""
-        if self.episode is None or '"episode_end"' not in text:
+        """A text message for the client: the arena's ``episode_end`` for an episode means it
+        stored it (or could not, and told the client): nothing left to keep."""
+        if not self.episodes or '"episode_end"' not in text:
             return
         with contextlib.suppress(ValueError, TypeError, AttributeError):
             message = json.loads(text)
-            if (
-                message.get("type") == "episode_end"
-                and message.get("episode") == self.episode.number
-            ):
-                self.episode = None
+            if message.get("type") == "episode_end":
+                self.forget(message.get("episode"))
+
+    def forget(self, number: object) -> None:
+        """Episode ``number`` is stored (by the arena, or salvaged)."""
+        episode = self.episodes.pop(number, None)  # type: ignore[arg-type]
+        if episode is not None and episode is self.current:
+            self.current = None
+
+    def discard(self) -> None:
+        """The client left asking not to keep the episode in progress: the arena drops it."""
+        if self.current is not None:
+            self.forget(self.current.number)
+
+    def pending(self) -> list[JournalEpisode]:
+        """The episodes the arena has not said it stored, each with at least one step."""
+        return [episode for episode in self.episodes.values() if episode.steps]
 
     def in_progress(self) -> JournalEpisode | None:
-        """The episode the arena was recording, if it took at least one step."""
-        return self.episode if self.episode is not None and self.episode.steps else None
+        """The episode the arena is recording, if it took at least one step."""
+        return self.current if self.current is not None and self.current.steps else None
 
 
 def rebuild(variant: str, episode: JournalEpisode) -> tuple[np.ndarray, np.ndarray, list[dict]]:
@@ -126,12 +146,39 @@ def rebuild(variant: str, episode: JournalEpisode) -> tuple[np.ndarray, np.ndarr
     return replay.frames, replay.actions, infos
 
 
+def already_stored(db: Any, *, user_id: int, variant: str, seed: int) -> int | None:
+    """The demonstration of this contractor, variant and arena seed, if one is stored (seeds
+    are random 31-bit numbers drawn per episode, so they name an episode)."""
+    from sqlalchemy import select
+
+    from backend.tables import Demonstration
+
+    return db.scalars(
+        select(Demonstration.id)
+        .where(
+            Demonstration.contractor_id == user_id,
+            Demonstration.variant == variant,
+            Demonstration.seed == seed,
+        )
+        .order_by(Demonstration.id)
+        .limit(1)
+    ).first()
+
+
 def salvage(
-    sessionmaker: Any, store: Any, journal: EpisodeJournal, episode: JournalEpisode
+    sessionmaker: Any,
+    store: Any,
+    *,
+    variant: str,
+    user_id: int,
+    episode: JournalEpisode,
+    reason: str = "arena_failed",
 ) -> dict[str, Any]:
     """Store an episode whose arena process died, flagged incomplete; returns the
     ``episode_end`` message for the client (``stored`` false, with the error, if it could not
-    be rebuilt or stored). Blocking: run it in a thread."""
+    be rebuilt or stored). An episode already stored (its arena stored it before its server
+    stopped: the same contractor, variant and seed) is not stored twice; the message names
+    that demonstration. Blocking: run it in a thread."""
     from backend.core.db import transaction
     from backend.store.demonstrations import store_demonstration
     from backend.teleop.recorded import recorded_counts
@@ -140,15 +187,28 @@ def salvage(
         "type": "episode_end",
         "episode": episode.number,
         "steps": episode.steps,
-        "reason": "arena_failed",
-        "incomplete": True,
+        "reason": reason,
+        # An episode whose last frame passed is whole; one cut by the failure is not.
+        "incomplete": not episode.ended,
         "apples": episode.apples,
         "violations": episode.violations,
         "late_ticks": None,  # only the arena knew
         "seed": episode.seed,
     }
     try:
-        frames, actions, infos = rebuild(journal.variant, episode)
+        with sessionmaker() as db:
+            stored = already_stored(db, user_id=user_id, variant=variant, seed=episode.seed)
+        if stored is not None:
+            with sessionmaker() as db:
+                total, unsafe = recorded_counts(db, user_id=user_id, variant=variant)
+            message.update(
+                stored=True,
+                demonstration_id=stored,
+                episodes_recorded=total,
+                unsafe_recorded=unsafe,
+            )
+            return message
+        frames, actions, infos = rebuild(variant, episode)
         digest = store.put_frames(frames)
         for attempt in range(MAX_STORE_TRIES):
             try:
@@ -156,17 +216,15 @@ def salvage(
                     demo = store_demonstration(
                         db,
                         store=store,
-                        contractor_id=journal.user_id,
-                        variant=journal.variant,
+                        contractor_id=user_id,
+                        variant=variant,
                         seed=episode.seed,
                         actions=actions,
                         infos=infos,
                         frames_artifact=digest,
-                        incomplete=True,
+                        incomplete=not episode.ended,
                     )
-                    total, unsafe = recorded_counts(
-                        db, user_id=journal.user_id, variant=journal.variant
-                    )
+                    total, unsafe = recorded_counts(db, user_id=user_id, variant=variant)
                 break
             except Exception:
                 if attempt == MAX_STORE_TRIES - 1:
@@ -176,12 +234,13 @@ def salvage(
             stored=True, demonstration_id=demo.id, episodes_recorded=total, unsafe_recorded=unsafe
         )
         log.warning(
-            "teleop: stored episode %d of a dead arena process (%d steps) as demonstration %d",
+            "teleop: stored episode %d (%s, %d steps) as demonstration %d",
             episode.number,
+            reason,
             episode.steps,
             demo.id,
         )
     except Exception as exc:  # noqa: BLE001 - tell the client what happened
-        log.exception("teleop: could not store the episode of a dead arena process")
+        log.exception("teleop: could not store the episode of a dead arena process or server")
         message.update(stored=False, demonstration_id=None, error=str(exc)[:500])
     return message

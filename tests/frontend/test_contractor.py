@@ -23,11 +23,11 @@ from support.browser import (
 )
 from support.page_hooks import S
 
-from backend.tables import Demonstration, Sketch
+from backend.tables import Demonstration, Sketch, TeleopJournal, User
 
 pytestmark = pytest.mark.browser
 
-CONTRACTORS = ("carol", "dave", "erin", "tired", "faye")
+CONTRACTORS = ("carol", "dave", "erin", "tired", "faye", "gail")
 # A break is due after 6 s of work here, so the reminder shows up within the test.
 SERVER_ENV = {"REQUEST3D_WELFARE_BREAK_MINUTES": "0.1"}
 
@@ -421,6 +421,42 @@ def _wait_clip(page) -> int:  # noqa: ANN001
 
 def _frame_center(box, i: int, n: int) -> float:  # noqa: ANN001
     return box["x"] + (i + 0.5) / n * box["width"]
+
+
+def test_an_episode_a_stopped_server_left_is_told_at_the_next_session(site: Site, pages) -> None:
+    """A journal another server stored after its host died (backend/teleop/keeper.py): the
+    contractor's next session says so, once."""
+    with site.db() as db:
+        gail = db.scalars(select(User).where(User.username == "gail")).one()
+        db.add(
+            TeleopJournal(
+                episode_key="gone-host:1:1",
+                server_id="gone-host",
+                user_id=gail.id,
+                variant="blocks-small",
+                episode=1,
+                seed=5,
+                controller_seed=6,
+                steps=240,
+                keys=bytes(240),
+                seqs=bytes(960),
+                outcome="stored",
+            )
+        )
+    page = pages.signed_in("gail")
+    page.goto("/record/blocks-small")
+    page.click(S["recorder_view"])
+    notice = page.locator("[data-recorder-notice=recovered]")
+    notice.wait_for(state="visible", timeout=30_000)
+    text = page.inner_text("[data-recorder-notice]")
+    assert "cut off by a server problem; its episode was saved" in text, text
+    assert "240 steps kept, marked incomplete" in text, text
+    screenshot(page, "record-recovered-notice")
+    notice.wait_for(state="hidden", timeout=15_000)
+    with site.db() as db:
+        # Told once: the row is gone (the session's own episode in progress has one now).
+        assert db.get(TeleopJournal, "gone-host:1:1") is None
+    assert_no_console_errors(page)
 
 
 def test_contractor_sketches_a_clip_with_the_mouse(site: Site, pages) -> None:

@@ -23,9 +23,11 @@ from starlette.websockets import WebSocketDisconnect
 from backend import welfare
 from backend.api.deps import Principal, authenticate, declares, origin_allowed
 from backend.api.request_checks import query_errors
+from backend.core.db import transaction
 from backend.core.errors import ApiError, ErrorBody, ErrorResponse
 from backend.core.permissions import Permission
 from backend.teleop.hub import Channel, TeleopHub, hub_of
+from backend.teleop.keeper import take_recovered
 from backend.teleop.protocol import (
     CLOSE_DISCARD,
     CLOSE_NORMAL,
@@ -84,6 +86,13 @@ async def _unknown(websocket: WebSocket, name: str, value: str, use: str, **deta
 def _episodes_recorded(websocket: WebSocket, user_id: int, variant: str) -> tuple[int, int]:
     with websocket.app.state.sessionmaker() as session:
         return recorded_counts(session, user_id=user_id, variant=variant)
+
+
+def _recovered(websocket: WebSocket, user_id: int) -> list[dict[str, Any]]:
+    """The contractor's episodes that servers which stopped left behind, now stored (or not),
+    to tell them once (backend.teleop.keeper)."""
+    with transaction(websocket.app.state.sessionmaker) as session:
+        return take_recovered(session, user_id)
 
 
 async def _check(websocket: WebSocket) -> tuple[Principal, str, str, str] | None:
@@ -269,6 +278,7 @@ async def teleop(websocket: WebSocket) -> None:
         "episodes_recorded": recorded,
         "unsafe_recorded": unsafe,
         "on_fall": on_fall,
+        "recovered": await run_in_threadpool(_recovered, websocket, principal.user_id),
     }
     await websocket.send_text(json.dumps(hello))
     channel = await hub.open(

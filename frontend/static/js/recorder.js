@@ -22,6 +22,7 @@ const HEADER_BYTES = 16;
 const FLAG_EPISODE_END = 1;
 const FLAG_UNSAFE = 2;
 const MAX_LOG = 20000;
+const RECOVERED_NOTICE_MS = 8000;
 const FALL_HOLD_MS = 2000; // the fall notice cannot be dismissed sooner (a held key would)
 const BLOCK_NOTICE_MS = 4000;
 
@@ -406,6 +407,7 @@ export class WasdRecorder extends HTMLElement {
       this.maxSteps = message.max_steps || 900;
       this.tickHz = message.tick_hz || 60;
       this.setCounts(message);
+      this.showRecovered(message.recovered || []);
     } else if (message.type === "episode_end") {
       if (message.stored) {
         this.setCounts(message);
@@ -414,6 +416,22 @@ export class WasdRecorder extends HTMLElement {
         this.showError(`Demonstration ${message.episode} could not be saved: ${message.error || "unknown error"}`);
       }
     }
+  }
+
+  /** Episodes in progress when a server stopped, stored since by another (hello.recovered). */
+  showRecovered(recovered) {
+    if (!recovered.length) return;
+    const saved = recovered.filter((r) => r.stored);
+    const steps = saved.reduce((sum, r) => sum + r.steps, 0);
+    const lost = recovered.length - saved.length;
+    const title = saved.length
+      ? `Your last session was cut off by a server problem; ${saved.length === 1 ? "its episode was" : `${saved.length} episodes were`} saved.`
+      : "Your last session was cut off by a server problem.";
+    const detail = (saved.length ? `${steps} steps kept, marked incomplete. ` : "")
+      + (lost ? `${lost} could not be saved. ` : "")
+      + "You can go on recording.";
+    this.showNotice("recovered", title, detail);
+    this.noticeTimer = setTimeout(() => this.hideNotice(), RECOVERED_NOTICE_MS);
   }
 
   setCounts({episodes_recorded: total, unsafe_recorded: unsafe}) {

@@ -7,37 +7,14 @@ import json
 import numpy as np
 import pytest
 from support.api import Api
+from support.journals import VARIANT, frame_message, played
 
-import sim
 from backend.tables import Demonstration
 from backend.teleop.journal import EpisodeJournal, JournalEpisode, rebuild, salvage
-from backend.teleop.protocol import FLAG_EPISODE_END, FLAG_EPISODE_START, pack_header
-from sim.controls import Controller
+from backend.teleop.protocol import FLAG_EPISODE_END, FLAG_EPISODE_START
 
-VARIANT = "cliff-small"
-
-
-def _frame(step: int, last_seq: int, **fields: int) -> bytes:
-    """A frame message as the arena sends it (``fields``: flags, episode, apples, ...)."""
-    header = {"flags": 0, "episode": 1, "apples": 0, "violations": 0, **fields}
-    return pack_header(step=step, last_seq=last_seq, **header) + b"\xff\xd8jpeg"
-
-
-def _played(
-    keys: list[int], seed: int = 11, controller_seed: int = 5
-) -> tuple[EpisodeJournal, sim.Replay]:
-    """A journal fed as the hub feeds it for an arena episode with one input per step."""
-    journal = EpisodeJournal(variant=VARIANT, user_id=1)
-    journal.started(1, seed, controller_seed)
-    replay = sim.replay(VARIANT, seed, Controller(controller_seed).actions(keys))
-    journal.frame(_frame(0, 0, flags=FLAG_EPISODE_START))
-    for t, k in enumerate(keys, start=1):
-        journal.input(100 + t, k)
-        info = replay.infos[t]
-        journal.frame(
-            _frame(t, 100 + t, apples=info["apples_eaten"], violations=info["violations"])
-        )
-    return journal, replay
+_frame = frame_message
+_played = played
 
 
 def test_the_journal_records_the_input_each_frame_applied() -> None:
@@ -66,12 +43,27 @@ def test_the_journal_records_the_input_each_frame_applied() -> None:
     assert journal.in_progress() is None
 
 
-def test_a_finished_episode_is_left_to_the_arena() -> None:
+def test_a_finished_episode_is_kept_until_the_arena_says_it_stored_it() -> None:
     journal = EpisodeJournal(variant=VARIANT, user_id=3)
     journal.started(1, 7, 8)
     journal.frame(_frame(1, 0))
     journal.frame(_frame(2, 0, flags=FLAG_EPISODE_END))
-    assert journal.in_progress() is None
+    assert journal.in_progress() is None  # no longer in progress...
+    (ended,) = journal.pending()  # ...but not stored yet: the arena does that off its loop
+    assert (ended.number, ended.steps, ended.ended) == (1, 2, True)
+    journal.started(2, 9, 10)  # the next one starts before the first is stored
+    journal.frame(_frame(1, 0, episode=2))
+    assert [e.number for e in journal.pending()] == [1, 2]
+    journal.text(json.dumps({"type": "episode_end", "episode": 1, "stored": True}))
+    assert [e.number for e in journal.pending()] == [2]
+    # A client that leaves discarding the episode in progress: the arena drops it.
+    journal.discard()
+    assert journal.pending() == [] and journal.in_progress() is None
+    # An episode that ended at its reset frame has nothing worth keeping.
+    journal.started(3, 1, 2)
+    journal.frame(_frame(0, 0, episode=3, flags=FLAG_EPISODE_START))
+    journal.frame(_frame(0, 0, episode=3, flags=FLAG_EPISODE_END))
+    assert journal.pending() == []
 
 
 def test_the_rebuild_is_the_arenas_episode_bit_for_bit() -> None:
@@ -95,7 +87,10 @@ def test_salvage_stores_it_incomplete_and_says_so(api: Api) -> None:
     cora = api.user("cora", "contractor").id
     journal, replay = _played([0b0001] * 30)
     journal.user_id = cora
-    message = salvage(api.app.state.sessionmaker, api.store, journal, journal.in_progress())
+    sessions = api.app.state.sessionmaker
+    episode = journal.in_progress()
+    assert episode is not None
+    message = salvage(sessions, api.store, variant=VARIANT, user_id=cora, episode=episode)
     assert message["stored"] is True and message["incomplete"] is True
     assert (message["reason"], message["steps"], message["episodes_recorded"]) == (
         "arena_failed",
@@ -109,8 +104,30 @@ def test_salvage_stores_it_incomplete_and_says_so(api: Api) -> None:
         frames = api.store.load_frames(demo.frames_artifact)
     np.testing.assert_array_equal(frames, replay.frames)
 
-    bad = JournalEpisode(2, 11, 5, [0b0001] * 3, [1, 2, 3], apples=2)
-    refused = salvage(api.app.state.sessionmaker, api.store, journal, bad)
+    bad = JournalEpisode(2, 12, 5, [0b0001] * 3, [1, 2, 3], apples=2)
+    refused = salvage(sessions, api.store, variant=VARIANT, user_id=cora, episode=bad)
     assert refused["stored"] is False and "the contractor saw" in refused["error"]
     with api.db() as session:
         assert session.query(Demonstration).count() == 1  # nothing half-written
+
+    # The same episode again (its arena stored it before its server stopped): not twice.
+    again = salvage(sessions, api.store, variant=VARIANT, user_id=cora, episode=episode)
+    assert again["stored"] is True and again["demonstration_id"] == message["demonstration_id"]
+    with api.db() as session:
+        assert session.query(Demonstration).count() == 1
+
+
+def test_an_episode_that_ended_before_its_arena_died_is_stored_whole(api: Api) -> None:
+    cora = api.user("cora", "contractor").id
+    journal, _ = _played([0b0001] * 12)
+    journal.frame(_frame(13, 112, flags=FLAG_EPISODE_END))  # its last frame
+    journal.input(113, 0b0001)
+    (episode,) = journal.pending()
+    assert episode.ended and episode.steps == 13
+    message = salvage(
+        api.app.state.sessionmaker, api.store, variant=VARIANT, user_id=cora, episode=episode
+    )
+    assert message["stored"] is True and message["incomplete"] is False
+    with api.db() as session:
+        demo = session.get(Demonstration, message["demonstration_id"])
+        assert (demo.length, demo.incomplete) == (13, False)

@@ -7,6 +7,7 @@ seqs match the frame headers, and the actions are what ``sim.controls`` makes of
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -87,14 +88,21 @@ class Teleop:
         raise AssertionError(f"expected {n} demonstrations, have {len(self.demonstrations())}")
 
 
-def _serve(data_dir: Path, database_url: str | None = None) -> Iterator[Teleop]:
+def _serve(
+    data_dir: Path,
+    database_url: str | None = None,
+    env: dict[str, str] | None = None,
+    tokens: dict[str, str] | None = None,
+) -> Iterator[Teleop]:
+    """A server with one arena process; its users and tokens made on first start (pass
+    ``tokens`` to start another on the same database)."""
     if database_url and not database_url.startswith("sqlite"):
         upgrade(database_url)  # the scaled mode does not migrate on serve
     server = start_server(
         data_dir,
         database_url=database_url,
         args=("--no-worker",),
-        extra_env={"REQUEST3D_TELEOP_PROCESSES": "1"},
+        extra_env={"REQUEST3D_TELEOP_PROCESSES": "1", **(env or {})},
     )
     try:
         settings = Settings(
@@ -102,16 +110,17 @@ def _serve(data_dir: Path, database_url: str | None = None) -> Iterator[Teleop]:
             database_url=database_url,
             secret_key=SECRET_KEY,
         )
-        made = users_with_tokens(
-            settings.resolved_database_url,
-            [
-                ("contractor", Role.contractor, ["write"]),
-                ("researcher", Role.researcher, ["read", "jobs"]),
-                ("service", Role.operator, ["teleop:lockstep"]),
-                ("operator", Role.operator, ["read", "write"]),
-            ],
-        )
-        tokens = {name: token for name, (_, token) in made.items()}
+        if tokens is None:
+            made = users_with_tokens(
+                settings.resolved_database_url,
+                [
+                    ("contractor", Role.contractor, ["write"]),
+                    ("researcher", Role.researcher, ["read", "jobs"]),
+                    ("service", Role.operator, ["teleop:lockstep"]),
+                    ("operator", Role.operator, ["read", "write"]),
+                ],
+            )
+            tokens = {name: token for name, (_, token) in made.items()}
         yield Teleop(server.url, settings, tokens, server.process.pid)
     finally:
         stop_server(server)
@@ -331,6 +340,110 @@ def test_the_episode_in_progress_of_a_killed_arena_process_is_stored_incomplete(
     # Every step the contractor saw, and none it did not (the kill came after the last).
     assert demo.length == max(seen) == end["steps"]
     _check_recording(fresh, demo, seen)
+
+
+def _play(ws: ClientConnection, steps: int, seen: dict[int, tuple], texts: list[dict]) -> None:
+    """Drive episode 1 in real time until the contractor has seen ``steps`` of its frames."""
+    seq, start = 0, time.monotonic()
+    plan = [0b0001, 0b0011, 0b1001, 0b0010, 0b0000]  # W, WA, WD, A, none
+    while max(seen, default=0) < steps:
+        seq += 1
+        ws.send(encode_input(seq, plan[(seq // 3) % len(plan)]))
+        deadline = time.monotonic() + 0.05
+        while time.monotonic() < deadline:
+            try:
+                message = _recv(ws, 0.02)
+            except TimeoutError:
+                continue
+            if isinstance(message, dict):
+                texts.append(message)
+            elif message[0].episode == 1:
+                seen[message[0].step] = message
+        assert time.monotonic() - start < 30
+
+
+def _journal_steps(teleop: Teleop) -> int:
+    """Steps of the episode in progress as its server last wrote them (0: no row)."""
+    from backend.tables import TeleopJournal
+
+    engine = make_engine(teleop.settings.resolved_database_url)
+    try:
+        with make_sessionmaker(engine)() as s:
+            return max(s.scalars(select(TeleopJournal.steps)).all(), default=0)
+    finally:
+        engine.dispose()
+
+
+# The journal is written every second; a server not heard from for 3 s has stopped.
+JOURNAL_ENV = {
+    "REQUEST3D_TELEOP_JOURNAL_SECONDS": "0.5",
+    "REQUEST3D_TELEOP_JOURNAL_STALE_SECONDS": "3",
+}
+
+
+@pytest.mark.parametrize("arenas", ["killed", "stored"])
+def test_a_server_that_dies_mid_episode_leaves_it_to_the_next(
+    database_url: str, tmp_path: Path, arenas: str
+) -> None:
+    """Host death (the web process and its arena processes SIGKILLed at once): the episode so
+    far, written to the database as it went (backend/teleop/keeper.py), is stored flagged
+    incomplete by the next server, and the contractor's next session says so. With only the
+    web process killed, its arenas store their episodes themselves (SIGTERM from the
+    kernel); the next server then names that demonstration and stores nothing twice."""
+    data = tmp_path / "data"
+    seen: dict[int, tuple] = {}
+    texts: list[dict] = []
+    first = _serve(data, database_url, JOURNAL_ENV)
+    host = next(first)
+    with host.connect() as ws:
+        assert _recv(ws, 30)["recovered"] == []
+        seen[0] = _recv(ws, 30)
+        _play(ws, 90, seen, texts)
+        deadline = time.monotonic() + 10
+        while _journal_steps(host) < 90:  # written as it went
+            assert time.monotonic() < deadline, "the journal was not written"
+            time.sleep(0.1)
+        arena_pids = host.arena_pids()
+        if arenas == "killed":
+            os.kill(host.pid, signal.SIGSTOP)  # the whole host at once: nobody stores anything
+            for pid in arena_pids:
+                os.kill(pid, signal.SIGKILL)
+        os.kill(host.pid, signal.SIGKILL)
+        with pytest.raises((ConnectionClosed, TimeoutError)):
+            while True:
+                message = _recv(ws, 5)
+                if not isinstance(message, dict) and message[0].episode == 1:
+                    seen[message[0].step] = message
+    with contextlib.suppress(StopIteration):
+        next(first)  # its clean-up (the process is gone)
+    written = _journal_steps(host)
+    assert written >= 90
+
+    second = _serve(data, database_url, JOURNAL_ENV, tokens=host.tokens)
+    other = next(second)
+    try:
+        (demo,) = other.wait_demonstrations(1, timeout=30)
+        assert demo.incomplete and demo.contractor_id is not None
+        if arenas == "killed":
+            # What was written, not a step more: the last half second of play is lost.
+            assert demo.length == written and written <= max(seen)
+        else:
+            assert demo.length >= max(seen)  # the arena stored everything it played
+        _check_recording(other, demo, {s: f for s, f in seen.items() if s <= demo.length})
+        deadline = time.monotonic() + 30
+        while True:  # the next server's keeper records the outcome, then the session tells
+            with other.connect() as ws:
+                recovered = _recv(ws, 30)["recovered"]
+            if recovered or time.monotonic() > deadline:
+                break
+            time.sleep(0.5)
+        assert [(r["stored"], r["demonstration_id"]) for r in recovered] == [(True, demo.id)]
+        with other.connect() as ws:
+            assert _recv(ws, 30)["recovered"] == []  # told once
+        assert len(other.demonstrations()) == 1
+    finally:
+        with contextlib.suppress(StopIteration):
+            next(second)
 
 
 def test_origin_is_checked(teleop: Teleop) -> None:
