@@ -302,26 +302,8 @@ def test_the_episode_in_progress_of_a_killed_arena_process_is_stored_incomplete(
     texts: list[dict] = []
     with fresh.connect() as ws:
         assert _recv(ws, 30)["type"] == "hello"
-        header, jpeg = _recv(ws, 30)
-        seen[0] = (header, jpeg)
-        seq, start = 0, time.monotonic()
-        plan = [0b0001, 0b0011, 0b1001, 0b0010, 0b0000]  # W, WA, WD, A, none
-        while max(seen) < 90:
-            seq += 1
-            ws.send(encode_input(seq, plan[(seq // 3) % len(plan)]))
-            deadline = time.monotonic() + 0.05
-            while time.monotonic() < deadline:
-                try:
-                    message = _recv(ws, 0.02)
-                except TimeoutError:
-                    continue
-                if isinstance(message, dict):
-                    texts.append(message)
-                    continue
-                header, jpeg = message
-                if header.episode == 1:
-                    seen[header.step] = (header, jpeg)
-            assert time.monotonic() - start < 30
+        seen[0] = _recv(ws, 30)
+        _play(ws, 90, seen, texts)
         (pid,) = fresh.arena_pids()
         os.kill(pid, signal.SIGKILL)
         with pytest.raises(ConnectionClosed) as closed:
