@@ -224,6 +224,13 @@ class Settings(BaseSettings):
         "and rendering need the GIL, so sessions spread over processes). Default: one per "
         "CPU core.",
     )
+    teleop_pin_cores: bool = Field(
+        False,
+        description="Pin each teleop arena process to one CPU core of those this server may "
+        "use (round robin, os.sched_setaffinity), so that its caches stay its own between "
+        "ticks; for a host that runs nothing else on those cores (docs/benchmarks.md, "
+        "Teleop).",
+    )
     teleop_idle_timeout_seconds: float = Field(
         300.0,
         gt=0,

@@ -69,9 +69,12 @@ class Channel:
 class ArenaProcess:
     """One ``python -m backend.teleop.arena`` child and the socket to it."""
 
-    def __init__(self, settings: Settings, storage: tuple[Any, Any] | None = None) -> None:
+    def __init__(
+        self, settings: Settings, storage: tuple[Any, Any] | None = None, core: int | None = None
+    ) -> None:
         self.settings = settings
         self.storage = storage  # (sessionmaker, artifact store): where a dead one's episodes go
+        self.core = core  # the CPU core it is pinned to (teleop_pin_cores), else None
         self.channels: dict[int, Channel] = {}
         # Sessions whose client left while the arena stores their episodes: sid -> journal,
         # until the arena's episode_end for each passes (backend.teleop.journal).
@@ -99,6 +102,8 @@ class ArenaProcess:
             )
         finally:
             theirs.close()
+        if self.core is not None:
+            os.sched_setaffinity(self.process.pid, {self.core})
         reader, self.writer = await asyncio.open_unix_connection(sock=ours)
         config = {
             "database_url": self.settings.resolved_database_url,
@@ -229,11 +234,21 @@ class TeleopHub:
         if free:
             return free[0]
         if len(self.processes) < self.size:
-            process = ArenaProcess(self.settings, self.storage)
+            process = ArenaProcess(self.settings, self.storage, self._core())
             await process.start()
             self.processes.append(process)
             return process
         return min(self.processes, key=lambda p: len(p.channels))
+
+    def _core(self) -> int | None:
+        """The core for a new arena process: with ``teleop_pin_cores``, the first of this
+        server's cores that no live arena process has (round robin once all have one)."""
+        if not self.settings.teleop_pin_cores or not hasattr(os, "sched_setaffinity"):
+            return None
+        cores = sorted(os.sched_getaffinity(0))
+        taken = [p.core for p in self.processes]
+        free = [c for c in cores if c not in taken]
+        return free[0] if free else cores[len(self.processes) % len(cores)]
 
     async def prepare(self, variant: str) -> None:
         """Get the next session's arena ready before it is asked for (a record page opened).
