@@ -27,7 +27,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from sqlalchemy import delete, or_, select, update
+from sqlalchemy import bindparam, delete, or_, select, update
 from sqlalchemy.orm import Session, sessionmaker
 
 from backend.core.db import transaction
@@ -68,6 +68,7 @@ class JournalRow:
         )
 
     def values(self) -> dict[str, Any]:
+        """The row's columns."""
         e = self.episode
         return {
             "user_id": self.user_id,
@@ -75,6 +76,13 @@ class JournalRow:
             "episode": e.number,
             "seed": e.seed,
             "controller_seed": e.controller_seed,
+            **self.progress(),
+        }
+
+    def progress(self) -> dict[str, Any]:
+        """The columns that change as the episode goes on."""
+        e = self.episode
+        return {
             "steps": self.steps,
             "keys": self.keys,
             "seqs": self.seqs,
@@ -105,40 +113,42 @@ class JournalWriter:
         self.written: dict[str, int] = {}  # key -> steps as last written
 
     def write(self, rows: Iterable[JournalRow]) -> None:
-        """Make the table hold exactly ``rows`` for this server, and touch them all."""
+        """Make the table hold exactly ``rows`` for this server, and touch them all: a
+        delete of the episodes gone, an insert of the new ones, one executemany update of
+        those whose steps changed and one heartbeat update, in one transaction (SQLAlchemy
+        Core: the ORM's per-statement work was most of the cost, docs/benchmarks.md)."""
         rows = {row.key: row for row in rows}
+        table = TeleopJournal.__table__
+        key = table.c.episode_key
         with transaction(self.sessions) as db:
-            gone = [key for key in self.written if key not in rows]
+            conn = db.connection()
+            gone = [k for k in self.written if k not in rows]
             if gone:
-                db.execute(
-                    delete(TeleopJournal).where(
-                        TeleopJournal.episode_key.in_(gone), TeleopJournal.outcome.is_(None)
-                    )
+                conn.execute(table.delete().where(key.in_(gone), table.c.outcome.is_(None)))
+            new = [k for k in rows if k not in self.written]
+            if new:
+                # A row an unanswered commit did write is replaced, not doubled.
+                conn.execute(table.delete().where(key.in_(new)))
+                conn.execute(
+                    table.insert(),
+                    [
+                        {"episode_key": k, "server_id": self.server_id, **rows[k].values()}
+                        for k in new
+                    ],
                 )
-            now = db_now(db)
-            for key, row in rows.items():
-                if key not in self.written:  # merge: a row an unanswered commit did write
-                    db.merge(
-                        TeleopJournal(
-                            episode_key=key,
-                            server_id=self.server_id,
-                            updated_at=now,
-                            **row.values(),
-                        )
-                    )
-                elif self.written[key] != row.steps:
-                    db.execute(
-                        update(TeleopJournal)
-                        .where(TeleopJournal.episode_key == key)
-                        .values(**row.values(), updated_at=now)
-                    )
-            db.flush()
-            db.execute(
-                update(TeleopJournal)
-                .where(TeleopJournal.server_id == self.server_id, TeleopJournal.outcome.is_(None))
-                .values(updated_at=now)
+            changed = [
+                {"b_key": k, **row.progress()}
+                for k, row in rows.items()
+                if k in self.written and self.written[k] != row.steps
+            ]
+            if changed:
+                conn.execute(table.update().where(key == bindparam("b_key")), changed)
+            conn.execute(
+                table.update()
+                .where(table.c.server_id == self.server_id, table.c.outcome.is_(None))
+                .values(updated_at=db_now(db))
             )
-        self.written = {key: row.steps for key, row in rows.items()}
+        self.written = {k: row.steps for k, row in rows.items()}
 
     def forget_all(self) -> None:
         """Delete this server's rows (a clean stop: its arenas stored every episode)."""

@@ -60,6 +60,9 @@ def test_the_writer_keeps_one_row_per_episode_not_yet_stored(api: Api) -> None:
     stored = episode_of(row)
     assert (stored.keys, stored.seqs) == (episode.keys, episode.seqs)
     first_touch = row.updated_at
+    # A writer that does not know the row is there (its commit's answer was lost) replaces it.
+    JournalWriter(api.app.state.sessionmaker, "host-a").write(keeper.snapshot())
+    assert list(_rows(api)) == ["host-a:7:1"]
 
     # More steps: the row follows; the heartbeat moves on.
     journal.input(200, 0b0011)
