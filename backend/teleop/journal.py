@@ -21,6 +21,7 @@ import contextlib
 import json
 import logging
 import time
+from array import array
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -40,11 +41,19 @@ class JournalEpisode:
     number: int
     seed: int
     controller_seed: int
-    keys: list[int] = field(default_factory=list)  #: keys applied at steps 1..T
-    seqs: list[int] = field(default_factory=list)  #: the input seq applied at steps 1..T
+    #: Keys applied at steps 1..T (u8 each) and the input seq applied (u32 each): arrays, so
+    #: that the keeper's snapshot of them each second is a copy of bytes, not a conversion.
+    keys: array = field(default_factory=lambda: array("B"))
+    seqs: array = field(default_factory=lambda: array("I"))
     apples: int = 0  #: from the last frame's header
     violations: int = 0  #: unsafe steps so far, from the last frame's header (255 = 255+)
     ended: bool = False  #: its last frame passed; the arena is storing it
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.keys, array):
+            self.keys = array("B", self.keys)
+        if not isinstance(self.seqs, array):
+            self.seqs = array("I", self.seqs)
 
     @property
     def steps(self) -> int:
@@ -132,7 +141,7 @@ def rebuild(variant: str, episode: JournalEpisode) -> tuple[np.ndarray, np.ndarr
     infos = [dict(replay.infos[0], teleop_keys=None, teleop_seq=None)]
     infos[0]["controller_seed"] = episode.controller_seed
     infos += [
-        dict(info, teleop_keys=keys, teleop_seq=seq)
+        dict(info, teleop_keys=int(keys), teleop_seq=int(seq))
         for info, keys, seq in zip(replay.infos[1:], episode.keys, episode.seqs, strict=True)
     ]
     last = infos[-1]

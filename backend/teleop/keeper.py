@@ -22,6 +22,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import uuid
+from array import array
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any
@@ -56,15 +57,16 @@ class JournalRow:
 
     @classmethod
     def of(cls, key: str, journal: EpisodeJournal, episode: JournalEpisode) -> JournalRow:
-        steps = episode.steps  # the lists only grow; read both up to the same step
+        steps = episode.steps  # the arrays only grow; read both up to the same step
+        seqs = np.frombuffer(episode.seqs, dtype=np.uint32, count=steps)
         return cls(
             key=key,
             user_id=journal.user_id,
             variant=journal.variant,
             episode=episode,
             steps=steps,
-            keys=bytes(episode.keys[:steps]),
-            seqs=np.asarray(episode.seqs[:steps], dtype="<u4").tobytes(),
+            keys=episode.keys[:steps].tobytes(),
+            seqs=seqs.astype("<u4", copy=False).tobytes(),
         )
 
     def values(self) -> dict[str, Any]:
@@ -97,8 +99,8 @@ def episode_of(row: TeleopJournal) -> JournalEpisode:
         number=row.episode,
         seed=row.seed,
         controller_seed=row.controller_seed,
-        keys=list(row.keys),
-        seqs=np.frombuffer(row.seqs, dtype="<u4").astype(int).tolist(),
+        keys=array("B", row.keys),
+        seqs=array("I", np.frombuffer(row.seqs, dtype="<u4").astype(np.uint32).tobytes()),
         apples=row.apples,
         violations=row.violations,
     )

@@ -34,7 +34,7 @@ def test_the_journal_records_the_input_each_frame_applied() -> None:
     episode = journal.in_progress()
     assert episode is not None
     assert (episode.number, episode.seed, episode.controller_seed) == (2, 7, 8)
-    assert episode.keys == [0b0001, 0b0001, 0b0011] and episode.seqs == [1, 1, 3]
+    assert list(episode.keys) == [0b0001, 0b0001, 0b0011] and list(episode.seqs) == [1, 1, 3]
     assert (episode.apples, episode.violations) == (1, 4)
     # The arena's episode_end for another episode leaves it; for this one, clears it.
     journal.text(json.dumps({"type": "episode_end", "episode": 1}))
