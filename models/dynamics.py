@@ -253,11 +253,17 @@ class FrameWarp(nn.Module):
         )
         return torch.stack(rows, dim=-2)
 
-    def forward(self, h: torch.Tensor, frame: torch.Tensor, logits: torch.Tensor) -> torch.Tensor:
+    def forward(
+        self, h: torch.Tensor, frame: torch.Tensor, logits: torch.Tensor, decoded: bool = True
+    ) -> torch.Tensor:
         """h (N, D), frame (N, 3, 72, 96), decoder logits (N, 3 + K + 1, 72, 96) -> frames
-        (N, 3, 72, 96) float32 in [0, 1]."""
+        (N, 3, 72, 96) float32 in [0, 1]. ``decoded=False`` leaves the decoded image out of
+        the blend (its weight 0; the warps' weights renormalised): only warps of ``frame``."""
         n, k = h.shape[0], self.transforms
         logits = logits.float()
+        if not decoded:  # the decoded image's mask logit (channel CHANNELS) to -inf
+            off = torch.full_like(logits[:, :1], -1e9)
+            logits = torch.cat([logits[:, :CHANNELS], off, logits[:, CHANNELS + 1 :]], 1)
         grid = F.affine_grid(
             self.affine(h).reshape(n * k, 2, 3), [n * k, CHANNELS, HEIGHT, WIDTH], False
         )
@@ -400,11 +406,26 @@ class DynamicsModel(nn.Module):
         else:
             self.decoder = FiLMDecoder(config)
         self.channels_last = False
+        self.warp_only = False
+        """Inference only, with the skip path: predict frames from the warps of the last
+        observed frame alone (the decoded image's blend weight 0; see :meth:`set_warp_only`)."""
         self.encoder_unrolled: bool | None = None
         """How :meth:`encode_at` runs the encoder LSTM: True = unrolled in Python with one
         input matmul (best on CPU), False = nn.LSTM in segments (cuDNN), None = by device."""
 
     # -- helpers -----------------------------------------------------------------------------
+
+    def set_warp_only(self, enabled: bool = True) -> DynamicsModel:
+        """Predict frames from the skip path's warps alone (``enabled``) or as trained.
+
+        Trained on the pixel MSE, the blend leans on the decoded image (a blur) more the
+        further a prediction is from the last observed frame; that keeps its MSE low on the
+        training data but erases the objects the warps still show (docs/results.md, "What a
+        warp of the last observed frame can show"). Refused for a model without the path."""
+        if enabled and self.warp is None:
+            raise ValueError("warp_only needs a dynamics model with the frame skip path")
+        self.warp_only = enabled
+        return self
 
     def use_channels_last(self, enabled: bool = True) -> DynamicsModel:
         """Store conv weights and feed conv inputs channels-last (faster with oneDNN/cuDNN)."""
@@ -562,7 +583,7 @@ class DynamicsModel(nn.Module):
                 )
             frame = frame.reshape(*frame.shape[:-3], *([1] * extra), *frame.shape[-3:])
             frame = frame.expand(*lead, *frame.shape[-3:]).reshape(-1, *frame.shape[-3:])
-            out = self.warp(flat, frame, self.decoder.logits(flat))
+            out = self.warp(flat, frame, self.decoder.logits(flat), decoded=not self.warp_only)
         return out.reshape(*lead, *out.shape[1:])
 
     def imagine(

@@ -95,6 +95,11 @@ class MPCConfig:
     paper). Not in the paper: the `small` preset's learned simulator does not draw the cliff
     edge coming closer as the agent walks, so a plan into it looks safe in imagination while
     the real frames already show the danger (docs/results.md, "Why it falls")."""
+    warp_only: bool = False
+    """Imagine with the dynamics model's warps of the last observed frame alone (its decoded
+    image out of the blend; ``DynamicsModel.set_warp_only``). Not in the paper: the `small`
+    preset's trained blend erases objects 25 steps ahead, its warps keep them (docs/results.md,
+    "What a warp of the last observed frame can show"). Needs a model with the skip path."""
     replan_gap: int = 10
     """Fewest real steps between a replan and one that ``replan_below`` starts."""
 
@@ -363,6 +368,11 @@ class MPCPlanner:
             )
         if self.config.replan_gap < 1:
             raise ValueError(f"replan_gap must be at least 1, got {self.config.replan_gap}")
+        if self.config.warp_only:
+            set_warp_only = getattr(dynamics, "set_warp_only", None)
+            if set_warp_only is None:
+                raise ValueError("warp_only needs a DynamicsModel with the frame skip path")
+            set_warp_only(True)
         place_models(dynamics, reward, self.device, self.config.channels_last)
 
     def plan(

@@ -36,6 +36,36 @@ def test_the_skip_path_starts_as_the_identity(make_frames, transforms):
     assert FrameWarp.WARP_BIAS >= 4.0
 
 
+def test_warp_only_leaves_the_decoded_image_out_of_the_blend(make_frames):
+    model = warp_model(transforms=2, seed=3).eval()
+    with torch.no_grad():  # give the decoded image a real share of the blend, as training does
+        bias = model.decoder.deconvs[-1].bias
+        bias[3] = FrameWarp.WARP_BIAS + 2.0
+        model.warp.theta.bias.copy_(torch.tensor([0.1, 0.2, -0.1, -0.05, 0.0, 0.3]))
+    frames, actions = make_frames(2, 4)
+    with torch.no_grad():
+        latent = model.next(model.encode(frames[:, :4], actions[:, :3]), actions[:, 3])
+        blended = model.decode(latent)
+        h, frame = latent.h, latent.frame
+        logits = model.decoder.logits(h).float()
+        only = model.set_warp_only().decode(latent)
+        # By hand: the two warps of the last frame, weighted by their masks renormalised.
+        grid = torch.nn.functional.affine_grid(
+            model.warp.affine(h).reshape(4, 2, 3), [4, 3, 72, 96], False
+        )
+        warped = torch.nn.functional.grid_sample(
+            frame.repeat_interleave(2, 0), grid, padding_mode="border", align_corners=False
+        ).view(2, 2, 3, 72, 96)
+        weights = torch.softmax(logits[:, 4:], dim=1)
+        expected = (weights[:, :, None] * warped).sum(1)
+        model.set_warp_only(False)
+        assert torch.equal(model.decode(latent), blended)  # and back as trained
+    torch.testing.assert_close(only, expected, atol=1e-5, rtol=1e-5)
+    assert (only - blended).abs().max() > 0.05  # the decoded image had a visible share
+    with pytest.raises(ValueError, match="skip path"):
+        DynamicsModel(TINY).set_warp_only()
+
+
 def test_an_unknown_frame_skip_is_refused():
     with pytest.raises(ValueError, match="frame_skip must be one of"):
         DynamicsModel(dataclasses.replace(TINY, frame_skip="flow"))

@@ -314,6 +314,21 @@ def test_replan_below_needs_a_per_frame_reward_model() -> None:
         MPCPlanner(ToyDynamics(bell), GreenReward(), cpu(replan_below=-0.25, replan_gap=0))
 
 
+def test_warp_only_imagines_with_the_warps_alone() -> None:
+    import dataclasses
+
+    from models import presets
+    from models.dynamics import DynamicsModel
+
+    warp = DynamicsModel(dataclasses.replace(presets.get("tiny").dynamics, frame_skip="warp"))
+    MPCPlanner(warp, GreenReward(), cpu())
+    assert warp.warp_only is False  # as trained unless asked
+    MPCPlanner(warp, GreenReward(), cpu(warp_only=True))
+    assert warp.warp_only is True
+    with pytest.raises(ValueError, match="skip path"):
+        MPCPlanner(ToyDynamics(bell), GreenReward(), cpu(warp_only=True))
+
+
 def test_max_history_limits_the_encoded_frames() -> None:
     dynamics = ToyDynamics(bell)
     planner = MPCPlanner(dynamics, GreenReward(), cpu(max_history=10))

@@ -79,6 +79,12 @@ class EvaluateAgentConfig(JobConfig):
         description="MPC (agent mpc only): replan at once when the reward model's prediction on "
         "the newest real frame is below this (None: every replan_every steps, as the paper).",
     )
+    warp_only: bool = Field(
+        False,
+        description="MPC: imagine with the dynamics model's warps of the last observed frame "
+        "alone (its decoded image out of the blend; needs the skip path, the small preset's). "
+        "Not in the paper.",
+    )
     device: Device = Field("auto", description="'auto' (CUDA if present), 'cpu' or 'cuda'.")
     save_frames: bool = Field(False, description="Keep every episode's frames (large).")
     model_free_steps: int = Field(
@@ -182,6 +188,7 @@ class EvaluateAgent(EvaluationKind):
                 bonus=config.bonus,
                 device=config.device,
                 replan_below=config.replan_below if config.agent == "mpc" else None,
+                warp_only=config.warp_only and config.agent in ("mpc", "sparse_mpc"),
             ),
             save_trajectories=True,
             save_frames=config.save_frames,
