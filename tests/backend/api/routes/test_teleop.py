@@ -204,10 +204,10 @@ def test_realtime_stream_records_exactly_the_steps_it_played(fresh: Teleop) -> N
     _check_recording(fresh, demo, seen)
 
 
-def _frame(ws: ClientConnection, texts: list[dict]) -> tuple:
+def _frame(ws: ClientConnection, texts: list[dict], timeout: float = 10.0) -> tuple:
     """The next frame; text messages on the way go to ``texts``."""
     while True:
-        message = _recv(ws)
+        message = _recv(ws, timeout)
         if not isinstance(message, dict):
             return message
         texts.append(message)
@@ -219,7 +219,7 @@ def test_lockstep_steps_once_per_input_and_episodes_follow_each_other(fresh: Tel
     with fresh.connect("service", f"variant={VARIANT}&mode=lockstep") as ws:
         hello = _recv(ws, 30)
         assert hello["mode"] == "lockstep" and hello["tick_hz"] is None
-        header, jpeg = _frame(ws, texts)
+        header, jpeg = _frame(ws, texts, 30)  # the arena process starts first
         assert (header.episode, header.step, header.episode_start) == (1, 0, True)
         seen[1][0] = (header, jpeg)
         seq = 0
