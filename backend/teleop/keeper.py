@@ -28,10 +28,10 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from sqlalchemy import bindparam, delete, or_, select, update
+from sqlalchemy import and_, bindparam, delete, or_, select, update
 from sqlalchemy.orm import Session, sessionmaker
 
-from backend.core.db import transaction
+from backend.core.db import READ_ONLY, transaction
 from backend.jobs.queue import db_later, db_now
 from backend.tables import TeleopJournal
 from backend.teleop.journal import EpisodeJournal, JournalEpisode, salvage
@@ -120,6 +120,8 @@ class JournalWriter:
         those whose steps changed and one heartbeat update, in one transaction (SQLAlchemy
         Core: the ORM's per-statement work was most of the cost, docs/benchmarks.md)."""
         rows = {row.key: row for row in rows}
+        if not rows and not self.written:
+            return  # nothing to write or delete: an idle server does not write at all
         table = TeleopJournal.__table__
         key = table.c.episode_key
         with transaction(self.sessions) as db:
@@ -222,7 +224,28 @@ def recover_one(sessions: sessionmaker[Session], store: Any, stale_s: float) -> 
 
 
 def recover_stale(sessions: sessionmaker[Session], store: Any, stale_s: float) -> int:
-    """Recover every stale row; forget recovered ones nobody came back for. How many."""
+    """Recover every stale row; forget recovered ones nobody came back for. How many. Reads
+    first: with nothing to do, it writes nothing (no write transaction on an idle server)."""
+    with sessions() as db:
+        db.connection(execution_options=READ_ONLY)  # a read: SQLite's lock is not taken
+        due = db.scalars(
+            select(TeleopJournal.episode_key)
+            .where(
+                or_(
+                    and_(
+                        or_(TeleopJournal.outcome.is_(None), TeleopJournal.outcome == RECOVERING),
+                        TeleopJournal.updated_at < db_later(db, -stale_s),
+                    ),
+                    and_(
+                        TeleopJournal.outcome.in_(DONE),
+                        TeleopJournal.updated_at < db_later(db, -RECOVERED_KEEP_DAYS * 86400.0),
+                    ),
+                )
+            )
+            .limit(1)
+        ).first()
+    if due is None:
+        return 0
     count = 0
     while recover_one(sessions, store, stale_s) is not None:
         count += 1

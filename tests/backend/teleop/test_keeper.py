@@ -179,3 +179,27 @@ def test_servers_racing_for_stale_journals_store_each_once(api: Api) -> None:
     with api.db() as session:
         seeds = session.scalars(select(Demonstration.seed).order_by(Demonstration.seed)).all()
     assert seeds == list(range(20, 28))
+
+
+def test_an_idle_server_writes_nothing(api: Api) -> None:
+    """No session and no stale row: the keeper's write and its sweep send no write at all
+    (on SQLite every write transaction takes the database's lock)."""
+    from sqlalchemy import event
+
+    statements: list[str] = []
+
+    def record(conn, cursor, statement, *args) -> None:  # noqa: ANN001
+        statements.append(" ".join(statement.split()[:2]).upper())
+
+    engine = api.app.state.engine
+    event.listen(engine, "before_cursor_execute", record)
+    try:
+        keeper = _keeper(api, [])
+        keeper.writer.write(keeper.snapshot())
+        assert recover_stale(api.app.state.sessionmaker, api.store, 30.0) == 0
+    finally:
+        event.remove(engine, "before_cursor_execute", record)
+    # Reads only (SQLite's deferred BEGIN of a read takes no lock; a write's is IMMEDIATE).
+    assert statements and all(
+        s.startswith("SELECT") or s == "BEGIN" for s in statements
+    ), statements
