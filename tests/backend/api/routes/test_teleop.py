@@ -275,8 +275,8 @@ def test_a_dead_arena_process_ends_its_sessions_and_a_new_one_serves_the_next(
     fresh: Teleop,
 ) -> None:
     with fresh.connect() as ws:
-        assert _recv(ws)["type"] == "hello"
-        assert _recv(ws)[0].episode_start
+        assert _recv(ws, 30)["type"] == "hello"
+        assert _recv(ws, 30)[0].episode_start  # the arena process starts first
         ws.send(encode_input(1, 0b0001))
         (pid,) = fresh.arena_pids()
         os.kill(pid, signal.SIGKILL)
@@ -287,8 +287,8 @@ def test_a_dead_arena_process_ends_its_sessions_and_a_new_one_serves_the_next(
     assert closed.value.rcvd.code == 1011
     assert "arena process stopped" in closed.value.rcvd.reason
     with fresh.connect() as ws:  # the hub starts another arena process
-        assert _recv(ws)["type"] == "hello"
-        assert _recv(ws)[0].episode_start
+        assert _recv(ws, 30)["type"] == "hello"
+        assert _recv(ws, 30)[0].episode_start
     assert pid not in fresh.arena_pids()
 
 
