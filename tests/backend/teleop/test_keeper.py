@@ -200,6 +200,6 @@ def test_an_idle_server_writes_nothing(api: Api) -> None:
     finally:
         event.remove(engine, "before_cursor_execute", record)
     # Reads only (SQLite's deferred BEGIN of a read takes no lock; a write's is IMMEDIATE).
-    assert statements and all(
-        s.startswith("SELECT") or s == "BEGIN" for s in statements
-    ), statements
+    assert statements and all(s.startswith("SELECT") or s == "BEGIN" for s in statements), (
+        statements
+    )
