@@ -154,16 +154,6 @@ class JournalWriter:
             )
         self.written = {k: row.steps for k, row in rows.items()}
 
-    def forget_all(self) -> None:
-        """Delete this server's rows (a clean stop: its arenas stored every episode)."""
-        with transaction(self.sessions) as db:
-            db.execute(
-                delete(TeleopJournal).where(
-                    TeleopJournal.server_id == self.server_id, TeleopJournal.outcome.is_(None)
-                )
-            )
-        self.written = {}
-
 
 def recover_one(sessions: sessionmaker[Session], store: Any, stale_s: float) -> str | None:
     """Claim one stale row, store its episode and record the outcome; its key, or None when
