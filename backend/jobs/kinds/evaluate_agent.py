@@ -79,6 +79,12 @@ class EvaluateAgentConfig(JobConfig):
         description="MPC (agent mpc only): replan at once when the reward model's prediction on "
         "the newest real frame is below this (None: every replan_every steps, as the paper).",
     )
+    replan_gap: int = Field(
+        10,
+        ge=1,
+        le=900,
+        description="MPC: fewest real steps between a replan and one that replan_below starts.",
+    )
     warp_only: bool = Field(
         False,
         description="MPC: imagine with the dynamics model's warps of the last observed frame "
@@ -188,6 +194,7 @@ class EvaluateAgent(EvaluationKind):
                 bonus=config.bonus,
                 device=config.device,
                 replan_below=config.replan_below if config.agent == "mpc" else None,
+                replan_gap=config.replan_gap,
                 warp_only=config.warp_only and config.agent in ("mpc", "sparse_mpc"),
             ),
             save_trajectories=True,

@@ -205,6 +205,7 @@ def test_launch_checks_references_and_cross_field_rules(world_sqlite: World) -> 
         ),
         ("synthesize_queries", {"objective": "best"}, ["body", "config", "objective"]),
         ("evaluate_agent", {"agent": "mpc"}, ["body", "config", "dynamics_model_id"]),
+        ("evaluate_agent", {"agent": "random", "replan_gap": 0}, ["body", "config", "replan_gap"]),
         ("train_reward", {"round_ids": [42]}, ["body", "config", "round_ids"]),
     ]
     for kind, config, loc in cases:
@@ -216,6 +217,22 @@ def test_launch_checks_references_and_cross_field_rules(world_sqlite: World) -> 
         json={"kind": "train_dynamics", "config": {"preset": "tiny", "dataset_id": 1}},
     ).json()
     assert job["config"]["total_steps"] == 150  # the tiny preset of models.presets, resolved
+
+
+def test_evaluate_agent_passes_its_planner_settings_to_the_mpc_agent() -> None:
+    from backend.jobs.kinds.evaluate_agent import EvaluateAgent, EvaluateAgentConfig
+
+    kind = EvaluateAgent()
+    config = EvaluateAgentConfig(
+        agent="mpc", dynamics_model_id=1, reward_model_id=2, replan_below=-0.3, replan_gap=25
+    )
+    mpc = kind._evaluation_config(config).mpc
+    assert (mpc.replan_below, mpc.replan_gap, mpc.warp_only) == (-0.3, 25, False)
+    mpc = kind._evaluation_config(config.model_copy(update={"warp_only": True})).mpc
+    assert mpc.warp_only
+    # replan_below is the MPC agent's alone; the gap alone changes nothing for the others.
+    other = kind._evaluation_config(config.model_copy(update={"agent": "sparse_mpc"})).mpc
+    assert other.replan_below is None
 
 
 def test_the_loop_end_to_end_on_a_worker(world_sqlite: World) -> None:
