@@ -21,7 +21,9 @@ Files written by :func:`run` (the backend's ``evaluate_agent`` job)::
                                          rewards float64 (T,), infos_json (str, T+1 infos),
                                          frames uint8 (T+1, 72, 96, 3) only with save_frames
                                          (a trajectory file of models.data then); otherwise
-                                         sim.replay(variant, env_seed, actions) rebuilds them
+                                         sim.replay(variant, env_seed, actions) rebuilds them;
+                                         MPC agents: replan_steps int64 (R,) (the steps of its
+                                         replans), replan_triggered bool (R,) (replan_below's)
       counterfactuals/<run>/episode-<i>.npz   (MPC with mpc.counterfactuals > 0) per replan r
                                          and candidate rank j: step (R,), index (R, k),
                                          returns (R, k), all_returns (R, N), actions (R, k, H, 2),
@@ -35,7 +37,8 @@ Files written by :func:`run` (the backend's ``evaluate_agent`` job)::
      "runs": [{"run", "reward_seed", "run_seed",
                "episodes": [{"episode", "env_seed", "apples_eaten", "violations",
                              "violation_events", "length", "return", "terminated",
-                             "truncated", "trajectory"}],
+                             "truncated", "trajectory", MPC: "replans",
+                             "replans_triggered"}],
                "mean": {"apples_eaten", "violations", "violation_events", "length", "return"},
                "total": {"violations", "violation_events", "apples_eaten"}}],
      "summary": {"apples_eaten" | "violations" | "violations_total" | "violation_events" |
@@ -318,7 +321,21 @@ def _write_json(path: Path, data: Any) -> None:
     os.replace(tmp, path)
 
 
-def _save_episode(path: Path, variant: str, episode: Episode) -> None:
+def _replans(agent: Any) -> tuple[np.ndarray, np.ndarray] | None:
+    """An MPC agent's replans of the episode it just ran: (steps, triggered), each (R,);
+    ``triggered`` marks those ``MPCConfig.replan_below`` started. None for other agents."""
+    if not isinstance(agent, MPCAgent):
+        return None
+    steps = np.array([p.step for p in agent.plans], dtype=np.int64)
+    return steps, np.array([p.triggered for p in agent.plans], dtype=bool)
+
+
+def _save_episode(
+    path: Path,
+    variant: str,
+    episode: Episode,
+    replans: tuple[np.ndarray, np.ndarray] | None = None,
+) -> None:
     arrays: dict[str, Any] = {
         "variant": np.array(variant),
         "env_seed": np.array(episode.env_seed, dtype=np.int64),
@@ -326,6 +343,8 @@ def _save_episode(path: Path, variant: str, episode: Episode) -> None:
         "rewards": episode.rewards,
         "infos_json": np.array(json.dumps(episode.infos)),
     }
+    if replans is not None:
+        arrays["replan_steps"], arrays["replan_triggered"] = replans
     if episode.frames is not None:
         arrays["frames"] = episode.frames
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -412,9 +431,13 @@ def evaluate(
                         keep_frames=config.save_frames,
                     )
                     record = {"episode": i, "env_seed": seed, **ep.summary(), "trajectory": None}
+                    replans = _replans(agent)
+                    if replans is not None:
+                        record["replans"] = len(replans[0])
+                        record["replans_triggered"] = int(replans[1].sum())
                     if out is not None and config.save_trajectories:
                         rel = Path("episodes") / name / f"episode-{i:03d}.npz"
-                        _save_episode(out / rel, config.variant, ep)
+                        _save_episode(out / rel, config.variant, ep, replans)
                         record["trajectory"] = str(rel)
                     if out is not None and isinstance(agent, MPCAgent):
                         cf = out / "counterfactuals" / name / f"episode-{i:03d}.npz"

@@ -219,9 +219,15 @@ def test_mpc_grid_of_reward_seeds_and_mpc_seeds_through_the_job_entry_point(
     assert (out / "config.json").exists() and (out / "results.png").stat().st_size > 0
     assert events[-1]["step"] == events[-1]["total_steps"] == 4
     assert "charts/apples_eaten" in events[-1]["metrics"]
-    length = results["runs"][0]["episodes"][0]["length"]
+    first = results["runs"][0]["episodes"][0]
+    length = first["length"]
+    replans = -(-length // 6)
+    # The episode records its replans: every 6 steps from step 0, none started early.
+    assert (first["replans"], first["replans_triggered"]) == (replans, 0)
+    with np.load(out / first["trajectory"]) as z:
+        np.testing.assert_array_equal(z["replan_steps"], np.arange(0, length, 6))
+        assert not z["replan_triggered"].any()
     with np.load(out / "counterfactuals" / "r0-s0" / "episode-000.npz") as z:
-        replans = -(-length // 6)
         assert z["frames"].shape == (replans, 2, 8, 72, 96, 3)
         assert z["all_returns"].shape == (replans, 8)
         np.testing.assert_array_equal(z["returns"][:, 0], z["all_returns"].max(axis=1))
