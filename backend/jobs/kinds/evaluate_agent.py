@@ -116,7 +116,10 @@ class EvaluateAgent(EvaluationKind):
           training.
         - `job.result`: `{"evaluation_id", "summary", "artifacts"}`.
         - Working folder `out/`: `results.json`, `results.png`, `episodes/<run>/*.npz`
-          (actions and infos; `sim.replay` rebuilds the frames).
+          (actions and infos, `sim.replay` rebuilds the frames; an MPC agent's also the
+          steps of its replans, `replan_steps`, and which of them `replan_below` started,
+          `replan_triggered`, counted per episode in `results.json` as `replans` and
+          `replans_triggered`).
     """
     presets = {
         "tiny": {
