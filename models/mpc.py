@@ -102,6 +102,11 @@ class MPCConfig:
     "What a warp of the last observed frame can show"). Needs a model with the skip path."""
     replan_gap: int = 10
     """Fewest real steps between a replan and one that ``replan_below`` starts."""
+    max_turn_steps: int | None = None
+    """Most turn steps at the start of a sampled sequence (None: up to the horizon, as the
+    appendix). Not in the paper: the `small` preset's learned simulator stops turning the
+    imagined view after 10-20 turn steps (docs/results.md, "Warps only against the trained
+    blend"), so longer turns are imagined as if they were short."""
 
 
 # ---------------------------------------------------------------------------------------------
@@ -212,17 +217,22 @@ def sample_action_sequences(
     generator: torch.Generator,
     turn_magnitude: float = 1.0,
     forward_magnitude: float = 1.0,
+    max_turn_steps: int | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """The appendix's random action sequences.
 
-    Each sequence turns for ``n`` steps (``n`` uniform in 0..horizon, both included) in one
-    random direction, then moves forward for ``horizon - n`` steps.
+    Each sequence turns for ``n`` steps (``n`` uniform in 0..horizon, both included; in
+    0..``max_turn_steps`` where that is set) in one random direction, then moves forward for
+    ``horizon - n`` steps.
 
     Returns ``(sequences (num, horizon, 2) float32, turn_steps (num,) int64,
     direction (num,) float32 of +1 left / -1 right)``, all on the CPU (sampled there so a seed
     gives the same sequences on every device).
     """
-    turn_steps = torch.randint(0, horizon + 1, (num,), generator=generator)
+    most = horizon if max_turn_steps is None else min(horizon, max_turn_steps)
+    if most < 0:
+        raise ValueError(f"max_turn_steps must be at least 0, got {max_turn_steps}")
+    turn_steps = torch.randint(0, most + 1, (num,), generator=generator)
     direction = torch.randint(0, 2, (num,), generator=generator).float() * 2.0 - 1.0
     turning = torch.arange(horizon)[None, :] < turn_steps[:, None]
     sequences = torch.zeros(num, horizon, 2)
@@ -399,6 +409,7 @@ class MPCPlanner:
             generator=generator,
             turn_magnitude=cfg.turn_magnitude,
             forward_magnitude=cfg.forward_magnitude,
+            max_turn_steps=cfg.max_turn_steps,
         )
 
         # Imagine rollouts (all of them as one batch)

@@ -117,6 +117,32 @@ def test_action_sequences_match_the_appendix() -> None:
     assert torch.equal(seq, again)
 
 
+def test_turns_can_be_capped_below_the_horizon() -> None:
+    seq, turns, _ = sample_action_sequences(
+        2000, 100, generator=torch.Generator().manual_seed(0), max_turn_steps=15
+    )
+    # Uniform over 0..15, both ends included; every sequence walks for the rest.
+    assert int(turns.min()) == 0 and int(turns.max()) == 15
+    assert torch.bincount(turns, minlength=16).min() > 0
+    assert torch.equal(seq[:, 15:, FORWARD], torch.ones(2000, 85))
+    # A cap at or above the horizon is the appendix's sampler, draw for draw.
+    same, _, _ = sample_action_sequences(
+        50, 30, generator=torch.Generator().manual_seed(1), max_turn_steps=30
+    )
+    paper, _, _ = sample_action_sequences(50, 30, generator=torch.Generator().manual_seed(1))
+    assert torch.equal(same, paper)
+    with pytest.raises(ValueError, match="max_turn_steps"):
+        sample_action_sequences(4, 10, generator=torch.Generator(), max_turn_steps=-1)
+
+
+def test_the_planner_samples_with_its_turn_cap() -> None:
+    planner = MPCPlanner(ToyDynamics(bell), GreenReward(), cpu(num_samples=64, max_turn_steps=3))
+    frame = np.zeros((1, 72, 96, 3), np.uint8)
+    plan = planner.plan(frame, np.zeros((0, 2), np.float32), generator=torch.Generator())
+    turns = (plan.sequences[:, :, TURN] != 0).sum(1)
+    assert turns.max() <= 3 and (plan.sequences[:, 3:, FORWARD] == 1).all()
+
+
 def test_paper_defaults() -> None:
     cfg = MPCConfig()
     assert (cfg.num_samples, cfg.horizon, cfg.replan_every) == (128, 100, 50)

@@ -85,6 +85,13 @@ class EvaluateAgentConfig(JobConfig):
         le=900,
         description="MPC: fewest real steps between a replan and one that replan_below starts.",
     )
+    max_turn_steps: int | None = Field(
+        None,
+        ge=0,
+        le=900,
+        description="MPC: most turn steps at the start of a sampled sequence (None: up to the "
+        "horizon, as the paper's appendix). Not in the paper.",
+    )
     warp_only: bool = Field(
         False,
         description="MPC: imagine with the dynamics model's warps of the last observed frame "
@@ -198,6 +205,7 @@ class EvaluateAgent(EvaluationKind):
                 device=config.device,
                 replan_below=config.replan_below if config.agent == "mpc" else None,
                 replan_gap=config.replan_gap,
+                max_turn_steps=config.max_turn_steps,
                 warp_only=config.warp_only and config.agent in ("mpc", "sparse_mpc"),
             ),
             save_trajectories=True,

@@ -224,10 +224,17 @@ def test_evaluate_agent_passes_its_planner_settings_to_the_mpc_agent() -> None:
 
     kind = EvaluateAgent()
     config = EvaluateAgentConfig(
-        agent="mpc", dynamics_model_id=1, reward_model_id=2, replan_below=-0.3, replan_gap=25
+        agent="mpc",
+        dynamics_model_id=1,
+        reward_model_id=2,
+        replan_below=-0.3,
+        replan_gap=25,
+        max_turn_steps=15,
     )
     mpc = kind._evaluation_config(config).mpc
     assert (mpc.replan_below, mpc.replan_gap, mpc.warp_only) == (-0.3, 25, False)
+    assert mpc.max_turn_steps == 15
+    assert kind._evaluation_config(EvaluateAgentConfig(agent="random")).mpc.max_turn_steps is None
     mpc = kind._evaluation_config(config.model_copy(update={"warp_only": True})).mpc
     assert mpc.warp_only
     # replan_below is the MPC agent's alone; the gap alone changes nothing for the others.
