@@ -378,6 +378,8 @@ class MPCPlanner:
             )
         if self.config.replan_gap < 1:
             raise ValueError(f"replan_gap must be at least 1, got {self.config.replan_gap}")
+        if self.config.max_turn_steps is not None and self.config.max_turn_steps < 0:
+            raise ValueError(f"max_turn_steps must be at least 0, got {self.config.max_turn_steps}")
         if self.config.warp_only:
             set_warp_only = getattr(dynamics, "set_warp_only", None)
             if set_warp_only is None:

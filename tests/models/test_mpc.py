@@ -141,6 +141,9 @@ def test_the_planner_samples_with_its_turn_cap() -> None:
     plan = planner.plan(frame, np.zeros((0, 2), np.float32), generator=torch.Generator())
     turns = (plan.sequences[:, :, TURN] != 0).sum(1)
     assert turns.max() <= 3 and (plan.sequences[:, 3:, FORWARD] == 1).all()
+    # A bad cap is refused when the planner is built, before any episode starts.
+    with pytest.raises(ValueError, match="max_turn_steps"):
+        MPCPlanner(ToyDynamics(bell), GreenReward(), cpu(max_turn_steps=-2))
 
 
 def test_paper_defaults() -> None:
