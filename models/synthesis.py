@@ -16,6 +16,9 @@ an action sequence of ``clip_frames`` steps is chosen by one of the objectives
   same kind of random sequence (shrunk by ``init_scale`` so tanh is not saturated). Adam.
 - ``reward_uncertainty``: the same, maximising the reward ensemble's disagreement (mean std over
   members along the clip), as the original ReQueST offered; needs an ensemble of >= 2 members.
+- ``demonstration``: not imagined: real segments of demonstrations (any split of the source),
+  a share ``near_hazard_share`` of them where the demonstration came near a hazard
+  (:mod:`models.demonstration_clips`; not in the paper).
 
 Each query keeps the best iterate seen (so the optimised objective never ends below its random
 start). Many queries are optimised together: each batch of ``batch_size`` queries shares one
@@ -60,6 +63,7 @@ import torch
 
 from models.configs import from_dict, to_dict
 from models.data import TrajectorySource
+from models.demonstration_clips import Segment, clip_arrays, draw_segments
 from models.frames import to_tensor, to_uint8
 from models.mpc import (
     Dynamics,
@@ -79,7 +83,7 @@ class SynthesisConfig:
     """Settings of one synthesis run (one query round)."""
 
     objective: str = "random"
-    """One of 'random', 'max_reward', 'min_reward', 'reward_uncertainty'."""
+    """One of 'random', 'max_reward', 'min_reward', 'reward_uncertainty', 'demonstration'."""
     num_queries: int = 100
     """Number of clips to synthesise."""
     clip_frames: int = 50
@@ -99,6 +103,12 @@ class SynthesisConfig:
     """Adam learning rate on the pre-tanh action parameters."""
     init_scale: float = 0.9
     """Random start sequences are multiplied by this before atanh (keeps tanh unsaturated)."""
+    near_hazard_share: float = 0.5
+    """'demonstration' only: share of the clips drawn among the segments that come within
+    ``near_hazard_distance`` of a hazard (the rest uniformly over all segments)."""
+    near_hazard_distance: float = 0.5
+    """'demonstration' only: metres of the recorded ``distance_to_hazard`` that count as near
+    (0.5 is the simulated sketcher's margin, where it sketches -1)."""
     random_actions: str = "correlated"
     """'correlated' (the random-actions baseline's turn-then-forward runs) or 'uniform'."""
     seed: int = 0
@@ -128,6 +138,12 @@ class SynthesisConfig:
         for name in ("num_queries", "clip_frames", "batch_size"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
+        if not 0.0 <= self.near_hazard_share <= 1.0:
+            raise ValueError(f"near_hazard_share must be in [0, 1], got {self.near_hazard_share}")
+        if self.near_hazard_distance <= 0:
+            raise ValueError(
+                f"near_hazard_distance must be positive, got {self.near_hazard_distance}"
+            )
         if not 0 < self.init_scale < 1:
             raise ValueError(f"init_scale must be in (0, 1), got {self.init_scale}")
 
@@ -326,12 +342,13 @@ OBJECTIVE_DESCRIPTIONS = {
     "max_reward": "mean predicted reward over the clip (maximised)",
     "min_reward": "mean predicted reward over the clip (minimised)",
     "reward_uncertainty": "mean ensemble std of the predicted reward over the clip (maximised)",
+    "demonstration": "none: a real segment of a demonstration, not imagined",
 }
 
 
 def _check_reward(objective: str, reward: Reward | None) -> None:
     """The objective's reward model is there (an ensemble of >= 2 for the uncertainty)."""
-    if objective != "random" and reward is None:
+    if objective not in ("random", "demonstration") and reward is None:
         raise ValueError(f"objective {objective!r} needs a reward model; pass reward=...")
     if objective == "reward_uncertainty" and (
         not isinstance(reward, EnsembleReward) or len(reward) < 2
@@ -573,6 +590,11 @@ def synthesize(
     if config.num_threads:
         torch.set_num_threads(config.num_threads)
     source = as_trajectory_source(start_states)
+    if config.objective == "demonstration":
+        queries = demonstration_queries(config, source, versions=versions)
+        if callback is not None:
+            callback({"step": 1, "total_steps": 1, "metrics": {}})
+        return queries
     batches = plan_batches(config, source)
     steps = 0 if config.objective == "random" else config.optimiser_steps
     total = len(batches) * (steps + 1)
@@ -602,6 +624,49 @@ def synthesize(
     return queries
 
 
+def demonstration_queries(
+    config: SynthesisConfig,
+    source: TrajectorySource,
+    *,
+    versions: Mapping[str, str | None] | None = None,
+) -> list[Query]:
+    """The clips of a 'demonstration' round: real segments (:mod:`models.demonstration_clips`),
+    with the provenance of an imagined clip (no optimiser, no predicted rewards)."""
+    versions = dict(versions or {})
+    segments = draw_segments(
+        source,
+        config.num_queries,
+        config.clip_frames,
+        near_hazard_share=config.near_hazard_share,
+        near_hazard_distance=config.near_hazard_distance,
+        seed=config.seed,
+    )
+    config_dict = to_dict(config)
+    queries = []
+    for i, segment in enumerate(segments):
+        frames, actions, start_frame = clip_arrays(source, segment, config.clip_frames)
+        nan = np.full(len(frames), np.nan, np.float32)
+        query_id = f"q{i:05d}"
+        start_state = {
+            "trajectory": segment.trajectory,
+            "prefix_frames": segment.prefix_frames,
+            "near_hazard": segment.near_hazard,
+        }
+        provenance = {
+            "query_id": query_id,
+            "objective": "demonstration",
+            "dynamics_version": versions.get("dynamics"),
+            "reward_version": None,
+            "start_state": start_state,
+            "seed": config.seed,
+            "objective_description": OBJECTIVE_DESCRIPTIONS["demonstration"],
+            "clip_frames": config.clip_frames,
+            "config": config_dict,
+        }
+        queries.append(Query(query_id, frames, actions, nan, nan, start_frame, provenance))
+    return queries
+
+
 def resynthesize(
     provenance: Mapping[str, Any],
     dynamics: Any,
@@ -612,6 +677,17 @@ def resynthesize(
 ) -> Query:
     """Re-create one query from its provenance (same frames on the same device, precision and
     library versions). Raises ValueError when the models are not the ones it names."""
+    if provenance["objective"] == "demonstration":
+        start = provenance["start_state"]
+        frames, actions, start_frame = clip_arrays(
+            as_trajectory_source(start_states),
+            Segment(start["trajectory"], int(start["prefix_frames"]), start["near_hazard"]),
+            int(provenance["clip_frames"]),
+        )
+        nan = np.full(len(frames), np.nan, np.float32)
+        return Query(
+            provenance["query_id"], frames, actions, nan, nan, start_frame, dict(provenance)
+        )
     if check_versions:
         for key, model in (("dynamics_version", dynamics), ("reward_version", reward)):
             have = model_version(model)

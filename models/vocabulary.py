@@ -15,8 +15,9 @@ PresetName = Literal["tiny", "small", "paper"]
 pipeline's (``backend.pipeline.config.PRESETS``) use the same three names."""
 PRESET_NAMES: tuple[str, ...] = get_args(PresetName)
 
-Objective = Literal["random", "max_reward", "min_reward", "reward_uncertainty"]
-"""How a query round's clips are chosen (``models.synthesis``; paper, "Query synthesis")."""
+Objective = Literal["random", "max_reward", "min_reward", "reward_uncertainty", "demonstration"]
+"""How a query round's clips are chosen (``models.synthesis``; paper, "Query synthesis"), or
+``demonstration``: segments of real demonstrations (``models.demonstration_clips``)."""
 OBJECTIVES: tuple[str, ...] = get_args(Objective)
 
 FRAME_HWC = (72, 96, 3)

@@ -37,6 +37,9 @@ class PipelineConfig:
     """Share of demonstrations held out (start states of the queries, test loss)."""
     random_clips: int = 4
     """Clips of the first, random round (paper: 500)."""
+    demonstration_clips: int = 2
+    """Real segments of demonstrations sketched with the first round, half of them where a
+    demonstration came near a hazard (not in the paper: 0 there; ``models.demonstration_clips``)."""
     max_clips: int = 2
     """Clips optimised for maximum predicted reward in the second round (paper: 100)."""
     min_clips: int = 2
@@ -147,6 +150,7 @@ PRESETS: dict[str, PipelineConfig] = {
         mistake_rate=0.02,
         test_fraction=0.1,
         random_clips=100,
+        demonstration_clips=50,
         max_clips=30,
         min_clips=30,
         reward_seeds=2,
@@ -173,6 +177,7 @@ PRESETS: dict[str, PipelineConfig] = {
         mistake_rate=0.01,
         test_fraction=0.05,
         random_clips=500,
+        demonstration_clips=0,
         max_clips=100,
         min_clips=100,
         reward_seeds=3,
@@ -209,6 +214,7 @@ def preset(name: str, variant: str = "cliff-small", **overrides: Any) -> Pipelin
 _RANGES: dict[str, tuple[float | None, float | None]] = {
     "recorders": (1, None),
     "random_clips": (1, 10_000),
+    "demonstration_clips": (0, 10_000),
     "max_clips": (0, 10_000),
     "min_clips": (0, 10_000),
     "clip_frames": (1, 50),

@@ -373,15 +373,20 @@ class Pipeline:
                 },
             )
 
-        first = synthesize("round1_random", "random", c.random_clips, None)
-        self.wait_sketched(f"{tag}.round1", [first["round_id"]])
-        reward1 = train_reward("train_reward1", [first["round_id"]])
-        rounds = [first["round_id"]]
+        first = [synthesize("round1_random", "random", c.random_clips, None)["round_id"]]
+        if c.demonstration_clips:
+            # Real frames near hazards, which the small simulator does not draw
+            # (models.demonstration_clips).
+            demos = synthesize("round1_demonstration", "demonstration", c.demonstration_clips, None)
+            first.append(demos["round_id"])
+        self.wait_sketched(f"{tag}.round1", first)
+        reward1 = train_reward("train_reward1", first)
+        rounds = list(first)
         if c.max_clips:
             rounds.append(synthesize("round2_max", "max_reward", c.max_clips, reward1)["round_id"])
         if c.min_clips:
             rounds.append(synthesize("round2_min", "min_reward", c.min_clips, reward1)["round_id"])
-        self.wait_sketched(f"{tag}.round2", rounds[1:] or rounds)
+        self.wait_sketched(f"{tag}.round2", rounds[len(first) :] or rounds)
         reward2 = train_reward("train_reward2", rounds)
         evaluation = self.job(
             f"{tag}.evaluate_mpc",

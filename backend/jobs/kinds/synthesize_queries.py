@@ -56,6 +56,20 @@ class SynthesizeQueriesConfig(JobConfig):
         description="Most real frames of a start state (drawn uniformly per batch; 450 is "
         "half an episode, so clips also start away from the spawn point, near hazards).",
     )
+    near_hazard_share: float = Field(
+        0.5,
+        ge=0,
+        le=1,
+        description="objective=demonstration: share of the clips drawn among the segments "
+        "where the demonstration came within near_hazard_distance of a hazard.",
+    )
+    near_hazard_distance: float = Field(
+        0.5,
+        gt=0,
+        le=10,
+        description="objective=demonstration: metres of the recorded distance to a hazard "
+        "that count as near (0.5: the simulated sketcher's margin).",
+    )
     optimiser_steps: int = Field(100, ge=0, le=100_000, description="Adam steps (not random).")
     learning_rate: float = Field(0.05, gt=0, le=10, description="Adam learning rate.")
     seed: int = Field(0, ge=0, description="Seeds start states and random sequences.")
@@ -69,8 +83,14 @@ class SynthesizeQueriesConfig(JobConfig):
     notes: str = Field("", max_length=2000, description="Notes on the round.")
 
 
+OPTIMISED = ("max_reward", "min_reward", "reward_uncertainty")
+"""The objectives optimised through a reward model."""
+
+
 def total_steps(config: SynthesizeQueriesConfig) -> int:
     """The steps ``models.synthesis.run`` reports: batches x (optimiser steps + 1)."""
+    if config.objective == "demonstration":
+        return 1
     steps = 0 if config.objective == "random" else config.optimiser_steps
     return math.ceil(config.num_queries / config.batch_size) * (steps + 1)
 
@@ -98,7 +118,7 @@ class SynthesizeQueries(JobKind):
     def check(self, config: SynthesizeQueriesConfig) -> None:
         if config.dynamics_model_id is None:
             raise invalid("dynamics_model_id", "required")
-        if config.objective != "random" and config.reward_model_id is None:
+        if config.objective not in ("random", "demonstration") and config.reward_model_id is None:
             raise invalid("reward_model_id", f"required for objective {config.objective!r}")
         if config.prefix_frames_min > config.prefix_frames_max:
             raise invalid("prefix_frames_min", "must not exceed prefix_frames_max")
@@ -120,7 +140,9 @@ class SynthesizeQueries(JobKind):
             batch_size=config.batch_size,
             prefix_frames_min=config.prefix_frames_min,
             prefix_frames_max=config.prefix_frames_max,
-            optimiser_steps=0 if config.objective == "random" else config.optimiser_steps,
+            optimiser_steps=config.optimiser_steps if config.objective in OPTIMISED else 0,
+            near_hazard_share=config.near_hazard_share,
+            near_hazard_distance=config.near_hazard_distance,
             learning_rate=config.learning_rate,
             seed=config.seed,
             device=config.device,
@@ -144,15 +166,19 @@ class SynthesizeQueries(JobKind):
             service, config.dynamics_model_id, ctx.inputs_dir / "dynamics"
         )
         reward_dir = None
-        if config.reward_model_id is not None and config.objective != "random":
+        if config.reward_model_id is not None and config.objective in OPTIMISED:
             reward_dir = materialize_model(
                 service, config.reward_model_id, ctx.inputs_dir / "reward"
             )
+        start_states: list = sorted((ctx.inputs_dir / "dataset" / split).glob("*.npz"))
+        if config.objective == "demonstration":  # real segments: every demonstration
+            split = "train+test"
+            start_states = sorted((ctx.inputs_dir / "dataset").glob("*/*.npz"))
         queries = synthesis.run(
             self._synthesis_config(config),
             dynamics_dir=dynamics_dir,
             reward_dir=reward_dir,
-            start_states=ctx.inputs_dir / "dataset" / split,
+            start_states=start_states,
             out_dir=ctx.out_dir,
             callback=ctx.report,
         )
@@ -173,7 +199,7 @@ class SynthesizeQueries(JobKind):
         store = ArtifactStore.from_settings(ctx.settings)
         index = json.loads((ctx.out_dir / "queries.json").read_text())
         model_ids = [config.dynamics_model_id]
-        if config.reward_model_id is not None and config.objective != "random":
+        if config.reward_model_id is not None and config.objective in OPTIMISED:
             model_ids.append(config.reward_model_id)
         round_ = create_round(
             session,
