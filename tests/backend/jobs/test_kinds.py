@@ -32,7 +32,17 @@ from backend.main import create_app
 from backend.migrate import upgrade
 from backend.store.datasets import create_dataset
 from backend.store.demonstrations import DemonstrationFilter, store_demonstration
-from backend.tables import Clip, Evaluation, Job, JobMetric, JobStatus, Role, TrainedModel, User
+from backend.tables import (
+    Clip,
+    Demonstration,
+    Evaluation,
+    Job,
+    JobMetric,
+    JobStatus,
+    Role,
+    TrainedModel,
+    User,
+)
 
 pytestmark = pytest.mark.slow
 SECRET = SECRET_KEY
@@ -283,6 +293,19 @@ def test_the_loop_end_to_end_on_a_worker(world_sqlite: World) -> None:
     )
     assert second["result"]["clips"] == 4
 
+    # Real segments of the demonstrations (every split), no reward model needed.
+    demos = world.wait(
+        world.launch(
+            "synthesize_queries",
+            preset="tiny",
+            objective="demonstration",
+            num_queries=3,
+            clip_frames=20,  # the demonstrations here are DEMO_STEPS long
+            dynamics_model_id=dynamics_id,
+        )
+    )
+    assert demos["result"]["clips"] == 3
+
     sparse = world.wait(world.launch("train_sparse_reward", dataset_id=world.dataset_id, **few))
     for agent in ("mpc", "random"):
         extra = {"dynamics_model_id": dynamics_id, "reward_model_id": reward_id}
@@ -303,8 +326,22 @@ def test_the_loop_end_to_end_on_a_worker(world_sqlite: World) -> None:
         assert models["reward"].source_sketches["sketches"] == 4
         assert sparse["result"]["model_id"] == models["sparse_reward"].id
         clips = s.scalars(select(Clip)).all()
-        assert len(clips) == 8 and all(c.length == 50 for c in clips)
-        assert clips[-1].provenance["objective"] == "max_reward"
+        assert [c.length for c in clips] == [50] * 8 + [20] * 3
+        assert clips[7].provenance["objective"] == "max_reward"
+        for clip in clips[8:]:  # a demonstration clip holds the demonstration's own frames
+            assert clip.provenance["objective"] == "demonstration"
+            start = clip.provenance["start_state"]
+            demo = s.get(Demonstration, int(start["trajectory"]))
+            p = start["prefix_frames"]
+            real = world.store.load_frames(demo.frames_artifact)
+            np.testing.assert_array_equal(
+                world.store.load_frames(clip.frames_artifact), real[p : p + 20]
+            )
+            np.testing.assert_allclose(
+                np.asarray(clip.provenance["actions"]),
+                np.asarray(demo.actions)[p - 1 : p + 19],
+                atol=1e-6,
+            )
         evaluations = s.scalars(select(Evaluation).order_by(Evaluation.id)).all()
         assert [e.kind for e in evaluations] == ["dynamics", "agent", "agent"]
     # The registered checkpoint loads, without the resume state.
