@@ -96,6 +96,12 @@ def test_tiny_pipeline_end_to_end_then_resume(tmp_path: Path) -> None:
     state = json.loads((work / "pipeline-state.json").read_text())
     jobs_before = dict(state["jobs"])
     assert len(jobs_before) >= 15  # every step of both loops and the baselines is a job
+    # Each loop's first reward model is trained on the random round and the demonstration
+    # round (real segments), the second on those and the optimised rounds.
+    for loop in ("main", "safe_only"):
+        assert f"{loop}.round1_demonstration" in jobs_before
+        rounds = state["steps"]["outcome"][loop]["rounds"]
+        assert len(rounds) == 4, rounds
     # The baselines run beside the loops but queue behind the loops' first jobs.
     loops_first = max(jobs_before["main.train_dynamics"], jobs_before["safe_only.train_dynamics"])
     assert min(jobs_before["random.evaluate"], jobs_before["model_free.train"]) > loops_first
