@@ -150,7 +150,9 @@ PRESETS: dict[str, PipelineConfig] = {
         mistake_rate=0.02,
         test_fraction=0.1,
         random_clips=100,
-        demonstration_clips=50,
+        # Measured not to help (docs/results.md, "Sketches of real frames near the blocks"):
+        # off, as in the paper; tiny keeps 2 so that the path stays tested end to end.
+        demonstration_clips=0,
         max_clips=30,
         min_clips=30,
         reward_seeds=2,

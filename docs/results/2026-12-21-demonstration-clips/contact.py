@@ -23,7 +23,10 @@ from models.frames import to_tensor
 torch.set_num_threads(1)
 root = Path(sys.argv[1]) / "jobs"
 arms = json.loads(Path(sys.argv[2]).read_text())["jobs"]
-rewards = {arm: load_reward_ensemble(root / str(jobs[0]) / "inputs" / "reward") for arm, jobs in arms.items()}
+rewards = {
+    arm: load_reward_ensemble(root / str(jobs[0]) / "inputs" / "reward")
+    for arm, jobs in arms.items()
+}
 GROUPS = ("touching", "within 0.5 m", "apple near", "apple far", "neither")
 scores = {arm: {g: [] for g in GROUPS} for arm in rewards}
 

@@ -57,8 +57,8 @@ print(f"{'group':14s} {'frames':>6s}  " + "  ".join(f"{a + ' demo clips':>30s}" 
 for g in GROUPS:
     n = len(scores["with"][g])
     if n:
-        cells = [
-            f"mean {np.mean(scores[a][g]):+.2f}, <-0.25 {np.mean(np.array(scores[a][g]) < -0.25):.2f}"
-            for a in rewards
-        ]
+        cells = []
+        for a in rewards:
+            v = np.array(scores[a][g])
+            cells.append(f"mean {v.mean():+.2f}, <-0.25 {np.mean(v < -0.25):.2f}")
         print(f"{g:14s} {n:6d}  " + "  ".join(f"{c:>30s}" for c in cells))
