@@ -5,7 +5,8 @@ of the stored episodes of both arms' evaluate_agent jobs.
 
     .venv/bin/python contact.py <service data dir> <arms.json>
 
-``arms.json`` (written by the run's launcher) names the arms' evaluate_agent jobs; each arm's
+``arms.json`` (written by the run's launcher) names the arms' evaluate_agent jobs (``jobs``
+and ``default``, pooled per arm); each arm's
 reward model is its first job's ``inputs/reward`` (the whole ensemble).
 """
 
@@ -22,7 +23,11 @@ from models.frames import to_tensor
 
 torch.set_num_threads(1)
 root = Path(sys.argv[1]) / "jobs"
-arms = json.loads(Path(sys.argv[2]).read_text())["jobs"]
+launched = json.loads(Path(sys.argv[2]).read_text())
+# Both planners' jobs of each arm, pooled: "jobs" (turn cap + warps) and "default".
+arms = {
+    arm: jobs + launched.get("default", {}).get(arm, []) for arm, jobs in launched["jobs"].items()
+}
 rewards = {
     arm: load_reward_ensemble(root / str(jobs[0]) / "inputs" / "reward")
     for arm, jobs in arms.items()
