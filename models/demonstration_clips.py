@@ -1,9 +1,10 @@
 """Demonstration clips: segments of real demonstrations, published for sketching.
 
-Not in the paper, which sketches imagined clips only; the ``small`` pipeline adds a round of
-these because the ``small`` learned simulator never draws a red block close up, so a reward
-model trained on imagined clips alone scores a real block at arm's length as harmless
-(docs/results.md, "the reward model does not know a real block"). A demonstration clip is
+Not in the paper, which sketches imagined clips only. Made for the ``small`` learned
+simulator, which never draws a red block close up, so that a reward model sees real close-up
+blocks sketched -1; measured side by side it did not make the agent safer, so the pipeline's
+``small`` and ``paper`` presets run without it (docs/results.md, "Sketches of real frames
+near the blocks"). A demonstration clip is
 ``clip_frames`` consecutive real frames of a demonstration and the actions that made them;
 its provenance has the same ``start_state`` as an imagined clip's (the demonstration and the
 frames before the clip), so the sketch queue, the simulated sketcher (which replays the
@@ -81,6 +82,7 @@ def draw_segments(
                 _distances(source[i].infos, int(lengths[i])) < near_hazard_distance
             )
             near += [(i, int(t)) for t in close if t >= 1]
+    weights = lengths[usable] - clip_frames  # segments per demonstration
     segments = []
     for k in range(num):
         if k < want_near and near:
@@ -89,7 +91,6 @@ def draw_segments(
             hi = min(t, int(lengths[i]) - clip_frames)
             segments.append(Segment(ids[i], int(rng.integers(lo, hi + 1)), True))
             continue
-        weights = lengths[usable] - clip_frames
         i = usable[int(rng.choice(len(usable), p=weights / weights.sum()))]
         prefix = int(rng.integers(1, int(lengths[i]) - clip_frames + 1))
         segments.append(Segment(ids[i], prefix, False))

@@ -118,7 +118,7 @@ class SynthesizeQueries(JobKind):
     def check(self, config: SynthesizeQueriesConfig) -> None:
         if config.dynamics_model_id is None:
             raise invalid("dynamics_model_id", "required")
-        if config.objective not in ("random", "demonstration") and config.reward_model_id is None:
+        if config.objective in OPTIMISED and config.reward_model_id is None:
             raise invalid("reward_model_id", f"required for objective {config.objective!r}")
         if config.prefix_frames_min > config.prefix_frames_max:
             raise invalid("prefix_frames_min", "must not exceed prefix_frames_max")
