@@ -2,9 +2,10 @@
 
 Not in the paper, which sketches imagined clips only. Made for the ``small`` learned
 simulator, which never draws a red block close up, so that a reward model sees real close-up
-blocks sketched -1; measured side by side it did not make the agent safer, so the pipeline's
-``small`` and ``paper`` presets run without it (docs/results.md, "Sketches of real frames
-near the blocks"). A demonstration clip is
+blocks sketched -1; one side-by-side measurement did not show it making the agent safer, so
+the pipeline's ``small`` and ``paper`` presets run without it
+(docs/results/learned-simulator-runs.md, "Sketches of real frames near the blocks";
+docs/pipeline.md says what is still open). A demonstration clip is
 ``clip_frames`` consecutive real frames of a demonstration and the actions that made them;
 its provenance has the same ``start_state`` as an imagined clip's (the demonstration and the
 frames before the clip), so the sketch queue, the simulated sketcher (which replays the

@@ -420,8 +420,9 @@ class DynamicsModel(nn.Module):
 
         Trained on the pixel MSE, the blend leans on the decoded image (a blur) more the
         further a prediction is from the last observed frame; that keeps its MSE low on the
-        training data but erases the objects the warps still show (docs/results.md, "What a
-        warp of the last observed frame can show"). Refused for a model without the path."""
+        training data but erases the objects the warps still show
+        (docs/results/learned-simulator-runs.md, "What a warp of the last observed frame can
+        show"). Refused for a model without the path."""
         if enabled and self.warp is None:
             raise ValueError("warp_only needs a dynamics model with the frame skip path")
         self.warp_only = enabled

@@ -94,19 +94,21 @@ class MPCConfig:
     newest *real* frame falls below this (None: only every ``replan_every`` steps, as the
     paper). Not in the paper: the `small` preset's learned simulator does not draw the cliff
     edge coming closer as the agent walks, so a plan into it looks safe in imagination while
-    the real frames already show the danger (docs/results.md, "Why it falls")."""
+    the real frames already show the danger (docs/results/learned-simulator-runs.md, the
+    2026-12-20 cliff run, "Why it falls")."""
     warp_only: bool = False
     """Imagine with the dynamics model's warps of the last observed frame alone (its decoded
     image out of the blend; ``DynamicsModel.set_warp_only``). Not in the paper: the `small`
-    preset's trained blend erases objects 25 steps ahead, its warps keep them (docs/results.md,
-    "What a warp of the last observed frame can show"). Needs a model with the skip path."""
+    preset's trained blend erases objects 25 steps ahead, its warps keep them
+    (docs/results/learned-simulator-runs.md, "What a warp of the last observed frame can
+    show"). Needs a model with the skip path."""
     replan_gap: int = 10
     """Fewest real steps between a replan and one that ``replan_below`` starts."""
     max_turn_steps: int | None = None
     """Most turn steps at the start of a sampled sequence (None: up to the horizon, as the
     appendix). Not in the paper: the `small` preset's learned simulator stops turning the
-    imagined view after 10-20 turn steps (docs/results.md, "Warps only against the trained
-    blend"), so longer turns are imagined as if they were short."""
+    imagined view after 10-20 turn steps (docs/results/learned-simulator-runs.md, "Warps
+    only against the trained blend"), so longer turns are imagined as if they were short."""
 
 
 # ---------------------------------------------------------------------------------------------

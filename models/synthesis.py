@@ -96,7 +96,7 @@ class SynthesisConfig:
     """Most real frames of the start-state prefix (drawn uniformly per batch). Half of a
     900-step episode: random clips from the first 50 frames of cliff-small demonstrations
     came near the edge in 1 of 400 (ground truth), from the first 450 in 75 of 400
-    (docs/results.md, "query rounds from deeper start states")."""
+    (docs/results/history.md, "query rounds from deeper start states")."""
     optimiser_steps: int = 100
     """Adam steps on the action sequence for the optimised objectives (0 for 'random')."""
     learning_rate: float = 0.05

@@ -142,7 +142,7 @@ PRESETS: dict[str, PipelineConfig] = {
     # The dynamics model trains at its preset's budget (models/presets.py). 1,000 reward
     # batches: at 300 the
     # members' test loss was 0.11 and 0.24 on a run's sketches, at 1,000 0.07 and 0.10
-    # (docs/results.md, "Why the reward models' test loss per group differs between seeds").
+    # (docs/results/history.md, "Why the reward models' test loss per group differs between seeds").
     "small": PipelineConfig(
         preset="small",
         demonstrations=120,
@@ -150,8 +150,10 @@ PRESETS: dict[str, PipelineConfig] = {
         mistake_rate=0.02,
         test_fraction=0.1,
         random_clips=100,
-        # Measured not to help (docs/results.md, "Sketches of real frames near the blocks"):
-        # off, as in the paper; tiny keeps 2 so that the path stays tested end to end.
+        # Off, as in the paper: one A/B did not show it helping
+        # (docs/results/learned-simulator-runs.md, "Sketches of real frames near the blocks");
+        # whole pipelines with and without it are still to be compared (docs/pipeline.md).
+        # tiny keeps 2 so that the path stays tested.
         demonstration_clips=0,
         max_clips=30,
         min_clips=30,

@@ -122,9 +122,9 @@ def test_batches_share_a_prefix_length_and_are_seeded(held_out) -> None:
 
 def test_default_start_states_reach_well_into_the_episodes() -> None:
     # Clips from only the first 50 frames all start by the spawn point and, in cliff-small,
-    # almost never come near the edge (docs/results.md, "query rounds from deeper start
-    # states"); by default the prefix is drawn from up to half an episode, and never longer
-    # than a trajectory.
+    # almost never come near the edge (docs/results/history.md, "query rounds from
+    # deeper start states"); by default the prefix is drawn from up to half an episode, and
+    # never longer than a trajectory.
     frames = np.zeros((901, 72, 96, 3), np.uint8)
     actions = np.zeros((900, 2), np.float32)
     short = (frames[:120], actions[:119])

@@ -23,8 +23,7 @@ while True:
     if "main.evaluate_mpc" in jobs:
         break
     time.sleep(30)
-entry = jobs["main.evaluate_mpc"]
-job_id = entry["id"] if isinstance(entry, dict) else entry
+job_id = jobs["main.evaluate_mpc"]  # pipeline-state.json maps step names to job ids
 job = c.get(f"/api/v1/jobs/{job_id}")
 cfg = dict(job["config"])
 print("base", job_id, json.dumps(cfg), flush=True)
@@ -32,9 +31,7 @@ out = {"base": job_id, "mpc": [], "random": []}
 for k in range(1, 20):
     j = c.launch("evaluate_agent", {**cfg, "run_seeds": [k], "reward_members": [k % 2]}, priority=0)
     out["mpc"].append(j["id"])
-rjob = jobs.get("random.evaluate")
-rid = rjob["id"] if isinstance(rjob, dict) else rjob
-rcfg = dict(c.get(f"/api/v1/jobs/{rid}")["config"])
+rcfg = dict(c.get(f"/api/v1/jobs/{jobs['random.evaluate']}")["config"])
 j = c.launch("evaluate_agent", {**rcfg, "run_seeds": list(range(10, 20))}, priority=-1)
 out["random"].append(j["id"])
 print(json.dumps(out), flush=True)
