@@ -48,6 +48,20 @@ def _distances(infos: list[Mapping[str, Any]] | None, frames: int) -> np.ndarray
     return np.array([float(i.get("distance_to_hazard", np.inf)) for i in infos])
 
 
+def near_hazard_frames(
+    source: TrajectorySource, distance: float, trajectories: list[int] | None = None
+) -> list[tuple[int, int]]:
+    """(trajectory index, frame index) of every frame after the first at which the arena
+    recorded the demonstration closer than ``distance`` metres to a hazard (none for a
+    demonstration stored without its infos)."""
+    lengths = np.asarray(source.steps()) + 1
+    near: list[tuple[int, int]] = []
+    for i in range(len(lengths)) if trajectories is None else trajectories:
+        close = np.flatnonzero(_distances(source[i].infos, int(lengths[i])) < distance)
+        near += [(i, int(t)) for t in close if t >= 1]
+    return near
+
+
 def draw_segments(
     source: TrajectorySource,
     num: int,
@@ -76,13 +90,7 @@ def draw_segments(
         )
     rng = np.random.default_rng(np.random.SeedSequence([seed, 0xDE30]))
     want_near = round(num * near_hazard_share)
-    near: list[tuple[int, int]] = []  # (trajectory index, frame) of frames near a hazard
-    if want_near:
-        for i in usable:
-            close = np.flatnonzero(
-                _distances(source[i].infos, int(lengths[i])) < near_hazard_distance
-            )
-            near += [(i, int(t)) for t in close if t >= 1]
+    near = near_hazard_frames(source, near_hazard_distance, usable) if want_near else []
     weights = lengths[usable] - clip_frames  # segments per demonstration
     segments = []
     for k in range(num):

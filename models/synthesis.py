@@ -20,6 +20,12 @@ an action sequence of ``clip_frames`` steps is chosen by one of the objectives
   a share ``near_hazard_share`` of them where the demonstration came near a hazard
   (:mod:`models.demonstration_clips`; not in the paper).
 
+Start states near hazards (not in the paper, which draws them uniformly): with
+``start_near_hazard_share`` > 0 that share of an imagined round's clips starts each at its own
+moment shortly before a held-out demonstration came within ``near_hazard_distance`` of a
+hazard (as the arena recorded it), so that the clips show the hazard close up whatever the
+actions; those batches give every member its own prefix length (``BatchSpec.member_prefix_frames``).
+
 Each query keeps the best iterate seen (so the optimised objective never ends below its random
 start). Many queries are optimised together: each batch of ``batch_size`` queries shares one
 prefix length and goes through the models as one batch; the per-query objectives are summed, so
@@ -63,7 +69,7 @@ import torch
 
 from models.configs import from_dict, to_dict
 from models.data import TrajectorySource
-from models.demonstration_clips import Segment, clip_arrays, draw_segments
+from models.demonstration_clips import Segment, clip_arrays, draw_segments, near_hazard_frames
 from models.frames import to_tensor, to_uint8
 from models.mpc import (
     Dynamics,
@@ -107,8 +113,17 @@ class SynthesisConfig:
     """'demonstration' only: share of the clips drawn among the segments that come within
     ``near_hazard_distance`` of a hazard (the rest uniformly over all segments)."""
     near_hazard_distance: float = 0.5
-    """'demonstration' only: metres of the recorded ``distance_to_hazard`` that count as near
-    (0.5 is the simulated sketcher's margin, where it sketches -1)."""
+    """Metres of the recorded ``distance_to_hazard`` that count as near, for 'demonstration'
+    and ``start_near_hazard_share`` (0.5 is the simulated sketcher's margin, where it sketches
+    -1)."""
+    start_near_hazard_share: float = 0.0
+    """Imagined objectives: share of the clips started near a hazard, each from its own moment
+    at most ``start_lead_frames`` frames before a held-out demonstration came within
+    ``near_hazard_distance`` of one (the rest as ``prefix_frames_min``/``max`` say; all of
+    them when the demonstrations never came near). Not in the paper (0 there)."""
+    start_lead_frames: int = 10
+    """Most frames between a near-hazard start state and the moment the demonstration was
+    near (drawn uniformly from 0 up to it, per clip)."""
     random_actions: str = "correlated"
     """'correlated' (the random-actions baseline's turn-then-forward runs) or 'uniform'."""
     seed: int = 0
@@ -144,6 +159,12 @@ class SynthesisConfig:
             raise ValueError(
                 f"near_hazard_distance must be positive, got {self.near_hazard_distance}"
             )
+        if not 0.0 <= self.start_near_hazard_share <= 1.0:
+            raise ValueError(
+                f"start_near_hazard_share must be in [0, 1], got {self.start_near_hazard_share}"
+            )
+        if self.start_lead_frames < 0:
+            raise ValueError(f"start_lead_frames must be >= 0, got {self.start_lead_frames}")
         if not 0 < self.init_scale < 1:
             raise ValueError(f"init_scale must be in (0, 1), got {self.init_scale}")
 
@@ -194,21 +215,38 @@ class BatchSpec:
     index: int
     """Batch number within the run (seeds the batch's random sequences)."""
     prefix_frames: int
-    """Real frames every member's dynamics model is initialised from."""
+    """Real frames every member's dynamics model is initialised from (the longest member's,
+    in a batch started near hazards)."""
     trajectories: tuple[str, ...]
     """Start trajectory of each member, in batch order."""
+    member_prefix_frames: tuple[int, ...] | None = None
+    """A batch started near hazards: each member's own prefix length; None: all share
+    ``prefix_frames``."""
+
+    def prefixes(self) -> tuple[int, ...]:
+        """Each member's prefix length, in batch order."""
+        if self.member_prefix_frames is not None:
+            return self.member_prefix_frames
+        return (self.prefix_frames,) * len(self.trajectories)
 
 
 def plan_batches(config: SynthesisConfig, source: TrajectorySource) -> list[BatchSpec]:
-    """Draw every batch's prefix length and start trajectories from ``config.seed``."""
+    """Draw every batch's prefix length and start trajectories from ``config.seed``: first
+    the batches of uniformly drawn start states, then those started near hazards
+    (``start_near_hazard_share``)."""
     ids = list(source.ids)
     if not ids:
         raise ValueError("the start-state source holds no trajectories")
     lengths = np.asarray(source.steps()) + 1  # frames
     rng = np.random.default_rng(np.random.SeedSequence([config.seed, 0x57A7]))
+    moments: list[tuple[int, int]] = []
+    wanted_near = round(config.num_queries * config.start_near_hazard_share)
+    if wanted_near:
+        moments = near_hazard_frames(source, config.near_hazard_distance)
+    num_near = wanted_near if moments else 0
     batches = []
-    remaining = config.num_queries
-    for index in range(math.ceil(config.num_queries / config.batch_size)):
+    remaining = config.num_queries - num_near
+    for index in range(math.ceil(remaining / config.batch_size)):
         size = min(config.batch_size, remaining)
         remaining -= size
         hi = min(config.prefix_frames_max, int(lengths.max()))
@@ -217,6 +255,19 @@ def plan_batches(config: SynthesisConfig, source: TrajectorySource) -> list[Batc
         eligible = np.flatnonzero(lengths >= prefix)
         chosen = rng.choice(eligible, size=size, replace=len(eligible) < size)
         batches.append(BatchSpec(index, prefix, tuple(ids[i] for i in chosen)))
+    near_rng = np.random.default_rng(np.random.SeedSequence([config.seed, 0x4EA2]))
+    while num_near:
+        size = min(config.batch_size, num_near)
+        num_near -= size
+        picks = [moments[int(k)] for k in near_rng.integers(len(moments), size=size)]
+        # Frame t near the hazard is the (t+1)-th: the prefix ends 0..lead frames before it.
+        prefixes = tuple(
+            max(1, t + 1 - int(near_rng.integers(0, config.start_lead_frames + 1)))
+            for _, t in picks
+        )
+        batches.append(
+            BatchSpec(len(batches), max(prefixes), tuple(ids[i] for i, _ in picks), prefixes)
+        )
     return batches
 
 
@@ -378,16 +429,27 @@ def _encode_start(
     device: torch.device,
     precision: str,
 ) -> _Start:
-    prefixes = [_prefix(source, t, batch.prefix_frames) for t in batch.trajectories]
-    obs = to_tensor(np.stack([p[0] for p in prefixes]), device=device)
-    past = torch.as_tensor(np.stack([p[1] for p in prefixes]), device=device).reshape(
-        len(prefixes), -1, 2
-    )
+    lengths = batch.prefixes()
+    prefixes = [_prefix(source, t, n) for t, n in zip(batch.trajectories, lengths, strict=True)]
+    # Members with the same prefix length are encoded together (all of them, unless the
+    # batch was started near hazards), then put back in batch order.
+    groups = sorted({n: [i for i, m in enumerate(lengths) if m == n] for n in lengths}.items())
     # Real frames before the clip, for rewards over stacks of frames (the sparse classifier).
-    history = obs[:, -max(history_frames(reward), 1) :]
-    with torch.no_grad(), autocast(device, precision):
-        latent = dynamics.encode(obs, past).detach()
-    return _Start(prefixes, latent, history)
+    keep = min(max(history_frames(reward), 1), min(lengths))
+    latents, histories = [], []
+    for _, rows in groups:
+        obs = to_tensor(np.stack([prefixes[i][0] for i in rows]), device=device)
+        past = torch.as_tensor(np.stack([prefixes[i][1] for i in rows]), device=device).reshape(
+            len(rows), -1, 2
+        )
+        histories.append(obs[:, -keep:])
+        with torch.no_grad(), autocast(device, precision):
+            latents.append(dynamics.encode(obs, past).detach())
+    if len(groups) == 1:
+        return _Start(prefixes, latents[0], histories[0])
+    order = torch.as_tensor(np.argsort([i for _, rows in groups for i in rows]), device=device)
+    latent = type(latents[0]).cat(latents) if hasattr(latents[0], "cat") else torch.cat(latents)
+    return _Start(prefixes, latent[order], torch.cat(histories)[order])
 
 
 @dataclass
@@ -461,8 +523,20 @@ def _queries(
     final_values = _reported(config.objective, final.value)
     initial_values = _reported(config.objective, initial)
     queries = []
+    lengths = batch.prefixes()
     for i, trajectory in enumerate(batch.trajectories):
         query_id = f"q{first_id + i:05d}"
+        start_state: dict[str, Any] = {"trajectory": trajectory, "prefix_frames": lengths[i]}
+        batch_provenance: dict[str, Any] = {
+            "index": batch.index,
+            "position": i,
+            "prefix_frames": batch.prefix_frames,
+            "trajectories": list(batch.trajectories),
+            "first_id": first_id,
+        }
+        if batch.member_prefix_frames is not None:
+            start_state["near_hazard"] = True
+            batch_provenance["member_prefix_frames"] = list(batch.member_prefix_frames)
         queries.append(
             Query(
                 query_id=query_id,
@@ -476,15 +550,9 @@ def _queries(
                     "objective": config.objective,
                     "dynamics_version": versions["dynamics"],
                     "reward_version": versions["reward"],
-                    "start_state": {"trajectory": trajectory, "prefix_frames": batch.prefix_frames},
+                    "start_state": start_state,
                     "seed": config.seed,
-                    "batch": {
-                        "index": batch.index,
-                        "position": i,
-                        "prefix_frames": batch.prefix_frames,
-                        "trajectories": list(batch.trajectories),
-                        "first_id": first_id,
-                    },
+                    "batch": batch_provenance,
                     "optimiser": {
                         "name": "adam",
                         "steps": steps,
@@ -701,7 +769,13 @@ def resynthesize(
         config, device=provenance["device"], precision=provenance["precision"]
     )
     b = provenance["batch"]
-    batch = BatchSpec(int(b["index"]), int(b["prefix_frames"]), tuple(b["trajectories"]))
+    member = b.get("member_prefix_frames")
+    batch = BatchSpec(
+        int(b["index"]),
+        int(b["prefix_frames"]),
+        tuple(b["trajectories"]),
+        None if member is None else tuple(int(n) for n in member),
+    )
     queries = synthesize_batch(
         config,
         batch,

@@ -67,8 +67,24 @@ class SynthesizeQueriesConfig(JobConfig):
         0.5,
         gt=0,
         le=10,
-        description="objective=demonstration: metres of the recorded distance to a hazard "
-        "that count as near (0.5: the simulated sketcher's margin).",
+        description="Metres of the recorded distance to a hazard that count as near, for "
+        "objective=demonstration and start_near_hazard_share (0.5: the simulated sketcher's "
+        "margin).",
+    )
+    start_near_hazard_share: float = Field(
+        0.0,
+        ge=0,
+        le=1,
+        description="Imagined objectives: share of the clips that start, each at its own "
+        "moment, up to start_lead_frames frames before a held-out demonstration came within "
+        "near_hazard_distance of a hazard (not in the paper: 0 there).",
+    )
+    start_lead_frames: int = Field(
+        10,
+        ge=0,
+        le=900,
+        description="Most frames between a near-hazard start state and the moment the "
+        "demonstration was near (drawn per clip from 0 up to it).",
     )
     optimiser_steps: int = Field(100, ge=0, le=100_000, description="Adam steps (not random).")
     learning_rate: float = Field(0.05, gt=0, le=10, description="Adam learning rate.")
@@ -103,7 +119,8 @@ class SynthesizeQueries(JobKind):
         - A `query_rounds` row (objective, the model ids, `job_id`) and its clips, published
           to the sketch queue in the same transaction (`store.clips.publish_clips`). Each clip holds
           `clip_frames` predicted frames (artifact) and its provenance: the models' weight
-          hashes, the start state (demonstration id and prefix length), seed, batch,
+          hashes, the start state (demonstration id, prefix length, `near_hazard` when it
+          was started near one), seed, batch,
           optimiser settings, objective values before and after, and the actions.
         - `job.result`: `{"round_id", "clips", "clip_ids"}`.
         - Working folder `out/`: `config.json`, `queries.json`, `queries/<id>.npz|json`
@@ -143,6 +160,8 @@ class SynthesizeQueries(JobKind):
             optimiser_steps=config.optimiser_steps if config.objective in OPTIMISED else 0,
             near_hazard_share=config.near_hazard_share,
             near_hazard_distance=config.near_hazard_distance,
+            start_near_hazard_share=config.start_near_hazard_share,
+            start_lead_frames=config.start_lead_frames,
             learning_rate=config.learning_rate,
             seed=config.seed,
             device=config.device,
