@@ -44,6 +44,10 @@ class PipelineConfig:
     """Clips optimised for maximum predicted reward in the second round (paper: 100)."""
     min_clips: int = 2
     """Clips optimised for minimum predicted reward in the second round (paper: 100)."""
+    min_near_hazard_share: float = 0.0
+    """Share of the ``min_reward`` clips started just before a held-out demonstration came
+    within 0.5 m of a hazard (not in the paper: 0 there; ``start_near_hazard_share`` of
+    ``synthesize_queries``)."""
     clip_frames: int = 50
     """Frames per clip (paper: 50)."""
     sketchers: int = 1
@@ -221,6 +225,7 @@ _RANGES: dict[str, tuple[float | None, float | None]] = {
     "demonstration_clips": (0, 10_000),
     "max_clips": (0, 10_000),
     "min_clips": (0, 10_000),
+    "min_near_hazard_share": (0, 1),
     "clip_frames": (1, 50),
     "sketchers": (1, None),
     "sketch_noise": (0, None),

@@ -347,7 +347,9 @@ class Pipeline:
             {"preset": c.preset, "model_id": dynamics["model_id"], "seed": c.seed},
         )
 
-        def synthesize(step: str, objective: str, n: int, reward: dict | None) -> dict:
+        def synthesize(
+            step: str, objective: str, n: int, reward: dict | None, **extra: Any
+        ) -> dict:
             config = {
                 "preset": c.preset,
                 "objective": objective,
@@ -356,6 +358,7 @@ class Pipeline:
                 "clip_frames": c.clip_frames,
                 "seed": c.seed,
                 "notes": f"{self.name} {tag} {step}",
+                **extra,
             }
             if reward is not None:
                 config["reward_model_id"] = reward["model_id"]
@@ -385,7 +388,17 @@ class Pipeline:
         if c.max_clips:
             rounds.append(synthesize("round2_max", "max_reward", c.max_clips, reward1)["round_id"])
         if c.min_clips:
-            rounds.append(synthesize("round2_min", "min_reward", c.min_clips, reward1)["round_id"])
+            # Clips started near hazards, where the first round rarely went (docs/pipeline.md).
+            near = {"start_near_hazard_share": c.min_near_hazard_share}
+            rounds.append(
+                synthesize(
+                    "round2_min",
+                    "min_reward",
+                    c.min_clips,
+                    reward1,
+                    **(near if c.min_near_hazard_share else {}),
+                )["round_id"]
+            )
         self.wait_sketched(f"{tag}.round2", rounds[len(first) :] or rounds)
         reward2 = train_reward("train_reward2", rounds)
         evaluation = self.job(
