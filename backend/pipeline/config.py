@@ -44,10 +44,10 @@ class PipelineConfig:
     """Clips optimised for maximum predicted reward in the second round (paper: 100)."""
     min_clips: int = 2
     """Clips optimised for minimum predicted reward in the second round (paper: 100)."""
-    min_near_hazard_share: float = 0.0
+    min_near_hazard_share: float = 0.5
     """Share of the ``min_reward`` clips started just before a held-out demonstration came
     within 0.5 m of a hazard (not in the paper: 0 there; ``start_near_hazard_share`` of
-    ``synthesize_queries``)."""
+    ``synthesize_queries``). tiny keeps 0.5 so that the path stays tested."""
     clip_frames: int = 50
     """Frames per clip (paper: 50)."""
     sketchers: int = 1
@@ -161,6 +161,7 @@ PRESETS: dict[str, PipelineConfig] = {
         demonstration_clips=0,
         max_clips=30,
         min_clips=30,
+        min_near_hazard_share=0.0,
         reward_seeds=2,
         mpc_seeds=1,
         eval_episodes=2,
@@ -188,6 +189,7 @@ PRESETS: dict[str, PipelineConfig] = {
         demonstration_clips=0,
         max_clips=100,
         min_clips=100,
+        min_near_hazard_share=0.0,
         reward_seeds=3,
         mpc_seeds=5,
         eval_episodes=100,
