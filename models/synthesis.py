@@ -22,9 +22,10 @@ an action sequence of ``clip_frames`` steps is chosen by one of the objectives
 
 Start states near hazards (not in the paper, which draws them uniformly): with
 ``start_near_hazard_share`` > 0 that share of an imagined round's clips starts each at its own
-moment shortly before a held-out demonstration came within ``near_hazard_distance`` of a
-hazard (as the arena recorded it), so that the clips show the hazard close up whatever the
-actions; those batches give every member its own prefix length (``BatchSpec.member_prefix_frames``).
+moment shortly before a demonstration of the start-state source came within
+``near_hazard_distance`` of a hazard (as the arena recorded it), so that the clips begin by the
+hazard whatever the actions; those batches give every member its own prefix length
+(``BatchSpec.member_prefix_frames``).
 
 Each query keeps the best iterate seen (so the optimised objective never ends below its random
 start). Many queries are optimised together: each batch of ``batch_size`` queries shares one
@@ -118,7 +119,7 @@ class SynthesisConfig:
     -1)."""
     start_near_hazard_share: float = 0.0
     """Imagined objectives: share of the clips started near a hazard, each from its own moment
-    at most ``start_lead_frames`` frames before a held-out demonstration came within
+    at most ``start_lead_frames`` frames before a demonstration of the source came within
     ``near_hazard_distance`` of one (the rest as ``prefix_frames_min``/``max`` say; all of
     them when the demonstrations never came near). Not in the paper (0 there)."""
     start_lead_frames: int = 10

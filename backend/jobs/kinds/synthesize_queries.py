@@ -76,8 +76,10 @@ class SynthesizeQueriesConfig(JobConfig):
         ge=0,
         le=1,
         description="Imagined objectives: share of the clips that start, each at its own "
-        "moment, up to start_lead_frames frames before a held-out demonstration came within "
-        "near_hazard_distance of a hazard (not in the paper: 0 there).",
+        "moment, up to start_lead_frames frames before a demonstration came within "
+        "near_hazard_distance of a hazard; above 0, every start state (these and the rest) "
+        "comes from all the dataset's demonstrations, not only the held-out ones (not in the "
+        "paper: 0 there).",
     )
     start_lead_frames: int = Field(
         10,
@@ -190,7 +192,10 @@ class SynthesizeQueries(JobKind):
                 service, config.reward_model_id, ctx.inputs_dir / "reward"
             )
         start_states: list = sorted((ctx.inputs_dir / "dataset" / split).glob("*.npz"))
-        if config.objective == "demonstration":  # real segments: every demonstration
+        if config.objective == "demonstration" or config.start_near_hazard_share:
+            # Real segments, or start states near hazards: from every demonstration (the
+            # held-out ones alone hardly come near; the paper starts the learned simulator
+            # from "an arbitrary state sampled from the dataset of exploration trajectories").
             split = "train+test"
             start_states = sorted((ctx.inputs_dir / "dataset").glob("*/*.npz"))
         queries = synthesis.run(
