@@ -46,8 +46,9 @@ class PipelineConfig:
     """Clips optimised for minimum predicted reward in the second round (paper: 100)."""
     min_near_hazard_share: float = 0.5
     """Share of the ``min_reward`` clips started just before a demonstration came within
-    ``near_hazard_distance`` (0.5 m) of a hazard (not in the paper: 0 there; ``start_near_hazard_share`` of
-    ``synthesize_queries``). tiny keeps 0.5 so that the path stays tested."""
+    ``near_hazard_distance`` (0.5 m) of a hazard (not in the paper: 0 there;
+    ``start_near_hazard_share`` of ``synthesize_queries``). tiny keeps 0.5 so that the path
+    stays tested."""
     clip_frames: int = 50
     """Frames per clip (paper: 50)."""
     sketchers: int = 1
