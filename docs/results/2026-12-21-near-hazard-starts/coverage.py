@@ -3,7 +3,8 @@
     .venv/bin/python coverage.py <service data dir> <random-baseline job> ARM=WORKDIR ...
 
 Per arm (a pipeline work folder): for every query round, its clips, the clips whose sketch
-holds -1 (the simulated sketcher's hazard value) and the -1 timesteps; then both reward
+holds -1 (the simulated sketcher's hazard value), the -1 timesteps and the share of them
+whose frame shows a block (over 2% of its pixels in the blocks' red); then both reward
 models (first and second round) on the real frames of the random-actions baseline's stored
 episodes (every third frame, replayed in the arena), grouped as the sketcher would draw
 them: touching a block, within 0.5 m of one, an apple within 1.5 m in view, another apple
@@ -30,6 +31,13 @@ arms = dict(a.split("=", 1) for a in sys.argv[3:])
 db = sqlite3.connect(service / "request3d.db")
 ROUNDS = ("round1_random", "round1_demonstration", "round2_max", "round2_min")
 GROUPS = ("touching", "within 0.5 m", "apple near", "apple far", "neither")
+
+
+def red_share(frames: np.ndarray) -> np.ndarray:
+    """Share of each frame's pixels in the blocks' red (the proxy for "a block in view": no
+    other object of blocks-small is that colour)."""
+    f = frames.astype(int)
+    return ((f[..., 0] > 110) & (f[..., 1] < 70) & (f[..., 2] < 70)).mean(axis=(-1, -2))
 
 
 def group(info: dict) -> str:
@@ -63,18 +71,24 @@ for arm, work in arms.items():
         step = steps.get(f"main.{name}")
         if step is None:
             continue
-        values = [
-            np.array(json.loads(v))
-            for (v,) in db.execute(
-                "select s.[values] from sketches s join clips c on c.id = s.clip_id "
-                "where c.round_id = ?",
-                (step["round_id"],),
-            )
-        ]
-        hazard = [int((v <= -0.99).sum()) for v in values]
+        rows = db.execute(
+            "select s.[values], c.provenance, r.job_id from sketches s "
+            "join clips c on c.id = s.clip_id join query_rounds r on r.id = c.round_id "
+            "where c.round_id = ?",
+            (step["round_id"],),
+        ).fetchall()
+        hazard, seen = [], []
+        for values, provenance, job in rows:
+            v = np.array(json.loads(values))
+            query = json.loads(provenance)["query_id"]
+            with np.load(service / "jobs" / str(job) / "out" / "queries" / f"{query}.npz") as z:
+                shown = red_share(z["frames"]) > 0.02
+            hazard.append(int((v <= -0.99).sum()))
+            seen.append(int(((v <= -0.99) & shown).sum()))
         print(
-            f"{name:22s} round {step['round_id']:3d}: {len(values):3d} sketches, "
-            f"{sum(h > 0 for h in hazard):3d} with -1, {sum(hazard):5d} -1 timesteps"
+            f"{name:22s} round {step['round_id']:3d}: {len(rows):3d} sketches, "
+            f"{sum(h > 0 for h in hazard):3d} with -1, {sum(hazard):5d} -1 timesteps, "
+            f"{sum(seen) / max(sum(hazard), 1):4.0%} of them with a block in view"
         )
     for name in ("train_reward1", "train_reward2"):
         step = steps.get(f"main.{name}")
