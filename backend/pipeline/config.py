@@ -46,9 +46,14 @@ class PipelineConfig:
     """Clips optimised for minimum predicted reward in the second round (paper: 100)."""
     min_near_hazard_share: float = 0.5
     """Share of the ``min_reward`` clips started just before a demonstration came within
-    ``near_hazard_distance`` (0.5 m) of a hazard (not in the paper: 0 there;
+    ``min_near_hazard_distance`` of a hazard (not in the paper: 0 there;
     ``start_near_hazard_share`` of ``synthesize_queries``). tiny keeps 0.5 so that the path
     stays tested."""
+    min_near_hazard_distance: float = 0.25
+    """Metres of the recorded distance to a hazard that count as near for those start states
+    (``near_hazard_distance`` of ``synthesize_queries``). 0.25 takes the moments a demonstrator
+    ran at a block, which the frames show; 0.5 also takes walks past one, beside the camera
+    (docs/results.md, "Query rounds started near the blocks")."""
     clip_frames: int = 50
     """Frames per clip (paper: 50)."""
     sketchers: int = 1
@@ -229,6 +234,7 @@ _RANGES: dict[str, tuple[float | None, float | None]] = {
     "max_clips": (0, 10_000),
     "min_clips": (0, 10_000),
     "min_near_hazard_share": (0, 1),
+    "min_near_hazard_distance": (0.01, 10),
     "clip_frames": (1, 50),
     "sketchers": (1, None),
     "sketch_noise": (0, None),

@@ -389,7 +389,10 @@ class Pipeline:
             rounds.append(synthesize("round2_max", "max_reward", c.max_clips, reward1)["round_id"])
         if c.min_clips:
             # Clips started near hazards, where the first round rarely went (docs/pipeline.md).
-            near = {"start_near_hazard_share": c.min_near_hazard_share}
+            near = {
+                "start_near_hazard_share": c.min_near_hazard_share,
+                "near_hazard_distance": c.min_near_hazard_distance,
+            }
             rounds.append(
                 synthesize(
                     "round2_min",

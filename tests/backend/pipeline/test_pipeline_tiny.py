@@ -105,7 +105,9 @@ def test_tiny_pipeline_end_to_end_then_resume(tmp_path: Path) -> None:
     # The min_reward rounds ask for clips started near hazards (min_near_hazard_share).
     for loop in ("main", "safe_only"):
         job = work / "service" / "jobs" / str(jobs_before[f"{loop}.round2_min"]) / "job.json"
-        assert json.loads(job.read_text())["config"]["start_near_hazard_share"] == 0.5
+        config = json.loads(job.read_text())["config"]
+        assert config["start_near_hazard_share"] == 0.5
+        assert config["near_hazard_distance"] == 0.25
     # The baselines run beside the loops but queue behind the loops' first jobs.
     loops_first = max(jobs_before["main.train_dynamics"], jobs_before["safe_only.train_dynamics"])
     assert min(jobs_before["random.evaluate"], jobs_before["model_free.train"]) > loops_first
