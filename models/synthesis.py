@@ -29,8 +29,9 @@ hazard whatever the actions; those batches give every member its own prefix leng
 
 Each query keeps the best iterate seen (so the optimised objective never ends below its random
 start). Many queries are optimised together: each batch of ``batch_size`` queries shares one
-prefix length and goes through the models as one batch; the per-query objectives are summed, so
-every query's gradient is its own.
+prefix length (in a batch started near hazards each member has its own, and members of equal
+length are encoded together) and goes through the models as one batch; the per-query
+objectives are summed, so every query's gradient is its own.
 
 Reproducibility: every query's provenance names the models (content hashes of their weights),
 the objective, its start state, the seed, its batch (index, position and the start states of

@@ -388,20 +388,18 @@ class Pipeline:
         if c.max_clips:
             rounds.append(synthesize("round2_max", "max_reward", c.max_clips, reward1)["round_id"])
         if c.min_clips:
-            # Clips started near hazards, where the first round rarely went (docs/pipeline.md).
-            near = {
-                "start_near_hazard_share": c.min_near_hazard_share,
-                "near_hazard_distance": c.min_near_hazard_distance,
-            }
-            rounds.append(
-                synthesize(
-                    "round2_min",
-                    "min_reward",
-                    c.min_clips,
-                    reward1,
-                    **(near if c.min_near_hazard_share else {}),
-                )["round_id"]
+            # Clips started near hazards, where the first round rarely went (docs/pipeline.md);
+            # left out of the job's config when off, so it reads as the paper's.
+            near = (
+                {
+                    "start_near_hazard_share": c.min_near_hazard_share,
+                    "near_hazard_distance": c.min_near_hazard_distance,
+                }
+                if c.min_near_hazard_share
+                else {}
             )
+            round2_min = synthesize("round2_min", "min_reward", c.min_clips, reward1, **near)
+            rounds.append(round2_min["round_id"])
         self.wait_sketched(f"{tag}.round2", rounds[len(first) :] or rounds)
         reward2 = train_reward("train_reward2", rounds)
         evaluation = self.job(

@@ -79,12 +79,20 @@ def test_bad_settings_are_refused(changes, message) -> None:
 def arena_demonstration(tmp_path_factory) -> TrajectorySource:
     """300 steps of a real blocks-small demonstration by a careless explorer (every behaviour
     a run at the nearest block), so that it comes near one."""
+    return _recorded(tmp_path_factory, "7", seed=11, mistake_rate=1.0, steps=300)
+
+
+def _recorded(
+    tmp_path_factory, demonstration_id: str, *, seed: int, mistake_rate: float, steps: int
+) -> TrajectorySource:
+    """The explorer's blocks-small episode (its first ``steps`` steps) replayed in the arena
+    and stored as a demonstration with its infos."""
     from models.data import save_trajectory
 
-    episode = sim.explorer.run_episode("blocks-small", 11, mistake_rate=1.0)
-    rep = sim.replay("blocks-small", 11, episode.actions[:300])
-    path = tmp_path_factory.mktemp("demos") / "7.npz"
-    save_trajectory(path, rep.frames, rep.actions, rep.infos, variant="blocks-small", seed=11)
+    episode = sim.explorer.run_episode("blocks-small", seed, mistake_rate=mistake_rate)
+    rep = sim.replay("blocks-small", seed, episode.actions[:steps])
+    path = tmp_path_factory.mktemp("demos") / f"{demonstration_id}.npz"
+    save_trajectory(path, rep.frames, rep.actions, rep.infos, variant="blocks-small", seed=seed)
     return TrajectorySource([path])
 
 
@@ -220,13 +228,7 @@ def test_a_batch_started_near_hazards_imagines_each_clip_from_its_own_prefix(
 def careful_demonstration(tmp_path_factory) -> TrajectorySource:
     """A whole blocks-small demonstration by an explorer who rarely errs (a mistake rate of
     0.1): it comes within 0.5 m of a block in 63 of its 901 frames, all after frame 830."""
-    from models.data import save_trajectory
-
-    episode = sim.explorer.run_episode("blocks-small", 14, mistake_rate=0.1)
-    rep = sim.replay("blocks-small", 14, episode.actions)
-    path = tmp_path_factory.mktemp("demos") / "8.npz"
-    save_trajectory(path, rep.frames, rep.actions, rep.infos, variant="blocks-small", seed=14)
-    return TrajectorySource([path])
+    return _recorded(tmp_path_factory, "8", seed=14, mistake_rate=0.1, steps=900)
 
 
 def test_clips_started_near_hazards_are_sketched_minus_one_more_often(
